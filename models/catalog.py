@@ -1,0 +1,230 @@
+"""The configuration catalog: a user-editable TOML file of models, codecs, tasks and services
+that expands to every (service, configuration) pair the toolkit profiles and compiles.
+
+Configuration IDs are stable: `{model}-vehicle` for on-vehicle models and
+`{model}-{placement}-{codec}` for cloud ones (e.g. `ed4-input-jpeg50`).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import hashlib
+import tomllib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from models.registry import UnknownModelError, get_model_config
+
+SCHEMA_VERSION = 1
+PLACEMENTS = ("image", "input")  # original image, or the preprocessed model input
+CODEC_FORMATS = ("raw", "png", "jpeg")
+SIDES = ("vehicle", "cloud")
+
+
+class CatalogError(ValueError):
+    """A catalog that cannot be used; the message names the file and the entry."""
+
+
+@dataclass(frozen=True)
+class ModelRef:
+    """A catalog model: a short key bound to a registered architecture."""
+
+    key: str
+    architecture: str
+    input_size: int | None = None  # override of the architecture's own
+    normalization: str | None = None
+
+
+@dataclass(frozen=True)
+class Codec:
+    """How a payload travels: raw bytes, PNG, or JPEG at a quality."""
+
+    key: str
+    format: str
+    quality: int | None = None  # JPEG 1-100
+    level: int | None = None  # PNG 0-9; None keeps cv2's defaults
+
+    @property
+    def lossless(self) -> bool:
+        return self.format != "jpeg"
+
+
+@dataclass(frozen=True)
+class Configuration:
+    """One way to run a task: a model on a side, and for the cloud what is sent and how."""
+
+    id: str
+    task: str
+    model: str
+    side: str
+    placement: str | None = None
+    codec: str | None = None
+
+
+@dataclass(frozen=True)
+class Service:
+    """A task on one sensor stream, with its SLO and candidate configurations."""
+
+    name: str
+    task: str
+    width: int
+    height: int
+    slo_ms: float
+    configurations: tuple[Configuration, ...]
+
+
+@dataclass(frozen=True)
+class Catalog:
+    path: str
+    sha256: str
+    models: Mapping[str, ModelRef]
+    codecs: Mapping[str, Codec]
+    services: Mapping[str, Service]
+
+    def select(
+        self, services: Iterable[str] | None = None, configs: str = "*"
+    ) -> list[tuple[Service, Configuration]]:
+        """(service, configuration) pairs, filtered by service names and a config-id glob."""
+        names = list(services) if services is not None else list(self.services)
+        unknown = [n for n in names if n not in self.services]
+        if unknown:
+            raise CatalogError(
+                f"unknown service {', '.join(unknown)} (catalog has {', '.join(self.services)})"
+            )
+        pairs = [
+            (self.services[n], c)
+            for n in names
+            for c in self.services[n].configurations
+            if fnmatch.fnmatchcase(c.id, configs)
+        ]
+        if not pairs:
+            raise CatalogError(f"configuration glob {configs!r} matches no configuration")
+        return pairs
+
+
+def default_catalog_path() -> Path:
+    return Path(str(resources.files("models").joinpath("default_catalog.toml")))
+
+
+def load_catalog(path: str | Path | None = None) -> Catalog:
+    """Read and validate a catalog file (the built-in TURBO detection space by default)."""
+    file = Path(path) if path is not None else default_catalog_path()
+    try:
+        data = file.read_bytes()
+    except OSError as exc:
+        raise CatalogError(f"catalog {file}: cannot read ({exc.strerror})") from None
+    try:
+        doc = tomllib.loads(data.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise CatalogError(f"catalog {file}: not valid TOML ({exc})") from None
+    try:
+        return _parse(doc, str(file), hashlib.sha256(data).hexdigest())
+    except CatalogError as exc:
+        raise CatalogError(f"catalog {file}: {exc}") from None
+
+
+def _table(doc: Mapping[str, Any], key: str) -> Mapping[str, Any]:
+    value = doc.get(key)
+    if not isinstance(value, Mapping) or not value:
+        raise CatalogError(f"needs a non-empty [{key}] table")
+    return value
+
+
+def _parse(doc: Mapping[str, Any], path: str, sha256: str) -> Catalog:
+    version = doc.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise CatalogError(f"schema_version {version!r} is not {SCHEMA_VERSION}")
+    models = {k: _model(k, v) for k, v in _table(doc, "models").items()}
+    codecs = {k: _codec(k, v) for k, v in _table(doc, "codecs").items()}
+    tasks = {k: _task_configurations(k, v, models, codecs) for k, v in _table(doc, "tasks").items()}
+    slos = {k: float(v.get("slo_ms", 0)) for k, v in _table(doc, "tasks").items()}
+    services = {k: _service(k, v, tasks, slos) for k, v in _table(doc, "services").items()}
+    return Catalog(path=path, sha256=sha256, models=models, codecs=codecs, services=services)
+
+
+def _model(key: str, entry: Mapping[str, Any]) -> ModelRef:
+    arch = entry.get("architecture")
+    if not isinstance(arch, str):
+        raise CatalogError(f"model {key!r} needs an architecture")
+    ref = ModelRef(
+        key=key,
+        architecture=arch,
+        input_size=entry.get("input_size"),
+        normalization=entry.get("normalization"),
+    )
+    try:
+        get_model_config(arch)
+    except UnknownModelError:
+        raise CatalogError(f"model {key!r} names unknown architecture {arch!r}") from None
+    if ref.input_size is not None and (not isinstance(ref.input_size, int) or ref.input_size < 32):
+        raise CatalogError(f"model {key!r}: input_size must be an integer >= 32")
+    return ref
+
+
+def _codec(key: str, entry: Mapping[str, Any]) -> Codec:
+    fmt = entry.get("format")
+    if fmt not in CODEC_FORMATS:
+        raise CatalogError(
+            f"codec {key!r}: unknown format {fmt!r} (known: {', '.join(CODEC_FORMATS)})"
+        )
+    codec = Codec(key=key, format=fmt, quality=entry.get("quality"), level=entry.get("level"))
+    if fmt == "jpeg" and not (isinstance(codec.quality, int) and 1 <= codec.quality <= 100):
+        raise CatalogError(f"codec {key!r}: JPEG quality {codec.quality!r} is outside 1-100")
+    if codec.level is not None and not (
+        fmt == "png" and isinstance(codec.level, int) and 0 <= codec.level <= 9
+    ):
+        raise CatalogError(f"codec {key!r}: level {codec.level!r} needs format png and 0-9")
+    return codec
+
+
+def _names(task: str, entry: Mapping[str, Any], field: str, known: Mapping[str, Any]) -> list[str]:
+    names = entry.get(field, [])
+    if not isinstance(names, list):
+        raise CatalogError(f"task {task!r}: {field} must be a list")
+    for name in names:
+        if name not in known:
+            raise CatalogError(f"task {task!r}: {field} names unknown entry {name!r}")
+    return names
+
+
+def _task_configurations(
+    task: str, entry: Mapping[str, Any], models: Mapping[str, ModelRef], codecs: Mapping[str, Codec]
+) -> tuple[Configuration, ...]:
+    vehicle = _names(task, entry, "vehicle", models)
+    if not vehicle:
+        raise CatalogError(f"task {task!r} needs at least one vehicle model (the fallback)")
+    placements = entry.get("placements", [])
+    for p in placements:
+        if p not in PLACEMENTS:
+            raise CatalogError(f"task {task!r}: unknown placement {p!r}")
+    configs = [
+        Configuration(id=f"{m}-vehicle", task=task, model=m, side="vehicle") for m in vehicle
+    ]
+    configs += [
+        Configuration(id=f"{m}-{p}-{c}", task=task, model=m, side="cloud", placement=p, codec=c)
+        for m in _names(task, entry, "cloud", models)
+        for p in placements
+        for c in _names(task, entry, "codecs", codecs)
+    ]
+    return tuple(configs)
+
+
+def _service(
+    name: str,
+    entry: Mapping[str, Any],
+    tasks: Mapping[str, tuple[Configuration, ...]],
+    slos: Mapping[str, float],
+) -> Service:
+    task = str(entry.get("task"))
+    if task not in tasks:
+        raise CatalogError(f"service {name!r}: unknown task {task!r}")
+    width, height = entry.get("width"), entry.get("height")
+    if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
+        raise CatalogError(f"service {name!r} needs positive integer width and height")
+    slo = float(entry.get("slo_ms", slos[task]))
+    if slo <= 0:
+        raise CatalogError(f"service {name!r}: SLO must be positive")
+    return Service(name, task, width, height, slo, tasks[task])

@@ -1,0 +1,242 @@
+"""The profiler's Python API: validate a request, run it, write the profile, summarise it.
+
+Everything a request can get wrong is checked before anything is measured or written.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
+from models.checkpoints import CheckpointError
+from profiler import storage
+from profiler.device import DeviceError, DeviceInfo, resolve_device
+from profiler.frames import FrameError, FrameSet, resolve_frames
+from profiler.plan import Plan, build_plan
+from profiler.runner import ProfileRun, ResumeError, RunSettings, checkpoint_path, run_plan
+from profiler.stats import P99_MIN_SAMPLES
+
+
+class UsageError(ValueError):
+    """Bad input: the CLI prints it on one line and exits 2."""
+
+
+@dataclass(frozen=True)
+class ProfileRequest:
+    device: str
+    role: str
+    out: Path
+    catalog: Catalog
+    pairs: tuple[tuple[Service, Configuration], ...]
+    frames: tuple[str, ...] | None
+    max_frames: int | None
+    settings: RunSettings
+    threads: int | None
+
+    @classmethod
+    def from_args(
+        cls,
+        *,
+        device: str = "cpu",
+        role: str = "all",
+        out: str | None = None,
+        catalog: str | None = None,
+        services: Sequence[str] | None = None,
+        configs: str = "*",
+        frames: Sequence[str] | None = None,
+        max_frames: int | None = None,
+        samples: int = 500,
+        warmup: int = 10,
+        budget_s: float | None = None,
+        checkpoints: Sequence[str] = (),
+        preprocess: str = "cv2",
+        threads: int | None = None,
+    ) -> ProfileRequest:
+        for name, value, low in (
+            ("--samples", samples, 1),
+            ("--warmup", warmup, 0),
+            ("--max-frames", max_frames, 1),
+            ("--threads", threads, 1),
+        ):
+            if value is not None and value < low:
+                raise UsageError(f"{name} must be at least {low}, got {value}")
+        if budget_s is not None and not budget_s > 0:
+            raise UsageError(f"--budget must be positive, got {budget_s}")
+        try:
+            cat = load_catalog(catalog)
+            pairs = tuple(cat.select(services, configs))
+        except CatalogError as exc:
+            raise UsageError(str(exc)) from None
+        weights = {}
+        for item in checkpoints:
+            key, sep, path = item.partition("=")
+            if not sep or not path:
+                raise UsageError(f"--checkpoint {item!r}: expected MODEL=PATH")
+            if key not in cat.models:
+                raise UsageError(f"--checkpoint {item!r}: no model {key!r} in the catalog")
+            if not Path(path).is_file():
+                raise UsageError(f"--checkpoint {item!r}: file {path} does not exist")
+            weights[key] = path
+        target = Path(out) if out else Path(f"profile-{device.replace(':', '')}-{role}.parquet")
+        if not target.name.endswith(".parquet"):
+            raise UsageError(f"--out {target}: a profile file name ends in .parquet")
+        return cls(
+            device=device,
+            role=role,
+            out=target,
+            catalog=cat,
+            pairs=pairs,
+            frames=tuple(frames) if frames else None,
+            max_frames=max_frames,
+            settings=RunSettings(samples, warmup, budget_s, weights, preprocess),
+            threads=threads,
+        )
+
+    def resolve(self) -> tuple[DeviceInfo, dict[str, FrameSet], Plan]:
+        """The device, the frames of every service, and the plan; UsageError if any is bad."""
+        try:
+            device = resolve_device(self.device)
+            services = {s.name: (s.width, s.height) for s, _ in self.pairs}
+            frame_sets = resolve_frames(self.frames, services, max_frames=self.max_frames)
+            plan = build_plan(
+                self.catalog,
+                self.pairs,
+                frame_sets,
+                self.role,
+                implementation=self.settings.implementation,
+                weights=self.settings.checkpoints,
+            )
+        except (DeviceError, FrameError, ValueError) as exc:
+            raise UsageError(str(exc)) from None
+        return device, frame_sets, plan
+
+
+def list_configurations(request: ProfileRequest) -> list[dict[str, Any]]:
+    return [
+        {
+            "service": s.name,
+            "config": c.id,
+            "task": c.task,
+            "model": c.model,
+            "side": c.side,
+            "placement": c.placement,
+            "codec": c.codec,
+            "slo_ms": s.slo_ms,
+        }
+        for s, c in request.pairs
+    ]
+
+
+@dataclass(frozen=True)
+class ProfileResult:
+    path: Path
+    run: ProfileRun
+
+
+def profile(
+    request: ProfileRequest, *, resume: bool = False, progress: bool = True
+) -> ProfileResult:
+    """Measure, then write the profile atomically; the checkpoint goes once it is written."""
+    device, frame_sets, plan = request.resolve()
+    if request.settings.samples < P99_MIN_SAMPLES:
+        print(
+            f"turbo-profile: warning: {request.settings.samples} samples per stage are fewer than "
+            f"the {P99_MIN_SAMPLES} a P99 claim needs (MLPerf early stopping, 99% confidence)",
+            file=sys.stderr,
+        )
+    if request.threads is not None:
+        torch.set_num_threads(request.threads)
+    ckpt = checkpoint_path(request.out)
+    try:
+        run = run_plan(
+            plan,
+            request.catalog,
+            frame_sets,
+            device,
+            request.settings,
+            checkpoint=ckpt,
+            resume=resume,
+            progress=progress,
+            log=lambda msg: print(f"turbo-profile: {msg}", file=sys.stderr),
+        )
+    except (ResumeError, CheckpointError) as exc:
+        raise UsageError(str(exc)) from None
+    storage.write_profile(request.out, run.stages, run.samples, run.meta)
+    if run.meta["status"]["complete"]:
+        ckpt.unlink(missing_ok=True)
+    return ProfileResult(request.out, run)
+
+
+def summary(result: ProfileResult) -> dict[str, Any]:
+    """The run's summary as JSON-able data: stages, configurations' measured sides, sharing."""
+    rows = {r["stage_id"]: r for r in result.run.stages.to_pylist()}
+    meta = result.run.meta
+    configs = []
+    for ch in meta["configurations"]:
+        sides: dict[str, float | None] = {"vehicle": 0.0, "cloud": 0.0}
+        for ref in ch["stages"]:
+            row = rows.get(ref["stage_id"])
+            current = sides[ref["side"]]
+            sides[ref["side"]] = None if row is None or current is None else current + row["p99_ms"]
+        payload = rows.get(ch["payload"]) if ch["payload"] else None
+        configs.append(
+            {
+                "service": ch["service"],
+                "config": ch["config"],
+                "vehicle_p99_ms": sides["vehicle"],
+                "cloud_p99_ms": sides["cloud"],
+                "payload_p99_mbit": payload["bits_p99"] / 1e6 if payload else 0.0,
+            }
+        )
+    keys = ("stage_id", "n", "p50_ms", "p99_ms", "p99_upper_ms", "bits_p99")
+    return {
+        "profile": str(result.path),
+        "device": meta["device"],
+        "role": meta["role"],
+        "status": meta["status"],
+        "executions": meta["executions"],
+        "stages": [{k: r[k] for k in keys} for r in rows.values()],
+        "configurations": configs,
+    }
+
+
+def _fmt(value: float | None, scale: float = 1.0) -> str:
+    return "-" if value is None else f"{value * scale:.2f}"
+
+
+def format_summary(report: dict[str, Any]) -> str:
+    """The summary as the two tables a person reads at the end of a run."""
+    lines = [f"{'stage':<40} {'n':>5} {'p50 ms':>9} {'p99 ms':>9} {'p99 ub':>9}"]
+    for s in report["stages"]:
+        if s["bits_p99"] is None:
+            lines.append(
+                f"{s['stage_id']:<40} {s['n']:>5} {_fmt(s['p50_ms']):>9} "
+                f"{_fmt(s['p99_ms']):>9} {_fmt(s['p99_upper_ms']):>9}"
+            )
+    lines += [
+        "",
+        f"{'service':<12} {'config':<20} {'vehicle p99 ms':>15} {'cloud p99 ms':>13} "
+        f"{'payload p99 Mb':>15}",
+    ]
+    for c in report["configurations"]:
+        lines.append(
+            f"{c['service']:<12} {c['config']:<20} {_fmt(c['vehicle_p99_ms']):>15} "
+            f"{_fmt(c['cloud_p99_ms']):>13} {c['payload_p99_mbit']:>15.2f}"
+        )
+    ex, st = report["executions"], report["status"]
+    lines += [
+        "",
+        f"stage executions: {ex['executed']} run, {ex['naive']} with one loop per configuration "
+        f"({ex['ratio']:.1f}x fewer)"
+        if ex["ratio"]
+        else "stage executions: none",
+        f"wrote {report['profile']} in {st['elapsed_s']:.1f} s"
+        + ("" if st["complete"] else f" (stopped: {st['stopped']}; partial)"),
+    ]
+    return "\n".join(lines)

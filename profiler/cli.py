@@ -1,0 +1,104 @@
+"""`turbo-profile`: measure the stages of TURBO configurations on this device and write a
+versioned Parquet profile. A thin layer over `profiler.api`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from profiler.api import (
+    ProfileRequest,
+    UsageError,
+    format_summary,
+    list_configurations,
+    profile,
+    summary,
+)
+
+EXIT_USAGE = 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="turbo-profile",
+        description="Measure preprocessing, PNG/JPEG encode/decode and inference of every "
+        "configuration on this device, sharing stages, and write a Parquet profile.",
+    )
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N, orin or h100 (default cpu)")
+    p.add_argument("--role", default="all", choices=["vehicle", "cloud", "all"])
+    p.add_argument("--out", help="profile file to write (default: profile-<device>-<role>.parquet)")
+    p.add_argument("--catalog", help="configuration catalog (TOML); default: the TURBO space")
+    p.add_argument("--services", help="comma-separated services (default: all in the catalog)")
+    p.add_argument("--configs", default="*", help="configuration-id glob, e.g. 'ed2-*'")
+    p.add_argument(
+        "--frames",
+        action="append",
+        metavar="DIR|SERVICE=DIR|FILE.parquet",
+        help="frames: one folder for all services, SERVICE=DIR per service (repeat), or a Waymo "
+        "v2 camera_image Parquet file; default: the built-in sample set",
+    )
+    p.add_argument("--max-frames", type=int, help="use at most this many frames per source")
+    p.add_argument("--samples", type=int, default=500, help="timed runs per stage (default 500)")
+    p.add_argument("--warmup", type=int, default=10, help="untimed runs before (default 10)")
+    p.add_argument("--budget", type=float, metavar="SECONDS", help="stop cleanly after this long")
+    p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="MODEL=PATH",
+        help="weights for a catalog model (effdet .pth or TURBO Lightning .ckpt); else random",
+    )
+    p.add_argument("--preprocess", default="cv2", choices=["cv2", "pil"], help="implementation")
+    p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+    p.add_argument("--list-configs", action="store_true", help="list configurations and exit")
+    p.add_argument("--json", action="store_true", help="print the summary (or list) as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _fail(message: str) -> NoReturn:
+    print(f"turbo-profile: error: {message}", file=sys.stderr)
+    raise SystemExit(EXIT_USAGE)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        request = ProfileRequest.from_args(
+            device=args.device,
+            role=args.role,
+            out=args.out,
+            catalog=args.catalog,
+            services=args.services.split(",") if args.services else None,
+            configs=args.configs,
+            frames=args.frames,
+            max_frames=args.max_frames,
+            samples=args.samples,
+            warmup=args.warmup,
+            budget_s=args.budget,
+            checkpoints=args.checkpoint,
+            preprocess=args.preprocess,
+            threads=args.threads,
+        )
+        if args.list_configs:
+            rows = list_configurations(request)
+            if args.json:
+                print(json.dumps(rows, indent=2))
+            else:
+                for r in rows:
+                    print(f"{r['service']:<12} {r['config']:<20} {r['side']}")
+            return 0
+        result = profile(request, resume=args.resume, progress=not args.quiet)
+    except UsageError as exc:
+        _fail(str(exc))
+    report = summary(result)
+    print(json.dumps(report, indent=2) if args.json else format_summary(report))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

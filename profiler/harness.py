@@ -1,0 +1,108 @@
+"""The measuring harness: it alone holds the clock (as MLPerf LoadGen does).
+
+A stage offers an untimed `prepare(frame)` and a timed `run(x)`; nothing inside a stage reads a
+timer. Timing hygiene lives here: warm-up runs excluded, garbage collection off inside the timed
+loop, device synchronisation before the clock is read, a deadline for budgets.
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+TIMER = "time.perf_counter_ns"
+_PROGRESS_EVERY = 16  # samples between progress callbacks: keeps the loop's overhead tiny
+
+
+class Stage(Protocol):
+    """The narrow interface between what is measured and the harness."""
+
+    def prepare(self, frame: int) -> Any:
+        """Untimed: the input of one run for frame number `frame`."""
+        ...
+
+    def run(self, x: Any) -> Any:
+        """Timed: the operation itself."""
+        ...
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Raw samples of one stage; statistics are computed from them on demand."""
+
+    stage_id: str
+    times_ns: npt.NDArray[np.int64]
+    frames: npt.NDArray[np.int64]
+    warmup: int
+    requested: int
+
+    @property
+    def n(self) -> int:
+        return int(self.times_ns.size)
+
+    @property
+    def complete(self) -> bool:
+        return self.n == self.requested
+
+
+def _no_sync() -> None:
+    return None
+
+
+def measure(
+    stage_id: str,
+    stage: Stage,
+    frames: Sequence[int],
+    *,
+    samples: int,
+    warmup: int,
+    sync: Callable[[], None] = _no_sync,
+    deadline_ns: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Measurement:
+    """Time `samples` runs of `stage`, cycling over `frames`, after `warmup` untimed runs.
+
+    Stops early, keeping what it measured, once the clock passes `deadline_ns`.
+    """
+    if samples < 1:
+        raise ValueError("samples must be at least 1")
+    if not frames:
+        raise ValueError(f"stage {stage_id}: no frames to run on")
+    inputs = [stage.prepare(f) for f in frames]
+    k = len(inputs)
+    run, clock = stage.run, time.perf_counter_ns
+    deadline = deadline_ns if deadline_ns is not None else np.iinfo(np.int64).max
+    times = np.empty(samples, dtype=np.int64)
+    gc.collect()
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    n = samples
+    try:
+        for i in range(warmup):
+            run(inputs[i % k])
+            sync()
+        for i in range(samples):
+            x = inputs[i % k]
+            t0 = clock()
+            run(x)
+            sync()
+            t1 = clock()
+            times[i] = t1 - t0
+            if t1 > deadline:
+                n = i + 1
+                break
+            if progress is not None and i % _PROGRESS_EVERY == _PROGRESS_EVERY - 1:
+                progress(_PROGRESS_EVERY)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    if progress is not None:
+        progress(n % _PROGRESS_EVERY if n == samples else 0)
+    frame_ids = np.asarray(frames, dtype=np.int64)[np.arange(n) % k]
+    return Measurement(stage_id, times[:n].copy(), frame_ids, warmup, samples)

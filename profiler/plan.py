@@ -1,0 +1,144 @@
+"""From (service, configuration) pairs to the distinct stages that must be measured.
+
+Every configuration is a chain of stages placed on a side; stages are keyed by what they
+compute, so a plan measures each once and shares it, and can say how much that saves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+from models.catalog import Catalog, Codec, Configuration, ModelRef, Service
+from models.registry import get_model_config
+from profiler.frames import FrameSet
+from profiler.preprocess import ResizePad
+from profiler.stages import StageSpec, codec_spec, infer_spec, preprocess_spec
+
+ROLES = ("vehicle", "cloud", "all")
+_OP_ORDER = {"preprocess": 0, "encode": 1, "decode": 2, "infer": 3}
+
+
+@dataclass(frozen=True)
+class StageJob:
+    """A spec plus what it takes to build the runnable stage."""
+
+    spec: StageSpec
+    source: str | None = None
+    resize: ResizePad | None = None
+    codec: Codec | None = None
+    model: ModelRef | None = None
+
+
+@dataclass(frozen=True)
+class Chain:
+    """One (service, configuration): its stages in order with their sides, and its payload."""
+
+    service: Service
+    config: Configuration
+    source: str
+    stages: tuple[tuple[str, str], ...]
+    payload: str | None
+
+    def to_dict(self) -> dict[str, object]:
+        c = self.config
+        return {
+            "service": self.service.name,
+            "config": c.id,
+            "model": c.model,
+            "side": c.side,
+            "placement": c.placement,
+            "codec": c.codec,
+            "slo_ms": self.service.slo_ms,
+            "payload": self.payload,
+            "stages": [{"stage_id": s, "side": side} for s, side in self.stages],
+        }
+
+
+@dataclass(frozen=True)
+class Plan:
+    chains: tuple[Chain, ...]
+    jobs: Mapping[str, StageJob]  # every stage or payload any chain names
+    measured: tuple[str, ...]  # stage ids to time in this role, in run order
+    payloads: tuple[str, ...]
+    role: str
+
+    def executions(self, samples: int, warmup: int) -> tuple[int, int]:
+        """(executed, naive): stage runs with sharing, and with one loop per configuration."""
+        per_stage = samples + warmup
+        sides = _sides(self.role)
+        naive = sum(1 for ch in self.chains for _, side in ch.stages if side in sides)
+        return len(self.measured) * per_stage, naive * per_stage
+
+
+def _sides(role: str) -> tuple[str, ...]:
+    return ("vehicle", "cloud") if role == "all" else (role,)
+
+
+def resize_for(model: ModelRef, implementation: str) -> ResizePad:
+    cfg = get_model_config(
+        model.architecture, input_size=model.input_size, normalization=model.normalization
+    )
+    return ResizePad(cfg.input_size, cfg.fill_color, cfg.interpolation, implementation)
+
+
+def build_plan(
+    catalog: Catalog,
+    pairs: Sequence[tuple[Service, Configuration]],
+    frame_sets: Mapping[str, FrameSet],
+    role: str,
+    *,
+    implementation: str = "cv2",
+    weights: Mapping[str, str] | None = None,
+) -> Plan:
+    """The chains of `pairs` and the distinct stages the role must time."""
+    if role not in ROLES:
+        raise ValueError(f"unknown role {role!r} (use {', '.join(ROLES)})")
+    weights = weights or {}
+    jobs: dict[str, StageJob] = {}
+
+    def add(job: StageJob) -> str:
+        known = jobs.setdefault(job.spec.id, job)
+        if known != job:
+            raise ValueError(f"two different stages share the id {job.spec.id}")
+        return job.spec.id
+
+    chains = []
+    for service, config in pairs:
+        source = frame_sets[service.name].name
+        model = catalog.models[config.model]
+        resize = resize_for(model, implementation)
+        size = resize.size
+        pre = add(StageJob(preprocess_spec(source, resize), source=source, resize=resize))
+        infer = add(
+            StageJob(
+                infer_spec(model.key, model.architecture, size, weights.get(model.key, "random")),
+                model=model,
+                resize=resize,
+            )
+        )
+        if config.side == "vehicle":
+            stages = ((pre, "vehicle"), (infer, "vehicle"))
+            chains.append(Chain(service, config, source, stages, None))
+            continue
+        codec = catalog.codecs[str(config.codec)]
+        target = resize if config.placement == "input" else None
+
+        def coded(
+            op: str, src: str = source, c: Codec = codec, t: ResizePad | None = target
+        ) -> str:
+            return add(StageJob(codec_spec(op, src, c, t), source=src, resize=t, codec=c))
+
+        payload = coded("payload")
+        head = ((pre, "vehicle"),) if target is not None else ()
+        transfer = () if codec.format == "raw" else ((coded("encode"), "vehicle"),)
+        receive = () if codec.format == "raw" else ((coded("decode"), "cloud"),)
+        tail = ((pre, "cloud"),) if target is None else ()
+        stages = (*head, *transfer, *receive, *tail, (infer, "cloud"))
+        chains.append(Chain(service, config, source, stages, payload))
+
+    sides = _sides(role)
+    timed = {s for ch in chains for s, side in ch.stages if side in sides}
+    measured = tuple(sorted(timed, key=lambda s: (_OP_ORDER[jobs[s].spec.op], s)))
+    payloads = tuple(sorted({ch.payload for ch in chains if ch.payload is not None}))
+    return Plan(tuple(chains), jobs, measured, payloads, role)

@@ -1,0 +1,347 @@
+"""Running a plan: build each stage, hand it to the harness, and assemble the profile.
+
+A checkpoint of finished stages is written after each one, so `--resume` continues an
+interrupted run; a budget stops cleanly with what was measured.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import hashlib
+import json
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from tqdm import tqdm
+
+from models.catalog import Catalog
+from models.registry import create_model
+from profiler import storage
+from profiler.device import DeviceInfo, environment
+from profiler.frames import FrameSet, frames_digest
+from profiler.harness import TIMER, Measurement, Stage, measure
+from profiler.inference import InferStage
+from profiler.plan import Plan, StageJob
+from profiler.stages import DecodeStage, EncodeStage, PreprocessStage, Workspace
+from profiler.stats import NOISY_IQR_RATIO, P99_MIN_SAMPLES, PERCENTILE_METHOD, summarize
+
+P99_UPPER_CONFIDENCE = 0.95
+
+
+class ResumeError(ValueError):
+    """A checkpoint that belongs to a different run."""
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    samples: int
+    warmup: int
+    budget_s: float | None = None
+    checkpoints: Mapping[str, str] = field(default_factory=dict)  # model key -> weights file
+    implementation: str = "cv2"
+
+
+@dataclass(frozen=True)
+class ProfileRun:
+    """What a run produced, before or after it is written."""
+
+    stages: pa.Table
+    samples: pa.Table
+    meta: dict[str, Any]
+
+
+def checkpoint_path(out: str | Path) -> Path:
+    p = Path(out)
+    return p.with_name(f"{p.name}.checkpoint.parquet")
+
+
+def _source_frames(plan: Plan, frame_sets: Mapping[str, FrameSet]) -> dict[str, FrameSet]:
+    return {fs.name: fs for fs in frame_sets.values() if fs.name in {c.source for c in plan.chains}}
+
+
+def _build(
+    job: StageJob, ws: Workspace, device: DeviceInfo, settings: RunSettings
+) -> tuple[Stage, list[int]]:
+    """The runnable stage and the frame numbers it cycles over."""
+    op = job.spec.op
+    if op == "infer":
+        assert job.model is not None and job.resize is not None
+        detector = create_model(
+            job.model.architecture,
+            checkpoint=settings.checkpoints.get(job.model.key),
+            input_size=job.model.input_size,
+            normalization=job.model.normalization,
+        )
+        inputs = [(s, job.resize, i) for s, fs in ws.sources.items() for i in range(fs.n_frames)]
+        stage = InferStage(ws, detector, torch.device(device.torch_device), inputs)
+        return stage, list(range(len(inputs)))
+    assert job.source is not None
+    frames = list(range(ws.sources[job.source].n_frames))
+    if op == "preprocess":
+        assert job.resize is not None
+        return PreprocessStage(ws, job.source, job.resize), frames
+    assert job.codec is not None
+    cls = EncodeStage if op == "encode" else DecodeStage
+    return cls(ws, job.source, job.codec, job.resize), frames
+
+
+def _fingerprint(plan: Plan, settings: RunSettings, device: DeviceInfo, frames_sha: str) -> str:
+    blob = json.dumps(
+        {
+            "measured": [plan.jobs[s].spec.params_json + s for s in plan.measured],
+            "samples": settings.samples,
+            "warmup": settings.warmup,
+            "device": device.to_dict(),
+            "frames": frames_sha,
+            "checkpoints": dict(settings.checkpoints),
+            "threads": torch.get_num_threads(),
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _measurements_table(measurements: list[Measurement]) -> pa.Table:
+    cols: dict[str, list[Any]] = {"stage_id": [], "index": [], "frame": [], "time_ns": []}
+    for m in measurements:
+        cols["stage_id"] += [m.stage_id] * m.n
+        cols["index"] += list(range(m.n))
+        cols["frame"] += m.frames.tolist()
+        cols["time_ns"] += m.times_ns.tolist()
+    cols["bits"] = [None] * len(cols["stage_id"])
+    return pa.table(cols, schema=storage.SAMPLE_SCHEMA)
+
+
+def _read_checkpoint(path: Path, fingerprint: str) -> dict[str, Measurement]:
+    meta = json.loads((pq.read_schema(path).metadata or {}).get(b"turbo", b"{}"))
+    if meta.get("fingerprint") != fingerprint:
+        raise ResumeError(
+            f"checkpoint {path} was made by a run with other settings; "
+            "rerun without --resume to start over"
+        )
+    table = pq.read_table(path).to_pandas()
+    out = {}
+    for sid, g in table.groupby("stage_id", sort=False):
+        out[str(sid)] = Measurement(
+            str(sid),
+            g["time_ns"].to_numpy(np.int64),
+            g["frame"].to_numpy(np.int64),
+            int(meta["warmup"]),
+            int(meta["samples"]),
+        )
+    return out
+
+
+def _write_checkpoint(
+    path: Path, done: list[Measurement], fingerprint: str, s: RunSettings
+) -> None:
+    meta = {"fingerprint": fingerprint, "warmup": s.warmup, "samples": s.samples}
+    table = _measurements_table(done).replace_schema_metadata({"turbo": json.dumps(meta)})
+    with storage.atomic_output(path) as tmp:
+        pq.write_table(table, tmp)
+
+
+@contextlib.contextmanager
+def _progress(total: int, enabled: bool) -> Iterator[tqdm]:
+    bar = tqdm(total=total, unit="run", disable=not enabled, dynamic_ncols=True, leave=False)
+    try:
+        yield bar
+    finally:
+        bar.close()
+
+
+def _stage_row(job: StageJob, m: Measurement, device: str) -> dict[str, Any]:
+    s = summarize(m.times_ns, unit="ns", confidence=P99_UPPER_CONFIDENCE).to("ms")
+    row: dict[str, Any] = {
+        "stage_id": m.stage_id,
+        "op": job.spec.op,
+        "source": job.spec.source,
+        "params": job.spec.params_json,
+        "device": device,
+        "requested": m.requested,
+        "warmup": m.warmup,
+        **s.columns(),
+        "enough_for_p99": s.enough_for_p99,
+        "noisy": s.noisy,
+    }
+    row["p99_upper_ms"] = None if np.isnan(row["p99_upper_ms"]) else row["p99_upper_ms"]
+    return row
+
+
+def _payload(job: StageJob, ws: Workspace) -> tuple[dict[str, Any], list[int]]:
+    assert job.source is not None and job.codec is not None
+    n = ws.sources[job.source].n_frames
+    bits = [ws.payload_bits(job.source, job.codec, job.resize, i) for i in range(n)]
+    s = summarize(bits)
+    row = {
+        "stage_id": job.spec.id,
+        "op": "payload",
+        "source": job.source,
+        "params": job.spec.params_json,
+        "requested": n,
+        "n": n,
+        "warmup": 0,
+        "bits_mean": s.mean,
+        "bits_p50": s.p50,
+        "bits_p99": s.p99,
+        "bits_max": s.max,
+    }
+    return row, bits
+
+
+def _preprocess_meta(
+    plan: Plan, sources: Mapping[str, FrameSet], implementation: str
+) -> dict[str, Any]:
+    """The implementation and, per preprocess stage, the library filter it applies."""
+    filters = {}
+    for sid, job in plan.jobs.items():
+        if job.spec.op == "preprocess" and job.resize is not None and job.source is not None:
+            h, w = sources[job.source].frames[0].shape[:2]
+            filters[sid] = job.resize.library_interpolation(h, w)
+    return {"implementation": implementation, "filters": filters}
+
+
+def run_plan(
+    plan: Plan,
+    catalog: Catalog,
+    frame_sets: Mapping[str, FrameSet],
+    device: DeviceInfo,
+    settings: RunSettings,
+    *,
+    checkpoint: Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] = lambda _: None,
+) -> ProfileRun:
+    """Measure every stage of the plan (sharing them), compute payload sizes, assemble."""
+    started = time.perf_counter_ns()
+    deadline = None if settings.budget_s is None else started + int(settings.budget_s * 1e9)
+    sources = _source_frames(plan, frame_sets)
+    frames_sha = frames_digest(sources.values())
+    fingerprint = _fingerprint(plan, settings, device, frames_sha)
+    done: dict[str, Measurement] = {}
+    if resume and checkpoint is not None and checkpoint.is_file():
+        done = {
+            k: v for k, v in _read_checkpoint(checkpoint, fingerprint).items() if k in plan.measured
+        }
+        log(f"resuming: {len(done)} of {len(plan.measured)} stages already measured")
+    ws = Workspace(sources)
+    sync = device.sync()
+    stopped = None
+    weights: dict[str, dict[str, Any]] = {}
+    todo = [s for s in plan.measured if s not in done]
+    with _progress(len(todo) * settings.samples, progress) as bar:
+        for sid in todo:
+            if deadline is not None and time.perf_counter_ns() > deadline:
+                stopped = "budget"
+                break
+            bar.set_description(sid)
+            stage, frames = _build(plan.jobs[sid], ws, device, settings)
+            if isinstance(stage, InferStage) and stage.detector.checkpoint is not None:
+                info = stage.detector.checkpoint
+                weights[plan.jobs[sid].model.key] = {  # type: ignore[union-attr]
+                    "path": info.path,
+                    "sha256": info.sha256,
+                    "format": info.format,
+                    "num_classes": info.num_classes,
+                    "normalization": stage.detector.config.normalization,
+                }
+            m = measure(
+                sid,
+                stage,
+                frames,
+                samples=settings.samples,
+                warmup=settings.warmup,
+                sync=sync or (lambda: None),
+                deadline_ns=deadline,
+                progress=bar.update,
+            )
+            del stage
+            if device.is_cuda:
+                torch.cuda.empty_cache()
+            done[sid] = m
+            if not m.complete:
+                stopped = "budget"
+                break
+            if checkpoint is not None:
+                _write_checkpoint(
+                    checkpoint, [done[s] for s in plan.measured if s in done], fingerprint, settings
+                )
+    measured = [done[s] for s in plan.measured if s in done]
+    rows = [_stage_row(plan.jobs[m.stage_id], m, device.torch_device) for m in measured]
+    samples = _measurements_table(measured)
+    payload_cols: dict[str, list[Any]] = {"stage_id": [], "index": [], "frame": [], "bits": []}
+    for pid in plan.payloads:
+        row, bits = _payload(plan.jobs[pid], ws)
+        rows.append(row)
+        payload_cols["stage_id"] += [pid] * len(bits)
+        payload_cols["index"] += list(range(len(bits)))
+        payload_cols["frame"] += list(range(len(bits)))
+        payload_cols["bits"] += bits
+    payload_cols["time_ns"] = [None] * len(payload_cols["bits"])
+    samples = pa.concat_tables(
+        [
+            samples,
+            pa.table(payload_cols).select(storage.SAMPLE_SCHEMA.names).cast(storage.SAMPLE_SCHEMA),
+        ]
+    )
+    executed, naive = plan.executions(settings.samples, settings.warmup)
+    meta = {
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "toolkit": {"name": "turbo-toolkit", "version": environment()["packages"]["turbo-toolkit"]},
+        "role": plan.role,
+        "device": device.to_dict(),
+        "environment": environment(),
+        "harness": {
+            "timer": TIMER,
+            "samples": settings.samples,
+            "warmup": settings.warmup,
+            "gc_disabled": True,
+            "percentile_method": PERCENTILE_METHOD,
+            "p99_upper_confidence": P99_UPPER_CONFIDENCE,
+            "noise_threshold": NOISY_IQR_RATIO,
+            "min_samples_p99": P99_MIN_SAMPLES,
+            "cuda_sync": "torch.cuda.synchronize before each clock read"
+            if device.is_cuda
+            else None,
+        },
+        "preprocess": _preprocess_meta(plan, sources, settings.implementation),
+        "catalog": {"path": catalog.path, "sha256": catalog.sha256},
+        "frames": {
+            "sha256": frames_sha,
+            "sources": [
+                {
+                    "name": fs.name,
+                    "origin": fs.origin,
+                    "services": sorted({c.service.name for c in plan.chains if c.source == name}),
+                    "n_frames": fs.n_frames,
+                    "width": fs.width,
+                    "height": fs.height,
+                    "sha256": fs.sha256,
+                }
+                for name, fs in sources.items()
+            ],
+        },
+        "checkpoints": weights,
+        "configurations": [c.to_dict() for c in plan.chains],
+        "executions": {
+            "executed": executed,
+            "naive": naive,
+            "ratio": naive / executed if executed else None,
+        },
+        "status": {
+            "complete": stopped is None,
+            "stopped": stopped,
+            "elapsed_s": round((time.perf_counter_ns() - started) / 1e9, 3),
+        },
+    }
+    ws.release()
+    return ProfileRun(pa.Table.from_pylist(rows, schema=storage.STAGE_SCHEMA), samples, meta)

@@ -1,0 +1,256 @@
+"""Statistics against known distributions and scipy as an oracle."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import stats as sps
+
+from profiler.stats import (
+    NOISY_IQR_RATIO,
+    P99_MIN_SAMPLES,
+    PERCENTILE_METHOD,
+    Summary,
+    min_samples,
+    quantile_upper_bound,
+    quantile_upper_bound_rank,
+    summarize,
+)
+
+# Floating-point slack when a binomial CDF sits exactly on the confidence level.
+CDF_TOL = 1e-9
+
+
+def assert_rank_matches_scipy(n: int, q: float, confidence: float) -> None:
+    rank = quantile_upper_bound_rank(n, q, confidence)
+    if rank is None:
+        assert sps.binom.cdf(n - 1, n, q) < confidence + CDF_TOL
+        return
+    assert 1 <= rank <= n
+    assert sps.binom.cdf(rank - 1, n, q) >= confidence - CDF_TOL
+    if rank > 1:
+        assert sps.binom.cdf(rank - 2, n, q) < confidence + CDF_TOL
+
+
+# --- quantile_upper_bound_rank ------------------------------------------------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n=st.integers(1, 20_000),
+    q=st.floats(0.01, 0.999),
+    confidence=st.floats(0.5, 0.999),
+)
+def test_rank_matches_scipy_binomial(n: int, q: float, confidence: float) -> None:
+    assert_rank_matches_scipy(n, q, confidence)
+
+
+@pytest.mark.parametrize("q", [0.5, 0.9, 0.99, 0.999])
+def test_rank_matches_scipy_at_a_million_samples(q: float) -> None:
+    assert_rank_matches_scipy(10**6, q, 0.95)
+    assert quantile_upper_bound_rank(10**6, q, 0.95) == int(sps.binom.ppf(0.95, 10**6, q)) + 1
+
+
+def test_rank_is_none_until_the_maximum_gives_the_confidence() -> None:
+    # P(max >= x_0.99) = 1 - 0.99^n first reaches 0.95 at n = 299.
+    assert quantile_upper_bound_rank(298, 0.99, 0.95) is None
+    assert quantile_upper_bound_rank(299, 0.99, 0.95) == 299
+
+
+def test_rank_is_below_the_maximum_for_large_n() -> None:
+    rank = quantile_upper_bound_rank(5000, 0.99, 0.95)
+    assert rank is not None
+    assert 4950 < rank < 5000
+
+
+@pytest.mark.parametrize(
+    ("n", "q", "confidence"),
+    [(0, 0.99, 0.95), (10, 0.0, 0.95), (10, 1.0, 0.95), (10, 0.99, 0.0), (10, 0.99, 1.0)],
+)
+def test_rank_rejects_bad_arguments(n: int, q: float, confidence: float) -> None:
+    with pytest.raises(ValueError):
+        quantile_upper_bound_rank(n, q, confidence)
+
+
+# --- min_samples --------------------------------------------------------------------------
+
+
+def test_min_samples_matches_mlperf_early_stopping() -> None:
+    assert min_samples(0.99, 0.99, 0) == 459
+    assert min_samples(0.99, 0.99, 1) == 662
+    assert P99_MIN_SAMPLES == 459
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    q=st.floats(0.5, 0.999),
+    confidence=st.floats(0.5, 0.999),
+    overruns=st.integers(0, 20),
+)
+def test_min_samples_matches_scipy_binomial(q: float, confidence: float, overruns: int) -> None:
+    n = min_samples(q, confidence, overruns)
+    assert sps.binom.cdf(overruns, n, 1 - q) <= 1 - confidence + CDF_TOL
+    assert sps.binom.cdf(overruns, n - 1, 1 - q) > 1 - confidence - CDF_TOL
+
+
+@pytest.mark.parametrize(
+    ("q", "confidence", "overruns"), [(1.0, 0.99, 0), (0.99, 0.0, 0), (0.99, 0.99, -1)]
+)
+def test_min_samples_rejects_bad_arguments(q: float, confidence: float, overruns: int) -> None:
+    with pytest.raises(ValueError):
+        min_samples(q, confidence, overruns)
+
+
+# --- quantile_upper_bound -----------------------------------------------------------------
+
+
+def test_upper_bound_is_the_order_statistic_of_that_rank() -> None:
+    values = np.random.default_rng(0).permutation(np.arange(1, 5001))
+    expected_rank = int(sps.binom.ppf(0.95, 5000, 0.99)) + 1
+    assert quantile_upper_bound(values) == expected_rank
+    assert quantile_upper_bound(values) < values.max()
+
+
+@pytest.mark.parametrize("n", [300, 1000])
+def test_upper_bound_covers_true_p99_at_the_stated_confidence(n: int) -> None:
+    trials = 2000
+    rng = np.random.default_rng(1234 + n)
+    true_p99 = math.log(100.0)  # exponential with scale 1
+    draws = rng.exponential(1.0, size=(trials, n))
+    covered = np.mean([quantile_upper_bound(row) >= true_p99 for row in draws])
+    # 3.5 Monte-Carlo standard errors below the nominal level.
+    assert covered >= 0.95 - 3.5 * math.sqrt(0.95 * 0.05 / trials)
+    if n == 1000:
+        # Not trivially the maximum, whose coverage would be 1 - 0.99^1000 > 0.9999.
+        assert covered < 0.99
+
+
+def test_upper_bound_is_nan_when_too_few_samples() -> None:
+    assert math.isnan(quantile_upper_bound(np.arange(10)))
+
+
+# --- summarize ----------------------------------------------------------------------------
+
+
+def test_summary_of_uniform() -> None:
+    s = summarize(np.random.default_rng(7).uniform(0.0, 1.0, 200_000))
+    assert s.p50 == pytest.approx(0.5, abs=0.005)
+    assert s.p90 == pytest.approx(0.9, abs=0.003)
+    assert s.p99 == pytest.approx(0.99, abs=0.001)
+    assert s.mean == pytest.approx(0.5, abs=0.005)
+    assert s.std == pytest.approx(1 / math.sqrt(12), rel=0.01)
+    assert s.p99 < s.p99_upper < s.max
+    assert s.method == PERCENTILE_METHOD == "linear"
+    assert s.enough_for_p99
+
+
+def test_summary_of_exponential() -> None:
+    scale = 3.0
+    s = summarize(np.random.default_rng(8).exponential(scale, 200_000))
+    assert s.p99 == pytest.approx(scale * math.log(100.0), rel=0.03)
+    assert s.p50 == pytest.approx(scale * math.log(2.0), rel=0.02)
+    assert s.mean == pytest.approx(scale, rel=0.02)
+    assert s.cv == pytest.approx(1.0, rel=0.02)
+    assert s.noisy  # IQR/median = ln 3 / ln 2 for any exponential
+
+
+def test_linear_percentiles_on_a_small_array() -> None:
+    s = summarize(np.array([4, 1, 3, 2]))
+    assert (s.min, s.p50, s.p90, s.p99, s.max) == pytest.approx((1, 2.5, 3.7, 3.97, 4))
+    assert s.std == pytest.approx(math.sqrt(5 / 3))  # ddof=1
+
+
+def test_single_sample() -> None:
+    s = summarize(np.array([42], dtype=np.int64))
+    assert (s.n, s.mean, s.std, s.min, s.p50, s.p99, s.max) == (1, 42, 0, 42, 42, 42, 42)
+    assert s.cv == 0
+    assert math.isnan(s.p99_upper)
+    assert not s.noisy
+    assert not s.enough_for_p99
+
+
+def test_ten_samples_have_no_p99_upper_bound() -> None:
+    s = summarize(np.arange(1, 11))
+    assert s.n == 10
+    assert math.isnan(s.p99_upper)
+    assert s.p99_upper_confidence == 0.95
+
+
+def test_enough_for_p99_threshold() -> None:
+    assert not summarize(np.ones(458)).enough_for_p99
+    assert summarize(np.ones(459)).enough_for_p99
+
+
+def test_noisy_flag_threshold() -> None:
+    # Uniform on [100 - w, 100 + w] has IQR = w around a median of 100.
+    below = summarize(np.linspace(100 - 0.09 * 100, 100 + 0.09 * 100, 1001))
+    above = summarize(np.linspace(100 - 0.11 * 100, 100 + 0.11 * 100, 1001))
+    assert NOISY_IQR_RATIO == 0.1
+    assert not below.noisy
+    assert above.noisy
+
+
+def test_nanosecond_samples_to_millisecond_columns() -> None:
+    ns = np.array([1_000_000, 2_000_000, 3_000_000, 4_000_000, 5_000_000], dtype=np.int64)
+    cols = summarize(ns, unit="ns").to("ms").columns()
+    assert list(cols) == [
+        "n",
+        "mean_ms",
+        "std_ms",
+        "min_ms",
+        "p50_ms",
+        "p90_ms",
+        "p99_ms",
+        "max_ms",
+        "p99_upper_ms",
+    ]
+    assert cols["n"] == 5
+    assert cols["mean_ms"] == pytest.approx(3.0)
+    assert cols["min_ms"] == pytest.approx(1.0)
+    assert cols["p90_ms"] == pytest.approx(4.6)
+    assert cols["max_ms"] == pytest.approx(5.0)
+    assert math.isnan(cols["p99_upper_ms"])
+
+
+def test_unit_conversion_keeps_dimensionless_fields() -> None:
+    s = summarize(np.random.default_rng(3).exponential(2e6, 1000), unit="ns")
+    ms = s.to("ms")
+    assert ms.unit == "ms"
+    assert ms.p99_upper == pytest.approx(s.p99_upper * 1e-6)
+    assert ms.std == pytest.approx(s.std * 1e-6)
+    assert (ms.cv, ms.noisy, ms.n, ms.method) == (s.cv, s.noisy, s.n, s.method)
+    assert ms.to("ns").p99 == pytest.approx(s.p99)
+
+
+def test_unitless_columns_have_no_suffix() -> None:
+    assert "p99" in summarize(np.arange(5)).columns()
+
+
+def test_conversion_needs_time_units() -> None:
+    with pytest.raises(ValueError):
+        summarize(np.arange(5)).to("ms")
+    with pytest.raises(ValueError):
+        summarize(np.arange(5), unit="ns").to("minutes")
+
+
+@pytest.mark.parametrize(
+    "samples",
+    [np.array([]), np.array([1.0, np.nan]), np.array([1.0, np.inf]), np.ones((2, 2))],
+    ids=["empty", "nan", "inf", "2d"],
+)
+def test_bad_samples_raise(samples: np.ndarray) -> None:
+    with pytest.raises(ValueError):
+        summarize(samples)
+    with pytest.raises(ValueError):
+        quantile_upper_bound(samples)
+
+
+def test_summary_is_frozen() -> None:
+    s = summarize(np.arange(5))
+    assert isinstance(s, Summary)
+    with pytest.raises(AttributeError):
+        s.n = 3  # type: ignore[misc]
