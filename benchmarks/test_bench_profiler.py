@@ -1,0 +1,51 @@
+"""Profiler targets: harness overhead per sample, and what stage sharing saves.
+
+Run with `.venv/bin/pytest benchmarks --benchmark-only`.
+"""
+
+from __future__ import annotations
+
+from profiler.harness import measure
+
+SAMPLES = 100_000
+OVERHEAD_TARGET_S = 1e-6  # per sample, on an empty stage (floor: ~0.1 us for the clock + call)
+SHARING_TARGET = 5.0  # naive executions / executed, default catalog, role all
+
+
+class EmptyStage:
+    def prepare(self, frame: int) -> None:
+        return None
+
+    def run(self, x: None) -> None:
+        return None
+
+
+def test_harness_overhead_per_sample(benchmark):
+    stage = EmptyStage()
+    m = benchmark.pedantic(
+        measure,
+        args=("empty", stage, [0]),
+        kwargs={"samples": SAMPLES, "warmup": 0},
+        rounds=5,
+        iterations=1,
+    )
+    per_sample = benchmark.stats.stats.median / SAMPLES
+    timed_ns = float(m.times_ns.mean())
+    benchmark.extra_info.update(per_sample_us=per_sample * 1e6, timed_interval_ns=timed_ns)
+    print(f"\nharness: {per_sample * 1e9:.0f} ns per sample, {timed_ns:.0f} ns inside the clock")
+    assert per_sample <= OVERHEAD_TARGET_S
+
+
+def test_stage_sharing_ratio_default_catalog(benchmark):
+    from models.catalog import load_catalog
+    from profiler.frames import builtin_frames
+    from profiler.plan import build_plan
+
+    catalog = load_catalog()
+    frames = builtin_frames({s.name: (s.width, s.height) for s in catalog.services.values()}, 1)
+    plan = benchmark(build_plan, catalog, catalog.select(), frames, "all")
+    executed, naive = plan.executions(samples=500, warmup=10)
+    ratio = naive / executed
+    benchmark.extra_info.update(executed=executed, naive=naive, ratio=ratio)
+    print(f"\nstage sharing: {naive} naive / {executed} executed = {ratio:.1f}x")
+    assert ratio > SHARING_TARGET
