@@ -1,0 +1,106 @@
+"""The application-level utility curve, eq. (application-utility), as an exact Pareto frontier.
+
+Every choice of one step per service gives a point (sum of b_s, sum of f_s(U_s)); the
+frontier keeps the points no other point beats with less or equal bandwidth. Allocating a
+budget B is then a lookup of the last frontier point within B, instead of solving the ILP.
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_right
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from curves.utility import ServiceCurve, budget_limit
+
+
+@dataclass(frozen=True, eq=False)
+class ApplicationFrontier:
+    """U_app at one RTT: bandwidth and utility strictly increasing, the first point at 0.
+
+    `choice[i, k]` indexes the step of service `services[k]` chosen at point i (into that
+    service curve's `steps`), so point 0 is the all-on-vehicle allocation. The arrays are
+    read-only copies; equality is identity (arrays have no single truth value).
+    """
+
+    bandwidth_bps: npt.NDArray[np.float64]
+    utility: npt.NDArray[np.float64]
+    choice: npt.NDArray[np.intp]
+    services: tuple[str, ...]
+    _bandwidths: list[float] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        bandwidth = _frozen(self.bandwidth_bps, np.float64)
+        utility = _frozen(self.utility, np.float64)
+        choice = _frozen(self.choice, np.intp)
+        services = tuple(self.services)
+        n = len(bandwidth)
+        if bandwidth.ndim != 1 or n == 0 or utility.shape != (n,):
+            raise ValueError("frontier needs 1-D bandwidth and utility of one non-zero length")
+        if choice.shape != (n, len(services)) or (choice < 0).any():
+            raise ValueError(f"choice must be non-negative indices of shape ({n}, {len(services)})")
+        if bandwidth[0] != 0.0 or not (np.isfinite(bandwidth).all() and np.isfinite(utility).all()):
+            raise ValueError("frontier must be finite and start at bandwidth 0")
+        if (np.diff(bandwidth) <= 0.0).any() or (np.diff(utility) <= 0.0).any():
+            raise ValueError("frontier bandwidth and utility must be strictly increasing")
+        object.__setattr__(self, "bandwidth_bps", bandwidth)
+        object.__setattr__(self, "utility", utility)
+        object.__setattr__(self, "choice", choice)
+        object.__setattr__(self, "services", services)
+        # bisect on a Python list beats numpy.searchsorted on a scalar by ~8x (0.1 vs 0.9 us).
+        object.__setattr__(self, "_bandwidths", bandwidth.tolist())
+
+    def __len__(self) -> int:
+        return len(self._bandwidths)
+
+    @property
+    def bandwidth_mbps(self) -> npt.NDArray[np.float64]:
+        return self.bandwidth_bps / 1e6
+
+    def best_within(self, budget_bps: float) -> int:
+        """Index of the best point whose bandwidth fits the budget: <= budget * (1 + RTOL)."""
+        if not budget_bps >= 0.0:
+            raise ValueError(f"budget must be >= 0 bits/s, got {budget_bps}")
+        return bisect_right(self._bandwidths, budget_limit(budget_bps)) - 1
+
+
+def _frozen(values: npt.ArrayLike, dtype: type) -> npt.NDArray[Any]:
+    array: npt.NDArray[Any] = np.array(values, dtype=dtype)
+    array.setflags(write=False)
+    return array
+
+
+def application_frontier(curves: Sequence[ServiceCurve]) -> ApplicationFrontier:
+    """Merge service staircases pairwise: Minkowski sum of step sets, then Pareto filter.
+
+    The filter sorts by bandwidth (ties: higher utility first, then earlier combination) and
+    keeps strictly increasing utility, so the result is exact and deterministic. Raises
+    ValueError for no curves, duplicate services or curves from different RTTs.
+    """
+    services = tuple(curve.service for curve in curves)
+    if not services or len(set(services)) != len(services):
+        raise ValueError("frontier needs at least one curve and unique service names")
+    if len({curve.rtt_s for curve in curves}) != 1:
+        raise ValueError("all service curves must be for the same RTT")
+    bandwidth = np.zeros(1)
+    utility = np.zeros(1)
+    choice = np.zeros((1, 0), dtype=np.intp)
+    for curve in curves:
+        step_bandwidth = np.array([step.bandwidth_bps for step in curve.steps])
+        step_utility = np.array([step.utility for step in curve.steps])
+        sum_bandwidth = (bandwidth[:, None] + step_bandwidth).ravel()
+        sum_utility = (utility[:, None] + step_utility).ravel()
+        order = np.lexsort((-sum_utility, sum_bandwidth))
+        ranked_utility = sum_utility[order]
+        keep = np.ones(len(order), dtype=bool)
+        keep[1:] = ranked_utility[1:] > np.maximum.accumulate(ranked_utility)[:-1]
+        kept = order[keep]
+        prefix, step = np.divmod(kept, len(step_bandwidth))
+        choice = np.column_stack((choice[prefix], step))
+        bandwidth = sum_bandwidth[kept]
+        utility = sum_utility[kept]
+    return ApplicationFrontier(bandwidth, utility, choice, services)

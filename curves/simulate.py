@@ -1,0 +1,267 @@
+"""The paper's simulation figures (section 5.1): mean accuracy of allocation policies.
+
+A policy is a set of configurations a service may use (its on-vehicle ones always) and a way
+to share the bandwidth: equally, as TCP fair share would, or optimally (the application
+frontier). Baselines B0-B2, TURBO and the factor analysis D1-D3 are all such policies.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+from matplotlib.figure import Figure
+
+from curves.frontier import application_frontier
+from curves.utility import Candidate, ServiceCurve, service_curve
+
+
+@dataclass(frozen=True)
+class Service:
+    """A service to simulate: its SLO and every candidate configuration."""
+
+    name: str
+    t_slo_s: float
+    candidates: tuple[Candidate, ...]
+
+
+Admits = Callable[[Service, Candidate], bool]
+"""Whether a policy lets a service use a cloud candidate."""
+
+
+@dataclass(frozen=True)
+class Policy:
+    """Which cloud configurations each service may use, and whether sharing is optimal."""
+
+    name: str
+    admits: Admits
+    optimal: bool
+
+
+@dataclass(frozen=True)
+class SimulationRow:
+    """A policy's mean accuracy across services at one (total bandwidth, RTT)."""
+
+    policy: str
+    bandwidth_bps: float
+    rtt_s: float
+    mean_accuracy: float
+
+    @property
+    def bandwidth_mbps(self) -> float:
+        return self.bandwidth_bps / 1e6
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "policy": self.policy,
+            "bandwidth_mbps": self.bandwidth_mbps,
+            "rtt_ms": self.rtt_s * 1e3,
+            "mean_accuracy": self.mean_accuracy,
+        }
+
+
+_COMPRESSED_CODEC = re.compile(r"-(?:png|jpeg\d*)$")
+
+
+def is_compressed(config: str) -> bool:
+    """Whether a configuration id (`{model}-{placement}-{codec}`) sends PNG or JPEG."""
+    return _COMPRESSED_CODEC.search(config) is not None
+
+
+def single_cloud_config(service: Service, config: str | Mapping[str, str]) -> str:
+    """The one cloud configuration a single-model baseline gives `service`.
+
+    `config` names it (or maps service names to it); a service that lacks it but has exactly
+    one cloud configuration (e.g. motion's Motion Transformer) uses that one.
+    """
+    wanted = config if isinstance(config, str) else config.get(service.name)
+    cloud = [c.config for c in service.candidates if not c.on_vehicle]
+    if wanted in cloud:
+        return wanted
+    if len(cloud) == 1:
+        return cloud[0]
+    raise ValueError(f"service {service.name} offers no cloud configuration {wanted!r}")
+
+
+def _single_cloud(config: str | Mapping[str, str]) -> Admits:
+    return lambda service, c: c.config == single_cloud_config(service, config)
+
+
+def baseline_policies(
+    b1_config: str | Mapping[str, str] = "ed4-image-raw",
+    b2_config: str | Mapping[str, str] = "ed4-input-jpeg90",
+) -> tuple[Policy, ...]:
+    """Figure 5: B0 on-vehicle only; B1 and B2 one cloud config each with equal split; TURBO.
+
+    B1 defaults to ED4 on the original image sent raw, B2 to ED4 with preprocessing on the
+    vehicle and JPEG q90.
+    """
+    return (
+        Policy("B0", lambda service, c: False, optimal=False),
+        Policy("B1", _single_cloud(b1_config), optimal=False),
+        Policy("B2", _single_cloud(b2_config), optimal=False),
+        Policy("TURBO", lambda service, c: True, optimal=True),
+    )
+
+
+def factor_policies(compressed: Callable[[str], bool] = is_compressed) -> tuple[Policy, ...]:
+    """Figure 7: D1 many uncompressed models with equal split, D2 + optimal allocation, D3 +
+    compression (= TURBO).
+
+    D1 is uncompressed: its first step in the paper (980 Mbps for six services) is ED2 on the
+    raw preprocessed input at a 163 Mbps share.
+    """
+
+    def uncompressed(service: Service, c: Candidate) -> bool:
+        return not compressed(c.config)
+
+    return (
+        Policy("D1", uncompressed, optimal=False),
+        Policy("D2", uncompressed, optimal=True),
+        Policy("D3", lambda service, c: True, optimal=True),
+    )
+
+
+def _curves(services: Sequence[Service], policy: Policy, rtt_s: float) -> list[ServiceCurve]:
+    return [
+        service_curve(
+            service.name,
+            [c for c in service.candidates if c.on_vehicle or policy.admits(service, c)],
+            rtt_s,
+            service.t_slo_s,
+        )
+        for service in services
+    ]
+
+
+def _mean_accuracy(
+    curves: Sequence[ServiceCurve], optimal: bool, bandwidths_bps: Iterable[float]
+) -> list[float]:
+    if not optimal:
+        n = len(curves)
+        return [
+            float(np.mean([curve.step_at(b / n).accuracy for curve in curves]))
+            for b in bandwidths_bps
+        ]
+    frontier = application_frontier(curves)
+    accuracy = [[step.accuracy for step in curve.steps] for curve in curves]
+    chosen = frontier.choice.tolist()
+    return [
+        float(
+            np.mean([a[i] for a, i in zip(accuracy, chosen[frontier.best_within(b)], strict=True)])
+        )
+        for b in bandwidths_bps
+    ]
+
+
+def simulate(
+    services: Sequence[Service],
+    policies: Sequence[Policy],
+    bandwidths_bps: npt.ArrayLike,
+    rtts_s: npt.ArrayLike,
+) -> tuple[SimulationRow, ...]:
+    """Each policy's mean accuracy (not f_s-weighted utility) at every (bandwidth, RTT).
+
+    TURBO-style policies maximise the sum of utilities, which is mean accuracy only when every
+    f_s is the identity (as in the paper's evaluation).
+    """
+    bandwidths = np.asarray(bandwidths_bps, dtype=np.float64).reshape(-1).tolist()
+    rows: list[SimulationRow] = []
+    for policy in policies:
+        for rtt in np.asarray(rtts_s, dtype=np.float64).reshape(-1).tolist():
+            curves = _curves(services, policy, rtt)
+            accuracy = _mean_accuracy(curves, policy.optimal, bandwidths)
+            rows.extend(
+                SimulationRow(policy.name, b, rtt, a)
+                for b, a in zip(bandwidths, accuracy, strict=True)
+            )
+    return tuple(rows)
+
+
+def heatmap(
+    services: Sequence[Service], bandwidths_bps: npt.ArrayLike, rtts_s: npt.ArrayLike
+) -> tuple[SimulationRow, ...]:
+    """Figure 1's data: B0 and TURBO rows over the bandwidth x RTT grid (see gain_over_b0)."""
+    b0, *_, turbo = baseline_policies()
+    return simulate(services, (b0, turbo), bandwidths_bps, rtts_s)
+
+
+def gain_over_b0(
+    rows: Iterable[SimulationRow],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """TURBO's gain over B0 in accuracy points (100 x the accuracy difference).
+
+    Returns (bandwidths_bps, rtts_s, gain[rtt, bandwidth]); raises ValueError when the rows
+    do not cover the grid for both policies.
+    """
+    accuracy = {(r.policy, r.rtt_s, r.bandwidth_bps): r.mean_accuracy for r in rows}
+    bandwidths = sorted({b for _, _, b in accuracy})
+    rtts = sorted({rtt for _, rtt, _ in accuracy})
+    try:
+        gain = [
+            [100.0 * (accuracy["TURBO", rtt, b] - accuracy["B0", rtt, b]) for b in bandwidths]
+            for rtt in rtts
+        ]
+    except KeyError as missing:
+        raise ValueError(f"rows lack the grid point {missing}") from None
+    return np.array(bandwidths), np.array(rtts), np.array(gain)
+
+
+def plot_policies(rows: Iterable[SimulationRow], path: str | os.PathLike[str]) -> None:
+    """Figure 5 / 7: mean accuracy versus total bandwidth, one line per policy (and RTT)."""
+    series: dict[tuple[str, float], list[SimulationRow]] = {}
+    for row in rows:
+        series.setdefault((row.policy, row.rtt_s), []).append(row)
+    several_rtts = len({rtt for _, rtt in series}) > 1
+    figure = Figure(figsize=(6.4, 4.0))
+    axes = figure.add_subplot()
+    for (policy, rtt), points in series.items():
+        points.sort(key=lambda r: r.bandwidth_bps)
+        axes.plot(
+            [p.bandwidth_mbps for p in points],
+            [100.0 * p.mean_accuracy for p in points],
+            label=f"{policy}, RTT {rtt * 1e3:g} ms" if several_rtts else policy,
+            drawstyle="steps-post",
+        )
+    axes.set_xlabel("total uplink bandwidth (Mbps)")
+    axes.set_ylabel("mean accuracy across services (%)")
+    if not several_rtts and series:
+        axes.set_title(f"RTT {next(iter(series))[1] * 1e3:g} ms")
+    axes.legend()
+    axes.grid(alpha=0.3)
+    _save_atomically(figure, Path(path))
+
+
+def plot_heatmap(rows: Iterable[SimulationRow], path: str | os.PathLike[str]) -> None:
+    """Figure 1: TURBO's gain over B0 (accuracy points) over bandwidth x RTT."""
+    bandwidths, rtts, gain = gain_over_b0(rows)
+    figure = Figure(figsize=(6.4, 4.0))
+    axes = figure.add_subplot()
+    mesh = axes.pcolormesh(bandwidths / 1e6, rtts * 1e3, gain, shading="nearest", cmap="viridis")
+    figure.colorbar(mesh, ax=axes, label="TURBO gain over B0 (accuracy points)")
+    axes.set_xlabel("total uplink bandwidth (Mbps)")
+    axes.set_ylabel("RTT (ms)")
+    _save_atomically(figure, Path(path))
+
+
+def _save_atomically(figure: Figure, path: Path) -> None:
+    """Write to a temporary file beside `path`, fsync, then rename: never a partial figure."""
+    file_format = path.suffix.lstrip(".") or "png"
+    descriptor, temporary = tempfile.mkstemp(
+        dir=path.parent, prefix=f".{path.name}.", suffix=".partial"
+    )
+    try:
+        with os.fdopen(descriptor, "wb") as stream:
+            figure.savefig(stream, format=file_format, bbox_inches="tight")
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        os.unlink(temporary)
+        raise

@@ -1,0 +1,153 @@
+"""The application frontier: exact Pareto set of one step per service."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from curves.frontier import ApplicationFrontier, application_frontier
+from curves.utility import RTOL, Candidate, ServiceCurve, UtilityStep, service_curve
+
+RTT = 0.020
+
+
+def staircase(service: str, points: list[tuple[float, float]]) -> ServiceCurve:
+    """A service curve from (bandwidth, utility) steps, the first at bandwidth 0."""
+    steps = tuple(UtilityStep(f"{service}-{i}", b, u, u) for i, (b, u) in enumerate(points))
+    return ServiceCurve(service, RTT, steps)
+
+
+@st.composite
+def service_curves(
+    draw: st.DrawFn, max_services: int = 4, max_steps: int = 5
+) -> list[ServiceCurve]:
+    """Random staircases with integer bandwidths and utilities in 1/1024: sums are exact."""
+    curves = []
+    for s in range(draw(st.integers(1, max_services))):
+        n = draw(st.integers(1, max_steps))
+        bandwidth = np.cumsum(
+            [0, *draw(st.lists(st.integers(1, 10**8), min_size=n - 1, max_size=n - 1))]
+        )
+        utility = np.cumsum(
+            [
+                draw(st.integers(0, 1024)),
+                *draw(st.lists(st.integers(1, 512), min_size=n - 1, max_size=n - 1)),
+            ]
+        )
+        curves.append(
+            staircase(
+                f"s{s}", [(float(b), u / 1024) for b, u in zip(bandwidth, utility, strict=True)]
+            )
+        )
+    return curves
+
+
+def pareto_by_enumeration(curves: list[ServiceCurve]) -> list[tuple[float, float]]:
+    points = sorted(
+        (sum(s.bandwidth_bps for s in combo), -sum(s.utility for s in combo))
+        for combo in itertools.product(*(c.steps for c in curves))
+    )
+    frontier: list[tuple[float, float]] = []
+    for b, negative_u in points:
+        if not frontier or -negative_u > frontier[-1][1]:
+            frontier.append((b, -negative_u))
+    return frontier
+
+
+@settings(max_examples=150, deadline=None)
+@given(curves=service_curves())
+def test_frontier_equals_enumeration(curves: list[ServiceCurve]) -> None:
+    frontier = application_frontier(curves)
+    assert list(zip(frontier.bandwidth_bps.tolist(), frontier.utility.tolist(), strict=True)) == (
+        pareto_by_enumeration(curves)
+    )
+    assert (np.diff(frontier.bandwidth_bps) > 0).all()
+    assert (np.diff(frontier.utility) > 0).all()
+    assert frontier.choice[0].tolist() == [0] * len(curves)  # all on-vehicle at bandwidth 0
+    for b, u, row in zip(frontier.bandwidth_bps, frontier.utility, frontier.choice, strict=True):
+        steps = [c.steps[i] for c, i in zip(curves, row, strict=True)]
+        assert sum(s.bandwidth_bps for s in steps) == b
+        assert sum(s.utility for s in steps) == u
+
+
+def test_paper_like_frontier() -> None:
+    # Front camera: ED1 on the vehicle, ED4 with JPEG q90 input, ED4 raw input; motion: MTR.
+    front = [
+        Candidate("ed1-vehicle", 0.0, 0.1356, 0.401, 0.401, True),
+        Candidate("ed4-input-jpeg90", 1.63e6, 0.0705, 0.487, 0.487, False),
+        Candidate("ed4-input-raw", 25.17e6, 0.055, 0.492, 0.492, False),
+    ]
+    motion = [
+        Candidate("motioncnn-vehicle", 0.0, 0.24177, 0.2213, 0.2213, True),
+        Candidate("mtr-cloud", 0.1462e6, 0.04586, 0.3995, 0.3995, False),
+    ]
+    curves = [
+        service_curve("front", front, RTT, 0.150),
+        service_curve("motion", motion, RTT, 0.250),
+    ]
+    frontier = application_frontier(curves)
+    mtr = 0.1462e6 / (0.250 - 0.04586 - RTT)
+    jpeg = 1.63e6 / (0.150 - 0.0705 - RTT)
+    raw = 25.17e6 / (0.150 - 0.055 - RTT)
+    np.testing.assert_allclose(frontier.bandwidth_bps, [0.0, mtr, mtr + jpeg, mtr + raw])
+    np.testing.assert_allclose(frontier.utility, [0.6223, 0.8005, 0.8865, 0.8915])
+    assert frontier.choice.tolist() == [[0, 0], [0, 1], [1, 1], [2, 1]]
+    assert frontier.services == ("front", "motion")
+    assert frontier.best_within(1e6) == 1  # MTR first: small input, big gain
+    assert frontier.bandwidth_mbps[1] == pytest.approx(mtr / 1e6)
+
+
+def test_best_within_uses_the_shared_tolerance() -> None:
+    frontier = application_frontier([staircase("a", [(0.0, 0.1), (100.0, 0.2), (300.0, 0.5)])])
+    assert frontier.best_within(0.0) == 0
+    assert frontier.best_within(99.0) == 0
+    assert frontier.best_within(100.0) == 1
+    assert frontier.best_within(100.0 * (1 - RTOL / 2)) == 1
+    assert frontier.best_within(100.0 * (1 - 10 * RTOL)) == 0
+    assert frontier.best_within(math.inf) == 2
+    for bad in (math.nan, -1.0):
+        with pytest.raises(ValueError):
+            frontier.best_within(bad)
+
+
+def test_frontier_is_read_only() -> None:
+    frontier = application_frontier([staircase("a", [(0.0, 0.1), (100.0, 0.2)])])
+    with pytest.raises(ValueError):
+        frontier.bandwidth_bps[0] = 1.0
+    assert len(frontier) == 2
+
+
+@pytest.mark.parametrize(
+    "curves",
+    [
+        [],
+        [staircase("a", [(0.0, 0.1)]), staircase("a", [(0.0, 0.1)])],
+        [staircase("a", [(0.0, 0.1)]), ServiceCurve("b", 0.03, (UtilityStep("v", 0.0, 0.1, 0.1),))],
+    ],
+)
+def test_frontier_rejects_inconsistent_curves(curves: list[ServiceCurve]) -> None:
+    with pytest.raises(ValueError):
+        application_frontier(curves)
+
+
+@pytest.mark.parametrize(
+    ("bandwidth", "utility", "choice"),
+    [
+        ([1.0, 2.0], [0.1, 0.2], [[0], [1]]),  # does not start at 0
+        ([0.0, 0.0], [0.1, 0.2], [[0], [1]]),  # bandwidth not increasing
+        ([0.0, 1.0], [0.2, 0.2], [[0], [1]]),  # utility not increasing
+        ([0.0, 1.0], [0.1, 0.2], [[0, 0], [1, 0]]),  # choice of the wrong shape
+        ([0.0, 1.0], [0.1, 0.2], [[0], [-1]]),
+        ([0.0, math.inf], [0.1, 0.2], [[0], [1]]),
+    ],
+)
+def test_frontier_validates_its_arrays(
+    bandwidth: list[float], utility: list[float], choice: list[list[int]]
+) -> None:
+    with pytest.raises(ValueError):
+        ApplicationFrontier(np.array(bandwidth), np.array(utility), np.array(choice), ("a",))

@@ -1,0 +1,165 @@
+"""The paper's simulation policies: baselines B0-B2, TURBO, factors D1-D3, the heatmap."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from curves.simulate import (
+    Service,
+    SimulationRow,
+    baseline_policies,
+    factor_policies,
+    gain_over_b0,
+    heatmap,
+    is_compressed,
+    plot_heatmap,
+    plot_policies,
+    simulate,
+    single_cloud_config,
+)
+from curves.utility import Candidate
+
+RTT = 0.020
+
+
+def cand(config: str, size_mb: float, t_exec_ms: float, accuracy: float) -> Candidate:
+    """A candidate in the authors' units (megabits, ms) with the identity f_s."""
+    return Candidate(config, size_mb * 1e6, t_exec_ms / 1e3, accuracy, accuracy, size_mb == 0)
+
+
+# Sizes and runtimes from shared/reference/turbo-authors-experiment-model-info.csv; accuracies
+# are COCO val2017 stand-ins (minus a little for lossy JPEG), not the paper's Waymo numbers.
+DETECTION = (
+    cand("ed1-vehicle", 0.0, 135.6, 0.401),
+    cand("ed2-image-raw", 58.98, 35.1, 0.434),
+    cand("ed2-input-raw", 14.16, 43.2, 0.434),
+    cand("ed2-input-jpeg90", 0.95, 51.3, 0.429),
+    cand("ed4-image-raw", 58.98, 45.1, 0.492),
+    cand("ed4-image-png", 33.82, 284.0, 0.492),
+    cand("ed4-input-raw", 25.17, 55.0, 0.492),
+    cand("ed4-input-jpeg90", 1.63, 70.5, 0.487),
+)
+MOTION = (cand("motioncnn-vehicle", 0.0, 241.77, 0.2213), cand("mtr-cloud", 0.1462, 45.86, 0.3995))
+SERVICES = (
+    Service("front", 0.150, DETECTION),
+    Service("side_left", 0.150, DETECTION),
+    Service("motion", 0.250, MOTION),
+)
+B0_ACCURACY = (0.401 + 0.401 + 0.2213) / 3
+BANDWIDTHS = np.arange(0.0, 3000e6, 5e6)
+
+
+def by_policy(rows: tuple[SimulationRow, ...]) -> dict[str, np.ndarray]:
+    curves: dict[str, list[float]] = {}
+    for row in rows:
+        curves.setdefault(row.policy, []).append(row.mean_accuracy)
+    return {policy: np.array(accuracy) for policy, accuracy in curves.items()}
+
+
+def b_c(size_mb: float, t_exec_ms: float, t_slo_ms: float) -> float:
+    return size_mb * 1e6 / ((t_slo_ms - t_exec_ms) / 1e3 - RTT)
+
+
+def test_turbo_dominates_the_baselines() -> None:
+    accuracy = by_policy(simulate(SERVICES, baseline_policies(), BANDWIDTHS, [RTT]))
+    assert set(accuracy) == {"B0", "B1", "B2", "TURBO"}
+    np.testing.assert_allclose(accuracy["B0"], B0_ACCURACY)  # flat
+    for policy in ("B0", "B1", "B2"):
+        assert (accuracy["TURBO"] >= accuracy[policy] - 1e-12).all()
+        assert accuracy[policy][0] == pytest.approx(B0_ACCURACY)  # no bandwidth: on-vehicle
+    assert accuracy["TURBO"][0] == pytest.approx(B0_ACCURACY)
+    assert accuracy["TURBO"].max() > accuracy["B2"].max()
+
+
+def test_equal_split_baselines_step_where_every_share_fits() -> None:
+    # B1: ED4 on the raw image needs 694.7 Mbps per camera, i.e. 3 x 694.7 Mbps in total.
+    image_raw = b_c(58.98, 45.1, 150)
+    assert image_raw == pytest.approx(694.6996e6, rel=1e-6)
+    mtr = b_c(0.1462, 45.86, 250)
+    policies = baseline_policies()
+    low, high, motion_only = 3 * image_raw * 0.999, 3 * image_raw, 3 * mtr
+    rows = simulate(SERVICES, policies[1:2], [motion_only, low, high], [RTT])
+    on_cloud = (0.492 + 0.492 + 0.3995) / 3
+    assert [r.mean_accuracy for r in rows] == pytest.approx(
+        [(0.401 + 0.401 + 0.3995) / 3, (0.401 + 0.401 + 0.3995) / 3, on_cloud]
+    )
+    # B2: ED4 with JPEG q90 input needs only 27.4 Mbps per camera.
+    jpeg = b_c(1.63, 70.5, 150)
+    [row] = simulate(SERVICES, policies[2:3], [3 * jpeg], [RTT])
+    assert row.mean_accuracy == pytest.approx((0.487 + 0.487 + 0.3995) / 3)
+
+
+def test_b1_config_can_be_set_per_service() -> None:
+    policy = baseline_policies(b1_config={"front": "ed2-image-raw", "side_left": "ed4-image-raw"})[
+        1
+    ]
+    [row] = simulate(SERVICES, [policy], [3e9], [RTT])
+    assert row.mean_accuracy == pytest.approx((0.434 + 0.492 + 0.3995) / 3)
+
+
+def test_factor_analysis_adds_up() -> None:
+    accuracy = by_policy(simulate(SERVICES, factor_policies(), BANDWIDTHS, [RTT]))
+    turbo = by_policy(simulate(SERVICES, baseline_policies()[3:], BANDWIDTHS, [RTT]))["TURBO"]
+    assert (accuracy["D2"] >= accuracy["D1"] - 1e-12).all()
+    assert (accuracy["D3"] >= accuracy["D2"] - 1e-12).all()
+    np.testing.assert_allclose(accuracy["D3"], turbo)
+    # D1's first camera step: ED2 on the raw preprocessed input at a 163 Mbps share each.
+    first = b_c(14.16, 43.2, 150)
+    [below, at] = simulate(SERVICES, factor_policies()[:1], [3 * first * 0.999, 3 * first], [RTT])
+    assert at.mean_accuracy - below.mean_accuracy == pytest.approx(2 * (0.434 - 0.401) / 3)
+
+
+def test_heatmap_gain() -> None:
+    rtts = [0.0, RTT, 0.1, 0.3]
+    bandwidths, grid_rtts, gain = gain_over_b0(heatmap(SERVICES, [0.0, 150e6, 1e9], rtts))
+    assert bandwidths.tolist() == [0.0, 150e6, 1e9]
+    assert grid_rtts.tolist() == rtts
+    assert gain.shape == (4, 3)
+    assert (gain >= -1e-9).all()
+    assert gain[:, 0] == pytest.approx(0.0)  # no bandwidth, no gain
+    assert gain[-1] == pytest.approx(0.0)  # 300 ms RTT: past every SLO
+    assert gain[1, 1] > 5.0  # accuracy points at 150 Mbps and 20 ms
+
+
+def test_gain_needs_both_policies_on_the_grid() -> None:
+    rows = simulate(SERVICES, baseline_policies()[:1], [0.0], [RTT])
+    with pytest.raises(ValueError, match="grid point"):
+        gain_over_b0(rows)
+
+
+def test_row_to_dict() -> None:
+    row = SimulationRow("TURBO", 150e6, 0.02, 0.5)
+    assert row.to_dict() == {
+        "policy": "TURBO",
+        "bandwidth_mbps": 150.0,
+        "rtt_ms": 20.0,
+        "mean_accuracy": 0.5,
+    }
+
+
+def test_single_cloud_config() -> None:
+    assert single_cloud_config(SERVICES[0], "ed4-image-raw") == "ed4-image-raw"
+    assert single_cloud_config(SERVICES[2], "ed4-image-raw") == "mtr-cloud"
+    with pytest.raises(ValueError, match="front"):
+        single_cloud_config(SERVICES[0], "ed6-image-raw")
+
+
+def test_is_compressed() -> None:
+    assert is_compressed("ed4-input-jpeg90")
+    assert is_compressed("ed4-image-png")
+    assert not is_compressed("ed4-image-raw")
+    assert not is_compressed("mtr-cloud")
+
+
+def test_plots_are_written_atomically(tmp_path: Path) -> None:
+    rows = simulate(SERVICES, baseline_policies(), BANDWIDTHS[::20], [RTT])
+    plot_policies(rows, tmp_path / "policies.png")
+    plot_heatmap(heatmap(SERVICES, [0.0, 150e6, 1e9], [0.0, RTT]), tmp_path / "heat.png")
+    for name in ("policies.png", "heat.png"):
+        assert (tmp_path / name).read_bytes().startswith(b"\x89PNG")
+    with pytest.raises(ValueError):
+        plot_heatmap(rows[:1], tmp_path / "broken.png")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["heat.png", "policies.png"]
