@@ -16,6 +16,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from models.efficientdet import NORMALIZATIONS
 from models.registry import UnknownModelError, get_model_config
 
 SCHEMA_VERSION = 1
@@ -130,7 +131,16 @@ def _table(doc: Mapping[str, Any], key: str) -> Mapping[str, Any]:
     value = doc.get(key)
     if not isinstance(value, Mapping) or not value:
         raise CatalogError(f"needs a non-empty [{key}] table")
+    for name, entry in value.items():
+        if not isinstance(entry, Mapping):
+            raise CatalogError(f"{key[:-1]} {name!r} must be a table ([{key}.{name}])")
     return value
+
+
+def _slo(where: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise CatalogError(f"{where}: slo_ms {value!r} is not a number")
+    return float(value)
 
 
 def _parse(doc: Mapping[str, Any], path: str, sha256: str) -> Catalog:
@@ -140,7 +150,7 @@ def _parse(doc: Mapping[str, Any], path: str, sha256: str) -> Catalog:
     models = {k: _model(k, v) for k, v in _table(doc, "models").items()}
     codecs = {k: _codec(k, v) for k, v in _table(doc, "codecs").items()}
     tasks = {k: _task_configurations(k, v, models, codecs) for k, v in _table(doc, "tasks").items()}
-    slos = {k: float(v.get("slo_ms", 0)) for k, v in _table(doc, "tasks").items()}
+    slos = {k: _slo(f"task {k!r}", v.get("slo_ms", 150)) for k, v in _table(doc, "tasks").items()}
     services = {k: _service(k, v, tasks, slos) for k, v in _table(doc, "services").items()}
     return Catalog(path=path, sha256=sha256, models=models, codecs=codecs, services=services)
 
@@ -159,6 +169,11 @@ def _model(key: str, entry: Mapping[str, Any]) -> ModelRef:
         get_model_config(arch)
     except UnknownModelError:
         raise CatalogError(f"model {key!r} names unknown architecture {arch!r}") from None
+    if ref.normalization is not None and ref.normalization not in NORMALIZATIONS:
+        raise CatalogError(
+            f"model {key!r}: normalization {ref.normalization!r} is not one of "
+            f"{', '.join(NORMALIZATIONS)}"
+        )
     if ref.input_size is not None and (not isinstance(ref.input_size, int) or ref.input_size < 32):
         raise CatalogError(f"model {key!r}: input_size must be an integer >= 32")
     return ref
@@ -197,6 +212,8 @@ def _task_configurations(
     if not vehicle:
         raise CatalogError(f"task {task!r} needs at least one vehicle model (the fallback)")
     placements = entry.get("placements", [])
+    if not isinstance(placements, list):
+        raise CatalogError(f"task {task!r}: placements must be a list")
     for p in placements:
         if p not in PLACEMENTS:
             raise CatalogError(f"task {task!r}: unknown placement {p!r}")
@@ -209,6 +226,11 @@ def _task_configurations(
         for p in placements
         for c in _names(task, entry, "codecs", codecs)
     ]
+    seen: set[str] = set()
+    for config in configs:
+        if config.id in seen:
+            raise CatalogError(f"task {task!r}: duplicate configuration id {config.id!r}")
+        seen.add(config.id)
     return tuple(configs)
 
 
@@ -224,7 +246,7 @@ def _service(
     width, height = entry.get("width"), entry.get("height")
     if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
         raise CatalogError(f"service {name!r} needs positive integer width and height")
-    slo = float(entry.get("slo_ms", slos[task]))
+    slo = _slo(f"service {name!r}", entry.get("slo_ms", slos[task]))
     if slo <= 0:
         raise CatalogError(f"service {name!r}: SLO must be positive")
     return Service(name, task, width, height, slo, tasks[task])

@@ -17,7 +17,7 @@ import effdet  # noqa: E402  (after the filter: effdet scripts functions at impo
 import torch  # noqa: E402
 from effdet.config.model_config import efficientdet_model_param_dict  # noqa: E402
 
-from models.checkpoints import CheckpointInfo, read_checkpoint  # noqa: E402
+from models.checkpoints import CheckpointError, CheckpointInfo, read_checkpoint  # noqa: E402
 from models.registry import register_model  # noqa: E402
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -65,32 +65,39 @@ class Detector:
 
 def build_detector(config: DetectorConfig, *, checkpoint: str | None = None) -> Detector:
     """Build with random weights, or load a `.pth` state dict / Lightning `.ckpt`."""
-    if config.normalization is not None and config.normalization not in NORMALIZATIONS:
-        raise ValueError(
-            f"model {config.name}: normalization {config.normalization!r} is not one of "
-            f"{', '.join(NORMALIZATIONS)}"
-        )
     info: CheckpointInfo | None = None
     state: dict[str, torch.Tensor] | None = None
     if checkpoint is not None:
         state, info = read_checkpoint(Path(checkpoint))
         if info.base_model and info.base_model != config.name:
-            raise ValueError(f"checkpoint {checkpoint} is for {info.base_model}, not {config.name}")
+            raise CheckpointError(
+                f"checkpoint {checkpoint} is for {info.base_model}, not {config.name}"
+            )
         config = replace(config, num_classes=info.num_classes)
     normalization = config.normalization or (info and info.normalization) or "imagenet"
     config = replace(config, normalization=normalization)
+    if normalization not in NORMALIZATIONS:
+        raise CheckpointError(
+            f"model {config.name}: normalization {normalization!r} is not one of "
+            f"{', '.join(NORMALIZATIONS)}"
+        )
     effdet_config = effdet.get_efficientdet_config(config.name)
     effdet_config.image_size = (config.input_size, config.input_size)
     effdet_config.num_classes = config.num_classes
     net = effdet.EfficientDet(effdet_config, pretrained_backbone=False)
     if state is not None:
-        missing, unexpected = net.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise ValueError(
+        own = net.state_dict()
+        missing = [k for k in own if k not in state]
+        unexpected = [k for k in state if k not in own]
+        wrong = [k for k in state if k in own and state[k].shape != own[k].shape]
+        if missing or unexpected or wrong:
+            raise CheckpointError(
                 f"checkpoint {checkpoint} does not fit {config.name}: "
                 f"{len(missing)} missing keys (e.g. {missing[:1]}), "
-                f"{len(unexpected)} unexpected (e.g. {unexpected[:1]})"
+                f"{len(unexpected)} unexpected (e.g. {unexpected[:1]}), "
+                f"{len(wrong)} of another shape (e.g. {wrong[:1]})"
             )
+        net.load_state_dict(state)
     bench = effdet.DetBenchPredict(net).eval()
     return Detector(bench=bench, config=config, checkpoint=info)
 

@@ -1,0 +1,540 @@
+"""The configuration catalog: the default TURBO detection space, selection, and bad catalogs."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from models import catalog as catalog_module
+from models import registry
+from models.catalog import (
+    Catalog,
+    CatalogError,
+    Codec,
+    default_catalog_path,
+    load_catalog,
+)
+
+CLOUD_MODELS = ("ed2", "ed4", "ed6", "ed7x")
+PLACEMENTS = ("image", "input")
+CODECS = ("raw", "png", "jpeg95", "jpeg90", "jpeg75", "jpeg50")
+EXPECTED_IDS = {"ed1-vehicle"} | {
+    f"{m}-{p}-{c}" for m, p, c in itertools.product(CLOUD_MODELS, PLACEMENTS, CODECS)
+}
+SERVICES = {
+    "front": (1920, 1280),
+    "front_left": (1920, 1280),
+    "front_right": (1920, 1280),
+    "side_left": (1920, 886),
+    "side_right": (1920, 886),
+}
+
+
+@pytest.fixture(scope="module")
+def default() -> Catalog:
+    return load_catalog()
+
+
+# --- the default catalog ------------------------------------------------------------------
+
+
+def test_default_services(default: Catalog) -> None:
+    assert list(default.services) == list(SERVICES)
+    for name, (width, height) in SERVICES.items():
+        service = default.services[name]
+        assert service.name == name
+        assert (service.width, service.height) == (width, height)
+        assert service.task == "detection"
+        assert service.slo_ms == 150.0
+
+
+def test_default_configurations_are_the_49_turbo_ids(default: Catalog) -> None:
+    assert len(EXPECTED_IDS) == 49
+    for service in default.services.values():
+        ids = [c.id for c in service.configurations]
+        assert len(ids) == 49
+        assert len(set(ids)) == 49
+        assert set(ids) == EXPECTED_IDS
+        assert ids[0] == "ed1-vehicle"
+
+
+def test_default_configuration_fields(default: Catalog) -> None:
+    configs = {c.id: c for c in default.services["front"].configurations}
+    vehicle = configs["ed1-vehicle"]
+    assert (vehicle.model, vehicle.side, vehicle.placement, vehicle.codec) == (
+        "ed1",
+        "vehicle",
+        None,
+        None,
+    )
+    assert vehicle.task == "detection"
+    cloud = configs["ed4-input-jpeg50"]
+    assert (cloud.model, cloud.side, cloud.placement, cloud.codec) == (
+        "ed4",
+        "cloud",
+        "input",
+        "jpeg50",
+    )
+    # The two uncompressed variants of a model are distinct (the authors' naming is not).
+    assert configs["ed2-image-raw"] != configs["ed2-input-raw"]
+    assert configs["ed2-image-raw"].placement == "image"
+    assert configs["ed2-input-raw"].placement == "input"
+    for config in configs.values():
+        assert config.side in catalog_module.SIDES
+        if config.side == "cloud":
+            assert config.id == f"{config.model}-{config.placement}-{config.codec}"
+
+
+def test_default_models_and_codecs(default: Catalog) -> None:
+    archs = {k: m.architecture for k, m in default.models.items()}
+    assert archs == {
+        "ed1": "tf_efficientdet_d1",
+        "ed2": "tf_efficientdet_d2",
+        "ed4": "tf_efficientdet_d4",
+        "ed6": "tf_efficientdet_d6",
+        "ed7x": "tf_efficientdet_d7x",
+    }
+    sizes = {
+        k: registry.get_model_config(m.architecture, input_size=m.input_size).input_size
+        for k, m in default.models.items()
+    }
+    assert sizes == {"ed1": 640, "ed2": 768, "ed4": 1024, "ed6": 1280, "ed7x": 1536}
+    assert all(m.input_size is None and m.normalization is None for m in default.models.values())
+    assert default.codecs["raw"] == Codec("raw", "raw")
+    # PNG keeps cv2's defaults: no level.
+    assert default.codecs["png"] == Codec("png", "png", quality=None, level=None)
+    for q in (95, 90, 75, 50):
+        assert default.codecs[f"jpeg{q}"] == Codec(f"jpeg{q}", "jpeg", quality=q)
+    assert default.codecs["raw"].lossless
+    assert default.codecs["png"].lossless
+    assert not default.codecs["jpeg95"].lossless
+
+
+def test_default_catalog_path_and_digest(default: Catalog) -> None:
+    path = default_catalog_path()
+    assert path.name == "default_catalog.toml"
+    assert default.path == str(path)
+    assert default.sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert load_catalog(path).sha256 == default.sha256
+
+
+# --- select -------------------------------------------------------------------------------
+
+
+def test_select_everything(default: Catalog) -> None:
+    pairs = default.select()
+    assert len(pairs) == 5 * 49
+    assert [s.name for s, _ in pairs[::49]] == list(SERVICES)
+    assert len({(s.name, c.id) for s, c in pairs}) == 5 * 49
+
+
+def test_select_services(default: Catalog) -> None:
+    pairs = default.select(["side_left", "front"])
+    assert len(pairs) == 2 * 49
+    # The order of the request is kept.
+    assert pairs[0][0].name == "side_left"
+    assert pairs[-1][0].name == "front"
+
+
+@pytest.mark.parametrize(
+    ("glob", "per_service"),
+    [
+        ("ed2-*", 12),  # 2 placements x 6 codecs
+        ("ed1-*", 1),
+        ("ed1-vehicle", 1),
+        ("*-input-*", 24),
+        ("*-jpeg*", 32),  # 4 models x 2 placements x 4 qualities
+        ("ed7x-image-png", 1),
+        ("*", 49),
+    ],
+)
+def test_select_glob(default: Catalog, glob: str, per_service: int) -> None:
+    pairs = default.select(configs=glob)
+    assert len(pairs) == 5 * per_service
+    one = default.select(["front"], glob)
+    assert len(one) == per_service
+    assert all(s.name == "front" for s, _ in one)
+
+
+def test_select_glob_is_case_sensitive(default: Catalog) -> None:
+    with pytest.raises(CatalogError):
+        default.select(configs="ED2-*")
+
+
+def test_select_unknown_service(default: Catalog) -> None:
+    with pytest.raises(CatalogError, match="unknown service rear") as err:
+        default.select(["front", "rear"])
+    assert "front_left" in str(err.value)  # lists the known services
+
+
+def test_select_glob_matching_nothing(default: Catalog) -> None:
+    with pytest.raises(CatalogError, match=r"'ed3-\*' matches no configuration"):
+        default.select(configs="ed3-*")
+    with pytest.raises(CatalogError, match="matches no configuration"):
+        default.select(["side_right"], "ed1-image-*")
+
+
+# --- small catalogs -----------------------------------------------------------------------
+
+BASE = """\
+schema_version = 1
+
+[models.ed1]
+architecture = "tf_efficientdet_d1"
+
+[models.ed2]
+architecture = "tf_efficientdet_d2"
+input_size = 256
+
+[codecs.raw]
+format = "raw"
+
+[codecs.png]
+format = "png"
+
+[codecs.jpeg90]
+format = "jpeg"
+quality = 90
+
+[tasks.detection]
+slo_ms = 150
+vehicle = ["ed1"]
+cloud = ["ed2"]
+placements = ["image", "input"]
+codecs = ["raw", "png", "jpeg90"]
+
+[services.front]
+task = "detection"
+width = 1920
+height = 1280
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "catalog.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def edited(old: str, new: str, text: str = BASE) -> str:
+    assert old in text, old
+    return text.replace(old, new, 1)
+
+
+def test_small_catalog(tmp_path: Path) -> None:
+    cat = load_catalog(write(tmp_path, BASE))
+    assert [c.id for c in cat.services["front"].configurations] == [
+        "ed1-vehicle",
+        "ed2-image-raw",
+        "ed2-image-png",
+        "ed2-image-jpeg90",
+        "ed2-input-raw",
+        "ed2-input-png",
+        "ed2-input-jpeg90",
+    ]
+    assert cat.models["ed2"].input_size == 256
+    assert cat.models["ed1"].input_size is None
+    assert cat.path == str(tmp_path / "catalog.toml")
+    assert cat.sha256 == hashlib.sha256(BASE.encode()).hexdigest()
+
+
+def test_string_path_is_accepted(tmp_path: Path) -> None:
+    assert load_catalog(str(write(tmp_path, BASE))).services["front"].width == 1920
+
+
+def test_service_slo_overrides_task(tmp_path: Path) -> None:
+    text = edited("height = 1280\n", "height = 1280\nslo_ms = 90.5\n")
+    assert load_catalog(write(tmp_path, text)).services["front"].slo_ms == 90.5
+
+
+def test_vehicle_only_task(tmp_path: Path) -> None:
+    text = edited('cloud = ["ed2"]\n', "")
+    ids = [c.id for c in load_catalog(write(tmp_path, text)).services["front"].configurations]
+    assert ids == ["ed1-vehicle"]
+
+
+def test_png_level_and_normalization(tmp_path: Path) -> None:
+    text = edited('format = "png"\n', 'format = "png"\nlevel = 9\n')
+    text = edited("input_size = 256\n", 'input_size = 256\nnormalization = "imagenet"\n', text)
+    cat = load_catalog(write(tmp_path, text))
+    assert cat.codecs["png"].level == 9
+    assert cat.models["ed2"].normalization == "imagenet"
+
+
+def test_digest_follows_content(tmp_path: Path) -> None:
+    a = load_catalog(write(tmp_path, BASE, "a.toml"))
+    b = load_catalog(write(tmp_path, BASE + "\n# a comment\n", "b.toml"))
+    assert a.sha256 != b.sha256
+
+
+@dataclass(frozen=True)
+class _MotionConfig:
+    name: str
+    family: str = "motion"
+
+
+def test_motion_ids_fit_the_scheme(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Once motion families are registered (and `tracks` is a placement), the same scheme
+    gives `motioncnn-vehicle` and `mtr-tracks-raw`."""
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    for name in ("motioncnn_xception71", "mtr_waymo"):
+        registry.register_model(_MotionConfig(name), lambda config, checkpoint=None: config)
+    monkeypatch.setattr(catalog_module, "PLACEMENTS", (*catalog_module.PLACEMENTS, "tracks"))
+    text = (
+        BASE
+        + """
+[models.motioncnn]
+architecture = "motioncnn_xception71"
+
+[models.mtr]
+architecture = "mtr_waymo"
+
+[tasks.motion]
+slo_ms = 150
+vehicle = ["motioncnn"]
+cloud = ["mtr"]
+placements = ["tracks"]
+codecs = ["raw"]
+
+[services.motion]
+task = "motion"
+width = 224
+height = 224
+"""
+    )
+    cat = load_catalog(write(tmp_path, text))
+    ids = [c.id for c in cat.services["motion"].configurations]
+    assert ids == ["motioncnn-vehicle", "mtr-tracks-raw"]
+    assert len(cat.services["front"].configurations) == 7
+
+
+# --- bad catalogs -------------------------------------------------------------------------
+
+BAD: list[tuple[str, str, str, tuple[str, ...]]] = [
+    # (case, old, new, substrings the message must contain besides the file name)
+    (
+        "unknown architecture",
+        'architecture = "tf_efficientdet_d2"',
+        'architecture = "tf_efficientdet_d99"',
+        ("model 'ed2'", "unknown architecture 'tf_efficientdet_d99'"),
+    ),
+    (
+        "missing architecture",
+        'architecture = "tf_efficientdet_d2"\n',
+        "",
+        ("model 'ed2'", "needs an architecture"),
+    ),
+    (
+        "small input size",
+        "input_size = 256",
+        "input_size = 16",
+        ("model 'ed2'", "input_size"),
+    ),
+    (
+        "unknown codec format",
+        'format = "png"',
+        'format = "webp"',
+        ("codec 'png'", "unknown format 'webp'"),
+    ),
+    ("JPEG quality 0", "quality = 90", "quality = 0", ("codec 'jpeg90'", "quality 0", "1-100")),
+    (
+        "JPEG quality 101",
+        "quality = 90",
+        "quality = 101",
+        ("codec 'jpeg90'", "quality 101", "1-100"),
+    ),
+    (
+        "JPEG quality missing",
+        "quality = 90\n",
+        "",
+        ("codec 'jpeg90'", "JPEG quality None"),
+    ),
+    (
+        "JPEG quality not an integer",
+        "quality = 90",
+        'quality = "90"',
+        ("codec 'jpeg90'", "JPEG quality '90'"),
+    ),
+    (
+        "PNG level 10",
+        'format = "png"\n',
+        'format = "png"\nlevel = 10\n',
+        ("codec 'png'", "level 10", "0-9"),
+    ),
+    (
+        "PNG level -1",
+        'format = "png"\n',
+        'format = "png"\nlevel = -1\n',
+        ("codec 'png'", "level -1"),
+    ),
+    (
+        "level on a JPEG codec",
+        "quality = 90\n",
+        "quality = 90\nlevel = 3\n",
+        ("codec 'jpeg90'", "level 3", "png"),
+    ),
+    (
+        "unknown placement",
+        'placements = ["image", "input"]',
+        'placements = ["image", "lidar"]',
+        ("task 'detection'", "unknown placement 'lidar'"),
+    ),
+    (
+        "task without a vehicle model",
+        'vehicle = ["ed1"]\n',
+        "",
+        ("task 'detection'", "vehicle model"),
+    ),
+    (
+        "task with an empty vehicle list",
+        'vehicle = ["ed1"]',
+        "vehicle = []",
+        ("task 'detection'", "vehicle model"),
+    ),
+    (
+        "task naming an unknown cloud model",
+        'cloud = ["ed2"]',
+        'cloud = ["ed2", "ed9"]',
+        ("task 'detection'", "cloud", "'ed9'"),
+    ),
+    (
+        "task naming an unknown vehicle model",
+        'vehicle = ["ed1"]',
+        'vehicle = ["ed0"]',
+        ("task 'detection'", "vehicle", "'ed0'"),
+    ),
+    (
+        "task naming an unknown codec",
+        'codecs = ["raw", "png", "jpeg90"]',
+        'codecs = ["raw", "jpeg80"]',
+        ("task 'detection'", "codecs", "'jpeg80'"),
+    ),
+    (
+        "task list that is not a list",
+        'vehicle = ["ed1"]',
+        'vehicle = "ed1"',
+        ("task 'detection'", "vehicle must be a list"),
+    ),
+    (
+        "service with an unknown task",
+        'task = "detection"',
+        'task = "tracking"',
+        ("service 'front'", "unknown task 'tracking'"),
+    ),
+    (
+        "service without a task",
+        'task = "detection"\n',
+        "",
+        ("service 'front'", "unknown task"),
+    ),
+    ("zero SLO", "slo_ms = 150", "slo_ms = 0", ("service 'front'", "SLO must be positive")),
+    ("negative SLO", "slo_ms = 150", "slo_ms = -5", ("service 'front'", "SLO must be positive")),
+    (
+        "negative service SLO",
+        "height = 1280\n",
+        "height = 1280\nslo_ms = -1\n",
+        ("service 'front'", "SLO must be positive"),
+    ),
+    ("missing width", "width = 1920\n", "", ("service 'front'", "width")),
+    ("zero height", "height = 1280", "height = 0", ("service 'front'", "height")),
+    ("width not an integer", "width = 1920", 'width = "1920"', ("service 'front'", "width")),
+    ("wrong schema_version", "schema_version = 1", "schema_version = 2", ("schema_version 2",)),
+    ("missing schema_version", "schema_version = 1\n", "", ("schema_version None",)),
+    (
+        "no services",
+        '[services.front]\ntask = "detection"\nwidth = 1920\nheight = 1280\n',
+        "",
+        ("[services]",),
+    ),
+    (
+        "task naming a removed codec",
+        '[codecs.raw]\nformat = "raw"\n',
+        "",
+        ("task 'detection'", "'raw'"),
+    ),
+    ("bad TOML", "[tasks.detection]", "[tasks.detection", ("not valid TOML",)),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "expected"), [b[1:] for b in BAD], ids=[b[0] for b in BAD])
+def test_bad_catalog(tmp_path: Path, old: str, new: str, expected: tuple[str, ...]) -> None:
+    path = write(tmp_path, edited(old, new))
+    with pytest.raises(CatalogError) as err:
+        load_catalog(path)
+    message = str(err.value)
+    assert message.startswith(f"catalog {path}: ")
+    assert "\n" not in message
+    for part in expected:
+        assert part in message
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.toml"
+    with pytest.raises(CatalogError, match="cannot read") as err:
+        load_catalog(path)
+    assert str(path) in str(err.value)
+
+
+def test_directory_is_not_a_catalog(tmp_path: Path) -> None:
+    with pytest.raises(CatalogError, match="cannot read"):
+        load_catalog(tmp_path)
+
+
+def test_not_utf8(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(b"schema_version = 1\n# caf\xe9\n")
+    with pytest.raises(CatalogError, match="not valid TOML") as err:
+        load_catalog(path)
+    assert str(path) in str(err.value)
+
+
+def test_catalog_error_is_a_value_error() -> None:
+    assert issubclass(CatalogError, ValueError)
+
+
+# Known gaps in models/catalog.py (see the report): strict, so a fix shows up as XPASS.
+MALFORMED: list[tuple[str, str, str, Any]] = [
+    (
+        "duplicate configuration ids",
+        'vehicle = ["ed1"]',
+        'vehicle = ["ed1", "ed1"]',
+        "duplicate list entries give duplicate configuration IDs, accepted silently",
+    ),
+    (
+        "non-numeric SLO",
+        "slo_ms = 150",
+        'slo_ms = "fast"',
+        "float() raises a plain ValueError without the file or entry",
+    ),
+    (
+        "entry that is not a table",
+        '[models.ed1]\narchitecture = "tf_efficientdet_d1"\n',
+        'models.ed1 = "tf_efficientdet_d1"\n',
+        "entry.get on a str raises AttributeError",
+    ),
+    (
+        "placements that is not a list",
+        'placements = ["image", "input"]',
+        'placements = "image"',
+        "a string is iterated per character: \"unknown placement 'i'\"",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [pytest.param(g[1], g[2]) for g in MALFORMED],
+    ids=[g[0] for g in MALFORMED],
+)
+def test_malformed_entries_are_catalog_errors(tmp_path: Path, old: str, new: str) -> None:
+    path = write(tmp_path, edited(old, new))
+    with pytest.raises(CatalogError) as err:
+        load_catalog(path)
+    message = str(err.value)
+    assert message.startswith(f"catalog {path}: ")
+    assert "unknown placement 'i'" not in message
