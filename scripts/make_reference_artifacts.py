@@ -1,12 +1,13 @@
 """Regenerate artifacts/reference/ from shared/reference/ (see artifacts/reference/README.md).
 
-    .venv/bin/python scripts/make_reference_artifacts.py [--shared DIR] [--out DIR]
+.venv/bin/python scripts/make_reference_artifacts.py [--shared DIR] [--out DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import os
 import shutil
 import tomllib
 from pathlib import Path
@@ -32,6 +33,7 @@ COCO_NOTE = (
     "COCO val2017 mAP of the ported TF EfficientDet weights (effdet README): a stand-in, "
     "not the paper's Waymo accuracy"
 )
+AUTHORS_CSV = "turbo-authors-experiment-model-info.csv"
 MOTION_SERVICE = "motion"
 MOTION_CONFIGS = {"MotionCNN": "motioncnn-vehicle", "MotionTransformer": "mtr-tracks-raw"}
 
@@ -51,8 +53,10 @@ def read_csv(path: Path) -> list[dict[str, str]]:
 
 
 def accuracy_rows(shared: Path) -> list[AccuracyRow]:
-    coco = {r["effdet_name"]: float(r["coco_val2017_map"]) for r in
-            read_csv(shared / "efficientdet-coco-val2017-map.csv")}
+    coco = {
+        r["effdet_name"]: float(r["coco_val2017_map"])
+        for r in read_csv(shared / "efficientdet-coco-val2017-map.csv")
+    }
     cameras, vehicle, cloud, arch = detection_models()
     rows = []
     for service in cameras:
@@ -75,14 +79,19 @@ def accuracy_rows(shared: Path) -> list[AccuracyRow]:
     for r in read_csv(shared / "motion-models.csv"):
         note = f"mAP on WOMD validation; {r['source']}"
         rows.append(
-            AccuracyRow(MOTION_SERVICE, MOTION_CONFIGS[r["model"]], float(r["map_womd_val"]),
-                        "published", note)
+            AccuracyRow(
+                MOTION_SERVICE,
+                MOTION_CONFIGS[r["model"]],
+                float(r["map_womd_val"]),
+                "published",
+                note,
+            )
         )
     return rows
 
 
 def motion_table(shared: Path) -> ConfigTable:
-    """MotionCNN on the vehicle and MTR in the cloud, with the sizes and runtimes the authors use."""
+    """MotionCNN on the vehicle, MTR in the cloud: the sizes and runtimes the authors use."""
     file = shared / "motion-models.csv"
     rows = []
     for r in read_csv(file):
@@ -95,8 +104,16 @@ def motion_table(shared: Path) -> ConfigTable:
             "source": f"shared/reference/motion-models.csv: {r['model']} ({r['source']})",
         }
         if r["side"] == "vehicle":
-            rows.append(ConfigRow(**common, model="motioncnn", side="vehicle", size_bits=0.0,
-                                  t_vehicle_ms=t_ms, t_cloud_ms=0.0))
+            rows.append(
+                ConfigRow(
+                    **common,
+                    model="motioncnn",
+                    side="vehicle",
+                    size_bits=0.0,
+                    t_vehicle_ms=t_ms,
+                    t_cloud_ms=0.0,
+                )
+            )
         else:
             rows.append(
                 ConfigRow(
@@ -115,13 +132,13 @@ def motion_table(shared: Path) -> ConfigTable:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--shared", type=Path, default=ROOT.parent / "shared" / "reference")
-    parser.add_argument("--out", type=Path, default=ROOT / "artifacts" / "reference")
+    parser.add_argument("--shared", type=Path, default=Path("../shared/reference"))
+    parser.add_argument("--out", type=Path, default=Path("artifacts/reference"))
     args = parser.parse_args()
-    write_config_table(
-        args.out / "turbo-authors-configs.parquet",
-        import_turbo_csv(args.shared / "turbo-authors-experiment-model-info.csv"),
-    )
+    os.chdir(ROOT)  # relative paths, as recorded in the tables' provenance, are repo-relative
+    authors = args.out / AUTHORS_CSV
+    shutil.copyfile(args.shared / AUTHORS_CSV, authors)  # the import's input, kept beside it
+    write_config_table(args.out / "turbo-authors-configs.parquet", import_turbo_csv(authors))
     write_config_table(args.out / "motion-configs.parquet", motion_table(args.shared))
     write_accuracy_csv(args.out / "reference-accuracy.csv", accuracy_rows(args.shared))
     shutil.copyfile(
