@@ -40,8 +40,11 @@ def test_profile_file_is_complete_and_versioned(profile_all):
     meta = prof.meta
     assert meta["kind"] == "profile" and meta["schema_version"].startswith("1.")
     assert meta["device"]["class"] == "cpu" and meta["role"] == "all"
-    assert meta["status"] == {"complete": True, "stopped": None, "elapsed_s": pytest.approx(
-        meta["status"]["elapsed_s"])}
+    assert meta["status"] == {
+        "complete": True,
+        "stopped": None,
+        "elapsed_s": pytest.approx(meta["status"]["elapsed_s"]),
+    }
     assert {"torch", "effdet", "timm", "opencv-python-headless"} <= set(
         meta["environment"]["packages"]
     )
@@ -218,20 +221,23 @@ def _expect_usage_error(argv: list[str], capsys, needle: str, out: Path) -> None
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(argv, needle, tmp_path, capsys):
-    _expect_usage_error(["--catalog", TINY, "--samples", "2", *argv], capsys, needle,
-                        tmp_path / "x.parquet")
+    _expect_usage_error(
+        ["--catalog", TINY, "--samples", "2", *argv], capsys, needle, tmp_path / "x.parquet"
+    )
 
 
 def test_empty_and_unreadable_frames(tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
-    _expect_usage_error(["--catalog", TINY, "--frames", str(empty)], capsys, str(empty),
-                        tmp_path / "x.parquet")
+    _expect_usage_error(
+        ["--catalog", TINY, "--frames", str(empty)], capsys, str(empty), tmp_path / "x.parquet"
+    )
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "broken.png").write_bytes(b"not a png")
-    _expect_usage_error(["--catalog", TINY, "--frames", str(bad)], capsys, "broken.png",
-                        tmp_path / "y.parquet")
+    _expect_usage_error(
+        ["--catalog", TINY, "--frames", str(bad)], capsys, "broken.png", tmp_path / "y.parquet"
+    )
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,563 @@
+"""The utility-curve bundle: one ZIP of Parquet tables and a JSON manifest (docs/bundle-format.md).
+
+Written once by `turbo-curves build`, loaded once by the vehicle: `Bundle.load` checks digests
+and rebuilds every service curve and frontier, so `Bundle.allocate` is a bisect and a lookup.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import itertools
+import json
+import zipfile
+from bisect import bisect_left
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from curves.allocate import Allocation, allocate
+from curves.compile import (
+    Compilation,
+    Resolution,
+    ServiceConfig,
+    ServiceSpec,
+    Settings,
+    compile_curves,
+)
+from curves.errors import BundleError, CurvesInputError
+from curves.frontier import ApplicationFrontier
+from curves.tables import CONFIG_SCHEMA, ConfigRow, header
+from curves.utility import AffineWeight, ServiceCurve, UtilityStep
+from profiler.storage import ProfileFormatError, atomic_output, check_schema_version
+
+SCHEMA_VERSION = "1.0.0"
+FORMAT = "turbo-curves-bundle"
+MANIFEST = "manifest.json"
+_RTT_TOL_MS = 1e-9
+"""A measured RTT this close above a grid point uses that point (rounding of unit changes)."""
+_REL_TOL = 1e-9
+"""verify's tolerance between stored and recomputed floats (Parquet stores them exactly)."""
+
+CONFIGURATIONS_SCHEMA = pa.schema(
+    [
+        *[f for f in CONFIG_SCHEMA if f.name != "service"],
+        ("service", pa.string()),
+        ("accuracy", pa.float64()),
+        ("accuracy_source", pa.string()),
+        ("accuracy_note", pa.string()),
+    ]
+)
+STEPS_SCHEMA = pa.schema(
+    [
+        ("rtt_ms", pa.float64()),
+        ("service", pa.string()),
+        ("step", pa.int32()),
+        ("config", pa.string()),
+        ("bandwidth_bps", pa.float64()),
+        ("utility", pa.float64()),
+        ("accuracy", pa.float64()),
+    ]
+)
+DROPPED_SCHEMA = pa.schema(
+    [
+        ("rtt_ms", pa.float64()),
+        ("service", pa.string()),
+        ("config", pa.string()),
+        ("reason", pa.string()),
+    ]
+)
+FRONTIER_SCHEMA = pa.schema(
+    [
+        ("rtt_ms", pa.float64()),
+        ("point", pa.int32()),
+        ("bandwidth_bps", pa.float64()),
+        ("utility", pa.float64()),
+        ("choice", pa.list_(pa.int32())),
+    ]
+)
+MEMBERS: Mapping[str, pa.Schema] = {
+    "configurations.parquet": CONFIGURATIONS_SCHEMA,
+    "steps.parquet": STEPS_SCHEMA,
+    "dropped.parquet": DROPPED_SCHEMA,
+    "frontier.parquet": FRONTIER_SCHEMA,
+}
+
+
+@dataclass(frozen=True)
+class InputFile:
+    """A file a bundle was built from, recorded with its digest."""
+
+    role: str
+    path: str
+    sha256: str
+
+
+# --- writing ------------------------------------------------------------------------------
+
+
+def _configurations_table(configurations: Sequence[ServiceConfig]) -> pa.Table:
+    rows = [
+        {
+            **{f: getattr(c.row, f) for f in CONFIG_SCHEMA.names},
+            "service": c.service,
+            "accuracy": c.accuracy,
+            "accuracy_source": c.accuracy_source,
+            "accuracy_note": c.accuracy_note,
+        }
+        for c in configurations
+    ]
+    return pa.Table.from_pylist(rows, schema=CONFIGURATIONS_SCHEMA)
+
+
+def _long_table(rows: Sequence[tuple[Any, ...]], schema: pa.Schema) -> pa.Table:
+    columns = list(zip(*rows, strict=True)) or [()] * len(schema)
+    return pa.Table.from_arrays(
+        [pa.array(c, type=f.type) for c, f in zip(columns, schema, strict=True)], schema=schema
+    )
+
+
+def _curve_tables(compilation: Compilation) -> tuple[pa.Table, pa.Table, pa.Table]:
+    """Steps, dropped candidates and frontier points of every RTT as three long tables."""
+    per_rtt = list(zip(compilation.settings.rtt_ms, compilation.curves, strict=True))
+    steps = [
+        (rtt, curve.service, i, step.config, step.bandwidth_bps, step.utility, step.accuracy)
+        for rtt, at_rtt in per_rtt
+        for curve in at_rtt
+        for i, step in enumerate(curve.steps)
+    ]
+    dropped = [
+        (rtt, curve.service, config, reason)
+        for rtt, at_rtt in per_rtt
+        for curve in at_rtt
+        for config, reason in curve.dropped
+    ]
+    frontiers = compilation.frontiers
+    lengths = [len(f) for f in frontiers]
+    n_services = len(compilation.resolution.services)
+    choice = np.concatenate([f.choice for f in frontiers]).astype(np.int32)
+    frontier = pa.Table.from_arrays(
+        [
+            pa.array(np.repeat(compilation.settings.rtt_ms, lengths)),
+            pa.array(np.concatenate([np.arange(n, dtype=np.int32) for n in lengths])),
+            pa.array(np.concatenate([f.bandwidth_bps for f in frontiers])),
+            pa.array(np.concatenate([f.utility for f in frontiers])),
+            pa.ListArray.from_arrays(
+                pa.array(np.arange(0, choice.size + 1, n_services, dtype=np.int32)),
+                pa.array(choice.ravel()),
+            ),
+        ],
+        schema=FRONTIER_SCHEMA,
+    )
+    return _long_table(steps, STEPS_SCHEMA), _long_table(dropped, DROPPED_SCHEMA), frontier
+
+
+def _parquet_bytes(table: pa.Table) -> bytes:
+    buffer = io.BytesIO()
+    pq.write_table(table, buffer)
+    return buffer.getvalue()
+
+
+def _manifest(
+    compilation: Compilation, inputs: Sequence[InputFile], members: Mapping[str, Any]
+) -> dict[str, Any]:
+    settings, resolution = compilation.settings, compilation.resolution
+    return {
+        **header("bundle", SCHEMA_VERSION),
+        "format": FORMAT,
+        "statistic": settings.statistic,
+        "slo_ms": dict(settings.slo_ms),
+        "rtt_ms": list(settings.rtt_ms),
+        "services": [
+            {
+                "name": s.name,
+                "task": s.task,
+                "slo_ms": s.slo_ms,
+                "weight": {"a": s.weight.a, "b": s.weight.b},
+            }
+            for s in resolution.services
+        ],
+        "excluded": [
+            {"service": e.service, "config": e.config, "reason": e.reason}
+            for e in resolution.excluded
+        ],
+        "warnings": list(resolution.warnings),
+        "inputs": [{"role": i.role, "path": i.path, "sha256": i.sha256} for i in inputs],
+        "members": dict(members),
+        "units": {"bandwidth": "bits/s", "size": "bits", "time": "ms", "rtt": "ms"},
+    }
+
+
+def bundle_members(compilation: Compilation, inputs: Sequence[InputFile]) -> dict[str, bytes]:
+    """The archive's members as bytes, the manifest (with every other digest) last."""
+    tables = (
+        _configurations_table(compilation.resolution.configurations),
+        *_curve_tables(compilation),
+    )
+    blobs = {name: _parquet_bytes(t) for name, t in zip(MEMBERS, tables, strict=True)}
+    digests = {
+        name: {"sha256": hashlib.sha256(b).hexdigest(), "bytes": len(b), "rows": t.num_rows}
+        for (name, b), t in zip(blobs.items(), tables, strict=True)
+    }
+    manifest = _manifest(compilation, inputs, digests)
+    return {**blobs, MANIFEST: json.dumps(manifest, indent=1, sort_keys=True).encode()}
+
+
+def write_bundle(path: str | Path, compilation: Compilation, inputs: Sequence[InputFile]) -> None:
+    """Write atomically: a reader sees the old file or the whole new one, never a part."""
+    members = bundle_members(compilation, inputs)
+    with atomic_output(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
+        for name, blob in members.items():
+            archive.writestr(zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), blob)
+
+
+# --- reading ------------------------------------------------------------------------------
+
+
+def _read_members(path: Path) -> tuple[dict[str, Any], dict[str, pa.Table]]:
+    """The manifest and the tables, after checking format, schema major and every digest."""
+    if not path.is_file():
+        raise BundleError(f"{path}: no such bundle file")
+    try:
+        with zipfile.ZipFile(path) as archive:
+            blobs = {name: archive.read(name) for name in archive.namelist()}
+    except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
+        raise BundleError(f"{path}: not a bundle archive ({exc})") from None
+    if MANIFEST not in blobs:
+        raise BundleError(f"{path}: no {MANIFEST}")
+    try:
+        manifest = json.loads(blobs.pop(MANIFEST))
+    except ValueError as exc:
+        raise BundleError(f"{path}: {MANIFEST} is not JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        found = manifest.get("format") if isinstance(manifest, dict) else None
+        raise BundleError(f"{path}: not a {FORMAT} (format {found!r})")
+    try:
+        check_schema_version(str(path), manifest.get("schema_version"), SCHEMA_VERSION)
+    except ProfileFormatError as exc:
+        raise BundleError(str(exc)) from None
+    recorded = manifest.get("members", {})
+    if set(recorded) != set(MEMBERS) or set(blobs) != set(MEMBERS):
+        raise BundleError(
+            f"{path}: members {sorted(blobs)} do not match the manifest's {sorted(recorded)}"
+        )
+    tables = {}
+    for name, schema in MEMBERS.items():
+        if hashlib.sha256(blobs[name]).hexdigest() != recorded[name].get("sha256"):
+            raise BundleError(f"{path}: {name} does not match its SHA-256 in the manifest")
+        strings = [f.name for f in schema if f.type == pa.string()]
+        table = pq.read_table(pa.BufferReader(blobs[name]), read_dictionary=strings)
+        missing = [c for c in schema.names if c not in table.column_names]
+        if missing:
+            raise BundleError(f"{path}: {name} lacks columns {', '.join(missing)}")
+        tables[name] = table
+    return manifest, tables
+
+
+def _pylist(column: pa.ChunkedArray) -> list[Any]:
+    """Python values of a column; dictionary-encoded strings expand from their few distinct
+    values (3x faster than converting each row)."""
+    array = column.combine_chunks()
+    if not pa.types.is_dictionary(array.type):
+        return array.to_pylist()
+    values = np.array(array.dictionary.to_pylist(), dtype=object)
+    return values[array.indices.to_numpy(zero_copy_only=False)].tolist()
+
+
+def _groups(
+    table: pa.Table, services: Sequence[str], grid: Sequence[float]
+) -> list[tuple[int, int]]:
+    """Row ranges of each (RTT, service) group, in grid-major, manifest service order.
+
+    Writers emit the long tables in that order; anything else is refused, not re-sorted.
+    """
+    rtt_index = np.searchsorted(np.asarray(grid), table["rtt_ms"].to_numpy())
+    if (rtt_index >= len(grid)).any() or not np.array_equal(
+        np.asarray(grid)[rtt_index], table["rtt_ms"].to_numpy()
+    ):
+        raise BundleError("rows at an RTT that is not on the grid")
+    lookup = {s: k for k, s in enumerate(services)}
+    column = table["service"].combine_chunks()
+    try:
+        codes = np.array([lookup[s] for s in column.dictionary.to_pylist()], dtype=np.intp)
+    except KeyError as exc:
+        raise BundleError(f"rows of unknown service {exc}") from None
+    service_index = codes[column.indices.to_numpy(zero_copy_only=False)]
+    keys = rtt_index * len(services) + service_index
+    if (np.diff(keys) < 0).any():
+        raise BundleError("rows are not in grid and service order")
+    bounds = np.searchsorted(keys, np.arange(len(grid) * len(services) + 1)).tolist()
+    return list(itertools.pairwise(bounds))
+
+
+def _rebuild_curves(
+    services: Sequence[str], grid: Sequence[float], steps: pa.Table, dropped: pa.Table
+) -> tuple[tuple[ServiceCurve, ...], ...]:
+    """ServiceCurve objects per (RTT, service) from the long tables, in manifest order."""
+    order = steps["step"].to_numpy()
+    names = ("config", "bandwidth_bps", "utility", "accuracy")
+    all_steps = list(map(UtilityStep, *(_pylist(steps[c]) for c in names)))
+    all_dropped = list(zip(_pylist(dropped["config"]), _pylist(dropped["reason"]), strict=True))
+    step_groups = _groups(steps, services, grid)
+    dropped_groups = _groups(dropped, services, grid)
+    n = len(services)
+    curves = []
+    for i, rtt in enumerate(grid):
+        at_rtt = []
+        for k, service in enumerate(services):
+            a, b = step_groups[i * n + k]
+            if not np.array_equal(order[a:b], np.arange(b - a)):
+                raise BundleError(f"steps of {service} at {rtt:g} ms are not numbered 0, 1, ...")
+            c, d = dropped_groups[i * n + k]
+            at_rtt.append(
+                ServiceCurve(service, rtt / 1e3, tuple(all_steps[a:b]), tuple(all_dropped[c:d]))
+            )
+        curves.append(tuple(at_rtt))
+    return tuple(curves)
+
+
+def _rebuild_frontiers(
+    services: Sequence[str], grid: Sequence[float], table: pa.Table
+) -> tuple[ApplicationFrontier, ...]:
+    rtt = table["rtt_ms"].to_numpy()
+    bandwidth = table["bandwidth_bps"].to_numpy()
+    utility = table["utility"].to_numpy()
+    choice = table["choice"].combine_chunks().flatten().to_numpy().reshape(-1, len(services))
+    bounds = [*np.searchsorted(rtt, grid, side="left").tolist(), len(rtt)]
+    if (np.diff(rtt) < 0).any() or choice.shape[0] != len(rtt):
+        raise BundleError("frontier rows are not grouped by RTT, one choice per service")
+    return tuple(
+        ApplicationFrontier(bandwidth[a:b], utility[a:b], choice[a:b], tuple(services))
+        for a, b in itertools.pairwise(bounds)
+    )
+
+
+def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec, ...]]:
+    specs = tuple(
+        ServiceSpec(s["name"], s["task"], float(s["slo_ms"]), AffineWeight(**s["weight"]))
+        for s in manifest["services"]
+    )
+    settings = Settings(
+        slo_ms={k: float(v) for k, v in manifest["slo_ms"].items()},
+        rtt_ms=tuple(float(r) for r in manifest["rtt_ms"]),
+        weights={s.name: s.weight for s in specs},
+        statistic=str(manifest["statistic"]),
+    )
+    return settings, specs
+
+
+def _service_configs(table: pa.Table) -> tuple[ServiceConfig, ...]:
+    names = set(CONFIG_SCHEMA.names)
+    return tuple(
+        ServiceConfig(
+            service=r["service"],
+            row=ConfigRow(**{k: v for k, v in r.items() if k in names}),
+            accuracy=r["accuracy"],
+            accuracy_source=r["accuracy_source"],
+            accuracy_note=r["accuracy_note"],
+        )
+        for r in table.to_pylist()
+    )
+
+
+def _reading(value: object) -> Any:
+    """A network reading as a float where it is one; anything else is passed on unchanged so
+    that `allocate` names the problem in its fallback."""
+    try:
+        return float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return value
+
+
+def _column(curve: ServiceCurve, name: str) -> np.ndarray:
+    return np.array([getattr(step, name) for step in curve.steps])
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=_REL_TOL, atol=0.0))
+
+
+@dataclass(frozen=True, eq=False)
+class Bundle:
+    """A loaded, digest-checked bundle: its tables, and curves and frontiers per grid RTT."""
+
+    path: str
+    manifest: Mapping[str, Any]
+    configurations: pa.Table
+    steps: pa.Table
+    dropped: pa.Table
+    frontier_table: pa.Table
+    services: tuple[str, ...]
+    rtt_grid_ms: tuple[float, ...]
+    _curves: tuple[tuple[ServiceCurve, ...], ...]
+    _frontiers: tuple[ApplicationFrontier, ...]
+
+    @classmethod
+    def load(cls, path: str | Path) -> Bundle:
+        """Read a bundle, check format, schema major and digests, and build what allocation
+        reads (curves, frontiers and their materialised points) once, here."""
+        file = Path(path)
+        manifest, tables = _read_members(file)
+        try:
+            services = tuple(str(s["name"]) for s in manifest["services"])
+            grid = tuple(float(r) for r in manifest["rtt_ms"])
+            curves = _rebuild_curves(
+                services, grid, tables["steps.parquet"], tables["dropped.parquet"]
+            )
+            frontiers = _rebuild_frontiers(services, grid, tables["frontier.parquet"])
+            if len(frontiers) != len(grid):
+                raise BundleError("frontier RTTs do not match the grid")
+            for frontier, at_rtt in zip(frontiers, curves, strict=True):
+                allocate(at_rtt, 0.0, at_rtt[0].rtt_s, frontier=frontier)  # materialise points
+        except BundleError as exc:
+            raise BundleError(f"{file}: {exc}") from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise BundleError(f"{file}: inconsistent bundle ({exc})") from None
+        return cls(
+            str(file),
+            manifest,
+            tables["configurations.parquet"],
+            tables["steps.parquet"],
+            tables["dropped.parquet"],
+            tables["frontier.parquet"],
+            services,
+            grid,
+            curves,
+            frontiers,
+        )
+
+    def grid_index(self, rtt_ms: float) -> int:
+        """The first grid RTT at or above `rtt_ms` (never promise more than the RTT allows);
+        len(grid) when it is above the grid."""
+        return bisect_left(self.rtt_grid_ms, rtt_ms - _RTT_TOL_MS)
+
+    def _index(self, rtt_ms: float) -> int:
+        i = self.grid_index(rtt_ms)
+        if not (rtt_ms >= 0.0 and i < len(self.rtt_grid_ms)):
+            raise CurvesInputError(
+                f"RTT {rtt_ms:g} ms is outside the bundle's grid "
+                f"{self.rtt_grid_ms[0]:g}-{self.rtt_grid_ms[-1]:g} ms"
+            )
+        return i
+
+    def curves(self, rtt_ms: float) -> tuple[ServiceCurve, ...]:
+        """The service curves at the grid RTT at or above `rtt_ms` (manifest service order)."""
+        return self._curves[self._index(rtt_ms)]
+
+    def frontier(self, rtt_ms: float) -> ApplicationFrontier:
+        """The application frontier at the grid RTT at or above `rtt_ms`."""
+        return self._frontiers[self._index(rtt_ms)]
+
+    def allocate(
+        self, bandwidth_mbps: float, rtt_ms: float, solver: str = "frontier"
+    ) -> Allocation:
+        """The best allocation for measured readings; never raises on bad readings.
+
+        An RTT between grid points uses the next point above (noted); above the grid, or a
+        reading that is NaN, negative, infinite or not a number, gives the on-vehicle
+        allocation with `fallback` set.
+        """
+        bandwidth, rtt = _reading(bandwidth_mbps), _reading(rtt_ms)
+        budget_bps = bandwidth * 1e6 if isinstance(bandwidth, float) else bandwidth
+        rtt_s = rtt / 1e3 if isinstance(rtt, float) else rtt
+        usable_rtt = isinstance(rtt, float) and rtt >= 0.0  # False for NaN
+        i = self.grid_index(rtt) if usable_rtt else len(self.rtt_grid_ms)
+        at = min(i, len(self.rtt_grid_ms) - 1)
+        note = None
+        if i == at and abs(self.rtt_grid_ms[at] - rtt) > _RTT_TOL_MS:
+            used = self.rtt_grid_ms[at]
+            note = f"RTT {rtt:g} ms is between grid points: used the curves for {used:g} ms"
+        return allocate(
+            self._curves[at], budget_bps, rtt_s, solver, frontier=self._frontiers[at], note=note
+        )
+
+    def verify(self) -> None:
+        """Recompute every curve and frontier from the stored configurations and settings and
+        compare with what is stored; raises BundleError naming the first difference."""
+        try:
+            settings, specs = _settings(self.manifest)
+            configs = _service_configs(self.configurations)
+            resolution = Resolution(specs, configs, (), ())
+            expected = compile_curves(resolution, settings)
+        except (CurvesInputError, KeyError, TypeError, ValueError) as exc:
+            raise BundleError(f"{self.path}: cannot recompute the curves ({exc})") from None
+        for spec in specs:
+            if settings.slo_ms.get(spec.task) != spec.slo_ms:
+                raise BundleError(
+                    f"{self.path}: SLO of service {spec.name} differs from its task {spec.task}'s"
+                )
+        for rtt, want, got in zip(self.rtt_grid_ms, expected.curves, self._curves, strict=True):
+            for w, g in zip(want, got, strict=True):
+                if not (
+                    [s.config for s in w.steps] == [s.config for s in g.steps]
+                    and _same(_column(w, "bandwidth_bps"), _column(g, "bandwidth_bps"))
+                    and _same(_column(w, "utility"), _column(g, "utility"))
+                    and sorted(w.dropped) == sorted(g.dropped)
+                ):
+                    raise BundleError(
+                        f"{self.path}: steps of {g.service} at {rtt:g} ms differ from the "
+                        "ones its configurations give"
+                    )
+        for rtt, want_f, got_f in zip(
+            self.rtt_grid_ms, expected.frontiers, self._frontiers, strict=True
+        ):
+            if not (
+                _same(want_f.bandwidth_bps, got_f.bandwidth_bps)
+                and _same(want_f.utility, got_f.utility)
+            ):
+                raise BundleError(f"{self.path}: application frontier at {rtt:g} ms is not exact")
+        self._check_choices()
+
+    def _check_choices(self) -> None:
+        """Each frontier point's bandwidth and utility are the sums of the steps it chooses."""
+        for rtt, at_rtt, frontier in zip(
+            self.rtt_grid_ms, self._curves, self._frontiers, strict=True
+        ):
+            step_b = [_column(c, "bandwidth_bps") for c in at_rtt]
+            step_u = [_column(c, "utility") for c in at_rtt]
+            cols = frontier.choice.T
+            b = sum(sb[col] for sb, col in zip(step_b, cols, strict=True))
+            u = sum(su[col] for su, col in zip(step_u, cols, strict=True))
+            if not (
+                _same(np.asarray(b), frontier.bandwidth_bps)
+                and _same(np.asarray(u), frontier.utility)
+            ):
+                raise BundleError(
+                    f"{self.path}: frontier at {rtt:g} ms does not add up to its chosen steps"
+                )
+
+    def show(self, rtt_ms: float) -> dict[str, Any]:
+        """The service staircases at a grid RTT, in the JSON shape of `turbo-curves show`."""
+        i = self._index(rtt_ms)
+        return {
+            "rtt_ms": self.rtt_grid_ms[i],
+            "services": [
+                {
+                    "service": curve.service,
+                    "steps": [
+                        {
+                            "config": s.config,
+                            "bandwidth_mbps": s.bandwidth_mbps,
+                            "utility": s.utility,
+                        }
+                        for s in curve.steps
+                    ],
+                }
+                for curve in self._curves[i]
+            ],
+        }
+
+    def export(self) -> dict[str, Any]:
+        """The whole bundle as plain JSON data: the manifest and each table as a list of rows."""
+        return {
+            "manifest": dict(self.manifest),
+            "configurations": self.configurations.to_pylist(),
+            "steps": self.steps.to_pylist(),
+            "dropped": self.dropped.to_pylist(),
+            "frontier": self.frontier_table.to_pylist(),
+        }

@@ -1,0 +1,250 @@
+"""The curve compiler: configuration and accuracy rows -> service curves and application
+frontiers over an RTT grid (paper sections 3.1-3.3).
+
+Joining rows is the only policy here (which services exist, which accuracy a configuration
+gets); the curve math is curves.utility and curves.frontier.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from curves.errors import CurvesInputError
+from curves.frontier import ApplicationFrontier, application_frontier
+from curves.tables import INHERITED, AccuracyRow, ConfigRow
+from curves.utility import AffineWeight, Candidate, ServiceCurve, service_curves
+
+DEFAULT_SLO_MS: Mapping[str, float] = {"detection": 150.0, "motion": 250.0}
+"""Paper section 4.3."""
+DEFAULT_RTT_GRID_MS = (0.0, 200.0, 1.0)
+"""start, stop (inclusive), step of the default RTT grid."""
+
+
+def rtt_grid(start_ms: float, stop_ms: float, step_ms: float) -> tuple[float, ...]:
+    """start, start + step, ... up to stop inclusive; exact multiples, no accumulated drift."""
+    if not all(math.isfinite(v) for v in (start_ms, stop_ms, step_ms)):
+        raise CurvesInputError("RTT grid bounds and step must be finite numbers")
+    if step_ms <= 0.0:
+        raise CurvesInputError(f"RTT grid step must be positive, got {step_ms:g} ms")
+    if stop_ms < start_ms:
+        raise CurvesInputError(f"RTT grid {start_ms:g}:{stop_ms:g} is empty")
+    n = math.floor((stop_ms - start_ms) / step_ms * (1 + 1e-12)) + 1
+    return tuple(round(start_ms + i * step_ms, 9) for i in range(n))
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What a build is asked for: SLO per task (ms), RTT grid (ms), f_s per service."""
+
+    slo_ms: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_SLO_MS))
+    rtt_ms: tuple[float, ...] = field(default_factory=lambda: rtt_grid(*DEFAULT_RTT_GRID_MS))
+    weights: Mapping[str, AffineWeight] = field(default_factory=dict)
+    statistic: str = "p99"
+    strict: bool = False
+
+    def __post_init__(self) -> None:
+        for task, slo in self.slo_ms.items():
+            if not (math.isfinite(slo) and slo > 0.0):
+                raise CurvesInputError(f"SLO of {task} must be positive, got {slo:g} ms")
+        grid = np.asarray(self.rtt_ms, dtype=np.float64)
+        if grid.size == 0:
+            raise CurvesInputError("RTT grid is empty")
+        if not np.isfinite(grid).all() or (grid < 0.0).any():
+            raise CurvesInputError("RTT grid must hold finite, non-negative milliseconds")
+        if (np.diff(grid) <= 0.0).any():
+            raise CurvesInputError("RTT grid must be strictly increasing")
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    task: str
+    slo_ms: float
+    weight: AffineWeight
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """A configuration of a service with the accuracy the compiler resolved for it."""
+
+    service: str
+    row: ConfigRow
+    accuracy: float
+    accuracy_source: str
+    accuracy_note: str
+
+
+@dataclass(frozen=True)
+class Excluded:
+    """A (service, configuration) the bundle leaves out at every RTT, and why."""
+
+    service: str
+    config: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class Resolution:
+    services: tuple[ServiceSpec, ...]
+    configurations: tuple[ServiceConfig, ...]
+    excluded: tuple[Excluded, ...]
+    warnings: tuple[str, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class Compilation:
+    """Everything a bundle stores: curves[i][k] is service k at settings.rtt_ms[i]."""
+
+    settings: Settings
+    resolution: Resolution
+    curves: tuple[tuple[ServiceCurve, ...], ...]
+    frontiers: tuple[ApplicationFrontier, ...]
+
+
+def _model_accuracy(
+    service: str, model: str, rows: Sequence[ConfigRow], given: Mapping[str, AccuracyRow]
+) -> AccuracyRow | None:
+    """The accuracy lossless configurations of `model` inherit: a row for the model key, else
+    the one value the service's explicit lossless rows of that model agree on."""
+    if model in given:
+        return given[model]
+    explicit = [
+        given[r.config] for r in rows if r.model == model and r.lossless and r.config in given
+    ]
+    values = {a.accuracy for a in explicit}
+    if len(values) > 1:
+        names = ", ".join(f"{a.config}={a.accuracy:g}" for a in explicit)
+        raise CurvesInputError(
+            f"{service}: lossless configurations of {model} disagree ({names}); give a row for "
+            f"{model} itself"
+        )
+    return explicit[0] if explicit else None
+
+
+def _service_rows(service: str, rows: Sequence[ConfigRow], named: set[str]) -> list[ConfigRow]:
+    """Rows for the service, and rows without a service whose model the service's accuracy
+    rows name, directly or through one of the model's configurations."""
+    models = named | {r.model for r in rows if r.service is None and r.config in named}
+    return [r for r in rows if r.service == service or (r.service is None and r.model in models)]
+
+
+def resolve(
+    rows: Sequence[ConfigRow], accuracies: Sequence[AccuracyRow], settings: Settings
+) -> Resolution:
+    """Which services exist (those of the accuracy table) and each configuration's accuracy.
+
+    Lossless configurations without a row inherit their model's accuracy (recorded as
+    `inherited`); others without one are excluded with a warning, or refused when strict.
+    """
+    mixed = sorted({r.key_name for r in rows if r.statistic != settings.statistic})
+    if mixed:
+        raise CurvesInputError(
+            f"configurations not at statistic {settings.statistic}: {', '.join(mixed)}"
+        )
+    by_service: dict[str, dict[str, AccuracyRow]] = {}
+    for a in accuracies:
+        by_service.setdefault(a.service, {})[a.config] = a
+    unknown_weights = sorted(set(settings.weights) - set(by_service))
+    if unknown_weights:
+        raise CurvesInputError(f"--weight names unknown service {', '.join(unknown_weights)}")
+    specs: list[ServiceSpec] = []
+    configurations: list[ServiceConfig] = []
+    excluded: list[Excluded] = []
+    warnings: list[str] = []
+    used: set[tuple[str, str]] = set()
+    for service, given in by_service.items():
+        service_rows = _service_rows(service, rows, set(given))
+        if not service_rows:
+            missing = f"service {service}: no configuration rows match its accuracy rows"
+            if settings.strict:
+                raise CurvesInputError(missing)
+            warnings.append(f"{missing}; left out")
+            continue
+        if len({(r.service, r.config) for r in service_rows}) != len(
+            {r.config for r in service_rows}
+        ):
+            raise CurvesInputError(f"service {service}: a configuration has two rows")
+        tasks = sorted({r.task for r in service_rows})
+        if len(tasks) != 1:
+            raise CurvesInputError(f"service {service}: configurations of tasks {', '.join(tasks)}")
+        if tasks[0] not in settings.slo_ms:
+            raise CurvesInputError(f"service {service}: no SLO for task {tasks[0]} (use --slo)")
+        specs.append(
+            ServiceSpec(
+                service,
+                tasks[0],
+                settings.slo_ms[tasks[0]],
+                settings.weights.get(service, AffineWeight()),
+            )
+        )
+        for row in service_rows:
+            used.update({(service, row.config), (service, row.model)})
+            explicit = given.get(row.config)
+            inherit = (
+                None
+                if explicit or not row.lossless
+                else _model_accuracy(service, row.model, service_rows, given)
+            )
+            if explicit is not None:
+                configurations.append(
+                    ServiceConfig(service, row, explicit.accuracy, explicit.source, explicit.note)
+                )
+            elif inherit is not None:
+                note = f"from {service}/{inherit.config} ({inherit.source})"
+                note += f": {inherit.note}" if inherit.note else ""
+                configurations.append(
+                    ServiceConfig(service, row, inherit.accuracy, INHERITED, note)
+                )
+            else:
+                reason = "lossy, no accuracy" if not row.lossless else "no accuracy for its model"
+                excluded.append(Excluded(service, row.config, reason))
+        if not any(c.service == service and c.row.side == "vehicle" for c in configurations):
+            raise CurvesInputError(
+                f"service {service}: no on-vehicle configuration with an accuracy (the floor)"
+            )
+    if not specs:
+        raise CurvesInputError("no service has both configuration and accuracy rows")
+    if excluded:
+        names = ", ".join(f"{e.service}/{e.config} ({e.reason})" for e in excluded)
+        if settings.strict:
+            raise CurvesInputError(f"configurations without an accuracy: {names}")
+        warnings.append(f"left out {len(excluded)} configurations without an accuracy: {names}")
+    unmatched = sorted(
+        f"{a.service}/{a.config}" for a in accuracies if (a.service, a.config) not in used
+    )
+    if unmatched:
+        warnings.append(f"accuracy rows that match no configuration: {', '.join(unmatched)}")
+    return Resolution(tuple(specs), tuple(configurations), tuple(excluded), tuple(warnings))
+
+
+def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:
+    """Service staircases per RTT (vectorised over the grid), then the frontier per RTT."""
+    rtts_s = np.asarray(settings.rtt_ms) / 1e3
+    per_service = []
+    for spec in resolution.services:
+        candidates = [
+            Candidate(
+                config=c.row.config,
+                size_bits=c.row.size_bits,
+                t_exec_s=c.row.t_exec_ms / 1e3,
+                accuracy=c.accuracy,
+                utility=spec.weight(c.accuracy),
+                on_vehicle=c.row.side == "vehicle",
+            )
+            for c in resolution.configurations
+            if c.service == spec.name
+        ]
+        per_service.append(service_curves(spec.name, candidates, rtts_s, spec.slo_ms / 1e3))
+    curves = tuple(zip(*per_service, strict=True))
+    frontiers = tuple(application_frontier(at_rtt) for at_rtt in curves)
+    return Compilation(settings, resolution, curves, frontiers)
+
+
+def compile_rows(
+    rows: Sequence[ConfigRow], accuracies: Sequence[AccuracyRow], settings: Settings
+) -> Compilation:
+    return compile_curves(resolve(rows, accuracies, settings), settings)

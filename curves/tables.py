@@ -1,0 +1,405 @@
+"""The compiler's input tables: configurations (sizes, times) and accuracies.
+
+A configuration table is Parquet with a `turbo` metadata key, like profiles
+(docs/bundle-format.md). An accuracy table is CSV or Parquet written by people. Both are read
+into frozen records that validate themselves, so every later stage can trust them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+from curves.errors import CurvesInputError
+from profiler.storage import (
+    METADATA_KEY,
+    ProfileFormatError,
+    atomic_output,
+    check_schema_version,
+    file_sha256,
+)
+
+TABLE_SCHEMA_VERSION = "1.0.0"
+CONFIG_TABLE_KIND = "config-table"
+ACCURACY_TABLE_KIND = "accuracy-table"
+SIDES = ("vehicle", "cloud")
+ACCURACY_SOURCES = ("measured", "published", "assumed")
+INHERITED = "inherited"
+"""Source recorded for a lossless configuration that takes its model's accuracy."""
+
+LOSSLESS_FORMATS = ("raw", "png")
+
+CONFIG_SCHEMA = pa.schema(
+    [
+        ("service", pa.string()),
+        ("task", pa.string()),
+        ("config", pa.string()),
+        ("model", pa.string()),
+        ("side", pa.string()),
+        ("placement", pa.string()),
+        ("codec", pa.string()),
+        ("lossless", pa.bool_()),
+        ("size_bits", pa.float64()),
+        ("t_exec_ms", pa.float64()),
+        ("t_vehicle_ms", pa.float64()),
+        ("t_cloud_ms", pa.float64()),
+        ("output_bits", pa.float64()),
+        ("statistic", pa.string()),
+        ("source", pa.string()),
+    ]
+)
+_REQUIRED_CONFIG = ("task", "config", "model", "side", "size_bits", "t_exec_ms", "statistic")
+ACCURACY_COLUMNS = ("service", "config", "accuracy", "source")
+
+
+def toolkit_version() -> str:
+    try:
+        return metadata.version("turbo-toolkit")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def header(kind: str, schema_version: str = TABLE_SCHEMA_VERSION) -> dict[str, Any]:
+    """The `turbo` metadata fields every file this package writes starts with."""
+    return {
+        "schema_version": schema_version,
+        "kind": kind,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "toolkit": {"name": "turbo-toolkit", "version": toolkit_version()},
+    }
+
+
+def codec_is_lossless(codec_format: str | None) -> bool:
+    """On-vehicle (no codec), raw and PNG deliver the model's exact input; anything else may not.
+
+    Unknown formats count as lossy, so they need an accuracy of their own.
+    """
+    return codec_format is None or codec_format in LOSSLESS_FORMATS
+
+
+def _finite_nonnegative(value: float | None) -> bool:
+    return value is not None and math.isfinite(value) and value >= 0.0
+
+
+@dataclass(frozen=True)
+class ConfigRow:
+    """One configuration: P99 transport size (bits) and execution time at `statistic` (ms).
+
+    `service` None applies the row to every service of the accuracy table that names its
+    model or configuration. `t_vehicle_ms` / `t_cloud_ms` split `t_exec_ms` by side where the
+    source gives a split (profiles do; the authors' table does not).
+    """
+
+    task: str
+    config: str
+    model: str
+    side: str
+    size_bits: float
+    t_exec_ms: float
+    statistic: str
+    service: str | None = None
+    placement: str | None = None
+    codec: str | None = None
+    lossless: bool = True
+    t_vehicle_ms: float | None = None
+    t_cloud_ms: float | None = None
+    output_bits: float | None = None
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        name = self.key_name
+        for column in ("task", "config", "model", "statistic"):
+            if not getattr(self, column):
+                raise CurvesInputError(f"{name}: {column} is empty")
+        if self.side not in SIDES:
+            raise CurvesInputError(f"{name}: side {self.side!r} is not one of {', '.join(SIDES)}")
+        for column in ("size_bits", "t_exec_ms"):
+            if not _finite_nonnegative(getattr(self, column)):
+                raise CurvesInputError(f"{name}: {column} is {getattr(self, column)!r}")
+        for column in ("t_vehicle_ms", "t_cloud_ms", "output_bits"):
+            value = getattr(self, column)
+            if value is not None and not _finite_nonnegative(value):
+                raise CurvesInputError(f"{name}: {column} is {value!r}")
+        if (self.side == "vehicle") != (self.size_bits == 0.0):
+            raise CurvesInputError(
+                f"{name}: an on-vehicle configuration sends 0 bits and a cloud one more than 0 "
+                f"(side {self.side}, size_bits {self.size_bits})"
+            )
+        if self.t_vehicle_ms is not None and self.t_cloud_ms is not None:
+            split = self.t_vehicle_ms + self.t_cloud_ms
+            if not math.isclose(split, self.t_exec_ms, rel_tol=1e-9, abs_tol=1e-9):
+                raise CurvesInputError(
+                    f"{name}: t_vehicle_ms + t_cloud_ms = {split} is not t_exec_ms {self.t_exec_ms}"
+                )
+
+    @property
+    def key_name(self) -> str:
+        return f"{self.service}/{self.config}" if self.service else self.config
+
+
+@dataclass(frozen=True)
+class ConfigTable:
+    """Configuration rows plus the provenance that travels with them (`turbo` metadata)."""
+
+    rows: tuple[ConfigRow, ...]
+    meta: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        counts = Counter((row.service, row.config) for row in self.rows)
+        duplicates = sorted(f"{s}/{c}" if s else c for (s, c), n in counts.items() if n > 1)
+        if duplicates:
+            raise CurvesInputError(f"duplicate configuration rows: {', '.join(duplicates)}")
+
+
+def config_table_to_arrow(table: ConfigTable) -> pa.Table:
+    return pa.Table.from_pylist([asdict(row) for row in table.rows], schema=CONFIG_SCHEMA)
+
+
+def write_config_table(path: str | Path, table: ConfigTable) -> None:
+    """Write atomically, with the table's provenance under the `turbo` metadata key."""
+    meta = {**table.meta, **header(CONFIG_TABLE_KIND)}
+    arrow = config_table_to_arrow(table).replace_schema_metadata(
+        {METADATA_KEY: json.dumps(meta, sort_keys=True)}
+    )
+    with atomic_output(path) as tmp:
+        pq.write_table(arrow, tmp)
+
+
+def _turbo_meta(path: Path, kind: str, required: bool) -> dict[str, Any]:
+    try:
+        raw = pq.read_schema(path).metadata or {}
+    except (OSError, pa.ArrowException) as exc:
+        raise CurvesInputError(f"{path}: not a readable Parquet file ({exc})") from None
+    if METADATA_KEY not in raw:
+        if required:
+            raise CurvesInputError(f"{path}: no 'turbo' metadata: not a TURBO {kind}")
+        return {}
+    meta: dict[str, Any] = json.loads(raw[METADATA_KEY])
+    if meta.get("kind") != kind:
+        raise CurvesInputError(f"{path}: kind is {meta.get('kind')!r}, expected {kind!r}")
+    try:
+        check_schema_version(str(path), meta.get("schema_version"), TABLE_SCHEMA_VERSION)
+    except ProfileFormatError as exc:
+        raise CurvesInputError(str(exc)) from None
+    return meta
+
+
+def _require_file(path: Path) -> None:
+    if not path.is_file():
+        raise CurvesInputError(f"{path}: no such file")
+
+
+def _check_columns(path: Path, present: Iterable[str], required: Iterable[str]) -> None:
+    missing = [c for c in required if c not in set(present)]
+    if missing:
+        raise CurvesInputError(f"{path}: missing columns {', '.join(missing)}")
+
+
+def read_config_table(path: str | Path) -> ConfigTable:
+    """Read and validate a configuration table: kind, schema major, columns, values."""
+    file = Path(path)
+    _require_file(file)
+    meta = _turbo_meta(file, CONFIG_TABLE_KIND, required=True)
+    arrow = pq.read_table(file)
+    _check_columns(file, arrow.column_names, _REQUIRED_CONFIG)
+    known = {f.name for f in fields(ConfigRow)}
+    try:
+        rows = tuple(
+            ConfigRow(**{k: v for k, v in row.items() if k in known and v is not None})
+            for row in arrow.to_pylist()
+        )
+        return ConfigTable(rows, meta)
+    except CurvesInputError as exc:
+        raise CurvesInputError(f"{file}: {exc}") from None
+    except TypeError as exc:  # a null in a required column
+        raise CurvesInputError(f"{file}: {exc}") from None
+
+
+# --- the TURBO authors' table -------------------------------------------------------------
+
+_AUTHORS_NAME = re.compile(r"^edd(?P<model>\w+?)-imgcomp(?P<image>\w+)-inpcomp(?P<input>\w+)$")
+_AUTHORS_COLUMNS = ("Model", "Network Transport Size [Mb]", "Runtime [ms]")
+AUTHORS_SOURCE = (
+    "TURBO authors' experiment_model_info.csv (P99 size and total P99 runtime, Jetson Orin + "
+    "H100; runtime not split by side)"
+)
+
+
+def _authors_codec(name: str) -> str:
+    return "png" if name == "PNG" else f"jpeg{int(name)}"
+
+
+def _authors_config(name: str, size_bits: float, seen: Counter[str]) -> tuple[str, dict[str, Any]]:
+    """Map an authors' model name to our configuration id and its fields.
+
+    Their two uncompressed cloud variants share a name: the first row is the original image,
+    the second the preprocessed input (shared/reference/README.md).
+    """
+    match = _AUTHORS_NAME.match(name)
+    if match is None:
+        raise CurvesInputError(f"unknown configuration name {name!r}")
+    model = f"ed{match['model']}"
+    image, model_input = match["image"], match["input"]
+    if size_bits == 0.0:
+        if (image, model_input) != ("None", "None"):
+            raise CurvesInputError(f"{name}: a compressed configuration cannot send 0 bits")
+        return f"{model}-vehicle", {"model": model, "side": "vehicle"}
+    if image != "None" and model_input != "None":
+        raise CurvesInputError(f"{name}: compresses both the image and the input")
+    if image == model_input == "None":
+        seen[name] += 1
+        if seen[name] > 2:
+            raise CurvesInputError(f"{name}: more than two uncompressed rows")
+        placement, codec = ("image", "raw") if seen[name] == 1 else ("input", "raw")
+    else:
+        placement = "image" if image != "None" else "input"
+        try:
+            codec = _authors_codec(image if image != "None" else model_input)
+        except ValueError:
+            raise CurvesInputError(f"unknown compression in {name!r}") from None
+    return f"{model}-{placement}-{codec}", {
+        "model": model,
+        "side": "cloud",
+        "placement": placement,
+        "codec": codec,
+        "lossless": codec_is_lossless(re.sub(r"\d+$", "", codec)),
+    }
+
+
+def _read_csv(path: Path, types: Mapping[str, pa.DataType]) -> pa.Table:
+    try:
+        return pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types=types))
+    except (OSError, pa.ArrowException) as exc:
+        raise CurvesInputError(f"{path}: not a readable CSV table ({exc})") from None
+
+
+def import_turbo_csv(path: str | Path) -> ConfigTable:
+    """The authors' per-configuration table as a configuration table under our ids.
+
+    Mb are megabits (1e6 bits); runtime is the total P99 t_exec, vehicle + cloud.
+    """
+    file = Path(path)
+    _require_file(file)
+    size_col, time_col = _AUTHORS_COLUMNS[1:]
+    arrow = _read_csv(file, {"Model": pa.string(), size_col: pa.float64(), time_col: pa.float64()})
+    _check_columns(file, arrow.column_names, _AUTHORS_COLUMNS)
+    seen: Counter[str] = Counter()
+    rows = []
+    for line, record in enumerate(arrow.to_pylist(), start=2):
+        name, size_mb, t_ms = record["Model"], record[size_col], record[time_col]
+        if name is None or not (_finite_nonnegative(size_mb) and _finite_nonnegative(t_ms)):
+            raise CurvesInputError(f"{file}:{line}: bad row {record}")
+        size_bits = float(round(size_mb * 1e6))
+        try:
+            config, extra = _authors_config(name, size_bits, seen)
+            if extra["side"] == "vehicle":  # every stage of an on-vehicle model is vehicle-side
+                extra |= {"t_vehicle_ms": t_ms, "t_cloud_ms": 0.0}
+            rows.append(
+                ConfigRow(
+                    task="detection",
+                    config=config,
+                    size_bits=size_bits,
+                    t_exec_ms=t_ms,
+                    statistic="p99",
+                    source=f"{AUTHORS_SOURCE}: row {name!r}",
+                    **extra,
+                )
+            )
+        except CurvesInputError as exc:
+            raise CurvesInputError(f"{file}:{line}: {exc}") from None
+    try:
+        table = ConfigTable(tuple(rows))
+    except CurvesInputError as exc:
+        raise CurvesInputError(f"{file}: {exc}") from None
+    origin = {"path": str(file), "sha256": file_sha256(file), "format": "turbo-authors-csv"}
+    return ConfigTable(table.rows, {"origin": origin, "source": AUTHORS_SOURCE})
+
+
+# --- accuracy -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AccuracyRow:
+    """The accuracy of `config` on `service`; `config` may also be a model key, which then
+    gives the accuracy every lossless configuration of that model inherits."""
+
+    service: str
+    config: str
+    accuracy: float
+    source: str
+    note: str = ""
+
+    def __post_init__(self) -> None:
+        name = f"{self.service}/{self.config}"
+        if not self.service or not self.config:
+            raise CurvesInputError(f"{name}: service and config must not be empty")
+        if not _finite_nonnegative(self.accuracy):
+            raise CurvesInputError(f"{name}: accuracy is {self.accuracy!r}")
+        if self.source not in (*ACCURACY_SOURCES, INHERITED):
+            raise CurvesInputError(
+                f"{name}: source {self.source!r} is not one of {', '.join(ACCURACY_SOURCES)}"
+            )
+
+
+def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
+    """Read a CSV or Parquet accuracy table: columns service, config, accuracy, source[, note].
+
+    Rows must be unique per (service, config) and name a source the reader accepts
+    (measured, published, assumed): `inherited` is the compiler's to record, not an input.
+    """
+    file = Path(path)
+    _require_file(file)
+    if file.suffix.lower() == ".parquet":
+        _turbo_meta(file, ACCURACY_TABLE_KIND, required=False)
+        arrow = pq.read_table(file)
+    else:
+        types = {c: pa.string() for c in ("service", "config", "source", "note")}
+        arrow = _read_csv(file, {**types, "accuracy": pa.float64()})
+    _check_columns(file, arrow.column_names, ACCURACY_COLUMNS)
+    rows = []
+    for line, record in enumerate(arrow.to_pylist(), start=2):
+        try:
+            if record["source"] == INHERITED:
+                raise CurvesInputError("source 'inherited' is set by the compiler, not given")
+            if any(record[c] is None for c in ACCURACY_COLUMNS):
+                raise CurvesInputError(f"missing value (empty or NaN) in {record}")
+            rows.append(
+                AccuracyRow(
+                    service=record["service"],
+                    config=record["config"],
+                    accuracy=float(record["accuracy"]),
+                    source=record["source"],
+                    note=record.get("note") or "",
+                )
+            )
+        except CurvesInputError as exc:
+            raise CurvesInputError(f"{file}: row {line}: {exc}") from None
+    counts = Counter((r.service, r.config) for r in rows)
+    duplicates = sorted(f"{s}/{c}" for (s, c), n in counts.items() if n > 1)
+    if duplicates:
+        raise CurvesInputError(f"{file}: duplicate accuracy rows: {', '.join(duplicates)}")
+    if not rows:
+        raise CurvesInputError(f"{file}: no accuracy rows")
+    return tuple(rows)
+
+
+def write_accuracy_csv(path: str | Path, rows: Sequence[AccuracyRow]) -> None:
+    """Write an accuracy table as CSV, atomically (the format people edit)."""
+    names = [f.name for f in fields(AccuracyRow)]
+    with atomic_output(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=names, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(asdict(row) for row in rows)

@@ -1,0 +1,347 @@
+"""Rows from profiles, accuracy resolution and the compiled curves."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pytest
+
+from curves.compile import Settings, compile_rows, resolve, rtt_grid
+from curves.errors import CurvesInputError
+from curves.profiles import config_rows_from_profiles
+from curves.tables import AccuracyRow, ConfigRow, import_turbo_csv
+from curves.utility import AffineWeight
+from profiler.storage import SAMPLE_SCHEMA, STAGE_SCHEMA, read_profile, write_profile
+
+REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
+
+# --- synthetic profiles -------------------------------------------------------------------
+
+
+def timed(stage_id: str, op: str, p50: float, p99: float, upper: float | None) -> dict[str, Any]:
+    times = {
+        "mean": p50,
+        "std": 0.1,
+        "min": p50 / 2,
+        "p50": p50,
+        "p90": p99,
+        "p99": p99,
+        "max": p99 * 2,
+        "p99_upper": upper,
+    }
+    return {
+        "stage_id": stage_id,
+        "op": op,
+        "params": "{}",
+        "device": "cpu",
+        "requested": 500,
+        "n": 500,
+        "warmup": 5,
+        **{f"{k}_ms": v for k, v in times.items()},
+    }
+
+
+def payload(stage_id: str, codec: str, bits_p99: float) -> dict[str, Any]:
+    bits = {"mean": bits_p99 * 0.9, "p50": bits_p99 * 0.9, "p99": bits_p99, "max": bits_p99}
+    return {
+        "stage_id": stage_id,
+        "op": "payload",
+        "params": f'{{"codec": "{codec}"}}',
+        "requested": 50,
+        "n": 50,
+        "warmup": 0,
+        **{f"bits_{k}": v for k, v in bits.items()},
+    }
+
+
+JPEG = "payload/jpeg90/input1024@front"
+CONFIGURATIONS = [
+    {
+        "service": "front",
+        "config": "ed1-vehicle",
+        "model": "ed1",
+        "side": "vehicle",
+        "task": "detection",
+        "placement": None,
+        "codec": None,
+        "payload": None,
+        "stages": [
+            {"stage_id": "preprocess/s640@front", "side": "vehicle"},
+            {"stage_id": "infer/ed1", "side": "vehicle"},
+        ],
+    },
+    {
+        "service": "front",
+        "config": "ed4-input-jpeg90",
+        "model": "ed4",
+        "side": "cloud",
+        "task": "detection",
+        "placement": "input",
+        "codec": "jpeg90",
+        "payload": JPEG,
+        "stages": [
+            {"stage_id": "preprocess/s1024@front", "side": "vehicle"},
+            {"stage_id": "encode/jpeg90/input1024@front", "side": "vehicle"},
+            {"stage_id": "decode/jpeg90/input1024@front", "side": "cloud"},
+            {"stage_id": "infer/ed4", "side": "cloud"},
+        ],
+    },
+]
+VEHICLE_ROWS = [
+    timed("preprocess/s640@front", "preprocess", 10.0, 12.0, 13.0),
+    timed("infer/ed1", "infer", 100.0, 120.0, 125.0),
+    timed("preprocess/s1024@front", "preprocess", 20.0, 25.0, 26.0),
+    timed("encode/jpeg90/input1024@front", "encode", 5.0, 6.0, None),
+    payload(JPEG, "jpeg90", 1.63e6),
+]
+CLOUD_ROWS = [
+    timed("decode/jpeg90/input1024@front", "decode", 3.0, 4.0, 4.5),
+    timed("infer/ed4", "infer", 25.0, 30.0, 31.0),
+]
+
+
+def write_synthetic(
+    path: Path,
+    role: str,
+    rows: Sequence[dict[str, Any]],
+    configs: Sequence[dict[str, Any]],
+    **meta: Any,
+) -> Path:
+    stages = pa.Table.from_pylist(list(rows), schema=STAGE_SCHEMA)
+    write_profile(
+        path,
+        stages,
+        SAMPLE_SCHEMA.empty_table(),
+        {"role": role, "configurations": list(configs), **meta},
+    )
+    return path
+
+
+@pytest.fixture
+def profiles(tmp_path: Path) -> tuple[Path, Path]:
+    return (
+        write_synthetic(tmp_path / "vehicle.parquet", "vehicle", VEHICLE_ROWS, CONFIGURATIONS),
+        write_synthetic(tmp_path / "cloud.parquet", "cloud", CLOUD_ROWS, CONFIGURATIONS),
+    )
+
+
+def test_t_exec_sums_stages_by_side(profiles: tuple[Path, Path]) -> None:
+    vehicle, cloud = (read_profile(p) for p in profiles)
+    result = config_rows_from_profiles(vehicle, cloud, "p99")
+    assert result.missing == ()
+    rows = {r.config: r for r in result.table.rows}
+    jpeg = rows["ed4-input-jpeg90"]
+    assert (jpeg.t_vehicle_ms, jpeg.t_cloud_ms, jpeg.t_exec_ms) == (31.0, 34.0, 65.0)
+    assert (jpeg.size_bits, jpeg.lossless, jpeg.service) == (1.63e6, False, "front")
+    on_vehicle = rows["ed1-vehicle"]
+    assert (on_vehicle.t_exec_ms, on_vehicle.t_cloud_ms, on_vehicle.size_bits) == (132.0, 0.0, 0.0)
+    p50 = {r.config: r for r in config_rows_from_profiles(vehicle, cloud, "p50").table.rows}
+    assert p50["ed4-input-jpeg90"].t_exec_ms == 20.0 + 5.0 + 3.0 + 25.0
+
+
+def test_missing_stages_are_named(tmp_path: Path, profiles: tuple[Path, Path]) -> None:
+    vehicle = read_profile(profiles[0])
+    cloud = read_profile(
+        write_synthetic(tmp_path / "c2.parquet", "cloud", CLOUD_ROWS[:1], CONFIGURATIONS)
+    )
+    result = config_rows_from_profiles(vehicle, cloud)
+    assert result.missing == ("front/ed4-input-jpeg90: missing infer/ed4 (cloud p99_ms)",)
+    assert [r.config for r in result.table.rows] == ["ed1-vehicle"]
+    # No cloud profile: every cloud-side stage is missing; a statistic that is null counts too.
+    upper = config_rows_from_profiles(vehicle, None, "p99_upper")
+    assert upper.missing == (
+        "front/ed4-input-jpeg90: missing encode/jpeg90/input1024@front (vehicle p99_upper_ms), "
+        "decode/jpeg90/input1024@front (cloud p99_upper_ms), infer/ed4 (cloud p99_upper_ms)",
+    )
+
+
+def test_profile_roles(tmp_path: Path, profiles: tuple[Path, Path]) -> None:
+    vehicle = read_profile(profiles[0])
+    with pytest.raises(CurvesInputError, match="cannot serve the cloud side"):
+        config_rows_from_profiles(vehicle, vehicle)
+    both = read_profile(
+        write_synthetic(tmp_path / "all.parquet", "all", VEHICLE_ROWS + CLOUD_ROWS, CONFIGURATIONS)
+    )
+    assert len(config_rows_from_profiles(both, None).table.rows) == 2
+
+
+def test_task_from_the_recorded_catalog(tmp_path: Path) -> None:
+    catalog = tmp_path / "catalog.toml"
+    catalog.write_text('[services.front]\ntask = "detection"\n')
+    digest = hashlib.sha256(catalog.read_bytes()).hexdigest()
+    configs = [{k: v for k, v in c.items() if k != "task"} for c in CONFIGURATIONS]
+    path = write_synthetic(
+        tmp_path / "all.parquet",
+        "all",
+        VEHICLE_ROWS + CLOUD_ROWS,
+        configs,
+        catalog={"path": str(catalog), "sha256": digest},
+    )
+    assert {r.task for r in config_rows_from_profiles(read_profile(path), None).table.rows} == {
+        "detection"
+    }
+    catalog.write_text('[services.front]\ntask = "motion"\n')  # not the recorded catalog
+    with pytest.raises(CurvesInputError, match="names no task"):
+        config_rows_from_profiles(read_profile(path), None)
+
+
+# --- accuracy resolution ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def authors() -> tuple[ConfigRow, ...]:
+    return import_turbo_csv(REFERENCE / "turbo-authors-experiment-model-info.csv").rows
+
+
+def acc(
+    config: str, value: float, source: str = "published", service: str = "front"
+) -> AccuracyRow:
+    return AccuracyRow(service, config, value, source)
+
+
+def test_lossless_configurations_inherit_their_model(authors: tuple[ConfigRow, ...]) -> None:
+    table = [acc("ed1", 0.40), acc("ed4", 0.49), acc("ed4-input-jpeg90", 0.48, "assumed")]
+    result = resolve(authors, table, Settings())
+    got = {c.row.config: (c.accuracy, c.accuracy_source) for c in result.configurations}
+    assert got == {
+        "ed1-vehicle": (0.40, "inherited"),
+        "ed4-image-raw": (0.49, "inherited"),
+        "ed4-image-png": (0.49, "inherited"),
+        "ed4-input-raw": (0.49, "inherited"),
+        "ed4-input-png": (0.49, "inherited"),
+        "ed4-input-jpeg90": (0.48, "assumed"),
+    }
+    dropped = {e.config for e in result.excluded}
+    assert dropped == {f"ed4-{p}-jpeg{q}" for p in ("image", "input") for q in (95, 90, 75, 50)} - {
+        "ed4-input-jpeg90"
+    }
+    assert "ed4-image-jpeg50 (lossy, no accuracy)" in result.warnings[0]
+    with pytest.raises(CurvesInputError, match=r"without an accuracy: .*front/ed4-image-jpeg50"):
+        resolve(authors, table, Settings(strict=True))
+
+
+def test_inheritance_from_a_lossless_sibling(authors: tuple[ConfigRow, ...]) -> None:
+    table = [acc("ed1-vehicle", 0.40, "measured"), acc("ed4-image-raw", 0.49, "measured")]
+    result = resolve(authors, table, Settings())
+    got = {c.row.config: c for c in result.configurations}
+    assert got["ed4-input-png"].accuracy == 0.49
+    assert got["ed4-input-png"].accuracy_note == "from front/ed4-image-raw (measured)"
+    assert got["ed4-image-raw"].accuracy_source == "measured"
+    table.append(acc("ed4-input-raw", 0.48, "measured"))
+    with pytest.raises(CurvesInputError, match="lossless configurations of ed4 disagree"):
+        resolve(authors, table, Settings())
+
+
+@pytest.mark.parametrize(
+    ("table", "settings", "match"),
+    [
+        ([acc("ed4", 0.49)], Settings(), "no on-vehicle configuration"),
+        ([acc("ed1", 0.4)], Settings(weights={"rear": AffineWeight()}), "unknown service rear"),
+        ([acc("ed1", 0.4)], Settings(slo_ms={"motion": 250.0}), "no SLO for task detection"),
+        ([acc("ed1", 0.4)], Settings(statistic="p50"), "not at statistic p50"),
+        ([acc("ed1", 0.4), acc("x", 0.3, service="rear")], Settings(strict=True), "service rear"),
+    ],
+)
+def test_resolution_refusals(
+    authors: tuple[ConfigRow, ...], table: list[AccuracyRow], settings: Settings, match: str
+) -> None:
+    with pytest.raises(CurvesInputError, match=match):
+        resolve(authors, table, settings)
+
+
+def test_a_service_without_rows_is_left_out_with_a_warning(authors: tuple[ConfigRow, ...]) -> None:
+    result = resolve(authors, [acc("ed1", 0.4), acc("x", 0.3, service="rear")], Settings())
+    assert [s.name for s in result.services] == ["front"]
+    assert any("service rear" in w for w in result.warnings)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"slo_ms": {"detection": 0.0}}, "SLO of detection must be positive"),
+        ({"slo_ms": {"detection": -5.0}}, "SLO of detection must be positive"),
+        ({"rtt_ms": ()}, "RTT grid is empty"),
+        ({"rtt_ms": (-1.0, 0.0)}, "non-negative"),
+        ({"rtt_ms": (5.0, 1.0)}, "strictly increasing"),
+    ],
+)
+def test_settings_refusals(kwargs: dict[str, Any], match: str) -> None:
+    with pytest.raises(CurvesInputError, match=match):
+        Settings(**kwargs)
+
+
+def test_rtt_grid() -> None:
+    assert rtt_grid(0, 200, 1) == tuple(float(i) for i in range(201))
+    assert rtt_grid(0, 0.3, 0.1) == (0.0, 0.1, 0.2, 0.3)
+    with pytest.raises(CurvesInputError, match="empty"):
+        rtt_grid(5, 1, 1)
+    with pytest.raises(CurvesInputError, match="step must be positive"):
+        rtt_grid(0, 1, 0)
+
+
+# --- compiled curves ----------------------------------------------------------------------
+
+
+def test_compiled_steps_match_hand_computed_b_c(authors: tuple[ConfigRow, ...]) -> None:
+    table = [acc("ed1", 0.40), acc("ed4", 0.49)]
+    settings = Settings(rtt_ms=(20.0, 100.0, 150.0), weights={"front": AffineWeight(2.0, 0.1)})
+    compilation = compile_rows(authors, table, settings)
+    at_20, at_100, at_150 = (curves[0] for curves in compilation.curves)
+    steps = {s.config: s for s in at_20.steps}
+    # 25.17 Mb / (0.150 - 0.020 - 0.055) s = 335.6 Mbps; the raw image (694.7 Mbps) is dominated
+    assert steps["ed4-input-raw"].bandwidth_mbps == pytest.approx(25.17 / 0.075, rel=1e-12)
+    assert steps["ed4-input-raw"].utility == pytest.approx(2.0 * 0.49 + 0.1)
+    assert dict(at_20.dropped)["ed4-image-raw"] == "dominated by ed4-input-raw"
+    # At 100 ms only the raw image, the fastest, still fits: 58.98 Mb / 4.9 ms
+    assert [s.config for s in at_100.steps] == ["ed1-vehicle", "ed4-image-raw"]
+    assert at_100.steps[1].bandwidth_bps == pytest.approx(58.98e6 / 0.0049)
+    # At the SLO itself only the on-vehicle configuration is feasible: not an error
+    assert [s.config for s in at_150.steps] == ["ed1-vehicle"]
+    assert set(dict(at_150.dropped).values()) == {"infeasible at this RTT"}
+    assert all(math.isclose(f.utility[0], 2.0 * 0.40 + 0.1) for f in compilation.frontiers)
+
+
+def test_build_from_profiles(
+    tmp_path: Path, profiles: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from curves.bundle import Bundle
+    from curves.cli import main
+
+    accuracy = tmp_path / "acc.csv"
+    accuracy.write_text(
+        "service,config,accuracy,source\nfront,ed1,0.40,published\n"
+        "front,ed4-input-jpeg90,0.48,assumed\n"
+    )
+    out = tmp_path / "b.zip"
+    argv = [
+        "build",
+        "--vehicle-profile",
+        str(profiles[0]),
+        "--accuracy",
+        str(accuracy),
+        "--rtt",
+        "0:50:10",
+        "-o",
+        str(out),
+    ]
+    assert main([*argv, "--strict"]) == 2 and not out.exists()
+    assert "stages missing: front/ed4-input-jpeg90: missing" in capsys.readouterr().err
+    assert main([*argv, "--cloud-profile", str(profiles[1])]) == 0
+    bundle = Bundle.load(out)
+    bundle.verify()
+    row = bundle.configurations.to_pylist()[1]
+    assert (row["config"], row["t_vehicle_ms"], row["t_cloud_ms"]) == (
+        "ed4-input-jpeg90",
+        31.0,
+        34.0,
+    )
+    roles = [i["role"] for i in bundle.manifest["inputs"]]
+    assert roles == ["vehicle-profile", "cloud-profile", "accuracy-table"]
+    # 1.63 Mb / (0.150 - 0.065 - 0.020) s
+    step = bundle.curves(20)[0].steps[1]
+    assert step.bandwidth_bps == pytest.approx(1.63e6 / 0.065)

@@ -1,0 +1,242 @@
+"""`turbo-curves`: the happy path, JSON shapes, and bad input (exit 2, nothing written)."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from curves.cli import main
+
+REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
+AUTHORS = REFERENCE / "turbo-authors-configs.parquet"
+MOTION = REFERENCE / "motion-configs.parquet"
+ACCURACY = REFERENCE / "reference-accuracy.csv"
+BASE = [
+    "--config-table",
+    str(AUTHORS),
+    "--config-table",
+    str(MOTION),
+    "--accuracy",
+    str(ACCURACY),
+    "--rtt",
+    "0:100:10",
+]
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("cli") / "demo.zip"
+    assert main(["build", *BASE, "-o", str(path)]) == 0
+    return path
+
+
+def test_build_verify_show(bundle: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(capsys, "verify", str(bundle))
+    assert code == 0 and "valid" in out
+    code, out, _ = run(capsys, "show", str(bundle), "--rtt", "20")
+    assert code == 0 and "ed4-input-jpeg90" in out and "27.395" in out
+
+
+def test_show_json_shape(bundle: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run(capsys, "show", str(bundle), "--rtt", "0.015s", "--json")
+    shown = json.loads(out)
+    assert code == 0 and "showing 20 ms" in err
+    assert set(shown) == {"rtt_ms", "services"} and shown["rtt_ms"] == 20.0
+    assert [s["service"] for s in shown["services"]][-1] == "motion"
+    for service in shown["services"]:
+        assert set(service) == {"service", "steps"}
+        assert service["steps"][0]["bandwidth_mbps"] == 0.0
+        for step in service["steps"]:
+            assert set(step) == {"config", "bandwidth_mbps", "utility"}
+    motion = shown["services"][-1]["steps"]
+    # 146.2 kbit / (0.250 - 0.04586 - 0.020) s
+    assert motion[1]["bandwidth_mbps"] == pytest.approx(0.1462 / (0.25 - 0.04586 - 0.02))
+
+
+def test_export_json(bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, _ = run(capsys, "export", str(bundle), "--json", "-o", str(tmp_path / "b.json"))
+    exported = json.loads((tmp_path / "b.json").read_text())
+    assert code == 0
+    assert set(exported) == {"manifest", "configurations", "steps", "dropped", "frontier"}
+    assert exported["manifest"]["rtt_ms"] == [float(r) for r in range(0, 101, 10)]
+    assert len(exported["frontier"][0]["choice"]) == 6
+
+
+def test_plot(bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, _ = run(capsys, "plot", str(bundle), "--rtt", "20", "-o", str(tmp_path / "c.png"))
+    assert code == 0 and (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_import_turbo_csv(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    src = REFERENCE / "turbo-authors-experiment-model-info.csv"
+    code, out, _ = run(capsys, "import-turbo-csv", str(src), "-o", str(tmp_path / "t.parquet"))
+    assert code == 0 and "49 configurations" in out
+    assert pq.read_table(tmp_path / "t.parquet").num_rows == 49
+
+
+def test_rtt_past_the_slo_is_not_an_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "b.zip"
+    code, _, _ = run(capsys, "build", *BASE, "--rtt", "100:300:100", "-o", str(out))
+    assert code == 0
+    code, shown, _ = run(capsys, "show", str(out), "--rtt", "300", "--json")
+    assert all(len(s["steps"]) == 1 for s in json.loads(shown)["services"])
+
+
+# --- bad input ----------------------------------------------------------------------------
+
+
+def _config_table(tmp_path: Path, edit: str) -> Path:
+    table = pq.read_table(AUTHORS)
+    meta = json.loads(table.schema.metadata[b"turbo"])
+    if edit == "major":
+        meta["schema_version"] = "2.0.0"
+    elif edit == "columns":
+        table = table.drop(["size_bits"])
+    else:
+        values = table["t_exec_ms" if edit == "nan" else "size_bits"].to_pylist()
+        values[5] = float("nan") if edit == "nan" else -1.0
+        name = "t_exec_ms" if edit == "nan" else "size_bits"
+        table = table.set_column(table.schema.get_field_index(name), name, pa.array(values))
+    path = tmp_path / f"{edit}.parquet"
+    pq.write_table(table.replace_schema_metadata({b"turbo": json.dumps(meta)}), path)
+    return path
+
+
+def _profile_with_major_2(tmp_path: Path) -> Path:
+    from profiler.storage import SAMPLE_SCHEMA, STAGE_SCHEMA, write_profile
+
+    path = tmp_path / "p.parquet"
+    write_profile(path, STAGE_SCHEMA.empty_table(), SAMPLE_SCHEMA.empty_table(), {"role": "all"})
+    table = pq.read_table(path)
+    meta = json.loads(table.schema.metadata[b"turbo"]) | {"schema_version": "2.0.0"}
+    pq.write_table(table.replace_schema_metadata({b"turbo": json.dumps(meta)}), path)
+    return path
+
+
+def _duplicate_accuracy(tmp_path: Path) -> Path:
+    path = tmp_path / "dup.csv"
+    lines = ACCURACY.read_text().splitlines()
+    path.write_text("\n".join([*lines, lines[1]]) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("case", "match"),
+    [
+        ("config-major", "unknown major"),
+        ("config-columns", "missing columns size_bits"),
+        ("config-nan", "t_exec_ms is"),
+        ("config-negative", "size_bits is -1.0"),
+        ("profile-major", "unknown major"),
+        ("duplicate-accuracy", "duplicate accuracy rows"),
+        ("slo-zero", "SLO of detection must be positive"),
+        ("slo-negative", "SLO of motion must be positive"),
+        ("slo-garbage", "is not a duration"),
+        ("rtt-negative", "starts below 0 ms"),
+        ("rtt-empty", "is empty"),
+        ("rtt-malformed", "not start:stop:step"),
+        ("weight", "--weight 'front=-1'"),
+        ("weight-service", "unknown service rear"),
+        ("no-config", "give --config-table"),
+        ("missing-file", "no such file"),
+    ],
+)
+def test_build_bad_input(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, match: str
+) -> None:
+    argv = ["build", *BASE]
+    kind, _, detail = case.partition("-")
+    if kind == "config":
+        argv = [
+            "build",
+            "--config-table",
+            str(_config_table(tmp_path, detail)),
+            "--accuracy",
+            str(ACCURACY),
+        ]
+    extra = {
+        "profile-major": ["--vehicle-profile", str(_profile_with_major_2(tmp_path))]
+        if case == "profile-major"
+        else [],
+        "duplicate-accuracy": ["--accuracy", str(_duplicate_accuracy(tmp_path))]
+        if case == "duplicate-accuracy"
+        else [],
+        "slo-zero": ["--slo", "detection=0ms"],
+        "slo-negative": ["--slo", "motion=-1s"],
+        "slo-garbage": ["--slo", "motion=soon"],
+        "rtt-negative": ["--rtt=-5:10:1"],
+        "rtt-empty": ["--rtt", "10:5:1"],
+        "rtt-malformed": ["--rtt", "0:10"],
+        "weight": ["--weight", "front=-1"],
+        "weight-service": ["--weight", "rear=2"],
+        "missing-file": ["--config-table", str(tmp_path / "nope.parquet")],
+    }.get(case, [])
+    if case == "no-config":
+        argv = ["build", "--accuracy", str(ACCURACY)]
+    out = tmp_path / "out" / "b.zip"
+    code, _, err = run(capsys, *argv, *extra, "-o", str(out))
+    assert code == 2
+    assert err.startswith("turbo-curves: error: ") and err.count("\n") == 1, err
+    assert match in err
+    assert not out.exists() and not any((tmp_path / "out").glob("*"))
+
+
+def test_argparse_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["build", "--statistic", "p42", "-o", "x.zip", "--accuracy", "a.csv"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.count("\n") == 1 and "p42" in err
+
+
+def _tampered(bundle: Path, tmp_path: Path) -> Path:
+    with zipfile.ZipFile(bundle) as archive:
+        members = {n: archive.read(n) for n in archive.namelist()}
+    blob = bytearray(members["steps.parquet"])
+    blob[len(blob) // 2] ^= 0xFF
+    members["steps.parquet"] = bytes(blob)
+    path = tmp_path / "tampered.zip"
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+    return path
+
+
+def test_tampered_bundle(bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tampered = _tampered(bundle, tmp_path)
+    code, _, err = run(capsys, "verify", str(tampered))
+    assert code == 1 and "steps.parquet does not match its SHA-256" in err
+    assert err.count("\n") == 1
+    for argv in (
+        ["show", str(tampered), "--rtt", "20"],
+        ["export", str(tampered), "--json"],
+        ["plot", str(tampered), "--rtt", "20", "-o", str(tmp_path / "c.png")],
+    ):
+        code, out, err = run(capsys, *argv)
+        assert code == 2 and err.startswith("turbo-curves: error: ") and out == ""
+    assert not (tmp_path / "c.png").exists()
+
+
+@pytest.mark.parametrize("argv", [["--rtt", "500"], ["--rtt", "-1"], ["--rtt", "x"]])
+def test_show_bad_rtt(bundle: Path, capsys: pytest.CaptureFixture[str], argv: list[str]) -> None:
+    code, _, err = run(capsys, "show", str(bundle), *argv)
+    assert code == 2 and err.startswith("turbo-curves: error: ")
+
+
+def test_plot_unknown_format(
+    bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, _, err = run(capsys, "plot", str(bundle), "--rtt", "20", "-o", str(tmp_path / "c.xyz"))
+    assert code == 2 and "unknown image format" in err and not (tmp_path / "c.xyz").exists()
