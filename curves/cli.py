@@ -17,19 +17,17 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from curves.bundle import Bundle, InputFile, write_bundle
-from curves.compile import DEFAULT_SLO_MS, Settings, compile_rows, rtt_grid
+from curves.build import build
+from curves.bundle import Bundle
+from curves.compile import DEFAULT_SLO_MS, Settings, rtt_grid
 from curves.errors import BundleError, CurvesInputError
-from curves.profiles import STATISTICS, config_rows_from_profiles
+from curves.profiles import STATISTICS
 from curves.tables import (
-    ConfigRow,
     import_turbo_csv,
-    read_accuracy_table,
-    read_config_table,
     write_config_table,
 )
 from curves.utility import AffineWeight
-from profiler.storage import ProfileFormatError, atomic_output, file_sha256, read_profile
+from profiler.storage import ProfileFormatError, atomic_output
 
 PROG = "turbo-curves"
 _UNITS_MS = {"ms": 1.0, "s": 1e3, "us": 1e-3}
@@ -102,10 +100,6 @@ def _print_warnings(warnings: Sequence[str]) -> None:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
 
 
-def _input(role: str, path: Path) -> InputFile:
-    return InputFile(role, str(path), file_sha256(path))
-
-
 # --- subcommands --------------------------------------------------------------------------
 
 
@@ -117,31 +111,16 @@ def cmd_build(args: argparse.Namespace) -> int:
         statistic=args.statistic,
         strict=args.strict,
     )
-    if not (args.config_table or args.vehicle_profile or args.cloud_profile):
-        raise CurvesInputError("give --config-table or --vehicle-profile/--cloud-profile")
-    rows: list[ConfigRow] = []
-    inputs = []
-    for path in args.config_table:
-        rows += read_config_table(path).rows
-        inputs.append(_input("config-table", path))
-    if args.vehicle_profile or args.cloud_profile:
-        vehicle = read_profile(args.vehicle_profile) if args.vehicle_profile else None
-        cloud = read_profile(args.cloud_profile) if args.cloud_profile else None
-        measured = config_rows_from_profiles(vehicle, cloud, args.statistic)
-        if measured.missing and args.strict:
-            raise CurvesInputError(f"stages missing: {'; '.join(measured.missing)}")
-        _print_warnings([f"left out {m}" for m in measured.missing])
-        rows += measured.table.rows
-        inputs += [
-            _input(f"{side}-profile", p)
-            for side, p in (("vehicle", args.vehicle_profile), ("cloud", args.cloud_profile))
-            if p is not None
-        ]
-    accuracies = read_accuracy_table(args.accuracy)
-    inputs.append(_input("accuracy-table", args.accuracy))
-    compilation = compile_rows(rows, accuracies, settings)
-    _print_warnings(compilation.resolution.warnings)
-    write_bundle(args.output, compilation, inputs)
+    result = build(
+        args.output,
+        accuracy=args.accuracy,
+        config_tables=args.config_table,
+        vehicle_profile=args.vehicle_profile,
+        cloud_profile=args.cloud_profile,
+        settings=settings,
+    )
+    _print_warnings(result.warnings)
+    compilation = result.compilation
     resolution = compilation.resolution
     print(
         f"wrote {args.output}: {len(resolution.services)} services, "

@@ -127,9 +127,17 @@ def _model_accuracy(
 
 def _service_rows(service: str, rows: Sequence[ConfigRow], named: set[str]) -> list[ConfigRow]:
     """Rows for the service, and rows without a service whose model the service's accuracy
-    rows name, directly or through one of the model's configurations."""
+    rows name, directly or through one of the model's configurations. A row for the service
+    replaces a service-less row of the same configuration (e.g. a measured profile row over a
+    published table row)."""
     models = named | {r.model for r in rows if r.service is None and r.config in named}
-    return [r for r in rows if r.service == service or (r.service is None and r.model in models)]
+    specific = {r.config for r in rows if r.service == service}
+    return [
+        r
+        for r in rows
+        if r.service == service
+        or (r.service is None and r.model in models and r.config not in specific)
+    ]
 
 
 def resolve(

@@ -10,10 +10,8 @@ not a bound for every distribution (docs/bundle-format.md). S is the payload's P
 from __future__ import annotations
 
 import json
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from curves.errors import CurvesInputError
@@ -28,11 +26,23 @@ ROLES = {"vehicle": ("vehicle", "all"), "cloud": ("cloud", "all")}
 
 
 @dataclass(frozen=True)
+class Incomplete:
+    """A (service, configuration) the profiles cannot complete, and what they lack."""
+
+    service: str
+    config: str
+    absent: tuple[str, ...]
+
+    def __str__(self) -> str:
+        return f"{self.service}/{self.config}: missing {', '.join(self.absent)}"
+
+
+@dataclass(frozen=True)
 class ProfileRows:
     """What the profiles give: usable rows, and configurations left out with the reason."""
 
     table: ConfigTable
-    missing: tuple[str, ...]
+    missing: tuple[Incomplete, ...]
 
 
 def _check_role(profile: Profile, side: str) -> None:
@@ -43,30 +53,6 @@ def _check_role(profile: Profile, side: str) -> None:
             f"{profile.path}: role {role!r} cannot serve the {side} side "
             f"(needs {' or '.join(ROLES[side])})"
         )
-
-
-def _catalog_tasks(profile: Profile) -> dict[str, str]:
-    """Service -> task from the catalog file the profile recorded, if it is still the same."""
-    recorded = profile.meta.get("catalog") or {}
-    path = Path(str(recorded.get("path", "")))
-    if not path.is_file() or file_sha256(path) != recorded.get("sha256"):
-        return {}
-    services = tomllib.loads(path.read_text(encoding="utf-8")).get("services", {})
-    return {
-        name: str(entry["task"])
-        for name, entry in services.items()
-        if isinstance(entry, dict) and "task" in entry
-    }
-
-
-def _task(entry: Mapping[str, Any], catalog_tasks: Mapping[str, str], where: str) -> str:
-    task = entry.get("task") or catalog_tasks.get(str(entry.get("service")))
-    if not task:
-        raise CurvesInputError(
-            f"{where}: configuration {entry.get('service')}/{entry.get('config')} names no "
-            "task and the recorded catalog file is not available to look it up"
-        )
-    return str(task)
 
 
 def _codec_format(payload: Mapping[str, Any] | None, codec: str | None) -> str | None:
@@ -90,17 +76,21 @@ def _side_profiles(vehicle: Profile | None, cloud: Profile | None) -> dict[str, 
     }
 
 
-def _find(stage_id: str, profiles: list[Profile]) -> Mapping[str, Any] | None:
-    return next((p.stages[stage_id] for p in profiles if stage_id in p.stages), None)
+def _payload(profile: Profile, entry: Mapping[str, Any]) -> Mapping[str, Any] | None:
+    payload_id = entry.get("payload")
+    return profile.stages.get(payload_id) if payload_id is not None else None
 
 
 def config_rows_from_profiles(
     vehicle: Profile | None, cloud: Profile | None, statistic: str = "p99"
 ) -> ProfileRows:
-    """One row per (service, configuration) the profiles list whose stages they all have.
+    """One row per (service, configuration) whose stages the profiles all have.
 
-    A profile of role `all` serves both sides when the other is not given; configurations
-    with a stage, statistic or payload the profiles lack are returned in `missing` by name.
+    Each side's stages come from that side's profile's own entry for the same (service,
+    configuration), so the two profiles may have run on different frames; the payload comes
+    from the side that produces it (the vehicle) when its profile has it. A profile of role
+    `all` serves both sides when the other is not given; configurations with a stage,
+    statistic or payload the profiles lack are returned in `missing` by name.
     """
     if statistic not in STATISTICS:
         raise CurvesInputError(f"unknown statistic {statistic!r} (known: {', '.join(STATISTICS)})")
@@ -109,51 +99,75 @@ def config_rows_from_profiles(
     if not profiles:
         raise CurvesInputError("no profile given")
     sides = _side_profiles(vehicle, cloud)
-    entries: dict[tuple[str, str], tuple[Profile, Mapping[str, Any]]] = {}
-    for profile in profiles:
-        for listed in profile.configurations:
-            entries.setdefault((listed["service"], listed["config"]), (profile, listed))
-    catalog_tasks = {p.path: _catalog_tasks(p) for p in profiles}
+    listed = {
+        id(p): {(e["service"], e["config"]): e for e in p.configurations}
+        for p in {id(p): p for p in sides.values() if p is not None}.values()
+    }
+    keys = list(dict.fromkeys(k for p in profiles for k in listed.get(id(p), {})))
+    for p in profiles:
+        for e in p.configurations:
+            if "task" not in e:
+                raise CurvesInputError(f"{p.path}: {e['service']}/{e['config']} names no task")
 
     rows, missing = [], []
-    for (service, config), (profile, entry) in entries.items():
+    for service, config in keys:
+        entries = {
+            side: listed[id(p)].get((service, config)) if p is not None else None
+            for side, p in sides.items()
+        }
+        entry = next(e for e in (entries["vehicle"], entries["cloud"]) if e is not None)
         times = {"vehicle": 0.0, "cloud": 0.0}
         absent = []
-        for stage in entry.get("stages", []):
-            side_profile = sides.get(stage["side"])
-            row = side_profile.stages.get(stage["stage_id"]) if side_profile else None
-            if row is None or row[column] is None:
-                absent.append(f"{stage['stage_id']} ({stage['side']} {column})")
-            else:
-                times[stage["side"]] += row[column]
-        payload_id = entry.get("payload")
-        payload = _find(payload_id, profiles) if payload_id is not None else None
-        if payload_id is not None and payload is None:
-            absent.append(f"{payload_id} (payload)")
-        if absent:
-            missing.append(f"{service}/{config}: missing {', '.join(absent)}")
-            continue
-        try:
-            rows.append(
-                ConfigRow(
-                    service=service,
-                    task=_task(entry, catalog_tasks[profile.path], profile.path),
-                    config=config,
-                    model=entry["model"],
-                    side=entry["side"],
-                    placement=entry.get("placement"),
-                    codec=entry.get("codec"),
-                    lossless=codec_is_lossless(_codec_format(payload, entry.get("codec"))),
-                    size_bits=float(payload["bits_p99"]) if payload else 0.0,
-                    t_exec_ms=times["vehicle"] + times["cloud"],
-                    t_vehicle_ms=times["vehicle"],
-                    t_cloud_ms=times["cloud"],
-                    statistic=statistic,
-                    source=f"profiles: sum of per-stage {column}; payload bits_p99",
+        for side, side_entry in entries.items():
+            side_profile = sides[side]
+            for stage in (side_entry or entry)["stages"]:
+                if stage["side"] != side:
+                    continue
+                row = (
+                    side_profile.stages.get(stage["stage_id"])
+                    if side_profile is not None and side_entry is not None
+                    else None
                 )
+                if row is None or row[column] is None:
+                    absent.append(f"{stage['stage_id']} ({side} {column})")
+                else:
+                    times[side] += row[column]
+        payload = None
+        if entry.get("payload") is not None:
+            payload = next(
+                (
+                    _payload(p, e)
+                    for p, e in (
+                        (sides["vehicle"], entries["vehicle"]),
+                        (sides["cloud"], entries["cloud"]),
+                    )
+                    if p is not None and e is not None and _payload(p, e) is not None
+                ),
+                None,
             )
-        except (CurvesInputError, KeyError) as exc:
-            raise CurvesInputError(f"{profile.path}: {service}/{config}: {exc}") from None
+            if payload is None:
+                absent.append(f"{entry['payload']} (payload)")
+        if absent:
+            missing.append(Incomplete(service, config, tuple(absent)))
+            continue
+        rows.append(
+            ConfigRow(
+                service=service,
+                task=str(entry["task"]),
+                config=config,
+                model=entry["model"],
+                side=entry["side"],
+                placement=entry.get("placement"),
+                codec=entry.get("codec"),
+                lossless=codec_is_lossless(_codec_format(payload, entry.get("codec"))),
+                size_bits=float(payload["bits_p99"]) if payload else 0.0,
+                t_exec_ms=times["vehicle"] + times["cloud"],
+                t_vehicle_ms=times["vehicle"],
+                t_cloud_ms=times["cloud"],
+                statistic=statistic,
+                source=f"profiles: sum of per-stage {column}; payload bits_p99",
+            )
+        )
     origin = [
         {"path": p.path, "sha256": file_sha256(p.path), "role": p.meta.get("role")}
         for p in profiles

@@ -45,6 +45,7 @@ class Chain:
         return {
             "service": self.service.name,
             "config": c.id,
+            "task": c.task,
             "model": c.model,
             "side": c.side,
             "placement": c.placement,

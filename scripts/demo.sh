@@ -1,11 +1,24 @@
 #!/usr/bin/env bash
-# The main job on the built-in defaults: set up .venv, then profile this machine's CPU as the
-# vehicle on the built-in sample frames and print the summary.
+# The main job on the built-in defaults: set up .venv; profile this machine's CPU as the vehicle
+# on the built-in sample frames; build a utility-curve bundle from that profile, the published
+# cloud reference (or a measured H100 profile in artifacts/profiles/ when there is one) and the
+# reference accuracy table; verify it; show the curves at 20 ms RTT and plot them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export HF_HUB_OFFLINE=1
 OUT=${OUT:-out}
+REF=artifacts/reference
 mkdir -p "$OUT"
 .venv/bin/turbo-profile --device cpu --role vehicle --samples "${SAMPLES:-30}" --warmup 2 \
     --out "$OUT/cpu-vehicle.parquet"
+cloud=(--config-table "$REF/turbo-authors-configs.parquet")
+if [ -f artifacts/profiles/h100-cloud.parquet ]; then
+    cloud=(--cloud-profile artifacts/profiles/h100-cloud.parquet)
+fi
+.venv/bin/turbo-curves build --vehicle-profile "$OUT/cpu-vehicle.parquet" "${cloud[@]}" \
+    --config-table "$REF/motion-configs.parquet" --accuracy "$REF/reference-accuracy.csv" \
+    -o "$OUT/demo.curves.zip"
+.venv/bin/turbo-curves verify "$OUT/demo.curves.zip"
+.venv/bin/turbo-curves show "$OUT/demo.curves.zip" --rtt 20
+.venv/bin/turbo-curves plot "$OUT/demo.curves.zip" --rtt 20 -o "$OUT/curves-rtt20.png"

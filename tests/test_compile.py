@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import hashlib
+import dataclasses
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -150,14 +150,16 @@ def test_missing_stages_are_named(tmp_path: Path, profiles: tuple[Path, Path]) -
         write_synthetic(tmp_path / "c2.parquet", "cloud", CLOUD_ROWS[:1], CONFIGURATIONS)
     )
     result = config_rows_from_profiles(vehicle, cloud)
-    assert result.missing == ("front/ed4-input-jpeg90: missing infer/ed4 (cloud p99_ms)",)
+    assert [str(m) for m in result.missing] == [
+        "front/ed4-input-jpeg90: missing infer/ed4 (cloud p99_ms)"
+    ]
     assert [r.config for r in result.table.rows] == ["ed1-vehicle"]
     # No cloud profile: every cloud-side stage is missing; a statistic that is null counts too.
     upper = config_rows_from_profiles(vehicle, None, "p99_upper")
-    assert upper.missing == (
+    assert [str(m) for m in upper.missing] == [
         "front/ed4-input-jpeg90: missing encode/jpeg90/input1024@front (vehicle p99_upper_ms), "
-        "decode/jpeg90/input1024@front (cloud p99_upper_ms), infer/ed4 (cloud p99_upper_ms)",
-    )
+        "decode/jpeg90/input1024@front (cloud p99_upper_ms), infer/ed4 (cloud p99_upper_ms)"
+    ]
 
 
 def test_profile_roles(tmp_path: Path, profiles: tuple[Path, Path]) -> None:
@@ -170,24 +172,36 @@ def test_profile_roles(tmp_path: Path, profiles: tuple[Path, Path]) -> None:
     assert len(config_rows_from_profiles(both, None).table.rows) == 2
 
 
-def test_task_from_the_recorded_catalog(tmp_path: Path) -> None:
-    catalog = tmp_path / "catalog.toml"
-    catalog.write_text('[services.front]\ntask = "detection"\n')
-    digest = hashlib.sha256(catalog.read_bytes()).hexdigest()
+def test_a_profile_entry_without_task_is_refused(tmp_path: Path) -> None:
     configs = [{k: v for k, v in c.items() if k != "task"} for c in CONFIGURATIONS]
-    path = write_synthetic(
-        tmp_path / "all.parquet",
-        "all",
-        VEHICLE_ROWS + CLOUD_ROWS,
-        configs,
-        catalog={"path": str(catalog), "sha256": digest},
-    )
-    assert {r.task for r in config_rows_from_profiles(read_profile(path), None).table.rows} == {
-        "detection"
-    }
-    catalog.write_text('[services.front]\ntask = "motion"\n')  # not the recorded catalog
+    path = write_synthetic(tmp_path / "all.parquet", "all", VEHICLE_ROWS + CLOUD_ROWS, configs)
     with pytest.raises(CurvesInputError, match="names no task"):
         config_rows_from_profiles(read_profile(path), None)
+
+
+def test_sides_match_by_service_and_config_across_frame_sets(tmp_path: Path) -> None:
+    """A cloud profile made on other frames (other stage ids) still serves the cloud side."""
+
+    def renamed(value: Any) -> Any:
+        if isinstance(value, str):
+            return value.replace("@front", "@waymo")
+        if isinstance(value, dict):
+            return {k: renamed(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [renamed(v) for v in value]
+        return value
+
+    vehicle = write_synthetic(tmp_path / "v.parquet", "vehicle", VEHICLE_ROWS, CONFIGURATIONS)
+    cloud = write_synthetic(
+        tmp_path / "c.parquet", "cloud", renamed(CLOUD_ROWS), renamed(CONFIGURATIONS)
+    )
+    same = write_synthetic(tmp_path / "c2.parquet", "cloud", CLOUD_ROWS, CONFIGURATIONS)
+    got = config_rows_from_profiles(read_profile(vehicle), read_profile(cloud))
+    want = config_rows_from_profiles(read_profile(vehicle), read_profile(same))
+    assert not got.missing
+    assert [(r.config, r.t_exec_ms, r.size_bits) for r in got.table.rows] == [
+        (r.config, r.t_exec_ms, r.size_bits) for r in want.table.rows
+    ]
 
 
 # --- accuracy resolution ------------------------------------------------------------------
@@ -235,6 +249,19 @@ def test_inheritance_from_a_lossless_sibling(authors: tuple[ConfigRow, ...]) -> 
     table.append(acc("ed4-input-raw", 0.48, "measured"))
     with pytest.raises(CurvesInputError, match="lossless configurations of ed4 disagree"):
         resolve(authors, table, Settings())
+
+
+def test_a_service_row_replaces_the_tables_row(authors: tuple[ConfigRow, ...]) -> None:
+    """A measured on-vehicle row for one service wins over the published service-less one."""
+    published = next(r for r in authors if r.config == "ed1-vehicle")
+    measured = dataclasses.replace(
+        published, service="front", t_exec_ms=512.0, t_vehicle_ms=512.0, source="profile"
+    )
+    table = [acc("ed1", 0.40), acc("ed1", 0.40, service="side_left")]
+    result = resolve([*authors, measured], table, Settings())
+    got = {(c.service, c.row.config): c.row for c in result.configurations}
+    assert got["front", "ed1-vehicle"].t_exec_ms == 512.0
+    assert got["side_left", "ed1-vehicle"] == published
 
 
 @pytest.mark.parametrize(
