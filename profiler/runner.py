@@ -120,7 +120,7 @@ def _measurements_table(measurements: list[Measurement]) -> pa.Table:
     return pa.table(cols, schema=storage.SAMPLE_SCHEMA)
 
 
-def _read_checkpoint(path: Path, fingerprint: str) -> dict[str, Measurement]:
+def _read_checkpoint(path: Path, fingerprint: str) -> _RunState:
     meta = json.loads((pq.read_schema(path).metadata or {}).get(b"turbo", b"{}"))
     if meta.get("fingerprint") != fingerprint:
         raise ResumeError(
@@ -128,25 +128,29 @@ def _read_checkpoint(path: Path, fingerprint: str) -> dict[str, Measurement]:
             "rerun without --resume to start over"
         )
     table = pq.read_table(path).to_pandas()
-    out = {}
-    for sid, g in table.groupby("stage_id", sort=False):
-        out[str(sid)] = Measurement(
+    done = {
+        str(sid): Measurement(
             str(sid),
             g["time_ns"].to_numpy(np.int64),
             g["frame"].to_numpy(np.int64),
             int(meta["warmup"]),
             int(meta["samples"]),
         )
-    return out
+        for sid, g in table.groupby("stage_id", sort=False)
+    }
+    return _RunState(done=done, weights=meta.get("weights", {}))
 
 
-def _write_checkpoint(
-    path: Path, done: list[Measurement], fingerprint: str, s: RunSettings
-) -> None:
-    meta = {"fingerprint": fingerprint, "warmup": s.warmup, "samples": s.samples}
-    table = _measurements_table(done).replace_schema_metadata({"turbo": json.dumps(meta)})
+def _write_checkpoint(path: Path, state: _RunState, fingerprint: str, s: RunSettings) -> None:
+    meta = {
+        "fingerprint": fingerprint,
+        "warmup": s.warmup,
+        "samples": s.samples,
+        "weights": state.weights,
+    }
+    table = _measurements_table(list(state.done.values()))
     with storage.atomic_output(path) as tmp:
-        pq.write_table(table, tmp)
+        pq.write_table(table.replace_schema_metadata({"turbo": json.dumps(meta)}), tmp)
 
 
 @contextlib.contextmanager
@@ -209,6 +213,121 @@ def _preprocess_meta(
     return {"implementation": implementation, "filters": filters}
 
 
+@dataclass
+class _RunState:
+    """What the measuring loop has so far: a checkpoint holds exactly this."""
+
+    done: dict[str, Measurement] = field(default_factory=dict)
+    weights: dict[str, dict[str, Any]] = field(default_factory=dict)  # loaded checkpoints
+    stopped: str | None = None
+
+
+def _weights_meta(stage: Stage) -> dict[str, Any] | None:
+    if not isinstance(stage, InferStage) or stage.detector.checkpoint is None:
+        return None
+    info = stage.detector.checkpoint
+    return {
+        "path": info.path,
+        "sha256": info.sha256,
+        "format": info.format,
+        "num_classes": info.num_classes,
+        "normalization": stage.detector.config.normalization,
+    }
+
+
+def _measure_all(
+    plan: Plan,
+    ws: Workspace,
+    device: DeviceInfo,
+    settings: RunSettings,
+    state: _RunState,
+    *,
+    deadline: int | None,
+    save: Callable[[_RunState], None],
+    progress: bool,
+) -> None:
+    """Measure the stages not yet done, one at a time, saving progress after each."""
+    sync = device.sync() or (lambda: None)
+    todo = [s for s in plan.measured if s not in state.done]
+    with _progress(len(todo) * settings.samples, progress) as bar:
+        for sid in todo:
+            if deadline is not None and time.perf_counter_ns() > deadline:
+                state.stopped = "budget"
+                return
+            bar.set_description(sid)
+            job = plan.jobs[sid]
+            stage, frames = _build(job, ws, device, settings)
+            weights = _weights_meta(stage)
+            if weights is not None and job.model is not None:
+                state.weights[job.model.key] = weights
+            m = measure(
+                sid,
+                stage,
+                frames,
+                samples=settings.samples,
+                warmup=settings.warmup,
+                sync=sync,
+                deadline_ns=deadline,
+                progress=bar.update,
+            )
+            del stage
+            if device.is_cuda:
+                torch.cuda.empty_cache()
+            state.done[sid] = m
+            if not m.complete:
+                state.stopped = "budget"
+                return
+            save(state)
+
+
+def _payloads(plan: Plan, ws: Workspace) -> tuple[list[dict[str, Any]], pa.Table]:
+    """Payload rows and their per-frame sizes; untimed, so computed for every role."""
+    rows = []
+    cols: dict[str, list[Any]] = {name: [] for name in storage.SAMPLE_SCHEMA.names}
+    for pid in plan.payloads:
+        row, bits = _payload(plan.jobs[pid], ws)
+        rows.append(row)
+        n = len(bits)
+        cols["stage_id"] += [pid] * n
+        cols["index"] += list(range(n))
+        cols["frame"] += list(range(n))
+        cols["time_ns"] += [None] * n
+        cols["bits"] += bits
+    return rows, pa.table(cols, schema=storage.SAMPLE_SCHEMA)
+
+
+def _harness_meta(settings: RunSettings, device: DeviceInfo) -> dict[str, Any]:
+    return {
+        "timer": TIMER,
+        "samples": settings.samples,
+        "warmup": settings.warmup,
+        "gc_disabled": True,
+        "percentile_method": PERCENTILE_METHOD,
+        "p99_upper_confidence": P99_UPPER_CONFIDENCE,
+        "noise_threshold": NOISY_IQR_RATIO,
+        "min_samples_p99": P99_MIN_SAMPLES,
+        "cuda_sync": "torch.cuda.synchronize before each clock read" if device.is_cuda else None,
+    }
+
+
+def _frames_meta(plan: Plan, sources: Mapping[str, FrameSet], digest: str) -> dict[str, Any]:
+    return {
+        "sha256": digest,
+        "sources": [
+            {
+                "name": fs.name,
+                "origin": fs.origin,
+                "services": sorted({c.service.name for c in plan.chains if c.source == name}),
+                "n_frames": fs.n_frames,
+                "width": fs.width,
+                "height": fs.height,
+                "sha256": fs.sha256,
+            }
+            for name, fs in sources.items()
+        ],
+    }
+
+
 def run_plan(
     plan: Plan,
     catalog: Catalog,
@@ -227,110 +346,36 @@ def run_plan(
     sources = _source_frames(plan, frame_sets)
     frames_sha = frames_digest(sources.values())
     fingerprint = _fingerprint(plan, settings, device, frames_sha)
-    done: dict[str, Measurement] = {}
+    state = _RunState()
     if resume and checkpoint is not None and checkpoint.is_file():
-        done = {
-            k: v for k, v in _read_checkpoint(checkpoint, fingerprint).items() if k in plan.measured
-        }
-        log(f"resuming: {len(done)} of {len(plan.measured)} stages already measured")
+        state = _read_checkpoint(checkpoint, fingerprint)
+        state.done = {k: v for k, v in state.done.items() if k in plan.measured}
+        log(f"resuming: {len(state.done)} of {len(plan.measured)} stages already measured")
+
+    def save(s: _RunState) -> None:
+        if checkpoint is not None:
+            _write_checkpoint(checkpoint, s, fingerprint, settings)
+
     ws = Workspace(sources)
-    sync = device.sync()
-    stopped = None
-    weights: dict[str, dict[str, Any]] = {}
-    todo = [s for s in plan.measured if s not in done]
-    with _progress(len(todo) * settings.samples, progress) as bar:
-        for sid in todo:
-            if deadline is not None and time.perf_counter_ns() > deadline:
-                stopped = "budget"
-                break
-            bar.set_description(sid)
-            stage, frames = _build(plan.jobs[sid], ws, device, settings)
-            if isinstance(stage, InferStage) and stage.detector.checkpoint is not None:
-                info = stage.detector.checkpoint
-                weights[plan.jobs[sid].model.key] = {  # type: ignore[union-attr]
-                    "path": info.path,
-                    "sha256": info.sha256,
-                    "format": info.format,
-                    "num_classes": info.num_classes,
-                    "normalization": stage.detector.config.normalization,
-                }
-            m = measure(
-                sid,
-                stage,
-                frames,
-                samples=settings.samples,
-                warmup=settings.warmup,
-                sync=sync or (lambda: None),
-                deadline_ns=deadline,
-                progress=bar.update,
-            )
-            del stage
-            if device.is_cuda:
-                torch.cuda.empty_cache()
-            done[sid] = m
-            if not m.complete:
-                stopped = "budget"
-                break
-            if checkpoint is not None:
-                _write_checkpoint(
-                    checkpoint, [done[s] for s in plan.measured if s in done], fingerprint, settings
-                )
-    measured = [done[s] for s in plan.measured if s in done]
+    _measure_all(plan, ws, device, settings, state, deadline=deadline, save=save, progress=progress)
+    measured = [state.done[s] for s in plan.measured if s in state.done]
+    payload_rows, payload_samples = _payloads(plan, ws)
+    ws.release()
     rows = [_stage_row(plan.jobs[m.stage_id], m, device.torch_device) for m in measured]
-    samples = _measurements_table(measured)
-    payload_cols: dict[str, list[Any]] = {"stage_id": [], "index": [], "frame": [], "bits": []}
-    for pid in plan.payloads:
-        row, bits = _payload(plan.jobs[pid], ws)
-        rows.append(row)
-        payload_cols["stage_id"] += [pid] * len(bits)
-        payload_cols["index"] += list(range(len(bits)))
-        payload_cols["frame"] += list(range(len(bits)))
-        payload_cols["bits"] += bits
-    payload_cols["time_ns"] = [None] * len(payload_cols["bits"])
-    samples = pa.concat_tables(
-        [
-            samples,
-            pa.table(payload_cols).select(storage.SAMPLE_SCHEMA.names).cast(storage.SAMPLE_SCHEMA),
-        ]
-    )
+    samples = pa.concat_tables([_measurements_table(measured), payload_samples])
     executed, naive = plan.executions(settings.samples, settings.warmup)
+    env = environment()
     meta = {
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "toolkit": {"name": "turbo-toolkit", "version": environment()["packages"]["turbo-toolkit"]},
+        "toolkit": {"name": "turbo-toolkit", "version": env["packages"]["turbo-toolkit"]},
         "role": plan.role,
         "device": device.to_dict(),
-        "environment": environment(),
-        "harness": {
-            "timer": TIMER,
-            "samples": settings.samples,
-            "warmup": settings.warmup,
-            "gc_disabled": True,
-            "percentile_method": PERCENTILE_METHOD,
-            "p99_upper_confidence": P99_UPPER_CONFIDENCE,
-            "noise_threshold": NOISY_IQR_RATIO,
-            "min_samples_p99": P99_MIN_SAMPLES,
-            "cuda_sync": "torch.cuda.synchronize before each clock read"
-            if device.is_cuda
-            else None,
-        },
+        "environment": env,
+        "harness": _harness_meta(settings, device),
         "preprocess": _preprocess_meta(plan, sources, settings.implementation),
         "catalog": {"path": catalog.path, "sha256": catalog.sha256},
-        "frames": {
-            "sha256": frames_sha,
-            "sources": [
-                {
-                    "name": fs.name,
-                    "origin": fs.origin,
-                    "services": sorted({c.service.name for c in plan.chains if c.source == name}),
-                    "n_frames": fs.n_frames,
-                    "width": fs.width,
-                    "height": fs.height,
-                    "sha256": fs.sha256,
-                }
-                for name, fs in sources.items()
-            ],
-        },
-        "checkpoints": weights,
+        "frames": _frames_meta(plan, sources, frames_sha),
+        "checkpoints": state.weights,
         "configurations": [c.to_dict() for c in plan.chains],
         "executions": {
             "executed": executed,
@@ -338,10 +383,11 @@ def run_plan(
             "ratio": naive / executed if executed else None,
         },
         "status": {
-            "complete": stopped is None,
-            "stopped": stopped,
+            "complete": state.stopped is None,
+            "stopped": state.stopped,
             "elapsed_s": round((time.perf_counter_ns() - started) / 1e9, 3),
         },
     }
-    ws.release()
-    return ProfileRun(pa.Table.from_pylist(rows, schema=storage.STAGE_SCHEMA), samples, meta)
+    return ProfileRun(
+        pa.Table.from_pylist(rows + payload_rows, schema=storage.STAGE_SCHEMA), samples, meta
+    )
