@@ -49,3 +49,27 @@ def test_stage_sharing_ratio_default_catalog(benchmark):
     benchmark.extra_info.update(executed=executed, naive=naive, ratio=ratio)
     print(f"\nstage sharing: {naive} naive / {executed} executed = {ratio:.1f}x")
     assert ratio > SHARING_TARGET
+
+
+def test_preprocess_cv2_against_pil(benchmark):
+    """Why cv2 is the default: the same transform (tests check faithfulness), several x faster."""
+    import time
+
+    from profiler.frames import builtin_frames
+    from profiler.preprocess import ResizePad
+
+    frame = builtin_frames({"front": (1920, 1280)}, 1)["front"].frames[0]
+    cv2_fn = ResizePad(1024, (124, 116, 104), implementation="cv2").function()
+    pil_fn = ResizePad(1024, (124, 116, 104), implementation="pil").function()
+    benchmark(cv2_fn, frame)
+    t0 = time.perf_counter()
+    for _ in range(20):
+        pil_fn(frame)
+    pil_s = (time.perf_counter() - t0) / 20
+    ratio = pil_s / benchmark.stats.stats.median
+    benchmark.extra_info.update(pil_ms=pil_s * 1e3, speedup=ratio)
+    print(
+        f"\npreprocess 1920x1280 -> 1024: cv2 {benchmark.stats.stats.median * 1e3:.2f} ms, "
+        f"PIL {pil_s * 1e3:.2f} ms ({ratio:.1f}x)"
+    )
+    assert ratio > 1.0

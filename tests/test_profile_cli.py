@@ -130,8 +130,8 @@ def test_summary_json(tmp_path, frames_dir, capsys):
 
 def test_budget_stops_cleanly_and_resume_completes(tmp_path, frames_dir):
     out = tmp_path / "b.parquet"
-    args = [*FAST, "--frames", str(frames_dir), "--out", str(out), "--samples", "200"]
-    assert main([*args, "--budget", "0.3"]) == 0
+    args = [*FAST, "--frames", str(frames_dir), "--out", str(out), "--samples", "60"]
+    assert main([*args, "--budget", "0.2"]) == 0
     partial = storage.read_profile(out)
     assert partial.meta["status"]["complete"] is False
     assert partial.meta["status"]["stopped"] == "budget"
@@ -183,7 +183,7 @@ def test_interrupted_write_leaves_no_profile(tmp_path, monkeypatch):
 def test_resume_refuses_a_checkpoint_of_other_settings(tmp_path, frames_dir, capsys):
     out = tmp_path / "r.parquet"
     args = [*FAST, "--frames", str(frames_dir), "--out", str(out)]
-    assert main([*args, "--samples", "200", "--budget", "0.3"]) == 0
+    assert main([*args, "--samples", "60", "--budget", "0.2"]) == 0
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:
         main([*args, "--samples", "5", "--resume"])
