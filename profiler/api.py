@@ -18,7 +18,7 @@ from models.checkpoints import CheckpointError
 from profiler import storage
 from profiler.device import DeviceError, DeviceInfo, resolve_device
 from profiler.frames import FrameError, FrameSet, resolve_frames
-from profiler.plan import Plan, build_plan
+from profiler.plan import Plan, build_plan, configuration_record
 from profiler.runner import ProfileRun, ResumeError, RunSettings, checkpoint_path, run_plan
 from profiler.stats import P99_MIN_SAMPLES
 
@@ -118,19 +118,7 @@ class ProfileRequest:
 
 
 def list_configurations(request: ProfileRequest) -> list[dict[str, Any]]:
-    return [
-        {
-            "service": s.name,
-            "config": c.id,
-            "task": c.task,
-            "model": c.model,
-            "side": c.side,
-            "placement": c.placement,
-            "codec": c.codec,
-            "slo_ms": s.slo_ms,
-        }
-        for s, c in request.pairs
-    ]
+    return [configuration_record(s, c) for s, c in request.pairs]
 
 
 @dataclass(frozen=True)

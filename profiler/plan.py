@@ -41,19 +41,25 @@ class Chain:
     payload: str | None
 
     def to_dict(self) -> dict[str, object]:
-        c = self.config
         return {
-            "service": self.service.name,
-            "config": c.id,
-            "task": c.task,
-            "model": c.model,
-            "side": c.side,
-            "placement": c.placement,
-            "codec": c.codec,
-            "slo_ms": self.service.slo_ms,
+            **configuration_record(self.service, self.config),
             "payload": self.payload,
             "stages": [{"stage_id": s, "side": side} for s, side in self.stages],
         }
+
+
+def configuration_record(service: Service, config: Configuration) -> dict[str, object]:
+    """What a profile and `--list-configs` say about one (service, configuration)."""
+    return {
+        "service": service.name,
+        "config": config.id,
+        "task": config.task,
+        "model": config.model,
+        "side": config.side,
+        "placement": config.placement,
+        "codec": config.codec,
+        "slo_ms": service.slo_ms,
+    }
 
 
 @dataclass(frozen=True)
