@@ -13,23 +13,16 @@ import pytest
 
 from curves.bundle import Bundle, write_bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
-from curves.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
+from curves.tables import AccuracyRow, ConfigRow
 
-REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 TARGET_S = 0.5
 
 
 @pytest.fixture(scope="module")
-def inputs() -> tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...], Settings]:
-    rows = (
-        read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
-        + read_config_table(REFERENCE / "motion-configs.parquet").rows
-    )
-    return (
-        rows,
-        read_accuracy_table(REFERENCE / "reference-accuracy.csv"),
-        Settings(rtt_ms=rtt_grid(0, 300, 1)),
-    )
+def inputs(
+    reference_tables: tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]],
+) -> tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...], Settings]:
+    return (*reference_tables, Settings(rtt_ms=rtt_grid(0, 300, 1)))
 
 
 @pytest.fixture(scope="module")

@@ -1,10 +1,10 @@
-"""Compiling every service curve and application frontier of the six-service instance over
-a 0-300 ms RTT grid at 1 ms steps. Target (issue 3): under 0.5 s in total."""
+"""Compiling every service curve and application frontier of the six-service instance (the
+reference bundle's configurations, benchmarks/conftest.py) over a 0-300 ms RTT grid at 1 ms
+steps. Target (issue 3): under 0.5 s in total."""
 
 from __future__ import annotations
 
 import numpy as np
-from test_bench_allocate import six_services
 
 from curves.frontier import ApplicationFrontier, application_frontier
 from curves.simulate import Service
@@ -18,9 +18,8 @@ def compile_frontiers(services: tuple[Service, ...]) -> list[ApplicationFrontier
     return [application_frontier(curves) for curves in zip(*per_service, strict=True)]
 
 
-def test_compile_frontiers(benchmark) -> None:  # type: ignore[no-untyped-def]
-    services = six_services()
-    frontiers = benchmark(compile_frontiers, services)
+def test_compile_frontiers(benchmark, six_services) -> None:  # type: ignore[no-untyped-def]
+    frontiers = benchmark(compile_frontiers, six_services)
     assert len(frontiers) == len(RTT_GRID_S)
     benchmark.extra_info["frontier_points_at_20ms"] = len(frontiers[20])
     benchmark.extra_info["frontier_points_total"] = sum(len(f) for f in frontiers)

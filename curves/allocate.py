@@ -7,10 +7,15 @@ tests. All use the same feasibility rule, total bandwidth <= budget * (1 + RTOL)
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import itertools
 import math
 import operator
-from collections.abc import Sequence
+import os
+import sys
+import threading
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import SupportsFloat
 from weakref import WeakKeyDictionary
@@ -26,6 +31,9 @@ SOLVERS = ("frontier", "pulp", "highs")
 ILP_TOL = 1e-10
 """Feasibility and integrality tolerance given to the ILP solvers (HiGHS's smallest allowed)."""
 
+RTT_ATOL_S = 1e-12
+"""A measured RTT this far (1 ps) above the curves' RTT still uses them (unit changes round;
+RTOL alone gives no slack at RTT 0)."""
 _RTT_SLACK = 1.0 + RTOL  # a measured RTT equal to the curves' RTT up to rounding is usable
 
 
@@ -71,8 +79,11 @@ class Allocation:
         return sum(choice.bandwidth_bps for choice in self.services)
 
     def to_dict(self) -> dict[str, object]:
-        """The JSON shape of the allocate command; non-finite readings become null."""
-        return {
+        """The JSON shape of the allocate command; non-finite readings become null.
+
+        `fallback` and `note` appear only when set.
+        """
+        shape: dict[str, object] = {
             "bandwidth_mbps": _finite_or_none(self.bandwidth_mbps),
             "rtt_ms": _finite_or_none(self.rtt_s * 1e3),
             "solver": self.solver,
@@ -86,9 +97,12 @@ class Allocation:
                 }
                 for choice in self.services
             ],
-            "fallback": self.fallback,
-            "note": self.note,
         }
+        if self.fallback is not None:
+            shape["fallback"] = self.fallback
+        if self.note is not None:
+            shape["note"] = self.note
+        return shape
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -111,6 +125,45 @@ def _check_curves(curves: Sequence[ServiceCurve]) -> None:
         raise ValueError("allocation needs at least one curve and unique service names")
     if len({curve.rtt_s for curve in curves}) != 1:
         raise ValueError("all service curves must be for the same RTT")
+
+
+_C_STDOUT_LOCK = threading.Lock()
+
+
+def _flush_c_stdio() -> None:
+    with contextlib.suppress(OSError, AttributeError, TypeError):  # no C library (Windows)
+        ctypes.CDLL(None).fflush(None)
+
+
+@contextlib.contextmanager
+def c_stdout_to_stderr() -> Iterator[None]:
+    """Point file descriptor 1 at stderr while native code runs, then restore it.
+
+    highspy 1.16 prints a copyright banner to the C-level stdout on first use even with
+    msg=False, which would corrupt `turbo-curves allocate --json`. Python's buffered stdout
+    is flushed first (it keeps its order), and C stdio after (the banner goes to stderr).
+    One redirection at a time (a lock): file descriptors are process-wide. Without a usable
+    descriptor 1 there is nothing to protect and nothing is changed.
+    """
+    with _C_STDOUT_LOCK:
+        try:
+            saved: int | None = os.dup(1)
+        except OSError:
+            saved = None
+        if saved is not None:
+            # No stderr, or a closed sys.stdout: leave fd 1 be.
+            with contextlib.suppress(OSError, ValueError):
+                if sys.stdout is not None:
+                    sys.stdout.flush()
+                _flush_c_stdio()
+                os.dup2(2, 1)
+        try:
+            yield
+        finally:
+            if saved is not None:
+                _flush_c_stdio()
+                os.dup2(saved, 1)
+                os.close(saved)
 
 
 _Point = tuple[float, tuple[ServiceChoice, ...]]
@@ -206,14 +259,21 @@ def allocate_ilp(
     _check_curves(curves)
     name, backend = backends[solver]
     problem = pulp.LpProblem("turbo_bandwidth_allocation", pulp.LpMaximize)
+    # A step dearer than the whole budget cannot be chosen, so it gets no variable: this keeps
+    # the scaled bandwidth coefficients <= 1 + RTOL (a tiny budget made them ~1e200 and CBC
+    # called the model infeasible). Step 0 (b = 0) always fits.
+    limit = budget_limit(budget_bps)
+    fitting = [
+        [m for m, step in enumerate(curve.steps) if step.bandwidth_bps <= limit] for curve in curves
+    ]
     x = [
-        [problem.add_variable(f"x_{s}_{m}", cat=pulp.LpBinary) for m in range(len(curve.steps))]
-        for s, curve in enumerate(curves)
+        [problem.add_variable(f"x_{s}_{m}", cat=pulp.LpBinary) for m in steps]
+        for s, steps in enumerate(fitting)
     ]
     pairs = [
-        (step, var)
-        for curve, row in zip(curves, x, strict=True)
-        for step, var in zip(curve.steps, row, strict=True)
+        (curve.steps[m], var)
+        for curve, steps, row in zip(curves, fitting, x, strict=True)
+        for m, var in zip(steps, row, strict=True)
     ]
     problem += pulp.lpSum(step.utility * var for step, var in pairs)
     for s, row in enumerate(x):
@@ -224,10 +284,17 @@ def allocate_ilp(
         <= budget_bps / scale * (1.0 + RTOL / 2),
         "bandwidth",
     )
-    status = problem.solve(backend())
+    if name == "highs":
+        with c_stdout_to_stderr():
+            status = problem.solve(backend())
+    else:  # CBC runs as a subprocess whose output PuLP discards
+        status = problem.solve(backend())
     if pulp.LpStatus[status] != "Optimal":
         raise RuntimeError(f"{name} returned status {pulp.LpStatus[status]}")
-    indices = [max(enumerate(row), key=lambda pick: pick[1].value() or 0.0)[0] for row in x]
+    indices = [
+        steps[max(enumerate(row), key=lambda pick: pick[1].value() or 0.0)[0]]
+        for steps, row in zip(fitting, x, strict=True)
+    ]
     services = _choices(curves, indices)
     allocated = sum(choice.bandwidth_bps for choice in services)
     if allocated > budget_limit(budget_bps):
@@ -308,7 +375,10 @@ def allocate(
     if not curves:
         raise ValueError("allocation needs at least one service curve")
     try:
-        usable = 0.0 <= budget_bps < math.inf and 0.0 <= rtt_s <= curves[0].rtt_s * _RTT_SLACK
+        usable = (
+            0.0 <= budget_bps < math.inf
+            and 0.0 <= rtt_s <= curves[0].rtt_s * _RTT_SLACK + RTT_ATOL_S
+        )
     except (TypeError, ValueError):
         usable = False
     if not usable:

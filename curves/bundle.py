@@ -10,8 +10,10 @@ import hashlib
 import io
 import itertools
 import json
+import re
 import zipfile
 from bisect import bisect_left
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +23,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from curves.allocate import Allocation, allocate
+from curves.allocate import RTT_ATOL_S, Allocation, allocate
 from curves.compile import (
     Compilation,
     Resolution,
@@ -39,10 +41,12 @@ from profiler.storage import ProfileFormatError, atomic_output, check_schema_ver
 SCHEMA_VERSION = "1.0.0"
 FORMAT = "turbo-curves-bundle"
 MANIFEST = "manifest.json"
-_RTT_TOL_MS = 1e-9
+_RTT_TOL_MS = RTT_ATOL_S * 1e3
 """A measured RTT this close above a grid point uses that point (rounding of unit changes)."""
 _REL_TOL = 1e-9
 """verify's tolerance between stored and recomputed floats (Parquet stores them exactly)."""
+_INHERITED_NOTE = re.compile(r"^from \S+ \(\w+\)(?:: )?")
+"""The prefix curves.compile.resolve gives the note of an inherited accuracy."""
 
 CONFIGURATIONS_SCHEMA = pa.schema(
     [
@@ -476,13 +480,40 @@ class Bundle:
             self._curves[at], budget_bps, rtt_s, solver, frontier=self._frontiers[at], note=note
         )
 
-    def verify(self) -> None:
-        """Recompute every curve and frontier from the stored configurations and settings and
-        compare with what is stored; raises BundleError naming the first difference."""
+    def resolution(self) -> tuple[Settings, Resolution]:
+        """The settings and configurations (with their accuracies) the bundle was compiled
+        from, as the compiler's records: what `verify` recomputes the curves from and what
+        simulations start from. Raises BundleError when they cannot be read back."""
         try:
             settings, specs = _settings(self.manifest)
             configs = _service_configs(self.configurations)
-            resolution = Resolution(specs, configs, (), ())
+        except (CurvesInputError, KeyError, TypeError, ValueError) as exc:
+            raise BundleError(f"{self.path}: cannot read the stored settings ({exc})") from None
+        return settings, Resolution(specs, configs, (), ())
+
+    def accuracy_provenance(self) -> str:
+        """Where the accuracies come from, in one line (for figure titles): configurations
+        per `accuracy_source`, and the note most of them share, an inherited accuracy counting
+        with the note of the row it came from."""
+        sources = Counter(_pylist(self.configurations["accuracy_source"]))
+        notes = Counter(
+            _INHERITED_NOTE.sub("", note)
+            for note in _pylist(self.configurations["accuracy_note"])
+            if note
+        )
+        counts = ", ".join(f"{n} {source}" for source, n in sources.most_common())
+        text = f"Accuracies of {sum(sources.values())} configurations: {counts}."
+        if notes:
+            note, n = notes.most_common(1)[0]
+            text += f" {n} say: {note}"
+        return text
+
+    def verify(self) -> None:
+        """Recompute every curve and frontier from the stored configurations and settings and
+        compare with what is stored; raises BundleError naming the first difference."""
+        settings, resolution = self.resolution()
+        specs = resolution.services
+        try:
             expected = compile_curves(resolution, settings)
         except (CurvesInputError, KeyError, TypeError, ValueError) as exc:
             raise BundleError(f"{self.path}: cannot recompute the curves ({exc})") from None

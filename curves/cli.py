@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import sys
@@ -17,6 +18,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from curves.allocate import SOLVERS
 from curves.build import build
 from curves.bundle import Bundle
 from curves.compile import DEFAULT_SLO_MS, Settings, rtt_grid
@@ -314,7 +316,261 @@ def _add_inspect(sub: Any) -> None:
     p.set_defaults(func=cmd_plot)
 
 
-SUBCOMMANDS: list[Callable[[Any], None]] = [_add_build, _add_import, _add_inspect]
+# --- allocate and simulate ------------------------------------------------------------------
+
+_UNITS_MBPS = {
+    "bps": 1e-6,
+    "bit/s": 1e-6,
+    "kbps": 1e-3,
+    "Kbps": 1e-3,
+    "kbit/s": 1e-3,
+    "Mbps": 1.0,
+    "Mbit/s": 1.0,
+    "Gbps": 1e3,
+    "Gbit/s": 1e3,
+}
+_BANDWIDTH = re.compile(
+    r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*("
+    + "|".join(re.escape(u) for u in _UNITS_MBPS)
+    + r")?\s*$"
+)
+MAX_RANGE_POINTS = 1_000_000
+"""The most values a START:STOP:STEP option may expand to."""
+
+
+def parse_bandwidth_mbps(text: str) -> float:
+    """'150', '150Mbps', '1.5Gbps', '800kbps', '2e8bps' (bits, not bytes) -> Mbps."""
+    match = _BANDWIDTH.match(text)
+    if match is None:
+        raise CurvesInputError(f"{text!r} is not a bandwidth (e.g. 150, 150Mbps, 1.5Gbps)")
+    return float(match[1]) * _UNITS_MBPS[match[2] or "Mbps"]
+
+
+def _parse_part(text: str, parse: Callable[[str], float], what: str) -> float:
+    try:
+        return parse(text)
+    except CurvesInputError as exc:
+        raise CurvesInputError(f"{what}: {exc}") from None
+
+
+def parse_reading(text: str, parse: Callable[[str], float], what: str, unit: str) -> float:
+    """One finite, non-negative value of `what` (the CLI refuses what the API falls back on)."""
+    value = _parse_part(text, parse, what)
+    if not math.isfinite(value):
+        raise CurvesInputError(f"{what} {text!r} is not a finite number")
+    if value < 0.0:
+        raise CurvesInputError(f"{what} {text!r} is negative ({value:g} {unit})")
+    return value
+
+
+def parse_range(
+    text: str, parse: Callable[[str], float], what: str, unit: str
+) -> tuple[float, ...]:
+    """'START:STOP:STEP' (stop inclusive, each part with an optional unit) or one value."""
+    parts = text.split(":")
+    if len(parts) == 1:
+        return (parse_reading(text, parse, what, unit),)
+    if len(parts) != 3:
+        raise CurvesInputError(f"{what} {text!r} is neither a value nor START:STOP:STEP")
+    start, stop, step = (_parse_part(p, parse, what) for p in parts)
+    if not all(math.isfinite(v) for v in (start, stop, step)):
+        raise CurvesInputError(f"{what} {text!r}: bounds and step must be finite")
+    if start < 0.0:
+        raise CurvesInputError(f"{what} {text!r} starts below 0 {unit}")
+    if step <= 0.0:
+        raise CurvesInputError(f"{what} {text!r}: step must be positive")
+    if stop < start:
+        raise CurvesInputError(f"{what} {text!r} is empty (stop below start)")
+    if (stop - start) / step >= MAX_RANGE_POINTS:
+        raise CurvesInputError(f"{what} {text!r} has more than {MAX_RANGE_POINTS:,} points")
+    return rtt_grid(start, stop, step)
+
+
+def _verified(path: Path) -> Bundle:
+    """Load and verify: a bundle whose curves do not follow from its configurations is bad
+    input (exit 2) here, not a wrong answer."""
+    bundle = Bundle.load(path)
+    bundle.verify()
+    return bundle
+
+
+def cmd_allocate(args: argparse.Namespace) -> int:
+    bandwidth = parse_reading(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    rtt = parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms")
+    allocation = _verified(args.bundle).allocate(
+        bandwidth_mbps=bandwidth, rtt_ms=rtt, solver=args.solver
+    )
+    if args.json:
+        print(json.dumps(allocation.to_dict(), allow_nan=False))
+        return 0
+    print(f"{bandwidth:g} Mbps at RTT {rtt:g} ms, solver {allocation.solver}")
+    for label, text in (("note", allocation.note), ("fallback", allocation.fallback)):
+        if text is not None:
+            print(f"{label}: {text}")
+    width = max(len("service"), *(len(c.service) for c in allocation.services))
+    config_width = max(len("config"), *(len(c.config) for c in allocation.services))
+    print(f"{'service':<{width}}  {'config':<{config_width}}  {'b_c [Mbps]':>12}  {'accuracy':>8}")
+    for c in allocation.services:
+        print(
+            f"{c.service:<{width}}  {c.config:<{config_width}}  {c.bandwidth_mbps:>12.3f}  "
+            f"{c.accuracy:>8.4f}"
+        )
+    total = allocation.allocated_bps / 1e6
+    print(f"{'total':<{width}}  {'':<{config_width}}  {total:>12.3f}")
+    mean = sum(c.accuracy for c in allocation.services) / len(allocation.services)
+    print(f"utility {allocation.utility:.4f} (sum of f_s(U_s)), mean accuracy {mean:.4f}")
+    return 0
+
+
+def _cloud_config_option(
+    items: Sequence[str], default: str, what: str, services: Sequence[Any]
+) -> dict[str, str]:
+    """CONFIG (every service) and SERVICE=CONFIG (one service) items -> config per service,
+    each checked to be one the service offers (or its only cloud configuration)."""
+    from curves.simulate import single_cloud_config
+
+    names = [s.name for s in services]
+    chosen = dict.fromkeys(names, default)
+    for item in items:
+        if "=" not in item:
+            chosen = dict.fromkeys(names, item)
+    for item in items:
+        if "=" in item:
+            service, config = _key_value(item, what)
+            if service not in chosen:
+                raise CurvesInputError(f"{what} {item!r}: the bundle has no service {service}")
+            chosen[service] = config
+    try:
+        return {s.name: single_cloud_config(s, chosen[s.name]) for s in services}
+    except ValueError as exc:
+        raise CurvesInputError(f"{what}: {exc}") from None
+
+
+def _figure_format(path: Path) -> None:
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    fmt = path.suffix.lstrip(".").lower()
+    if fmt not in FigureCanvasBase.get_supported_filetypes():
+        raise CurvesInputError(f"{path}: unknown image format {fmt!r}")
+
+
+def _print_rows_table(rows: Sequence[Any], heatmap: bool) -> None:
+    """One line per (RTT, bandwidth), one column per policy (mean accuracy, %)."""
+    policies = list(dict.fromkeys(r.policy for r in rows))
+    grid: dict[tuple[float, float], dict[str, float]] = {}
+    for r in rows:
+        grid.setdefault((r.rtt_s, r.bandwidth_bps), {})[r.policy] = 100.0 * r.mean_accuracy
+    columns = [*policies, "gain [pt]"] if heatmap else policies
+    print(f"{'RTT [ms]':>9}  {'B [Mbps]':>10}  " + "  ".join(f"{c:>9}" for c in columns))
+    for (rtt, bandwidth), accuracy in sorted(grid.items()):
+        values = [accuracy[p] for p in policies]
+        if heatmap:
+            values.append(accuracy["TURBO"] - accuracy["B0"])
+        print(
+            f"{rtt * 1e3:>9g}  {bandwidth / 1e6:>10g}  " + "  ".join(f"{v:>9.3f}" for v in values)
+        )
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from curves import simulate as sim
+
+    bandwidths = parse_range(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    rtt_text = args.rtt if args.rtt is not None else ("0:100:5" if args.heatmap else "20")
+    rtts = parse_range(rtt_text, parse_duration_ms, "--rtt", "ms")
+    if (args.heatmap or args.factors) and (args.b1_config or args.b2_config):
+        raise CurvesInputError("--b1-config and --b2-config apply to the baseline comparison")
+    if args.output is not None:
+        _figure_format(args.output)
+    bundle = _verified(args.bundle)
+    services = sim.bundle_services(bundle)
+    if args.heatmap:
+        b0, *_, turbo = sim.baseline_policies()
+        policies: tuple[sim.Policy, ...] = (b0, turbo)
+    elif args.factors:
+        policies = sim.factor_policies(sim.bundle_compressed(bundle))
+    else:
+        policies = sim.baseline_policies(
+            _cloud_config_option(args.b1_config, "ed4-image-raw", "--b1-config", services),
+            _cloud_config_option(args.b2_config, "ed4-input-jpeg90", "--b2-config", services),
+        )
+    rows = sim.simulate(services, policies, [b * 1e6 for b in bandwidths], [r / 1e3 for r in rtts])
+    data = args.json or args.csv
+    if args.output is not None:
+        plot = sim.plot_heatmap if args.heatmap else sim.plot_policies
+        plot(rows, args.output, bundle.accuracy_provenance())
+        print(f"wrote {args.output}", file=sys.stderr if data else sys.stdout)
+    if args.json:
+        print(json.dumps([r.to_dict() for r in rows], allow_nan=False))
+    elif args.csv:
+        import csv
+
+        writer = csv.DictWriter(sys.stdout, fieldnames=sim.ROW_COLUMNS)
+        writer.writeheader()
+        writer.writerows(r.to_dict() for r in rows)
+    elif args.output is None:
+        _print_rows_table(rows, args.heatmap)
+    return 0
+
+
+def _add_allocate(sub: Any) -> None:
+    p = sub.add_parser("allocate", help="the best allocation for a bandwidth and RTT")
+    p.add_argument("bundle", type=Path)
+    p.add_argument(
+        "--bandwidth", required=True, help="total uplink bandwidth (Mbps, or 150Mbps, 1.5Gbps)"
+    )
+    p.add_argument("--rtt", required=True, help="RTT (ms, or with a unit: 0.02s)")
+    p.add_argument(
+        "--solver",
+        choices=SOLVERS,
+        default="frontier",
+        help="frontier lookup (default), the paper's ILP in PuLP/CBC, or in HiGHS",
+    )
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_allocate)
+
+
+def _add_simulate(sub: Any) -> None:
+    p = sub.add_parser("simulate", help="the paper's policy comparison, heatmap, factors")
+    p.add_argument("bundle", type=Path)
+    p.add_argument(
+        "--bandwidth",
+        default="0:1000:5",
+        metavar="START:STOP:STEP",
+        help="total bandwidths, stop inclusive, Mbps or with units (default 0:1000:5)",
+    )
+    p.add_argument(
+        "--rtt",
+        metavar="START:STOP:STEP",
+        help="RTT or RTTs in ms or with units (default 20; 0:100:5 with --heatmap)",
+    )
+    what = p.add_mutually_exclusive_group()
+    what.add_argument(
+        "--heatmap", action="store_true", help="TURBO's gain over B0 over bandwidth x RTT"
+    )
+    what.add_argument("--factors", action="store_true", help="factor analysis D1, D2, D3")
+    for name, default in (("b1", "ed4-image-raw"), ("b2", "ed4-input-jpeg90")):
+        p.add_argument(
+            f"--{name}-config",
+            action="append",
+            default=[],
+            metavar="[SERVICE=]CONFIG",
+            help=f"{name.upper()}'s cloud configuration (default {default}; a service with one "
+            "cloud configuration uses it); repeatable",
+        )
+    p.add_argument("-o", "--output", type=Path, metavar="FIGURE.png")
+    fmt = p.add_mutually_exclusive_group()
+    fmt.add_argument("--json", action="store_true", help="rows as a JSON array")
+    fmt.add_argument("--csv", action="store_true", help="rows as CSV")
+    p.set_defaults(func=cmd_simulate)
+
+
+SUBCOMMANDS: list[Callable[[Any], None]] = [
+    _add_build,
+    _add_import,
+    _add_inspect,
+    _add_allocate,
+    _add_simulate,
+]
 """Each adds its parsers to the subparsers object; append to add a subcommand."""
 
 

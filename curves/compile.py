@@ -229,24 +229,29 @@ def resolve(
     return Resolution(tuple(specs), tuple(configurations), tuple(excluded), tuple(warnings))
 
 
+def service_candidates(resolution: Resolution, spec: ServiceSpec) -> tuple[Candidate, ...]:
+    """A service's resolved configurations as the curve math's candidates (utility = f_s)."""
+    return tuple(
+        Candidate(
+            config=c.row.config,
+            size_bits=c.row.size_bits,
+            t_exec_s=c.row.t_exec_ms / 1e3,
+            accuracy=c.accuracy,
+            utility=spec.weight(c.accuracy),
+            on_vehicle=c.row.side == "vehicle",
+        )
+        for c in resolution.configurations
+        if c.service == spec.name
+    )
+
+
 def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:
     """Service staircases per RTT (vectorised over the grid), then the frontier per RTT."""
     rtts_s = np.asarray(settings.rtt_ms) / 1e3
-    per_service = []
-    for spec in resolution.services:
-        candidates = [
-            Candidate(
-                config=c.row.config,
-                size_bits=c.row.size_bits,
-                t_exec_s=c.row.t_exec_ms / 1e3,
-                accuracy=c.accuracy,
-                utility=spec.weight(c.accuracy),
-                on_vehicle=c.row.side == "vehicle",
-            )
-            for c in resolution.configurations
-            if c.service == spec.name
-        ]
-        per_service.append(service_curves(spec.name, candidates, rtts_s, spec.slo_ms / 1e3))
+    per_service = [
+        service_curves(spec.name, service_candidates(resolution, spec), rtts_s, spec.slo_ms / 1e3)
+        for spec in resolution.services
+    ]
     curves = tuple(zip(*per_service, strict=True))
     frontiers = tuple(application_frontier(at_rtt) for at_rtt in curves)
     return Compilation(settings, resolution, curves, frontiers)

@@ -10,16 +10,23 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+import textwrap
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
+from curves.compile import service_candidates
 from curves.frontier import application_frontier
 from curves.utility import Candidate, ServiceCurve, service_curve
+
+if TYPE_CHECKING:  # the vehicle imports curves.bundle; only simulations need this module
+    from curves.bundle import Bundle
 
 
 @dataclass(frozen=True)
@@ -29,6 +36,30 @@ class Service:
     name: str
     t_slo_s: float
     candidates: tuple[Candidate, ...]
+
+
+def bundle_services(bundle: Bundle) -> tuple[Service, ...]:
+    """A bundle's services with every stored configuration as a candidate, in manifest order.
+
+    Sizes, execution times, sides and accuracies come from `configurations.parquet`, SLOs and
+    f_s from the manifest (utility = f_s(accuracy)), i.e. what the bundle's curves were
+    compiled from: at a grid RTT, `service_curve` of these gives the bundle's own curves.
+    """
+    _, resolution = bundle.resolution()
+    return tuple(
+        Service(spec.name, spec.slo_ms / 1e3, service_candidates(resolution, spec))
+        for spec in resolution.services
+    )
+
+
+def bundle_compressed(bundle: Bundle) -> Callable[[str], bool]:
+    """Whether a configuration of the bundle sends a compressed payload (its stored `codec`
+    is set and not raw: PNG or JPEG), for `factor_policies`."""
+    _, resolution = bundle.resolution()
+    compressed = frozenset(
+        c.row.config for c in resolution.configurations if c.row.codec not in (None, "raw")
+    )
+    return compressed.__contains__
 
 
 Admits = Callable[[Service, Candidate], bool]
@@ -42,6 +73,10 @@ class Policy:
     name: str
     admits: Admits
     optimal: bool
+
+
+ROW_COLUMNS = ["policy", "bandwidth_mbps", "rtt_ms", "mean_accuracy"]
+"""The keys of `SimulationRow.to_dict`, in order (the CSV header)."""
 
 
 @dataclass(frozen=True)
@@ -213,8 +248,13 @@ def gain_over_b0(
     return np.array(bandwidths), np.array(rtts), np.array(gain)
 
 
-def plot_policies(rows: Iterable[SimulationRow], path: str | os.PathLike[str]) -> None:
-    """Figure 5 / 7: mean accuracy versus total bandwidth, one line per policy (and RTT)."""
+def plot_policies(
+    rows: Iterable[SimulationRow], path: str | os.PathLike[str], provenance: str | None = None
+) -> None:
+    """Figure 5 / 7: mean accuracy versus total bandwidth, one line per policy (and RTT).
+
+    `provenance` (e.g. `Bundle.accuracy_provenance()`) is printed under the title.
+    """
     series: dict[tuple[str, float], list[SimulationRow]] = {}
     for row in rows:
         series.setdefault((row.policy, row.rtt_s), []).append(row)
@@ -231,14 +271,18 @@ def plot_policies(rows: Iterable[SimulationRow], path: str | os.PathLike[str]) -
         )
     axes.set_xlabel("total uplink bandwidth (Mbps)")
     axes.set_ylabel("mean accuracy across services (%)")
+    title = "Mean accuracy across services vs bandwidth"
     if not several_rtts and series:
-        axes.set_title(f"RTT {next(iter(series))[1] * 1e3:g} ms")
+        title += f", RTT {next(iter(series))[1] * 1e3:g} ms"
+    _titles(figure, axes, title, provenance)
     axes.legend()
     axes.grid(alpha=0.3)
     _save_atomically(figure, Path(path))
 
 
-def plot_heatmap(rows: Iterable[SimulationRow], path: str | os.PathLike[str]) -> None:
+def plot_heatmap(
+    rows: Iterable[SimulationRow], path: str | os.PathLike[str], provenance: str | None = None
+) -> None:
     """Figure 1: TURBO's gain over B0 (accuracy points) over bandwidth x RTT."""
     bandwidths, rtts, gain = gain_over_b0(rows)
     figure = Figure(figsize=(6.4, 4.0))
@@ -247,7 +291,19 @@ def plot_heatmap(rows: Iterable[SimulationRow], path: str | os.PathLike[str]) ->
     figure.colorbar(mesh, ax=axes, label="TURBO gain over B0 (accuracy points)")
     axes.set_xlabel("total uplink bandwidth (Mbps)")
     axes.set_ylabel("RTT (ms)")
+    _titles(figure, axes, "TURBO's mean accuracy gain over on-vehicle models (B0)", provenance)
     _save_atomically(figure, Path(path))
+
+
+def _titles(figure: Figure, axes: Axes, title: str, provenance: str | None) -> None:
+    """The title, and the provenance in small type between it and the axes."""
+    if provenance is None:
+        axes.set_title(title)
+        return
+    lines = textwrap.wrap(provenance, 105)
+    size = 6.5
+    axes.text(0.0, 1.015, "\n".join(lines), transform=axes.transAxes, fontsize=size, va="bottom")
+    axes.set_title(title, pad=8.0 + 1.25 * size * len(lines))
 
 
 def _save_atomically(figure: Figure, path: Path) -> None:

@@ -220,6 +220,7 @@ class _RunState:
     done: dict[str, Measurement] = field(default_factory=dict)
     weights: dict[str, dict[str, Any]] = field(default_factory=dict)  # loaded checkpoints
     stopped: str | None = None
+    partial: Measurement | None = None  # the stage a budget cut short
 
 
 def _weights_meta(stage: Stage) -> dict[str, Any] | None:
@@ -249,6 +250,7 @@ def _measure_all(
     """Measure the stages not yet done, one at a time, saving progress after each."""
     sync = device.sync() or (lambda: None)
     todo = [s for s in plan.measured if s not in state.done]
+    save(state)  # a run stopped before its first stage can still be resumed
     with _progress(len(todo) * settings.samples, progress) as bar:
         for sid in todo:
             if deadline is not None and time.perf_counter_ns() > deadline:
@@ -273,10 +275,11 @@ def _measure_all(
             del stage
             if device.is_cuda:
                 torch.cuda.empty_cache()
-            state.done[sid] = m
             if not m.complete:
                 state.stopped = "budget"
+                state.partial = m  # reported, not checkpointed: a resume measures it again
                 return
+            state.done[sid] = m
             save(state)
 
 
@@ -358,7 +361,8 @@ def run_plan(
 
     ws = Workspace(sources)
     _measure_all(plan, ws, device, settings, state, deadline=deadline, save=save, progress=progress)
-    measured = [state.done[s] for s in plan.measured if s in state.done]
+    cut = {state.partial.stage_id: state.partial} if state.partial is not None else {}
+    measured = [m for s in plan.measured if (m := state.done.get(s) or cut.get(s)) is not None]
     payload_rows, payload_samples = _payloads(plan, ws)
     ws.release()
     rows = [_stage_row(plan.jobs[m.stage_id], m, device.torch_device) for m in measured]

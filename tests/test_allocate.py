@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from curves.allocate import (
     allocate_bruteforce,
     allocate_frontier,
     allocate_ilp,
+    c_stdout_to_stderr,
 )
 from curves.frontier import application_frontier
 from curves.utility import RTOL, ServiceCurve, UtilityStep, budget_limit
@@ -172,9 +174,29 @@ def test_to_dict_shape() -> None:
             {"service": "side", "config": "side-0", "bandwidth_mbps": 0.0, "accuracy": 0.40},
             {"service": "motion", "config": "motion-1", "bandwidth_mbps": 0.8, "accuracy": 0.40},
         ],
-        "fallback": None,
-        "note": None,
     }
+    noted = allocate(CURVES, 30e6, 0.0185, note="used 20 ms").to_dict()
+    assert noted["note"] == "used 20 ms" and "fallback" not in noted
+    fallback = allocate(CURVES, math.nan, RTT).to_dict()
+    assert fallback["fallback"] == "bandwidth is NaN" and fallback["bandwidth_mbps"] is None
+
+
+def test_c_stdout_goes_to_stderr_inside_and_comes_back(capfd: pytest.CaptureFixture[str]) -> None:
+    print("before", flush=False)  # still buffered when the redirection starts
+    with c_stdout_to_stderr():
+        os.write(1, b"native banner\n")
+    print("after", flush=True)
+    os.write(1, b"native again\n")
+    out, err = capfd.readouterr()
+    assert out == "before\nafter\nnative again\n"
+    assert err == "native banner\n"
+
+
+def test_c_stdout_is_restored_when_the_solve_raises(capfd: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(RuntimeError), c_stdout_to_stderr():
+        raise RuntimeError("solver failed")
+    os.write(1, b"still stdout\n")
+    assert capfd.readouterr().out == "still stdout\n"
 
 
 def test_frontier_lookup_reuses_records_and_checks_its_curves() -> None:

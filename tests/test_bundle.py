@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
 import math
+import tempfile
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -14,11 +16,17 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from curves.allocate import allocate_bruteforce
 from curves.bundle import Bundle, InputFile, write_bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
 from curves.errors import BundleError, CurvesInputError
-from curves.tables import read_accuracy_table, read_config_table
+from curves.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
+
+# PuLP 3.3 announces that PULP_CBC_CMD goes away in PuLP 4 (needs Python 3.12; pinned <4).
+pytestmark = pytest.mark.filterwarnings("ignore:PULP_CBC_CMD is deprecated:DeprecationWarning")
 
 REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 GRID = rtt_grid(0, 160, 10)
@@ -217,3 +225,130 @@ def test_not_a_bundle(tmp_path: Path) -> None:
         Bundle.load(tmp_path / "x.zip")
     with pytest.raises(BundleError, match="no such bundle"):
         Bundle.load(tmp_path / "missing.zip")
+
+
+# --- allocation through the bundle API ----------------------------------------------------
+
+SOLVERS = ("frontier", "pulp", "highs")
+ALLOCATION_KEYS = {"bandwidth_mbps", "rtt_ms", "solver", "utility", "services"}
+
+
+def _grid_rtt(bundle: Bundle, rtt_ms: float) -> float | None:
+    i = bundle.grid_index(rtt_ms)
+    return bundle.rtt_grid_ms[i] if i < len(bundle.rtt_grid_ms) else None
+
+
+def check_solvers_agree(bundle: Bundle, bandwidth_mbps: float, rtt_ms: float) -> float:
+    """The three solvers' allocations through Bundle.allocate; returns their common utility."""
+    results = [bundle.allocate(bandwidth_mbps, rtt_ms, solver) for solver in SOLVERS]
+    used = _grid_rtt(bundle, rtt_ms)
+    for solver, result in zip(SOLVERS, results, strict=True):
+        shape = result.to_dict()
+        assert ALLOCATION_KEYS <= set(shape) <= ALLOCATION_KEYS | {"note", "fallback"}
+        assert shape["solver"] == solver
+        assert [s["service"] for s in shape["services"]] == list(bundle.services)  # type: ignore[union-attr]
+        assert result.utility == pytest.approx(results[0].utility, abs=1e-9)
+        if used is None:
+            assert result.fallback is not None and "exceeds" in result.fallback
+            continue
+        assert result.fallback is None
+        assert result.allocated_bps <= bandwidth_mbps * 1e6 * (1 + 1e-9)
+        assert (result.note is None) == (abs(used - rtt_ms) <= 1e-9)
+    return results[0].utility
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    bandwidth=st.floats(0, 3000, allow_nan=False),
+    rtt=st.one_of(st.floats(0, 170, allow_nan=False), st.sampled_from(GRID)),
+)
+def test_solvers_agree_on_the_reference_bundle(
+    bundle: Bundle, bandwidth: float, rtt: float
+) -> None:
+    check_solvers_agree(bundle, bandwidth, rtt)
+
+
+def _small_bundle(
+    directory: Path, services: list[list[tuple[float, float, float]]], grid: tuple[float, ...]
+) -> Bundle:
+    """A bundle of detection services s0, s1, ... with one vehicle and some cloud configs each
+    (megabits, ms, accuracy)."""
+    rows = []
+    accuracies = [AccuracyRow(f"s{k}", "veh", 0.3, "assumed") for k in range(len(services))]
+    for k, configs in enumerate(services):
+        rows.append(ConfigRow("detection", "veh", "m0", "vehicle", 0.0, 100.0, "p99", f"s{k}"))
+        for i, (size_mb, t_exec_ms, accuracy) in enumerate(configs):
+            config = f"c{i}"
+            rows.append(
+                ConfigRow(
+                    "detection",
+                    config,
+                    f"m{i + 1}",
+                    "cloud",
+                    size_mb * 1e6,
+                    t_exec_ms,
+                    "p99",
+                    f"s{k}",
+                )
+            )
+            accuracies.append(AccuracyRow(f"s{k}", config, accuracy, "assumed"))
+    path = directory / "small.curves.zip"
+    write_bundle(path, compile_rows(rows, accuracies, Settings(rtt_ms=grid)), [])
+    return Bundle.load(path)
+
+
+_CONFIG = st.tuples(
+    st.floats(0.01, 50.0), st.floats(1.0, 140.0), st.floats(0.0, 1.0).map(lambda a: round(a, 3))
+)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    services=st.lists(st.lists(_CONFIG, max_size=4), min_size=1, max_size=3),
+    bandwidth=st.floats(0, 2000, allow_nan=False),
+    rtt=st.floats(0, 120, allow_nan=False),
+)
+def test_random_bundles_all_solvers_and_brute_force_agree(
+    services: list[list[tuple[float, float, float]]], bandwidth: float, rtt: float
+) -> None:
+    with tempfile.TemporaryDirectory() as directory:
+        small = _small_bundle(Path(directory), services, (0.0, 25.0, 50.0, 100.0))
+    utility = check_solvers_agree(small, bandwidth, rtt)
+    used = _grid_rtt(small, rtt)
+    if used is not None:
+        brute = allocate_bruteforce(small.curves(used), bandwidth * 1e6)
+        assert utility == pytest.approx(brute.utility, abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    bandwidth=st.one_of(st.floats(), st.integers(), st.none(), st.text(max_size=3)),
+    rtt=st.one_of(st.floats(), st.integers(), st.none(), st.text(max_size=3)),
+)
+def test_allocate_answers_any_reading(bundle: Bundle, bandwidth: object, rtt: object) -> None:
+    result = bundle.allocate(bandwidth, rtt)  # type: ignore[arg-type]
+    json.dumps(result.to_dict(), allow_nan=False)
+    assert len(result.services) == len(bundle.services)
+    if result.fallback is not None:
+        assert all(c.bandwidth_bps == 0.0 for c in result.services)
+
+
+def test_accuracy_provenance_comes_from_the_bundle(bundle: Bundle) -> None:
+    text = bundle.accuracy_provenance()
+    assert text.startswith("Accuracies of 247 configurations: ")
+    assert "assumed" in text and "inherited" in text and "published" in text
+    assert "a stand-in, not the paper's Waymo accuracy" in text
+
+
+def test_resolution_round_trips(compilation: Compilation, bundle: Bundle) -> None:
+    settings_, resolution = bundle.resolution()
+    assert settings_.rtt_ms == GRID
+    assert resolution.services == compilation.resolution.services
+    # Shared rows (service None in the table) are stored per service.
+    want = compilation.resolution.configurations
+    assert [dataclasses.replace(c.row, service=c.service) for c in want] == [
+        c.row for c in resolution.configurations
+    ]
+    assert [(c.accuracy, c.accuracy_source, c.accuracy_note) for c in want] == [
+        (c.accuracy, c.accuracy_source, c.accuracy_note) for c in resolution.configurations
+    ]

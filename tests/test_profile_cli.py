@@ -131,10 +131,12 @@ def test_summary_json(tmp_path, frames_dir, capsys):
 def test_budget_stops_cleanly_and_resume_completes(tmp_path, frames_dir):
     out = tmp_path / "b.parquet"
     args = [*FAST, "--frames", str(frames_dir), "--out", str(out), "--samples", "60"]
-    assert main([*args, "--budget", "0.2"]) == 0
+    assert main([*args, "--budget", "1.0"]) == 0
     partial = storage.read_profile(out)
     assert partial.meta["status"]["complete"] is False
     assert partial.meta["status"]["stopped"] == "budget"
+    cut = [r for r in partial.stages.values() if r["op"] != "payload" and r["n"] < 60]
+    assert len(cut) <= 1  # the stage the budget interrupted is reported with what it measured
     ckpt = checkpoint_path(out)
     assert ckpt.is_file()
     finished = pq.read_table(ckpt).to_pandas()

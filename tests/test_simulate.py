@@ -7,10 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from curves.bundle import Bundle, write_bundle
+from curves.compile import Settings, compile_rows, rtt_grid
 from curves.simulate import (
     Service,
     SimulationRow,
     baseline_policies,
+    bundle_compressed,
+    bundle_services,
     factor_policies,
     gain_over_b0,
     heatmap,
@@ -20,7 +24,8 @@ from curves.simulate import (
     simulate,
     single_cloud_config,
 )
-from curves.utility import Candidate
+from curves.tables import read_accuracy_table, read_config_table
+from curves.utility import AffineWeight, Candidate, service_curve
 
 RTT = 0.020
 
@@ -163,3 +168,58 @@ def test_plots_are_written_atomically(tmp_path: Path) -> None:
     with pytest.raises(ValueError):
         plot_heatmap(rows[:1], tmp_path / "broken.png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["heat.png", "policies.png"]
+
+
+# --- from a bundle ------------------------------------------------------------------------
+
+REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory: pytest.TempPathFactory) -> Bundle:
+    rows = (
+        read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
+        + read_config_table(REFERENCE / "motion-configs.parquet").rows
+    )
+    accuracy = read_accuracy_table(REFERENCE / "reference-accuracy.csv")
+    settings = Settings(rtt_ms=rtt_grid(0, 100, 20), weights={"motion": AffineWeight(2.0, 0.1)})
+    path = tmp_path_factory.mktemp("sim") / "ref.curves.zip"
+    write_bundle(path, compile_rows(rows, accuracy, settings), [])
+    return Bundle.load(path)
+
+
+def test_bundle_services_give_the_bundles_curves(bundle: Bundle) -> None:
+    services = bundle_services(bundle)
+    assert [s.name for s in services] == list(bundle.services)
+    assert [s.t_slo_s for s in services] == [0.150] * 5 + [0.250]
+    for rtt_ms in bundle.rtt_grid_ms:
+        got = [service_curve(s.name, s.candidates, rtt_ms / 1e3, s.t_slo_s) for s in services]
+        assert tuple(got) == bundle.curves(rtt_ms)
+
+
+def test_turbo_is_the_bundles_allocation(bundle: Bundle) -> None:
+    # With f_s not the identity for motion, TURBO maximises utility, and reports its accuracy.
+    bandwidths = [0.0, 30.0, 150.0, 700.0]
+    rows = simulate(
+        bundle_services(bundle), baseline_policies()[3:], [b * 1e6 for b in bandwidths], [0.04]
+    )
+    for row, bandwidth in zip(rows, bandwidths, strict=True):
+        allocation = bundle.allocate(bandwidth, 40)
+        accuracy = [c.accuracy for c in allocation.services]
+        assert row.mean_accuracy == pytest.approx(float(np.mean(accuracy)), abs=1e-12)
+
+
+def test_bundle_compressed_reads_the_codec(bundle: Bundle) -> None:
+    compressed = bundle_compressed(bundle)
+    assert compressed("ed4-input-jpeg90") and compressed("ed2-image-png")
+    assert not any(map(compressed, ("ed4-image-raw", "ed1-vehicle", "mtr-tracks-raw", "x")))
+
+
+def test_figures_carry_the_bundles_provenance(bundle: Bundle, tmp_path: Path) -> None:
+    services = bundle_services(bundle)
+    rows = simulate(services, factor_policies(bundle_compressed(bundle)), [0.0, 1e9], [0.02])
+    plot_policies(rows, tmp_path / "f.svg", bundle.accuracy_provenance())
+    svg = (tmp_path / "f.svg").read_text()
+    assert "stand-in" in svg and "total uplink bandwidth (Mbps)" in svg
+    plot_heatmap(heatmap(services, [0.0, 1e9], [0.0, 0.02]), tmp_path / "h.png", "x")
+    assert (tmp_path / "h.png").read_bytes().startswith(b"\x89PNG")
