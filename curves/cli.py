@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
-import re
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -21,19 +19,18 @@ from typing import Any, NoReturn
 from curves.allocate import SOLVERS
 from curves.build import build
 from curves.bundle import Bundle
-from curves.compile import DEFAULT_SLO_MS, Settings, rtt_grid
+from curves.compile import DEFAULT_SLO_MS, Settings
 from curves.errors import BundleError, CurvesInputError
 from curves.profiles import STATISTICS
 from curves.tables import (
     import_turbo_csv,
     write_config_table,
 )
+from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
 from curves.utility import AffineWeight
 from profiler.storage import ProfileFormatError, atomic_output
 
 PROG = "turbo-curves"
-_UNITS_MS = {"ms": 1.0, "s": 1e3, "us": 1e-3}
-_DURATION = re.compile(r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*(ms|s|us)?\s*$")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -41,29 +38,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{PROG}: error: {message}\n")
-
-
-def parse_duration_ms(text: str) -> float:
-    """'150ms', '0.15s', '150' (ms) -> milliseconds."""
-    match = _DURATION.match(text)
-    if match is None:
-        raise CurvesInputError(f"{text!r} is not a duration (e.g. 150ms, 0.15s)")
-    return float(match[1]) * _UNITS_MS[match[2] or "ms"]
-
-
-def parse_rtt_grid(text: str) -> tuple[float, ...]:
-    """'start:stop:step' (ms, stop inclusive) or a single RTT."""
-    parts = text.split(":")
-    if len(parts) not in (1, 3):
-        raise CurvesInputError(f"RTT grid {text!r} is not start:stop:step")
-    values = (
-        [parse_duration_ms(p) for p in parts]
-        if len(parts) == 3
-        else [parse_duration_ms(text)] * 2 + [1.0]
-    )
-    if values[0] < 0.0:
-        raise CurvesInputError(f"RTT grid {text!r} starts below 0 ms")
-    return rtt_grid(values[0], values[1], values[2])
 
 
 def _key_value(text: str, what: str) -> tuple[str, str]:
@@ -108,7 +82,7 @@ def _print_warnings(warnings: Sequence[str]) -> None:
 def cmd_build(args: argparse.Namespace) -> int:
     settings = Settings(
         slo_ms=parse_slo(args.slo),
-        rtt_ms=parse_rtt_grid(args.rtt),
+        rtt_ms=parse_range(args.rtt, parse_duration_ms, "--rtt", "ms"),
         weights=parse_weights(args.weight),
         statistic=args.statistic,
         strict=args.strict,
@@ -164,7 +138,7 @@ def _note_grid(bundle: Bundle, rtt_ms: float) -> None:
 
 def cmd_show(args: argparse.Namespace) -> int:
     bundle = Bundle.load(args.bundle)
-    rtt = parse_duration_ms(args.rtt)
+    rtt = parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms")
     shown = bundle.show(rtt)
     _note_grid(bundle, rtt)
     if args.json:
@@ -205,7 +179,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     if fmt not in fig.canvas.get_supported_filetypes():
         raise CurvesInputError(f"{args.output}: unknown image format {fmt!r}")
     bundle = Bundle.load(args.bundle)
-    rtt = parse_duration_ms(args.rtt)
+    rtt = parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms")
     curves = bundle.curves(rtt)
     _note_grid(bundle, rtt)
     top = max(step.bandwidth_mbps for curve in curves for step in curve.steps)
@@ -317,73 +291,6 @@ def _add_inspect(sub: Any) -> None:
 
 
 # --- allocate and simulate ------------------------------------------------------------------
-
-_UNITS_MBPS = {
-    "bps": 1e-6,
-    "bit/s": 1e-6,
-    "kbps": 1e-3,
-    "Kbps": 1e-3,
-    "kbit/s": 1e-3,
-    "Mbps": 1.0,
-    "Mbit/s": 1.0,
-    "Gbps": 1e3,
-    "Gbit/s": 1e3,
-}
-_BANDWIDTH = re.compile(
-    r"^\s*([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*("
-    + "|".join(re.escape(u) for u in _UNITS_MBPS)
-    + r")?\s*$"
-)
-MAX_RANGE_POINTS = 1_000_000
-"""The most values a START:STOP:STEP option may expand to."""
-
-
-def parse_bandwidth_mbps(text: str) -> float:
-    """'150', '150Mbps', '1.5Gbps', '800kbps', '2e8bps' (bits, not bytes) -> Mbps."""
-    match = _BANDWIDTH.match(text)
-    if match is None:
-        raise CurvesInputError(f"{text!r} is not a bandwidth (e.g. 150, 150Mbps, 1.5Gbps)")
-    return float(match[1]) * _UNITS_MBPS[match[2] or "Mbps"]
-
-
-def _parse_part(text: str, parse: Callable[[str], float], what: str) -> float:
-    try:
-        return parse(text)
-    except CurvesInputError as exc:
-        raise CurvesInputError(f"{what}: {exc}") from None
-
-
-def parse_reading(text: str, parse: Callable[[str], float], what: str, unit: str) -> float:
-    """One finite, non-negative value of `what` (the CLI refuses what the API falls back on)."""
-    value = _parse_part(text, parse, what)
-    if not math.isfinite(value):
-        raise CurvesInputError(f"{what} {text!r} is not a finite number")
-    if value < 0.0:
-        raise CurvesInputError(f"{what} {text!r} is negative ({value:g} {unit})")
-    return value
-
-
-def parse_range(
-    text: str, parse: Callable[[str], float], what: str, unit: str
-) -> tuple[float, ...]:
-    """'START:STOP:STEP' (stop inclusive, each part with an optional unit) or one value."""
-    parts = text.split(":")
-    if len(parts) == 1:
-        return (parse_reading(text, parse, what, unit),)
-    if len(parts) != 3:
-        raise CurvesInputError(f"{what} {text!r} is neither a value nor START:STOP:STEP")
-    start, stop, step = (_parse_part(p, parse, what) for p in parts)
-    if not all(math.isfinite(v) for v in (start, stop, step)):
-        raise CurvesInputError(f"{what} {text!r}: bounds and step must be finite")
-    if start < 0.0:
-        raise CurvesInputError(f"{what} {text!r} starts below 0 {unit}")
-    if step <= 0.0:
-        raise CurvesInputError(f"{what} {text!r}: step must be positive")
-    if stop < start:
-        raise CurvesInputError(f"{what} {text!r} is empty (stop below start)")
-    if (stop - start) / step >= MAX_RANGE_POINTS:
-        raise CurvesInputError(f"{what} {text!r} has more than {MAX_RANGE_POINTS:,} points")
-    return rtt_grid(start, stop, step)
 
 
 def _verified(path: Path) -> Bundle:

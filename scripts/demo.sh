@@ -2,7 +2,8 @@
 # The main job on the built-in defaults: set up .venv; profile this machine's CPU as the vehicle
 # on the built-in sample frames; build a utility-curve bundle from that profile, the published
 # cloud reference (or a measured H100 profile in artifacts/profiles/ when there is one) and the
-# reference accuracy table; verify it; show the curves at 20 ms RTT and plot them.
+# reference accuracy table; verify it; show and plot the curves at 20 ms RTT; allocate 150 Mbps;
+# simulate the paper's policies (B0, B1, B2, TURBO) over 0-1000 Mbps.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -22,3 +23,6 @@ fi
 .venv/bin/turbo-curves verify "$OUT/demo.curves.zip"
 .venv/bin/turbo-curves show "$OUT/demo.curves.zip" --rtt 20
 .venv/bin/turbo-curves plot "$OUT/demo.curves.zip" --rtt 20 -o "$OUT/curves-rtt20.png"
+.venv/bin/turbo-curves allocate "$OUT/demo.curves.zip" --bandwidth 150Mbps --rtt 20ms
+.venv/bin/turbo-curves simulate "$OUT/demo.curves.zip" --bandwidth 0:1000:5 --rtt 20 \
+    -o "$OUT/simulate-rtt20.png" --csv > "$OUT/simulate-rtt20.csv"

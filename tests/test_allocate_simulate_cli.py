@@ -13,9 +13,10 @@ from pathlib import Path
 import pytest
 
 from curves.bundle import Bundle, write_bundle
-from curves.cli import main, parse_bandwidth_mbps, parse_range
+from curves.cli import main
 from curves.compile import Settings, compile_rows, rtt_grid
 from curves.tables import read_accuracy_table, read_config_table
+from curves.units import parse_bandwidth_mbps, parse_range
 
 pytestmark = pytest.mark.filterwarnings("ignore:PULP_CBC_CMD is deprecated:DeprecationWarning")
 

@@ -147,7 +147,7 @@ def _duplicate_accuracy(tmp_path: Path) -> Path:
         ("slo-garbage", "is not a duration"),
         ("rtt-negative", "starts below 0 ms"),
         ("rtt-empty", "is empty"),
-        ("rtt-malformed", "not start:stop:step"),
+        ("rtt-malformed", "neither a value nor START:STOP:STEP"),
         ("weight", "--weight 'front=-1'"),
         ("weight-service", "unknown service rear"),
         ("no-config", "give --config-table"),
