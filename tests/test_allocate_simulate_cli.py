@@ -15,12 +15,13 @@ import pytest
 from curves.bundle import Bundle, write_bundle
 from curves.cli import main
 from curves.compile import Settings, compile_rows, rtt_grid
-from curves.tables import read_accuracy_table, read_config_table
+from curves.tables import AccuracyRow, ConfigRow
 from curves.units import parse_bandwidth_mbps, parse_range
+
+ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 
 pytestmark = pytest.mark.filterwarnings("ignore:PULP_CBC_CMD is deprecated:DeprecationWarning")
 
-REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 ALLOCATION_KEYS = {"bandwidth_mbps", "rtt_ms", "solver", "utility", "services"}
 ROW_KEYS = ["policy", "bandwidth_mbps", "rtt_ms", "mean_accuracy"]
 
@@ -32,12 +33,8 @@ def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
 
 
 @pytest.fixture(scope="module")
-def bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    rows = (
-        read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
-        + read_config_table(REFERENCE / "motion-configs.parquet").rows
-    )
-    accuracy = read_accuracy_table(REFERENCE / "reference-accuracy.csv")
+def bundle(tmp_path_factory: pytest.TempPathFactory, reference_tables: ReferenceTables) -> Path:
+    rows, accuracy = reference_tables
     path = tmp_path_factory.mktemp("cli") / "ref.curves.zip"
     write_bundle(path, compile_rows(rows, accuracy, Settings(rtt_ms=rtt_grid(0, 100, 10))), [])
     return path

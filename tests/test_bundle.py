@@ -23,22 +23,19 @@ from curves.allocate import allocate_bruteforce
 from curves.bundle import Bundle, InputFile, write_bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
 from curves.errors import BundleError, CurvesInputError
-from curves.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
+from curves.tables import AccuracyRow, ConfigRow
+
+ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 
 # PuLP 3.3 announces that PULP_CBC_CMD goes away in PuLP 4 (needs Python 3.12; pinned <4).
 pytestmark = pytest.mark.filterwarnings("ignore:PULP_CBC_CMD is deprecated:DeprecationWarning")
 
-REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 GRID = rtt_grid(0, 160, 10)
 
 
 @pytest.fixture(scope="module")
-def compilation() -> Compilation:
-    rows = (
-        read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
-        + read_config_table(REFERENCE / "motion-configs.parquet").rows
-    )
-    accuracies = read_accuracy_table(REFERENCE / "reference-accuracy.csv")
+def compilation(reference_tables: ReferenceTables) -> Compilation:
+    rows, accuracies = reference_tables
     return compile_rows(rows, accuracies, Settings(rtt_ms=GRID))
 
 

@@ -24,8 +24,10 @@ from curves.simulate import (
     simulate,
     single_cloud_config,
 )
-from curves.tables import read_accuracy_table, read_config_table
+from curves.tables import AccuracyRow, ConfigRow
 from curves.utility import AffineWeight, Candidate, service_curve
+
+ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 
 RTT = 0.020
 
@@ -172,16 +174,10 @@ def test_plots_are_written_atomically(tmp_path: Path) -> None:
 
 # --- from a bundle ------------------------------------------------------------------------
 
-REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
-
 
 @pytest.fixture(scope="module")
-def bundle(tmp_path_factory: pytest.TempPathFactory) -> Bundle:
-    rows = (
-        read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
-        + read_config_table(REFERENCE / "motion-configs.parquet").rows
-    )
-    accuracy = read_accuracy_table(REFERENCE / "reference-accuracy.csv")
+def bundle(tmp_path_factory: pytest.TempPathFactory, reference_tables: ReferenceTables) -> Bundle:
+    rows, accuracy = reference_tables
     settings = Settings(rtt_ms=rtt_grid(0, 100, 20), weights={"motion": AffineWeight(2.0, 0.1)})
     path = tmp_path_factory.mktemp("sim") / "ref.curves.zip"
     write_bundle(path, compile_rows(rows, accuracy, settings), [])
