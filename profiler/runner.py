@@ -365,7 +365,15 @@ def run_plan(
     measured = [m for s in plan.measured if (m := state.done.get(s) or cut.get(s)) is not None]
     payload_rows, payload_samples = _payloads(plan, ws)
     ws.release()
-    rows = [_stage_row(plan.jobs[m.stage_id], m, device.torch_device) for m in measured]
+    # Only inference runs on the accelerator; image work runs on the host's CPU.
+    rows = [
+        _stage_row(
+            plan.jobs[m.stage_id],
+            m,
+            device.torch_device if plan.jobs[m.stage_id].spec.op == "infer" else "cpu",
+        )
+        for m in measured
+    ]
     samples = pa.concat_tables([_measurements_table(measured), payload_samples])
     executed, naive = plan.executions(settings.samples, settings.warmup)
     env = environment()
