@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 from importlib import metadata
 from typing import Any
 
+import cv2
 import torch
 
 DEVICE_CLASSES = ("cpu", "cuda", "orin", "h100")
@@ -115,6 +116,7 @@ def environment() -> dict[str, Any]:
         "cpu": _cpu_model(),
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
+        "opencv_threads": cv2.getNumThreads(),
         "os": platform.platform(),
         "python": platform.python_version(),
         "cudnn": torch.backends.cudnn.version() if torch.cuda.is_available() else None,
