@@ -6,5 +6,5 @@ PY=${PYTHON:-python3.11}
 if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
 fi
-.venv/bin/python -m pip install --quiet --disable-pip-version-check \
+.venv/bin/python -m pip install -qq --disable-pip-version-check \
     -c constraints.txt -e '.[dev]'
