@@ -405,7 +405,11 @@ def _per_service(
     if missing:
         given = ", ".join(f"{s}={f}" for s, f in pairs)
         raise FrameError(f"--frames names no folder for service(s) {', '.join(missing)}: {given}")
-    return {
-        service: load_directory(folders[service], service, max_frames=max_frames)
-        for service in services
-    }
+    # Services given the same folder share one FrameSet (named after its first service), so
+    # their stages are measured once, as with the built-in set.
+    loaded: dict[Path, FrameSet] = {}
+    for service in services:
+        key = Path(folders[service]).resolve()
+        if key not in loaded:
+            loaded[key] = load_directory(folders[service], service, max_frames=max_frames)
+    return {service: loaded[Path(folders[service]).resolve()] for service in services}

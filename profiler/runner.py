@@ -59,8 +59,9 @@ class ProfileRun:
 
 
 def checkpoint_path(out: str | Path) -> Path:
+    """`x.parquet`'s resume checkpoint is `x.checkpoint.parquet`, beside it."""
     p = Path(out)
-    return p.with_name(f"{p.name}.checkpoint.parquet")
+    return p.with_name(f"{p.name.removesuffix('.parquet')}.checkpoint.parquet")
 
 
 def _source_frames(plan: Plan, frame_sets: Mapping[str, FrameSet]) -> dict[str, FrameSet]:

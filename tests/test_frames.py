@@ -340,6 +340,14 @@ def test_resolve_per_service_folders(tmp_path: Path) -> None:
         resolve_frames(["front=/nowhere", spec[1]], SMALL)
 
 
+def test_services_naming_the_same_folder_share_one_set(tmp_path: Path) -> None:
+    _write(tmp_path / "0.png", _solid(4, 6, (9, 9, 9)))
+    sets = resolve_frames([f"{service}={tmp_path}" for service in SMALL], SMALL)
+    first = next(iter(SMALL))
+    assert all(fs is sets[first] for fs in sets.values())
+    assert sets[first].name == first
+
+
 def test_resolve_bad_specs(tmp_path: Path) -> None:
     with pytest.raises(FrameError, match="give one DIR"):
         resolve_frames([str(tmp_path), str(tmp_path)], SMALL)
