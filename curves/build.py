@@ -4,7 +4,7 @@ resolve accuracies, compile, and write the bundle."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from curves.bundle import InputFile, write_bundle
@@ -38,9 +38,12 @@ def gather_rows(
     row covers it.
     """
     rows: list[ConfigRow] = []
+    origins: list[str] = []
     inputs: list[InputFile] = []
     for path in config_tables:
-        rows += read_config_table(path).rows
+        table_rows = read_config_table(path).rows
+        rows += table_rows
+        origins += [str(path)] * len(table_rows)
         inputs.append(_input("config-table", path))
     warnings: list[str] = []
     if vehicle_profile or cloud_profile:
@@ -53,6 +56,8 @@ def gather_rows(
             raise CurvesInputError(f"stages missing: {'; '.join(missing)}")
         warnings += [f"left out {m}" for m in missing]
         rows += measured.table.rows
+        given = [str(p) for p in (vehicle_profile, cloud_profile) if p is not None]
+        origins += [f"profiles {' + '.join(given)}"] * len(measured.table.rows)
         inputs += [
             _input(f"{side}-profile", p)
             for side, p in (("vehicle", vehicle_profile), ("cloud", cloud_profile))
@@ -60,7 +65,25 @@ def gather_rows(
         ]
     if not rows and not inputs:
         raise CurvesInputError("give --config-table or --vehicle-profile/--cloud-profile")
+    _refuse_duplicates(rows, origins)
     return rows, inputs, warnings
+
+
+def _refuse_duplicates(rows: Sequence[ConfigRow], origins: Sequence[str]) -> None:
+    """The same (service, configuration) from two inputs (one table given twice, or a profile
+    and a table row for that service) is ambiguous. A service-less row and a row for a service
+    are not duplicates: the service's row replaces the other for that service."""
+    seen: dict[tuple[str | None, str], str] = {}
+    duplicates: list[str] = []
+    for row, origin in zip(rows, origins, strict=True):
+        key = (row.service, row.config)
+        if key in seen:
+            duplicates.append(f"{row.key_name}: given by two inputs ({seen[key]}, {origin})")
+        else:
+            seen[key] = origin
+    if duplicates:
+        more = f" (and {len(duplicates) - 1} more)" if len(duplicates) > 1 else ""
+        raise CurvesInputError(duplicates[0] + more)
 
 
 def build(
@@ -78,5 +101,10 @@ def build(
     accuracies = read_accuracy_table(accuracy)
     inputs.append(_input("accuracy-table", accuracy))
     compilation = compile_rows(rows, accuracies, settings)
+    # The manifest records everything the build warned about, the profiles' too.
+    resolution = replace(
+        compilation.resolution, warnings=(*warnings, *compilation.resolution.warnings)
+    )
+    compilation = replace(compilation, resolution=resolution)
     write_bundle(output, compilation, inputs)
-    return BuildResult(compilation, (*warnings, *compilation.resolution.warnings))
+    return BuildResult(compilation, resolution.warnings)

@@ -34,7 +34,8 @@ from curves.compile import (
 )
 from curves.errors import BundleError, CurvesInputError
 from curves.frontier import ApplicationFrontier
-from curves.tables import CONFIG_SCHEMA, ConfigRow, header
+from curves.profiles import STATISTICS
+from curves.tables import ACCURACY_SOURCES, CONFIG_SCHEMA, INHERITED, ConfigRow, header
 from curves.utility import AffineWeight, ServiceCurve, UtilityStep
 from profiler.storage import ProfileFormatError, atomic_output, check_schema_version
 
@@ -47,6 +48,10 @@ _REL_TOL = 1e-9
 """verify's tolerance between stored and recomputed floats (Parquet stores them exactly)."""
 _INHERITED_NOTE = re.compile(r"^from \S+ \(\w+\)(?:: )?")
 """The prefix curves.compile.resolve gives the note of an inherited accuracy."""
+_INHERITED_FROM = re.compile(r"^from (?P<service>[^/\s]+)/(?P<config>\S+) \((?P<source>\w+)\)")
+"""The row an inherited accuracy's note names: service, configuration or model, source."""
+_MALFORMED = (AttributeError, IndexError, KeyError, TypeError, ValueError)
+"""What reading malformed manifest values or tables raises (a list where an object belongs)."""
 
 CONFIGURATIONS_SCHEMA = pa.schema(
     [
@@ -245,22 +250,71 @@ def _read_members(path: Path) -> tuple[dict[str, Any], dict[str, pa.Table]]:
         check_schema_version(str(path), manifest.get("schema_version"), SCHEMA_VERSION)
     except ProfileFormatError as exc:
         raise BundleError(str(exc)) from None
-    recorded = manifest.get("members", {})
-    if set(recorded) != set(MEMBERS) or set(blobs) != set(MEMBERS):
-        raise BundleError(
-            f"{path}: members {sorted(blobs)} do not match the manifest's {sorted(recorded)}"
-        )
-    tables = {}
-    for name, schema in MEMBERS.items():
+    recorded = manifest.get("members")
+    if not isinstance(recorded, dict) or not all(isinstance(v, dict) for v in recorded.values()):
+        raise BundleError(f"{path}: manifest members is not an object of member objects")
+    _check_member_names(path, manifest, set(recorded), set(blobs))
+    for name in sorted(recorded):
         if hashlib.sha256(blobs[name]).hexdigest() != recorded[name].get("sha256"):
             raise BundleError(f"{path}: {name} does not match its SHA-256 in the manifest")
+    tables = {}
+    for name, schema in MEMBERS.items():
         strings = [f.name for f in schema if f.type == pa.string()]
-        table = pq.read_table(pa.BufferReader(blobs[name]), read_dictionary=strings)
+        try:
+            table = pq.read_table(pa.BufferReader(blobs[name]), read_dictionary=strings)
+        except (OSError, pa.ArrowException) as exc:
+            raise BundleError(f"{path}: {name} is not a readable Parquet table ({exc})") from None
         missing = [c for c in schema.names if c not in table.column_names]
         if missing:
             raise BundleError(f"{path}: {name} lacks columns {', '.join(missing)}")
+        for field_ in schema:
+            found = table.schema.field(field_.name).type
+            if not _same_type(found, field_.type):
+                raise BundleError(
+                    f"{path}: {name} column {field_.name} is {found}, not {field_.type}"
+                )
+        if recorded[name].get("rows") != table.num_rows:
+            raise BundleError(
+                f"{path}: {name} has {table.num_rows} rows, the manifest records "
+                f"{recorded[name].get('rows')!r}"
+            )
         tables[name] = table
     return manifest, tables
+
+
+def _same_type(found: pa.DataType, want: pa.DataType) -> bool:
+    """A column's type is the schema's: strings may be dictionary-encoded (as read here), and a
+    list's item field may have another name or nullability (other writers' conventions)."""
+    if pa.types.is_dictionary(found):
+        found = found.value_type
+    if pa.types.is_list(found) and pa.types.is_list(want):
+        return bool(found.value_type == want.value_type)
+    return bool(found == want)
+
+
+def _minor(version: object) -> int | None:
+    """The minor version of a semver string, None when it has none."""
+    parts = str(version).split(".")
+    return int(parts[1]) if len(parts) > 1 and parts[1].isdigit() else None
+
+
+def _check_member_names(
+    path: Path, manifest: Mapping[str, Any], recorded: set[str], present: set[str]
+) -> None:
+    """The four members, each recorded in the manifest. Members this reader does not know are
+    allowed only in a bundle of a newer minor version (a 1.x reader reads any 1.y): their
+    digests are checked, their contents ignored."""
+    if recorded != present or not set(MEMBERS) <= present:
+        raise BundleError(
+            f"{path}: members {sorted(present)} do not match the manifest's {sorted(recorded)}"
+        )
+    unknown = sorted(present - set(MEMBERS))
+    found, ours = _minor(manifest.get("schema_version")), _minor(SCHEMA_VERSION)
+    if unknown and not (found is not None and ours is not None and found > ours):
+        raise BundleError(
+            f"{path}: unknown members {', '.join(unknown)} in a bundle of schema "
+            f"{manifest.get('schema_version')} (only a newer minor version may add members)"
+        )
 
 
 def _pylist(column: pa.ChunkedArray) -> list[Any]:
@@ -328,17 +382,32 @@ def _rebuild_curves(
 def _rebuild_frontiers(
     services: Sequence[str], grid: Sequence[float], table: pa.Table
 ) -> tuple[ApplicationFrontier, ...]:
+    """One frontier per grid RTT: rows grouped by exact grid RTT, in grid order, numbered
+    0, 1, ... within each group, one choice per service."""
     rtt = table["rtt_ms"].to_numpy()
     bandwidth = table["bandwidth_bps"].to_numpy()
     utility = table["utility"].to_numpy()
-    choice = table["choice"].combine_chunks().flatten().to_numpy().reshape(-1, len(services))
-    bounds = [*np.searchsorted(rtt, grid, side="left").tolist(), len(rtt)]
-    if (np.diff(rtt) < 0).any() or choice.shape[0] != len(rtt):
-        raise BundleError("frontier rows are not grouped by RTT, one choice per service")
-    return tuple(
-        ApplicationFrontier(bandwidth[a:b], utility[a:b], choice[a:b], tuple(services))
-        for a, b in itertools.pairwise(bounds)
-    )
+    points = table["point"].to_numpy()
+    flat = table["choice"].combine_chunks()
+    lengths = flat.value_lengths().to_numpy(zero_copy_only=False)
+    if len(lengths) and (lengths != len(services)).any():
+        raise BundleError("frontier rows do not have one choice per service")
+    choice = flat.flatten().to_numpy().reshape(-1, len(services))
+    grid_array = np.asarray(grid)
+    index = np.searchsorted(grid_array, rtt)
+    if (index >= len(grid)).any() or not np.array_equal(grid_array[index], rtt):
+        raise BundleError("frontier rows at an RTT that is not on the grid")
+    if (np.diff(index) < 0).any():
+        raise BundleError("frontier rows are not grouped by RTT in grid order")
+    bounds = np.searchsorted(index, np.arange(len(grid) + 1)).tolist()
+    frontiers = []
+    for at, (a, b) in zip(grid, itertools.pairwise(bounds), strict=True):
+        if not np.array_equal(points[a:b], np.arange(b - a)):
+            raise BundleError(f"frontier points at {at:g} ms are not numbered 0, 1, ...")
+        frontiers.append(
+            ApplicationFrontier(bandwidth[a:b], utility[a:b], choice[a:b], tuple(services))
+        )
+    return tuple(frontiers)
 
 
 def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec, ...]]:
@@ -414,13 +483,13 @@ class Bundle:
                 services, grid, tables["steps.parquet"], tables["dropped.parquet"]
             )
             frontiers = _rebuild_frontiers(services, grid, tables["frontier.parquet"])
-            if len(frontiers) != len(grid):
-                raise BundleError("frontier RTTs do not match the grid")
-            for frontier, at_rtt in zip(frontiers, curves, strict=True):
+            for rtt, frontier, at_rtt in zip(grid, frontiers, curves, strict=True):
+                if (frontier.choice >= [len(c.steps) for c in at_rtt]).any():
+                    raise BundleError(f"frontier at {rtt:g} ms chooses a step that is not there")
                 allocate(at_rtt, 0.0, at_rtt[0].rtt_s, frontier=frontier)  # materialise points
         except BundleError as exc:
             raise BundleError(f"{file}: {exc}") from None
-        except (KeyError, TypeError, ValueError) as exc:
+        except (*_MALFORMED, pa.ArrowException) as exc:
             raise BundleError(f"{file}: inconsistent bundle ({exc})") from None
         return cls(
             str(file),
@@ -487,7 +556,7 @@ class Bundle:
         try:
             settings, specs = _settings(self.manifest)
             configs = _service_configs(self.configurations)
-        except (CurvesInputError, KeyError, TypeError, ValueError) as exc:
+        except (CurvesInputError, *_MALFORMED) as exc:
             raise BundleError(f"{self.path}: cannot read the stored settings ({exc})") from None
         return settings, Resolution(specs, configs, (), ())
 
@@ -513,9 +582,10 @@ class Bundle:
         compare with what is stored; raises BundleError naming the first difference."""
         settings, resolution = self.resolution()
         specs = resolution.services
+        self._check_provenance(settings, resolution)
         try:
             expected = compile_curves(resolution, settings)
-        except (CurvesInputError, KeyError, TypeError, ValueError) as exc:
+        except (CurvesInputError, *_MALFORMED) as exc:
             raise BundleError(f"{self.path}: cannot recompute the curves ({exc})") from None
         for spec in specs:
             if settings.slo_ms.get(spec.task) != spec.slo_ms:
@@ -528,6 +598,7 @@ class Bundle:
                     [s.config for s in w.steps] == [s.config for s in g.steps]
                     and _same(_column(w, "bandwidth_bps"), _column(g, "bandwidth_bps"))
                     and _same(_column(w, "utility"), _column(g, "utility"))
+                    and _same(_column(w, "accuracy"), _column(g, "accuracy"))
                     and sorted(w.dropped) == sorted(g.dropped)
                 ):
                     raise BundleError(
@@ -543,6 +614,52 @@ class Bundle:
             ):
                 raise BundleError(f"{self.path}: application frontier at {rtt:g} ms is not exact")
         self._check_choices()
+
+    def _check_provenance(self, settings: Settings, resolution: Resolution) -> None:
+        """The configurations' services, statistics and accuracy sources agree with the
+        manifest and with each other: an inherited accuracy is the one of the row its note
+        names (a configuration of the service, or its model, which all inheritors share)."""
+        if settings.statistic not in STATISTICS:
+            raise BundleError(f"{self.path}: unknown statistic {settings.statistic!r}")
+        names = {spec.name for spec in resolution.services}
+        sources = (*ACCURACY_SOURCES, INHERITED)
+        by_key = {(c.service, c.row.config): c for c in resolution.configurations}
+        model_rows: dict[tuple[str, str], float] = {}
+        for c in resolution.configurations:
+            where = f"{self.path}: configuration {c.service}/{c.row.config}"
+            if c.service not in names:
+                raise BundleError(f"{where}: service {c.service} is not in the manifest")
+            if c.row.statistic != settings.statistic:
+                raise BundleError(
+                    f"{where}: statistic {c.row.statistic}, the manifest's is {settings.statistic}"
+                )
+            if c.accuracy_source not in sources:
+                raise BundleError(
+                    f"{where}: accuracy_source {c.accuracy_source!r} is not one of "
+                    f"{', '.join(sources)}"
+                )
+            if c.accuracy_source != INHERITED:
+                continue
+            named = _INHERITED_FROM.match(c.accuracy_note or "")
+            if named is None or named["service"] != c.service or not c.row.lossless:
+                raise BundleError(f"{where}: inherited accuracy without a lossless source row")
+            row = by_key.get((c.service, named["config"]))
+            if row is None and named["config"] == c.row.model:
+                value = model_rows.setdefault((c.service, c.row.model), c.accuracy)
+                consistent = value == c.accuracy and named["source"] in ACCURACY_SOURCES
+            else:
+                consistent = (
+                    row is not None
+                    and row.row.model == c.row.model
+                    and row.accuracy_source == named["source"]
+                    and row.accuracy_source != INHERITED
+                    and row.accuracy == c.accuracy
+                )
+            if not consistent:
+                raise BundleError(
+                    f"{where}: inherited accuracy {c.accuracy:g} is not that of "
+                    f"{c.service}/{named['config']}, the row its note names"
+                )
 
     def _check_choices(self) -> None:
         """Each frontier point's bandwidth and utility are the sums of the steps it chooses."""

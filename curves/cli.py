@@ -21,6 +21,7 @@ from curves.build import build
 from curves.bundle import Bundle
 from curves.compile import DEFAULT_SLO_MS, Settings
 from curves.errors import BundleError, CurvesInputError
+from curves.plot import XSCALES, figure_format, plot_service_curves
 from curves.profiles import STATISTICS
 from curves.tables import (
     import_turbo_csv,
@@ -136,9 +137,17 @@ def _note_grid(bundle: Bundle, rtt_ms: float) -> None:
         )
 
 
+def _verified(path: Path) -> Bundle:
+    """Load and verify: a bundle whose curves do not follow from its configurations is bad
+    input (exit 2) for every command but `verify` (exit 1), not a wrong answer."""
+    bundle = Bundle.load(path)
+    bundle.verify()
+    return bundle
+
+
 def cmd_show(args: argparse.Namespace) -> int:
-    bundle = Bundle.load(args.bundle)
     rtt = parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms")
+    bundle = _verified(args.bundle)
     shown = bundle.show(rtt)
     _note_grid(bundle, rtt)
     if args.json:
@@ -159,7 +168,7 @@ def cmd_show(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     if not args.json:
         raise CurvesInputError("export needs --json (the only export format)")
-    text = json.dumps(Bundle.load(args.bundle).export(), allow_nan=False)
+    text = json.dumps(_verified(args.bundle).export(), allow_nan=False)
     if args.output is None:
         print(text)
         return 0
@@ -169,37 +178,11 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    fmt = args.output.suffix.lstrip(".").lower()
-    if fmt not in fig.canvas.get_supported_filetypes():
-        raise CurvesInputError(f"{args.output}: unknown image format {fmt!r}")
-    bundle = Bundle.load(args.bundle)
+    figure_format(args.output)
     rtt = parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms")
-    curves = bundle.curves(rtt)
+    bundle = _verified(args.bundle)
     _note_grid(bundle, rtt)
-    top = max(step.bandwidth_mbps for curve in curves for step in curve.steps)
-    right = max(top * 1.15, 1.0)
-    for curve in curves:
-        x = [step.bandwidth_mbps for step in curve.steps] + [right]
-        y = [step.utility for step in curve.steps]
-        ax.step(x, [*y, y[-1]], where="post", label=curve.service, alpha=0.8)
-    ax.set_xlim(0, right)
-    if args.xscale == "symlog":  # steps span 1 Mbps (motion) to Gbps (raw images)
-        ax.set_xscale("symlog", linthresh=1.0)
-    ax.set_xlabel("bandwidth allocated to the service [Mbps]")
-    ax.set_ylabel("service utility $f_s(U_s)$")
-    ax.set_title(f"Service utility curves at RTT {bundle.show(rtt)['rtt_ms']:g} ms")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
-    fig.tight_layout()
-    with atomic_output(args.output) as tmp:
-        fig.savefig(tmp, format=fmt, dpi=150)
-    plt.close(fig)
+    plot_service_curves(bundle, rtt, args.output, args.xscale)
     print(f"wrote {args.output}")
     return 0
 
@@ -283,7 +266,7 @@ def _add_inspect(sub: Any) -> None:
     p.add_argument("-o", "--output", type=Path, required=True, metavar="FIGURE.png")
     p.add_argument(
         "--xscale",
-        choices=("symlog", "linear"),
+        choices=XSCALES,
         default="symlog",
         help="bandwidth axis: linear below 1 Mbps, log above (default), or linear",
     )
@@ -291,14 +274,6 @@ def _add_inspect(sub: Any) -> None:
 
 
 # --- allocate and simulate ------------------------------------------------------------------
-
-
-def _verified(path: Path) -> Bundle:
-    """Load and verify: a bundle whose curves do not follow from its configurations is bad
-    input (exit 2) here, not a wrong answer."""
-    bundle = Bundle.load(path)
-    bundle.verify()
-    return bundle
 
 
 def cmd_allocate(args: argparse.Namespace) -> int:
@@ -353,14 +328,6 @@ def _cloud_config_option(
         raise CurvesInputError(f"{what}: {exc}") from None
 
 
-def _figure_format(path: Path) -> None:
-    from matplotlib.backend_bases import FigureCanvasBase
-
-    fmt = path.suffix.lstrip(".").lower()
-    if fmt not in FigureCanvasBase.get_supported_filetypes():
-        raise CurvesInputError(f"{path}: unknown image format {fmt!r}")
-
-
 def _print_rows_table(rows: Sequence[Any], heatmap: bool) -> None:
     """One line per (RTT, bandwidth), one column per policy (mean accuracy, %)."""
     policies = list(dict.fromkeys(r.policy for r in rows))
@@ -387,20 +354,22 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if (args.heatmap or args.factors) and (args.b1_config or args.b2_config):
         raise CurvesInputError("--b1-config and --b2-config apply to the baseline comparison")
     if args.output is not None:
-        _figure_format(args.output)
+        figure_format(args.output)
     bundle = _verified(args.bundle)
     services = sim.bundle_services(bundle)
+    bandwidths_bps, rtts_s = [b * 1e6 for b in bandwidths], [r / 1e3 for r in rtts]
     if args.heatmap:
-        b0, *_, turbo = sim.baseline_policies()
-        policies: tuple[sim.Policy, ...] = (b0, turbo)
-    elif args.factors:
-        policies = sim.factor_policies(sim.bundle_compressed(bundle))
+        rows = sim.heatmap(services, bandwidths_bps, rtts_s)
     else:
-        policies = sim.baseline_policies(
-            _cloud_config_option(args.b1_config, "ed4-image-raw", "--b1-config", services),
-            _cloud_config_option(args.b2_config, "ed4-input-jpeg90", "--b2-config", services),
+        policies = (
+            sim.factor_policies(sim.bundle_compressed(bundle))
+            if args.factors
+            else sim.baseline_policies(
+                _cloud_config_option(args.b1_config, "ed4-image-raw", "--b1-config", services),
+                _cloud_config_option(args.b2_config, "ed4-input-jpeg90", "--b2-config", services),
+            )
         )
-    rows = sim.simulate(services, policies, [b * 1e6 for b in bandwidths], [r / 1e3 for r in rtts])
+        rows = sim.simulate(services, policies, bandwidths_bps, rtts_s)
     data = args.json or args.csv
     if args.output is not None:
         plot = sim.plot_heatmap if args.heatmap else sim.plot_policies

@@ -146,7 +146,9 @@ def resolve(
     """Which services exist (those of the accuracy table) and each configuration's accuracy.
 
     Lossless configurations without a row inherit their model's accuracy (recorded as
-    `inherited`); others without one are excluded with a warning, or refused when strict.
+    `inherited`); others without one are excluded with a warning, or refused when strict. An
+    on-vehicle configuration slower than its SLO stays a candidate for the floor (the car
+    always runs its on-vehicle model), with a warning naming it, or is refused when strict.
     """
     mixed = sorted({r.key_name for r in rows if r.statistic != settings.statistic})
     if mixed:
@@ -164,6 +166,7 @@ def resolve(
     excluded: list[Excluded] = []
     warnings: list[str] = []
     used: set[tuple[str, str]] = set()
+    slow: list[str] = []
     for service, given in by_service.items():
         service_rows = _service_rows(service, rows, set(given))
         if not service_rows:
@@ -172,10 +175,6 @@ def resolve(
                 raise CurvesInputError(missing)
             warnings.append(f"{missing}; left out")
             continue
-        if len({(r.service, r.config) for r in service_rows}) != len(
-            {r.config for r in service_rows}
-        ):
-            raise CurvesInputError(f"service {service}: a configuration has two rows")
         tasks = sorted({r.task for r in service_rows})
         if len(tasks) != 1:
             raise CurvesInputError(f"service {service}: configurations of tasks {', '.join(tasks)}")
@@ -210,12 +209,25 @@ def resolve(
             else:
                 reason = "lossy, no accuracy" if not row.lossless else "no accuracy for its model"
                 excluded.append(Excluded(service, row.config, reason))
-        if not any(c.service == service and c.row.side == "vehicle" for c in configurations):
+        on_vehicle = [c for c in configurations if c.service == service and c.row.side == "vehicle"]
+        if not on_vehicle:
             raise CurvesInputError(
                 f"service {service}: no on-vehicle configuration with an accuracy (the floor)"
             )
+        slo = settings.slo_ms[tasks[0]]
+        slow.extend(
+            f"{service}/{c.row.config} ({c.row.t_exec_ms:g} ms > {tasks[0]} SLO {slo:g} ms)"
+            for c in on_vehicle
+            if c.row.t_exec_ms > slo
+        )
     if not specs:
         raise CurvesInputError("no service has both configuration and accuracy rows")
+    if slow:
+        text = f"on-vehicle configurations slower than their SLO: {', '.join(slow)}"
+        if settings.strict:
+            raise CurvesInputError(text)
+        # Kept: the on-vehicle model always runs (paper section 3.1), late or not.
+        warnings.append(f"{text}; kept as the floor, since the on-vehicle model always runs")
     if excluded:
         names = ", ".join(f"{e.service}/{e.config} ({e.reason})" for e in excluded)
         if settings.strict:

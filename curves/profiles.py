@@ -16,7 +16,7 @@ from typing import Any
 
 from curves.errors import CurvesInputError
 from curves.tables import ConfigRow, ConfigTable, codec_is_lossless
-from profiler.storage import Profile, file_sha256
+from profiler.storage import Profile
 
 STATISTICS = {"p99": "p99_ms", "p99_upper": "p99_upper_ms", "p50": "p50_ms"}
 """--statistic name -> profile column."""
@@ -168,8 +168,4 @@ def config_rows_from_profiles(
                 source=f"profiles: sum of per-stage {column}; payload bits_p99",
             )
         )
-    origin = [
-        {"path": p.path, "sha256": file_sha256(p.path), "role": p.meta.get("role")}
-        for p in profiles
-    ]
-    return ProfileRows(ConfigTable(tuple(rows), {"origin": origin}), tuple(missing))
+    return ProfileRows(ConfigTable(tuple(rows)), tuple(missing))

@@ -41,6 +41,8 @@ INHERITED = "inherited"
 """Source recorded for a lossless configuration that takes its model's accuracy."""
 
 LOSSLESS_FORMATS = ("raw", "png")
+KNOWN_FORMATS = (*LOSSLESS_FORMATS, "jpeg")
+"""Codec formats whose losslessness is known: a row's `lossless` must agree with them."""
 
 CONFIG_SCHEMA = pa.schema(
     [
@@ -61,8 +63,26 @@ CONFIG_SCHEMA = pa.schema(
         ("source", pa.string()),
     ]
 )
-_REQUIRED_CONFIG = ("task", "config", "model", "side", "size_bits", "t_exec_ms", "statistic")
+_REQUIRED_CONFIG = (
+    "task",
+    "config",
+    "model",
+    "side",
+    "size_bits",
+    "t_exec_ms",
+    "statistic",
+    "source",
+)
 ACCURACY_COLUMNS = ("service", "config", "accuracy", "source")
+ACCURACY_SCHEMA = pa.schema(
+    [
+        ("service", pa.string()),
+        ("config", pa.string()),
+        ("accuracy", pa.float64()),
+        ("source", pa.string()),
+        ("note", pa.string()),
+    ]
+)
 
 
 def toolkit_version() -> str:
@@ -90,6 +110,11 @@ def codec_is_lossless(codec_format: str | None) -> bool:
     return codec_format is None or codec_format in LOSSLESS_FORMATS
 
 
+def codec_format(codec: str | None) -> str | None:
+    """The format of a codec id: `jpeg90` -> `jpeg`, `png` -> `png` (None: no codec)."""
+    return None if codec is None else re.sub(r"\d+$", "", codec)
+
+
 def _finite_nonnegative(value: float | None) -> bool:
     return value is not None and math.isfinite(value) and value >= 0.0
 
@@ -100,7 +125,10 @@ class ConfigRow:
 
     `service` None applies the row to every service of the accuracy table that names its
     model or configuration. `t_vehicle_ms` / `t_cloud_ms` split `t_exec_ms` by side where the
-    source gives a split (profiles do; the authors' table does not).
+    source gives a split (profiles do; the authors' table does not). `lossless` None is derived
+    from the codec (on-vehicle without a codec, raw and PNG are lossless; JPEG, an unknown
+    codec, or a cloud row without one are not); a given value must agree with a known codec.
+    `source` (the provenance of the sizes and times) must not be empty.
     """
 
     task: str
@@ -113,7 +141,7 @@ class ConfigRow:
     service: str | None = None
     placement: str | None = None
     codec: str | None = None
-    lossless: bool = True
+    lossless: bool | None = None
     t_vehicle_ms: float | None = None
     t_cloud_ms: float | None = None
     output_bits: float | None = None
@@ -121,11 +149,12 @@ class ConfigRow:
 
     def __post_init__(self) -> None:
         name = self.key_name
-        for column in ("task", "config", "model", "statistic"):
+        for column in ("task", "config", "model", "statistic", "source"):
             if not getattr(self, column):
                 raise CurvesInputError(f"{name}: {column} is empty")
         if self.side not in SIDES:
             raise CurvesInputError(f"{name}: side {self.side!r} is not one of {', '.join(SIDES)}")
+        self._resolve_lossless(name)
         for column in ("size_bits", "t_exec_ms"):
             if not _finite_nonnegative(getattr(self, column)):
                 raise CurvesInputError(f"{name}: {column} is {getattr(self, column)!r}")
@@ -144,6 +173,19 @@ class ConfigRow:
                 raise CurvesInputError(
                     f"{name}: t_vehicle_ms + t_cloud_ms = {split} is not t_exec_ms {self.t_exec_ms}"
                 )
+
+    def _resolve_lossless(self, name: str) -> None:
+        fmt = codec_format(self.codec)
+        derived = self.side == "vehicle" if fmt is None else codec_is_lossless(fmt)
+        if self.lossless is None:
+            object.__setattr__(self, "lossless", derived)
+        elif self.lossless != derived and (
+            fmt in KNOWN_FORMATS or (fmt is None and self.side == "vehicle")
+        ):
+            what = f"codec {self.codec}" if fmt is not None else "an on-vehicle row"
+            raise CurvesInputError(
+                f"{name}: lossless {self.lossless} contradicts {what} (lossless {derived})"
+            )
 
     @property
     def key_name(self) -> str:
@@ -187,7 +229,14 @@ def _turbo_meta(path: Path, kind: str, required: bool) -> dict[str, Any]:
         if required:
             raise CurvesInputError(f"{path}: no 'turbo' metadata: not a TURBO {kind}")
         return {}
-    meta: dict[str, Any] = json.loads(raw[METADATA_KEY])
+    try:
+        meta = json.loads(raw[METADATA_KEY])
+    except ValueError as exc:
+        raise CurvesInputError(f"{path}: 'turbo' metadata is not JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise CurvesInputError(
+            f"{path}: 'turbo' metadata is a JSON {type(meta).__name__}, not an object"
+        )
     if meta.get("kind") != kind:
         raise CurvesInputError(f"{path}: kind is {meta.get('kind')!r}, expected {kind!r}")
     try:
@@ -208,13 +257,42 @@ def _check_columns(path: Path, present: Iterable[str], required: Iterable[str]) 
         raise CurvesInputError(f"{path}: missing columns {', '.join(missing)}")
 
 
+def _kind_of(data_type: pa.DataType) -> str:
+    """string, number, bool or other: what a column may hold, whatever its width."""
+    if pa.types.is_dictionary(data_type):
+        data_type = data_type.value_type
+    if pa.types.is_string(data_type) or pa.types.is_large_string(data_type):
+        return "string"
+    if pa.types.is_boolean(data_type):
+        return "bool"
+    if pa.types.is_integer(data_type) or pa.types.is_floating(data_type):
+        return "number"
+    return "other"
+
+
+def _check_types(path: Path, arrow: pa.Table, schema: pa.Schema) -> None:
+    """Refuse a column whose values are of another kind than the schema's (e.g. accuracies
+    stored as strings); a column of nulls only is fine."""
+    for field_ in schema:
+        if field_.name not in arrow.column_names:
+            continue
+        found = arrow.schema.field(field_.name).type
+        want = _kind_of(field_.type)
+        if not pa.types.is_null(found) and _kind_of(found) != want:
+            raise CurvesInputError(f"{path}: column {field_.name} holds {found}, not {want}s")
+
+
 def read_config_table(path: str | Path) -> ConfigTable:
     """Read and validate a configuration table: kind, schema major, columns, values."""
     file = Path(path)
     _require_file(file)
     meta = _turbo_meta(file, CONFIG_TABLE_KIND, required=True)
-    arrow = pq.read_table(file)
+    try:
+        arrow = pq.read_table(file)
+    except (OSError, pa.ArrowException) as exc:
+        raise CurvesInputError(f"{file}: not a readable Parquet file ({exc})") from None
     _check_columns(file, arrow.column_names, _REQUIRED_CONFIG)
+    _check_types(file, arrow, CONFIG_SCHEMA)
     known = {f.name for f in fields(ConfigRow)}
     try:
         rows = tuple(
@@ -242,41 +320,59 @@ def _authors_codec(name: str) -> str:
     return "png" if name == "PNG" else f"jpeg{int(name)}"
 
 
-def _authors_config(name: str, size_bits: float, seen: Counter[str]) -> tuple[str, dict[str, Any]]:
-    """Map an authors' model name to our configuration id and its fields.
+def _authors_config(
+    name: str, line: int, size_bits: float, raw_rows: dict[str, list[tuple[int, float]]]
+) -> tuple[str, dict[str, Any], str]:
+    """Map an authors' model name to our configuration id, its fields, and the row's place.
 
     Their two uncompressed cloud variants share a name: the first row is the original image,
-    the second the preprocessed input (shared/reference/README.md).
+    the second the preprocessed input (shared/reference/README.md). The original 1920x1280
+    image (58.98 Mb) is larger than any preprocessed input, so a first row that is not the
+    larger of the two is refused rather than mapped silently. `raw_rows` collects the
+    uncompressed rows of each name seen so far (line, bits).
     """
     match = _AUTHORS_NAME.match(name)
     if match is None:
         raise CurvesInputError(f"unknown configuration name {name!r}")
     model = f"ed{match['model']}"
     image, model_input = match["image"], match["input"]
+    where = f"line {line}, {name!r}"
     if size_bits == 0.0:
         if (image, model_input) != ("None", "None"):
             raise CurvesInputError(f"{name}: a compressed configuration cannot send 0 bits")
-        return f"{model}-vehicle", {"model": model, "side": "vehicle"}
+        return f"{model}-vehicle", {"model": model, "side": "vehicle"}, where
     if image != "None" and model_input != "None":
         raise CurvesInputError(f"{name}: compresses both the image and the input")
     if image == model_input == "None":
-        seen[name] += 1
-        if seen[name] > 2:
+        codec = "raw"
+        pair = raw_rows.setdefault(name, [])
+        if len(pair) == 2:
             raise CurvesInputError(f"{name}: more than two uncompressed rows")
-        placement, codec = ("image", "raw") if seen[name] == 1 else ("input", "raw")
+        if pair and not pair[0][1] > size_bits:
+            first_line, first_bits = pair[0]
+            raise CurvesInputError(
+                f"{name}: the first uncompressed row (line {first_line}, {first_bits / 1e6:g} Mb) "
+                f"must be the original image, larger than the second (line {line}, "
+                f"{size_bits / 1e6:g} Mb), the preprocessed input"
+            )
+        pair.append((line, size_bits))
+        if len(pair) == 1:
+            placement = "image"
+            where = f"line {line}, first of two rows named {name!r}: the original image"
+        else:
+            placement = "input"
+            where = f"line {line}, second of two rows named {name!r}: the preprocessed input"
     else:
         placement = "image" if image != "None" else "input"
         try:
             codec = _authors_codec(image if image != "None" else model_input)
         except ValueError:
             raise CurvesInputError(f"unknown compression in {name!r}") from None
-    return f"{model}-{placement}-{codec}", {
-        "model": model,
-        "side": "cloud",
-        "placement": placement,
-        "codec": codec,
-        "lossless": codec_is_lossless(re.sub(r"\d+$", "", codec)),
-    }
+    return (
+        f"{model}-{placement}-{codec}",
+        {"model": model, "side": "cloud", "placement": placement, "codec": codec},
+        where,
+    )
 
 
 def _read_csv(path: Path, types: Mapping[str, pa.DataType]) -> pa.Table:
@@ -289,14 +385,16 @@ def _read_csv(path: Path, types: Mapping[str, pa.DataType]) -> pa.Table:
 def import_turbo_csv(path: str | Path) -> ConfigTable:
     """The authors' per-configuration table as a configuration table under our ids.
 
-    Mb are megabits (1e6 bits); runtime is the total P99 t_exec, vehicle + cloud.
+    Mb are megabits (1e6 bits); runtime is the total P99 t_exec, vehicle + cloud. Each row's
+    `source` names its line in the CSV (and, for the two rows sharing a name, which of the
+    pair it is).
     """
     file = Path(path)
     _require_file(file)
     size_col, time_col = _AUTHORS_COLUMNS[1:]
     arrow = _read_csv(file, {"Model": pa.string(), size_col: pa.float64(), time_col: pa.float64()})
     _check_columns(file, arrow.column_names, _AUTHORS_COLUMNS)
-    seen: Counter[str] = Counter()
+    raw_rows: dict[str, list[tuple[int, float]]] = {}
     rows = []
     for line, record in enumerate(arrow.to_pylist(), start=2):
         name, size_mb, t_ms = record["Model"], record[size_col], record[time_col]
@@ -304,7 +402,7 @@ def import_turbo_csv(path: str | Path) -> ConfigTable:
             raise CurvesInputError(f"{file}:{line}: bad row {record}")
         size_bits = float(round(size_mb * 1e6))
         try:
-            config, extra = _authors_config(name, size_bits, seen)
+            config, extra, where = _authors_config(name, line, size_bits, raw_rows)
             if extra["side"] == "vehicle":  # every stage of an on-vehicle model is vehicle-side
                 extra |= {"t_vehicle_ms": t_ms, "t_cloud_ms": 0.0}
             rows.append(
@@ -314,7 +412,7 @@ def import_turbo_csv(path: str | Path) -> ConfigTable:
                     size_bits=size_bits,
                     t_exec_ms=t_ms,
                     statistic="p99",
-                    source=f"{AUTHORS_SOURCE}: row {name!r}",
+                    source=f"{AUTHORS_SOURCE}: {where}",
                     **extra,
                 )
             )
@@ -364,7 +462,11 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
     _require_file(file)
     if file.suffix.lower() == ".parquet":
         _turbo_meta(file, ACCURACY_TABLE_KIND, required=False)
-        arrow = pq.read_table(file)
+        try:
+            arrow = pq.read_table(file)
+        except (OSError, pa.ArrowException) as exc:
+            raise CurvesInputError(f"{file}: not a readable Parquet file ({exc})") from None
+        _check_types(file, arrow, ACCURACY_SCHEMA)
     else:
         types = {c: pa.string() for c in ("service", "config", "source", "note")}
         arrow = _read_csv(file, {**types, "accuracy": pa.float64()})

@@ -1,5 +1,8 @@
 """Regenerate artifacts/reference/ from shared/reference/ (see artifacts/reference/README.md).
 
+The source CSVs are copied byte for byte into artifacts/reference/ first, and everything else
+is made from those copies, so the folder is self-contained and records repo-relative paths.
+
 .venv/bin/python scripts/make_reference_artifacts.py [--shared DIR] [--out DIR]
 """
 
@@ -20,7 +23,7 @@ from curves.tables import (
     write_accuracy_csv,
     write_config_table,
 )
-from profiler.storage import file_sha256
+from profiler.storage import atomic_output, file_sha256
 
 ROOT = Path(__file__).resolve().parents[1]
 CATALOG = ROOT / "models" / "default_catalog.toml"
@@ -34,6 +37,17 @@ COCO_NOTE = (
     "not the paper's Waymo accuracy"
 )
 AUTHORS_CSV = "turbo-authors-experiment-model-info.csv"
+COCO_CSV = "efficientdet-coco-val2017-map.csv"
+MOTION_CSV = "motion-models.csv"
+PAPER_TABLE1_CSV = "paper-table1-efficientdet.csv"
+COPIED = (AUTHORS_CSV, PAPER_TABLE1_CSV, COCO_CSV, MOTION_CSV)
+"""Copied byte for byte from shared/reference/, so that artifacts/reference/ is
+self-contained: the tables below are made from these copies and record their repo-relative
+paths (and SHA256SUMS their digests)."""
+MOTION_RUNTIME_ASSUMPTION = (
+    "runtime_ms taken as the P99 t_exec (statistic p99): an ASSUMPTION, the source says only "
+    "'runtime'"
+)
 MOTION_SERVICE = "motion"
 MOTION_CONFIGS = {"MotionCNN": "motioncnn-vehicle", "MotionTransformer": "mtr-tracks-raw"}
 
@@ -52,11 +66,9 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def accuracy_rows(shared: Path) -> list[AccuracyRow]:
-    coco = {
-        r["effdet_name"]: float(r["coco_val2017_map"])
-        for r in read_csv(shared / "efficientdet-coco-val2017-map.csv")
-    }
+def accuracy_rows(reference: Path) -> list[AccuracyRow]:
+    """The demo accuracy table from the copies of the COCO and motion CSVs in `reference`."""
+    coco = {r["effdet_name"]: float(r["coco_val2017_map"]) for r in read_csv(reference / COCO_CSV)}
     cameras, vehicle, cloud, arch = detection_models()
     rows = []
     for service in cameras:
@@ -76,7 +88,7 @@ def accuracy_rows(shared: Path) -> list[AccuracyRow]:
             for placement in ("image", "input")
             for q, penalty in JPEG_PENALTY.items()
         ]
-    for r in read_csv(shared / "motion-models.csv"):
+    for r in read_csv(reference / MOTION_CSV):
         note = f"mAP on WOMD validation; {r['source']}"
         rows.append(
             AccuracyRow(
@@ -90,9 +102,10 @@ def accuracy_rows(shared: Path) -> list[AccuracyRow]:
     return rows
 
 
-def motion_table(shared: Path) -> ConfigTable:
-    """MotionCNN on the vehicle, MTR in the cloud: the sizes and runtimes the authors use."""
-    file = shared / "motion-models.csv"
+def motion_table(reference: Path) -> ConfigTable:
+    """MotionCNN on the vehicle, MTR in the cloud: the sizes and runtimes the authors use,
+    from the copy of motion-models.csv in `reference` (a repo-relative path)."""
+    file = reference / MOTION_CSV
     rows = []
     for r in read_csv(file):
         t_ms = float(r["runtime_ms"])
@@ -101,7 +114,7 @@ def motion_table(shared: Path) -> ConfigTable:
             "config": MOTION_CONFIGS[r["model"]],
             "t_exec_ms": t_ms,
             "statistic": "p99",
-            "source": f"shared/reference/motion-models.csv: {r['model']} ({r['source']})",
+            "source": f"{file}: {r['model']} ({r['source']}); {MOTION_RUNTIME_ASSUMPTION}",
         }
         if r["side"] == "vehicle":
             rows.append(
@@ -136,14 +149,15 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("artifacts/reference"))
     args = parser.parse_args()
     os.chdir(ROOT)  # relative paths, as recorded in the tables' provenance, are repo-relative
-    authors = args.out / AUTHORS_CSV
-    shutil.copyfile(args.shared / AUTHORS_CSV, authors)  # the import's input, kept beside it
-    write_config_table(args.out / "turbo-authors-configs.parquet", import_turbo_csv(authors))
-    write_config_table(args.out / "motion-configs.parquet", motion_table(args.shared))
-    write_accuracy_csv(args.out / "reference-accuracy.csv", accuracy_rows(args.shared))
-    shutil.copyfile(
-        args.shared / "paper-table1-efficientdet.csv", args.out / "paper-table1-efficientdet.csv"
-    )
+    out: Path = args.out
+    for name in COPIED:  # the inputs, kept beside what is made from them
+        shutil.copyfile(args.shared / name, out / name)
+    write_config_table(out / "turbo-authors-configs.parquet", import_turbo_csv(out / AUTHORS_CSV))
+    write_config_table(out / "motion-configs.parquet", motion_table(out))
+    write_accuracy_csv(out / "reference-accuracy.csv", accuracy_rows(out))
+    sums = "".join(f"{file_sha256(out / name)}  {name}\n" for name in COPIED)
+    with atomic_output(out / "SHA256SUMS") as tmp:
+        tmp.write_text(sums, encoding="utf-8")
 
 
 if __name__ == "__main__":

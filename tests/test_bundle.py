@@ -273,7 +273,11 @@ def _small_bundle(
     rows = []
     accuracies = [AccuracyRow(f"s{k}", "veh", 0.3, "assumed") for k in range(len(services))]
     for k, configs in enumerate(services):
-        rows.append(ConfigRow("detection", "veh", "m0", "vehicle", 0.0, 100.0, "p99", f"s{k}"))
+        rows.append(
+            ConfigRow(
+                "detection", "veh", "m0", "vehicle", 0.0, 100.0, "p99", f"s{k}", source="test"
+            )
+        )
         for i, (size_mb, t_exec_ms, accuracy) in enumerate(configs):
             config = f"c{i}"
             rows.append(
@@ -286,6 +290,7 @@ def _small_bundle(
                     t_exec_ms,
                     "p99",
                     f"s{k}",
+                    source="test",
                 )
             )
             accuracies.append(AccuracyRow(f"s{k}", config, accuracy, "assumed"))
@@ -349,3 +354,184 @@ def test_resolution_round_trips(compilation: Compilation, bundle: Bundle) -> Non
     assert [(c.accuracy, c.accuracy_source, c.accuracy_note) for c in want] == [
         (c.accuracy, c.accuracy_source, c.accuracy_note) for c in resolution.configurations
     ]
+
+
+# --- tampering that digests cannot catch, and malformed members ---------------------------
+
+
+def _table_edit(
+    member: str, edit: Callable[[pa.Table], pa.Table]
+) -> Callable[[dict[str, bytes]], None]:
+    """Rewrite one Parquet member and record its new digest and row count in the manifest."""
+
+    def change(members: dict[str, bytes]) -> None:
+        table = edit(pq.read_table(io.BytesIO(members[member])))
+        buffer = io.BytesIO()
+        pq.write_table(table, buffer)
+        members[member] = buffer.getvalue()
+        manifest = json.loads(members["manifest.json"])
+        manifest["members"][member].update(
+            sha256=hashlib.sha256(buffer.getvalue()).hexdigest(),
+            bytes=len(buffer.getvalue()),
+            rows=table.num_rows,
+        )
+        members["manifest.json"] = json.dumps(manifest).encode()
+
+    return change
+
+
+def _set(table: pa.Table, column: str, values: list[object]) -> pa.Table:
+    index = table.schema.get_field_index(column)
+    return table.set_column(index, table.schema.field(index), pa.array(values, table[column].type))
+
+
+def _strings(table: pa.Table, column: str) -> pa.Table:
+    """`column` holding text where numbers belong."""
+    index = table.schema.get_field_index(column)
+    return table.set_column(index, column, pa.array(["high"] * table.num_rows))
+
+
+def _steps_accuracy(table: pa.Table) -> pa.Table:
+    accuracy = table["accuracy"].to_pylist()
+    accuracy[1] -= 0.1  # the step's configuration is no less accurate than before
+    return _set(table, "accuracy", accuracy)
+
+
+def _frontier_off_grid(table: pa.Table) -> pa.Table:
+    at_0 = sum(1 for r in table["rtt_ms"].to_pylist() if r == 0.0)
+    rtt = table["rtt_ms"].to_pylist()
+    rtt[at_0 - 1] = 5.0  # the last point at 0 ms, moved between the grid's 0 and 10 ms
+    return _set(table, "rtt_ms", rtt)
+
+
+def _frontier_renumbered(table: pa.Table) -> pa.Table:
+    return _set(table, "point", [p + 1 for p in table["point"].to_pylist()])
+
+
+def _configs(edit: Callable[[dict], dict]) -> Callable[[dict[str, bytes]], None]:
+    """Edit configuration rows (dicts); the schema stays that of the member."""
+
+    def table_edit(table: pa.Table) -> pa.Table:
+        return pa.Table.from_pylist([edit(dict(r)) for r in table.to_pylist()], table.schema)
+
+    return _table_edit("configurations.parquet", table_edit)
+
+
+def _extra_service(table: pa.Table) -> pa.Table:
+    rows = table.to_pylist()
+    rows += [r | {"service": "rear"} for r in rows if r["service"] == "motion"]
+    return pa.Table.from_pylist(rows, table.schema)
+
+
+def _front(config: str, **changes: object) -> Callable[[dict], dict]:
+    def edit(row: dict) -> dict:
+        return row | changes if (row["service"], row["config"]) == ("front", config) else row
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (_table_edit("steps.parquet", _steps_accuracy), "steps of front at 0 ms differ"),
+        (
+            _configs(_front("ed4-input-jpeg90", accuracy_source="guessed")),
+            "accuracy_source 'guessed' is not one of",
+        ),
+        (_configs(_front("ed4-image-png", statistic="p50")), "statistic p50, the manifest's"),
+        (
+            _table_edit("configurations.parquet", _extra_service),
+            "service rear is not in the manifest",
+        ),
+        # ED4 on the PNG image (284 ms) is never feasible: no curve shows its accuracy.
+        (
+            _configs(_front("ed4-image-png", accuracy=0.3)),
+            "inherited accuracy 0.3 is not that of front/ed4",
+        ),
+        (
+            _configs(_front("ed4-image-png", accuracy_note="from front/ed2 (published)")),
+            "inherited accuracy 0.492 is not that of front/ed2",
+        ),
+    ],
+)
+def test_verify_checks_what_the_curves_do_not_show(
+    bundle_path: Path, tmp_path: Path, change: Callable[[dict[str, bytes]], None], match: str
+) -> None:
+    tampered = Bundle.load(rewrite(bundle_path, tmp_path / "t.zip", change))
+    with pytest.raises(BundleError, match=match):
+        tampered.verify()
+
+
+def _garbage(members: dict[str, bytes]) -> None:
+    members["dropped.parquet"] = b"not parquet at all"
+    manifest = json.loads(members["manifest.json"])
+    manifest["members"]["dropped.parquet"]["sha256"] = hashlib.sha256(
+        b"not parquet at all"
+    ).hexdigest()
+    members["manifest.json"] = json.dumps(manifest).encode()
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (_garbage, "dropped.parquet is not a readable Parquet table"),
+        (
+            _manifest_edit(lambda m: m["members"].update({"steps.parquet": "deadbeef"})),
+            "manifest members is not an object of member objects",
+        ),
+        (_manifest_edit(lambda m: m.update(members=["steps.parquet"])), "manifest members is not"),
+        (
+            _manifest_edit(lambda m: m["members"]["steps.parquet"].update(rows=3)),
+            r"steps.parquet has \d+ rows, the manifest records 3",
+        ),
+        (
+            _table_edit("frontier.parquet", _frontier_off_grid),
+            "frontier rows at an RTT that is not on the grid",
+        ),
+        (
+            _table_edit("frontier.parquet", _frontier_renumbered),
+            "frontier points at 0 ms are not numbered 0, 1",
+        ),
+        (
+            _table_edit("steps.parquet", lambda t: _strings(t, "accuracy")),
+            "steps.parquet column accuracy is string, not double",
+        ),
+        (_manifest_edit(lambda m: m.update(slo_ms=[150.0])), "inconsistent bundle|settings"),
+    ],
+)
+def test_load_refuses_malformed_bundles(
+    bundle_path: Path, tmp_path: Path, change: Callable[[dict[str, bytes]], None], match: str
+) -> None:
+    """Past the digests, malformed content is a BundleError (one line), never a traceback."""
+    with pytest.raises(BundleError, match=match):
+        Bundle.load(rewrite(bundle_path, tmp_path / "t.zip", change)).verify()
+
+
+def _extra_member(schema_version: str) -> Callable[[dict[str, bytes]], None]:
+    def change(members: dict[str, bytes]) -> None:
+        members["extra.json"] = b"{}"
+        manifest = json.loads(members["manifest.json"])
+        manifest["schema_version"] = schema_version
+        manifest["members"]["extra.json"] = {
+            "sha256": hashlib.sha256(b"{}").hexdigest(),
+            "bytes": 2,
+            "rows": None,
+        }
+        members["manifest.json"] = json.dumps(manifest).encode()
+
+    return change
+
+
+def test_a_newer_minor_may_add_members(bundle_path: Path, tmp_path: Path) -> None:
+    """A 1.0 reader reads a 1.1 bundle with a member it does not know (digest checked)."""
+    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.1.0")))
+    newer.verify()
+    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.0"):
+        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.0.3")))
+
+    def bad_digest(members: dict[str, bytes]) -> None:
+        _extra_member("1.1.0")(members)
+        members["extra.json"] = b"[]"
+
+    with pytest.raises(BundleError, match=r"extra\.json does not match its SHA-256"):
+        Bundle.load(rewrite(bundle_path, tmp_path / "bad.zip", bad_digest))

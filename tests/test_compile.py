@@ -372,3 +372,109 @@ def test_build_from_profiles(
     # 1.63 Mb / (0.150 - 0.065 - 0.020) s
     step = bundle.curves(20)[0].steps[1]
     assert step.bandwidth_bps == pytest.approx(1.63e6 / 0.065)
+
+
+def _build_argv(tmp_path: Path, *extra: str) -> list[str]:
+    accuracy = tmp_path / "acc.csv"
+    accuracy.write_text(
+        "service,config,accuracy,source\nfront,ed1,0.40,published\n"
+        "front,ed4-input-jpeg90,0.48,assumed\n"
+    )
+    return ["build", "--accuracy", str(accuracy), "--rtt", "0:50:10", *extra]
+
+
+def test_the_manifest_records_every_build_warning(
+    tmp_path: Path, profiles: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The profiles' "left out" warnings are recorded too, as printed."""
+    from curves.bundle import Bundle
+    from curves.cli import main
+
+    out = tmp_path / "b.zip"
+    assert (
+        main([*_build_argv(tmp_path, "--vehicle-profile", str(profiles[0])), "-o", str(out)]) == 0
+    )
+    printed = [
+        line.removeprefix("turbo-curves: warning: ")
+        for line in capsys.readouterr().err.splitlines()
+    ]
+    warnings = Bundle.load(out).manifest["warnings"]
+    assert warnings == printed
+    assert warnings[0].startswith("left out front/ed4-input-jpeg90: missing decode/jpeg90")
+
+
+def test_a_slow_on_vehicle_configuration_stays_the_floor_with_a_warning(
+    tmp_path: Path, profiles: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from curves.bundle import Bundle
+    from curves.cli import main
+
+    sides = ("--vehicle-profile", str(profiles[0]), "--cloud-profile", str(profiles[1]))
+    argv = _build_argv(tmp_path, *sides, "--slo", "detection=100ms")
+    out = tmp_path / "b.zip"
+    assert main([*argv, "--strict", "-o", str(out)]) == 2 and not out.exists()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "on-vehicle configurations slower than their SLO: front/ed1-vehicle (132 ms > " in err
+    assert main([*argv, "-o", str(out)]) == 0
+    bundle = Bundle.load(out)
+    assert [w for w in bundle.manifest["warnings"] if "front/ed1-vehicle (132 ms" in w] == [
+        "on-vehicle configurations slower than their SLO: front/ed1-vehicle (132 ms > detection "
+        "SLO 100 ms); kept as the floor, since the on-vehicle model always runs"
+    ]
+    assert all(curve.steps[0].config == "ed1-vehicle" for curve in bundle.curves(0))
+
+
+def test_a_configuration_given_by_a_profile_and_a_service_row_is_refused(
+    tmp_path: Path, profiles: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from curves.cli import main
+    from curves.tables import ConfigTable, write_config_table
+
+    authors_csv = REFERENCE / "turbo-authors-experiment-model-info.csv"
+    published = next(r for r in import_turbo_csv(authors_csv).rows if r.side == "vehicle")
+    table = tmp_path / "front.parquet"
+    write_config_table(table, ConfigTable((dataclasses.replace(published, service="front"),)))
+    sides = ("--vehicle-profile", str(profiles[0]), "--cloud-profile", str(profiles[1]))
+    out = tmp_path / "out" / "b.zip"
+    argv = _build_argv(tmp_path, "--config-table", str(table), *sides, "-o", str(out))
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and not (tmp_path / "out").exists()
+    assert f"front/ed1-vehicle: given by two inputs ({table}, profiles {profiles[0]}" in err
+
+
+def test_a_profile_row_replaces_the_service_less_table_row(
+    tmp_path: Path, profiles: tuple[Path, Path]
+) -> None:
+    """Not a duplicate: the measured front/ed1-vehicle replaces the published ed1-vehicle."""
+    from curves.bundle import Bundle
+    from curves.cli import main
+
+    sides = ("--vehicle-profile", str(profiles[0]), "--cloud-profile", str(profiles[1]))
+    out = tmp_path / "b.zip"
+    authors = REFERENCE / "turbo-authors-configs.parquet"
+    assert main(_build_argv(tmp_path, "--config-table", str(authors), *sides, "-o", str(out))) == 0
+    rows = {r["config"]: r for r in Bundle.load(out).configurations.to_pylist()}
+    assert rows["ed1-vehicle"]["t_exec_ms"] == 132.0
+    assert rows["ed1-vehicle"]["source"].startswith("profiles:")
+
+
+def test_equal_jpeg_penalties_leave_only_ed6_image_jpeg_steps(
+    reference_tables: tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]],
+) -> None:
+    """artifacts/reference/README.md: at the same model and quality the input-JPEG twin is as
+    accurate and smaller; it is also faster for ED2 and ED4, so their image-JPEG
+    configurations are never steps. ED6's image runtimes are shorter: a step at 30-39 ms."""
+    rows, accuracies = reference_tables
+    front = [a for a in accuracies if a.service == "front"]
+    compilation = compile_rows(rows, front, Settings())
+    steps: dict[str, list[float]] = {}
+    for rtt, (curve,) in zip(compilation.settings.rtt_ms, compilation.curves, strict=True):
+        for step in curve.steps:
+            if "-image-jpeg" in step.config:
+                steps.setdefault(step.config, []).append(rtt)
+    assert steps == {
+        "ed6-image-jpeg75": [30.0, 31.0, 32.0, 33.0, 34.0],
+        "ed6-image-jpeg95": [35.0, 36.0, 37.0, 38.0, 39.0],
+    }

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 
 from curves.cli import main
+from curves.errors import CurvesInputError
 
 REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 AUTHORS = REFERENCE / "turbo-authors-configs.parquet"
@@ -101,8 +106,18 @@ def test_rtt_past_the_slo_is_not_an_error(
 def _config_table(tmp_path: Path, edit: str) -> Path:
     table = pq.read_table(AUTHORS)
     meta = json.loads(table.schema.metadata[b"turbo"])
+    turbo = json.dumps(meta).encode()
     if edit == "major":
-        meta["schema_version"] = "2.0.0"
+        turbo = json.dumps(meta | {"schema_version": "2.0.0"}).encode()
+    elif edit == "notjson":
+        turbo = b"{" + turbo
+    elif edit == "list":
+        turbo = json.dumps([meta]).encode()
+    elif edit in ("jpeglossless", "nosource"):
+        name, value = ("lossless", True) if edit == "jpeglossless" else ("source", "")
+        values = table[name].to_pylist()
+        values[table["config"].to_pylist().index("ed4-image-jpeg50")] = value
+        table = table.set_column(table.schema.get_field_index(name), name, pa.array(values))
     elif edit == "columns":
         table = table.drop(["size_bits"])
     else:
@@ -111,8 +126,17 @@ def _config_table(tmp_path: Path, edit: str) -> Path:
         name = "t_exec_ms" if edit == "nan" else "size_bits"
         table = table.set_column(table.schema.get_field_index(name), name, pa.array(values))
     path = tmp_path / f"{edit}.parquet"
-    pq.write_table(table.replace_schema_metadata({b"turbo": json.dumps(meta)}), path)
+    pq.write_table(table.replace_schema_metadata({b"turbo": turbo}), path)
     return path
+
+
+def _accuracy_strings(tmp_path: Path) -> Path:
+    """A Parquet accuracy table whose accuracies are text."""
+    table = pacsv.read_csv(ACCURACY)
+    index = table.schema.get_field_index("accuracy")
+    table = table.set_column(index, "accuracy", pc.cast(table["accuracy"], pa.string()))
+    pq.write_table(table, tmp_path / "acc.parquet")
+    return tmp_path / "acc.parquet"
 
 
 def _profile_with_major_2(tmp_path: Path) -> Path:
@@ -140,6 +164,12 @@ def _duplicate_accuracy(tmp_path: Path) -> Path:
         ("config-columns", "missing columns size_bits"),
         ("config-nan", "t_exec_ms is"),
         ("config-negative", "size_bits is -1.0"),
+        ("config-notjson", "'turbo' metadata is not JSON"),
+        ("config-list", "'turbo' metadata is a JSON list, not an object"),
+        ("config-jpeglossless", "ed4-image-jpeg50: lossless True contradicts codec jpeg50"),
+        ("config-nosource", "ed4-image-jpeg50: source is empty"),
+        ("twice-config-table", "ed1-vehicle: given by two inputs ("),
+        ("accuracy-strings", "column accuracy holds string, not numbers"),
         ("profile-major", "unknown major"),
         ("duplicate-accuracy", "duplicate accuracy rows"),
         ("slo-zero", "SLO of detection must be positive"),
@@ -174,6 +204,10 @@ def test_build_bad_input(
         "duplicate-accuracy": ["--accuracy", str(_duplicate_accuracy(tmp_path))]
         if case == "duplicate-accuracy"
         else [],
+        "accuracy-strings": ["--accuracy", str(_accuracy_strings(tmp_path))]
+        if case == "accuracy-strings"
+        else [],
+        "twice-config-table": ["--config-table", str(AUTHORS)],
         "slo-zero": ["--slo", "detection=0ms"],
         "slo-negative": ["--slo", "motion=-1s"],
         "slo-garbage": ["--slo", "motion=soon"],
@@ -240,3 +274,79 @@ def test_plot_unknown_format(
 ) -> None:
     code, _, err = run(capsys, "plot", str(bundle), "--rtt", "20", "-o", str(tmp_path / "c.xyz"))
     assert code == 2 and "unknown image format" in err and not (tmp_path / "c.xyz").exists()
+
+
+def _rewritten(bundle: Path, path: Path, change: Callable[[dict[str, bytes]], None]) -> Path:
+    with zipfile.ZipFile(bundle) as archive:
+        members = {n: archive.read(n) for n in archive.namelist()}
+    change(members)
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+    return path
+
+
+def _slo_edited(members: dict[str, bytes]) -> None:
+    """The manifest is not digested: a changed SLO loads, but its curves no longer follow."""
+    manifest = json.loads(members["manifest.json"])
+    manifest["slo_ms"]["detection"] = 140.0
+    members["manifest.json"] = json.dumps(manifest).encode()
+
+
+def _garbage_member(members: dict[str, bytes]) -> None:
+    members["steps.parquet"] = b"garbage"
+    manifest = json.loads(members["manifest.json"])
+    manifest["members"]["steps.parquet"]["sha256"] = hashlib.sha256(b"garbage").hexdigest()
+    members["manifest.json"] = json.dumps(manifest).encode()
+
+
+def _string_members(members: dict[str, bytes]) -> None:
+    manifest = json.loads(members["manifest.json"])
+    manifest["members"] = {name: "sha256" for name in manifest["members"]}
+    members["manifest.json"] = json.dumps(manifest).encode()
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (_slo_edited, "SLO of service front differs from its task detection's"),
+        (_garbage_member, "steps.parquet is not a readable Parquet table"),
+        (_string_members, "manifest members is not an object"),
+    ],
+)
+def test_every_command_refuses_a_bundle_that_fails_verify(
+    bundle: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    change: Callable[[dict[str, bytes]], None],
+    match: str,
+) -> None:
+    """verify: one line, exit 1; show, export and plot: one line, exit 2, nothing written."""
+    edited = _rewritten(bundle, tmp_path / "edited.zip", change)
+    code, _, err = run(capsys, "verify", str(edited))
+    assert code == 1 and err.count("\n") == 1 and match in err, err
+    for argv in (
+        ["show", str(edited), "--rtt", "20"],
+        ["show", str(edited), "--rtt", "20", "--json"],
+        ["export", str(edited), "--json", "-o", str(tmp_path / "b.json")],
+        ["plot", str(edited), "--rtt", "20", "-o", str(tmp_path / "c.png")],
+    ):
+        code, out, err = run(capsys, *argv)
+        assert code == 2 and out == "" and err.count("\n") == 1, (argv, err)
+        assert err.startswith("turbo-curves: error: ") and match in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["edited.zip"]
+
+
+def test_plot_service_curves_api(bundle: Path, tmp_path: Path) -> None:
+    """The plot is importable, carries the accuracy provenance and is written atomically."""
+    from curves.bundle import Bundle
+    from curves.plot import plot_service_curves
+
+    loaded = Bundle.load(bundle)
+    assert plot_service_curves(loaded, 15, tmp_path / "c.svg", xscale="linear") == 20.0
+    svg = (tmp_path / "c.svg").read_text()
+    assert "Service utility curves at RTT 20 ms" in svg
+    assert "a stand-in, not the paper" in svg and "Accuracies of 247 configurations" in svg
+    with pytest.raises(CurvesInputError, match="unknown image format 'xyz'"):
+        plot_service_curves(loaded, 20, tmp_path / "c.xyz")
+    assert [p.name for p in tmp_path.iterdir()] == ["c.svg"]

@@ -145,7 +145,13 @@ def test_config_table_refuses_missing_columns_and_bad_values(tmp_path: Path) -> 
 
 
 def test_config_row_invariants() -> None:
-    common = {"task": "detection", "model": "ed4", "t_exec_ms": 50.0, "statistic": "p99"}
+    common = {
+        "task": "detection",
+        "model": "ed4",
+        "t_exec_ms": 50.0,
+        "statistic": "p99",
+        "source": "test",
+    }
     with pytest.raises(CurvesInputError, match="sends 0 bits"):
         ConfigRow(config="x", side="cloud", size_bits=0.0, **common)
     with pytest.raises(CurvesInputError, match="is not t_exec_ms"):
@@ -192,3 +198,146 @@ def test_accuracy_table_missing_columns(tmp_path: Path) -> None:
     (tmp_path / "a.csv").write_text("service,config,accuracy\nfront,ed4,0.4\n")
     with pytest.raises(CurvesInputError, match="missing columns source"):
         read_accuracy_table(tmp_path / "a.csv")
+
+
+# --- lossless, source, metadata and column kinds ------------------------------------------
+
+
+def _authors_table(tmp_path: Path) -> tuple[Path, pa.Table]:
+    write_config_table(tmp_path / "t.parquet", import_turbo_csv(AUTHORS_CSV))
+    return tmp_path / "t.parquet", pq.read_table(tmp_path / "t.parquet")
+
+
+def test_lossless_is_derived_from_the_codec_when_not_given(tmp_path: Path) -> None:
+    path, table = _authors_table(tmp_path)
+    pq.write_table(table.drop(["lossless"]), path)
+    rows = {r.config: r for r in read_config_table(path).rows}
+    assert rows["ed4-image-jpeg50"].lossless is False
+    assert rows["ed4-input-png"].lossless is True
+    assert rows["ed4-image-raw"].lossless is True and rows["ed1-vehicle"].lossless is True
+    common = {"task": "detection", "model": "x", "t_exec_ms": 5.0, "statistic": "p99"}
+    cloud = ConfigRow(config="x", side="cloud", size_bits=1.0, source="s", **common)
+    assert cloud.lossless is False  # a cloud row that names no codec may be lossy
+
+
+def test_a_lossless_claim_that_contradicts_the_codec_is_refused(tmp_path: Path) -> None:
+    path, table = _authors_table(tmp_path)
+    configs, lossless = table["config"].to_pylist(), table["lossless"].to_pylist()
+    claims = [c == "ed4-image-jpeg50" or v for c, v in zip(configs, lossless, strict=True)]
+    index = table.schema.get_field_index("lossless")
+    pq.write_table(table.set_column(index, "lossless", pa.array(claims, pa.bool_())), path)
+    with pytest.raises(CurvesInputError, match="ed4-image-jpeg50: lossless True contradicts codec"):
+        read_config_table(path)
+    with pytest.raises(CurvesInputError, match="contradicts an on-vehicle row"):
+        ConfigRow("detection", "v", "m", "vehicle", 0.0, 5.0, "p99", lossless=False, source="s")
+
+
+def test_source_is_required(tmp_path: Path) -> None:
+    path, table = _authors_table(tmp_path)
+    pq.write_table(table.drop(["source"]), tmp_path / "none.parquet")
+    with pytest.raises(CurvesInputError, match="missing columns source"):
+        read_config_table(tmp_path / "none.parquet")
+    sources = table["source"].to_pylist()
+    sources[4] = ""
+    index = table.schema.get_field_index("source")
+    pq.write_table(table.set_column(index, "source", pa.array(sources)), path)
+    with pytest.raises(CurvesInputError, match="ed2-image-jpeg75: source is empty"):
+        read_config_table(path)
+
+
+@pytest.mark.parametrize(
+    ("meta", "match"),
+    [
+        (b"{not json", "'turbo' metadata is not JSON"),
+        (b'["config-table"]', "'turbo' metadata is a JSON list, not an object"),
+    ],
+)
+def test_config_table_metadata_must_be_a_json_object(
+    tmp_path: Path, meta: bytes, match: str
+) -> None:
+    path, table = _authors_table(tmp_path)
+    pq.write_table(table.replace_schema_metadata({b"turbo": meta}), path)
+    with pytest.raises(CurvesInputError, match=match):
+        read_config_table(path)
+
+
+def test_parquet_accuracy_of_the_wrong_kind(tmp_path: Path) -> None:
+    rows = [{"service": "front", "config": "ed4", "accuracy": "0.49", "source": "published"}]
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "a.parquet")
+    with pytest.raises(CurvesInputError, match="column accuracy holds string, not numbers"):
+        read_accuracy_table(tmp_path / "a.parquet")
+    rows[0] |= {"accuracy": 0.49, "service": 7}
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "a.parquet")
+    with pytest.raises(CurvesInputError, match="column service holds int64, not strings"):
+        read_accuracy_table(tmp_path / "a.parquet")
+
+
+# --- the authors' two uncompressed rows ---------------------------------------------------
+
+
+def _reordered(tmp_path: Path, order: str) -> Path:
+    header, *lines = AUTHORS_CSV.read_text().splitlines()
+    lines = sorted(lines, key=lambda line: line.split(",")[0]) if order == "sorted" else lines[::-1]
+    (tmp_path / f"{order}.csv").write_text("\n".join([header, *lines]) + "\n")
+    return tmp_path / f"{order}.csv"
+
+
+def test_the_import_names_each_rows_line(authors: dict[str, ConfigRow]) -> None:
+    assert authors["ed4-image-raw"].source.endswith(
+        "line 15, first of two rows named 'edd4-imgcompNone-inpcompNone': the original image"
+    )
+    assert authors["ed4-input-raw"].source.endswith(
+        "line 21, second of two rows named 'edd4-imgcompNone-inpcompNone': the preprocessed input"
+    )
+    assert authors["ed4-image-jpeg50"].source.endswith("line 17, 'edd4-imgcomp50-inpcompNone'")
+    assert len({row.source for row in authors.values()}) == 49
+
+
+def test_a_shuffled_csv_maps_the_same_or_fails(
+    tmp_path: Path, authors: dict[str, ConfigRow]
+) -> None:
+    """Rows in another order give the same configurations while each pair keeps its order
+    (the original image first); a pair whose first row is the smaller is refused."""
+    shuffled = {r.config: r for r in import_turbo_csv(_reordered(tmp_path, "sorted")).rows}
+    assert {c: (r.size_bits, r.t_exec_ms) for c, r in shuffled.items()} == {
+        c: (r.size_bits, r.t_exec_ms) for c, r in authors.items()
+    }
+    assert shuffled["ed4-image-raw"].size_bits == 58.98e6
+    with pytest.raises(
+        CurvesInputError,
+        match=r"reversed\.csv:\d+: edd7x-imgcompNone-inpcompNone: the first uncompressed row "
+        r"\(line \d+, 56\.62 Mb\) must be the original image, larger than the second",
+    ):
+        import_turbo_csv(_reordered(tmp_path, "reversed"))
+
+
+def test_reference_artifacts_are_self_contained() -> None:
+    """artifacts/reference/ holds byte-for-byte copies of its sources, and its tables record
+    repo-relative origins with digests (regenerated by scripts/make_reference_artifacts.py)."""
+    from profiler.storage import file_sha256
+
+    root = REFERENCE.parents[1]
+    listed = {
+        name: digest
+        for digest, name in (
+            line.split("  ") for line in (REFERENCE / "SHA256SUMS").read_text().splitlines()
+        )
+    }
+    assert set(listed) == {
+        "turbo-authors-experiment-model-info.csv",
+        "paper-table1-efficientdet.csv",
+        "efficientdet-coco-val2017-map.csv",
+        "motion-models.csv",
+    }
+    readme = (REFERENCE / "README.md").read_text()
+    for name, digest in listed.items():
+        assert file_sha256(REFERENCE / name) == digest
+        assert f"| `{name}` |" in readme
+    for name in ("turbo-authors-configs.parquet", "motion-configs.parquet"):
+        table = read_config_table(REFERENCE / name)
+        origin = table.meta["origin"]
+        assert origin["path"].startswith("artifacts/reference/")
+        assert file_sha256(root / origin["path"]) == origin["sha256"]
+        assert not any("shared/" in row.source for row in table.rows)
+    motion = read_config_table(REFERENCE / "motion-configs.parquet").rows
+    assert all("P99 t_exec (statistic p99): an ASSUMPTION" in row.source for row in motion)
