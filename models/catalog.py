@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import fnmatch
 import hashlib
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 from models.efficientdet import NORMALIZATIONS
 from models.registry import UnknownModelError, get_model_config
@@ -22,7 +23,14 @@ from models.registry import UnknownModelError, get_model_config
 SCHEMA_VERSION = 1
 PLACEMENTS = ("image", "input")  # original image, or the preprocessed model input
 CODEC_FORMATS = ("raw", "png", "jpeg")
-SIDES = ("vehicle", "cloud")
+#: What each table may hold; any other key is an error (a typo would otherwise be ignored).
+TOP_LEVEL_KEYS = ("schema_version", "models", "codecs", "tasks", "services")
+MODEL_KEYS = ("architecture", "input_size", "normalization", "num_classes")
+CODEC_KEYS = ("format", "quality", "level")
+TASK_KEYS = ("slo_ms", "vehicle", "cloud", "placements", "codecs")
+SERVICE_KEYS = ("task", "width", "height", "slo_ms")
+#: Table keys appear in configuration IDs (`{model}-{placement}-{codec}`): no `-`.
+KEY_PATTERN = re.compile(r"^[a-z0-9_]+$")
 
 
 class CatalogError(ValueError):
@@ -37,6 +45,19 @@ class ModelRef:
     architecture: str
     input_size: int | None = None  # override of the architecture's own
     normalization: str | None = None
+    num_classes: int | None = None  # the detection head's classes; None: the weights' own
+
+    @property
+    def overrides(self) -> dict[str, Any]:
+        """What `create_model(architecture, **overrides)` takes to build this model (None
+        values keep the architecture's own). An explicit `num_classes` is fixed: loaded
+        weights must have exactly that many classes."""
+        return {
+            "input_size": self.input_size,
+            "normalization": self.normalization,
+            "num_classes": self.num_classes,
+            "fixed_num_classes": True if self.num_classes is not None else None,
+        }
 
 
 @dataclass(frozen=True)
@@ -47,10 +68,6 @@ class Codec:
     format: str
     quality: int | None = None  # JPEG 1-100
     level: int | None = None  # PNG 0-9; None keeps cv2's defaults
-
-    @property
-    def lossless(self) -> bool:
-        return self.format != "jpeg"
 
 
 @dataclass(frozen=True)
@@ -90,6 +107,9 @@ class Catalog:
     ) -> list[tuple[Service, Configuration]]:
         """(service, configuration) pairs, filtered by service names and a config-id glob."""
         names = list(services) if services is not None else list(self.services)
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise CatalogError(f"service {', '.join(twice)} named twice")
         unknown = [n for n in names if n not in self.services]
         if unknown:
             raise CatalogError(
@@ -127,14 +147,31 @@ def load_catalog(path: str | Path | None = None) -> Catalog:
         raise CatalogError(f"catalog {file}: {exc}") from None
 
 
-def _table(doc: Mapping[str, Any], key: str) -> Mapping[str, Any]:
+def _table(doc: Mapping[str, Any], key: str, allowed: tuple[str, ...]) -> Mapping[str, Any]:
     value = doc.get(key)
     if not isinstance(value, Mapping) or not value:
         raise CatalogError(f"needs a non-empty [{key}] table")
     for name, entry in value.items():
+        what = f"{key[:-1]} {name!r}"
+        if not KEY_PATTERN.match(name):
+            raise CatalogError(
+                f"{what}: a key must match {KEY_PATTERN.pattern} (lower-case letters, digits, _)"
+            )
         if not isinstance(entry, Mapping):
-            raise CatalogError(f"{key[:-1]} {name!r} must be a table ([{key}.{name}])")
+            raise CatalogError(f"{what} must be a table ([{key}.{name}])")
+        _known_keys(what, entry, allowed)
     return value
+
+
+def _known_keys(what: str, entry: Mapping[str, Any], allowed: tuple[str, ...]) -> None:
+    for field in entry:
+        if field not in allowed:
+            raise CatalogError(f"{what}: unknown key {field!r} (known: {', '.join(allowed)})")
+
+
+def _is_int(value: Any) -> TypeGuard[int]:
+    """An integer, and not a boolean (TOML's `true` is not a count)."""
+    return type(value) is int
 
 
 def _slo(where: str, value: Any) -> float:
@@ -145,13 +182,17 @@ def _slo(where: str, value: Any) -> float:
 
 def _parse(doc: Mapping[str, Any], path: str, sha256: str) -> Catalog:
     version = doc.get("schema_version")
-    if version != SCHEMA_VERSION:
+    if not _is_int(version) or version != SCHEMA_VERSION:
         raise CatalogError(f"schema_version {version!r} is not {SCHEMA_VERSION}")
-    models = {k: _model(k, v) for k, v in _table(doc, "models").items()}
-    codecs = {k: _codec(k, v) for k, v in _table(doc, "codecs").items()}
-    tasks = {k: _task_configurations(k, v, models, codecs) for k, v in _table(doc, "tasks").items()}
-    slos = {k: _slo(f"task {k!r}", v.get("slo_ms", 150)) for k, v in _table(doc, "tasks").items()}
-    services = {k: _service(k, v, tasks, slos) for k, v in _table(doc, "services").items()}
+    _known_keys("top level", doc, TOP_LEVEL_KEYS)
+    models = {k: _model(k, v) for k, v in _table(doc, "models", MODEL_KEYS).items()}
+    codecs = {k: _codec(k, v) for k, v in _table(doc, "codecs", CODEC_KEYS).items()}
+    task_table = _table(doc, "tasks", TASK_KEYS)
+    tasks = {k: _task_configurations(k, v, models, codecs) for k, v in task_table.items()}
+    slos = {k: _slo(f"task {k!r}", v.get("slo_ms", 150)) for k, v in task_table.items()}
+    services = {
+        k: _service(k, v, tasks, slos) for k, v in _table(doc, "services", SERVICE_KEYS).items()
+    }
     return Catalog(path=path, sha256=sha256, models=models, codecs=codecs, services=services)
 
 
@@ -164,6 +205,7 @@ def _model(key: str, entry: Mapping[str, Any]) -> ModelRef:
         architecture=arch,
         input_size=entry.get("input_size"),
         normalization=entry.get("normalization"),
+        num_classes=entry.get("num_classes"),
     )
     try:
         get_model_config(arch)
@@ -174,8 +216,10 @@ def _model(key: str, entry: Mapping[str, Any]) -> ModelRef:
             f"model {key!r}: normalization {ref.normalization!r} is not one of "
             f"{', '.join(NORMALIZATIONS)}"
         )
-    if ref.input_size is not None and (not isinstance(ref.input_size, int) or ref.input_size < 32):
+    if ref.input_size is not None and (not _is_int(ref.input_size) or ref.input_size < 32):
         raise CatalogError(f"model {key!r}: input_size must be an integer >= 32")
+    if ref.num_classes is not None and (not _is_int(ref.num_classes) or ref.num_classes < 1):
+        raise CatalogError(f"model {key!r}: num_classes must be a positive integer")
     return ref
 
 
@@ -186,10 +230,10 @@ def _codec(key: str, entry: Mapping[str, Any]) -> Codec:
             f"codec {key!r}: unknown format {fmt!r} (known: {', '.join(CODEC_FORMATS)})"
         )
     codec = Codec(key=key, format=fmt, quality=entry.get("quality"), level=entry.get("level"))
-    if fmt == "jpeg" and not (isinstance(codec.quality, int) and 1 <= codec.quality <= 100):
+    if fmt == "jpeg" and not (_is_int(codec.quality) and 1 <= codec.quality <= 100):
         raise CatalogError(f"codec {key!r}: JPEG quality {codec.quality!r} is outside 1-100")
     if codec.level is not None and not (
-        fmt == "png" and isinstance(codec.level, int) and 0 <= codec.level <= 9
+        fmt == "png" and _is_int(codec.level) and 0 <= codec.level <= 9
     ):
         raise CatalogError(f"codec {key!r}: level {codec.level!r} needs format png and 0-9")
     return codec
@@ -244,7 +288,7 @@ def _service(
     if task not in tasks:
         raise CatalogError(f"service {name!r}: unknown task {task!r}")
     width, height = entry.get("width"), entry.get("height")
-    if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
+    if not (_is_int(width) and _is_int(height) and width > 0 and height > 0):
         raise CatalogError(f"service {name!r} needs positive integer width and height")
     slo = _slo(f"service {name!r}", entry.get("slo_ms", slos[task]))
     if slo <= 0:

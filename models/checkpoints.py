@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,12 +35,22 @@ class CheckpointInfo:
     normalization: str | None  # None: the model config's own
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+_ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+#: torch's weights-only unpickler puts the reason after this marker, amid advice on unsafe loading.
+_UNPICKLER_MARKER = "WeightsUnpickler error:"
+
+
+def _reason(exc: BaseException) -> str:
+    """The one useful line of a `torch.load` failure, without terminal escape codes."""
+    text = _ANSI_ESCAPE.sub("", str(exc))
+    _, marker, after = text.partition(_UNPICKLER_MARKER)
+    lines = [line.strip() for line in (after if marker else text).splitlines()]
+    reason = next((line for line in lines if line), type(exc).__name__)
+    if marker:
+        # "Unsupported global: GLOBAL x.Y was not an allowed global by default. Please use ...":
+        # the first sentence says what is wrong; the rest is advice on allowlisting it.
+        reason = reason.split(". ")[0].rstrip(".")
+    return reason
 
 
 def _strip(state: dict[str, Any], prefix: str) -> dict[str, Any]:
@@ -52,8 +63,8 @@ def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise CheckpointError(f"checkpoint {path} cannot be read: {exc}".splitlines()[0]) from None
+    except Exception as exc:  # pickle.UnpicklingError, RuntimeError (zip), EOFError, ...
+        raise CheckpointError(f"checkpoint {path} cannot be read: {_reason(exc)}") from None
     if not isinstance(raw, dict):
         raise CheckpointError(f"checkpoint {path} holds no state dict")
     hparams = raw.get("hyper_parameters") or {}
@@ -76,9 +87,11 @@ def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo
     num_classes = int(
         hparams.get("num_classes") or state[_CLASS_BIAS_KEY].numel() // ANCHORS_PER_LOCATION
     )
+    with path.open("rb") as f:
+        sha256 = hashlib.file_digest(f, "sha256").hexdigest()
     info = CheckpointInfo(
         path=str(path),
-        sha256=_sha256(path),
+        sha256=sha256,
         format=fmt,
         num_classes=num_classes,
         base_model=hparams.get("base_model"),

@@ -34,7 +34,10 @@ class DetectorConfig:
 
     name: str
     input_size: int
-    num_classes: int = 90
+    num_classes: int = 90  # effdet's COCO head
+    #: False: loaded weights bring their own class count; True: `num_classes` was chosen (a
+    #: catalog's `num_classes`) and loaded weights must have exactly that many classes.
+    fixed_num_classes: bool = False
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
     interpolation: str = "bilinear"
@@ -63,41 +66,68 @@ class Detector:
     checkpoint: CheckpointInfo | None
 
 
-def build_detector(config: DetectorConfig, *, checkpoint: str | None = None) -> Detector:
-    """Build with random weights, or load a `.pth` state dict / Lightning `.ckpt`."""
-    info: CheckpointInfo | None = None
-    state: dict[str, torch.Tensor] | None = None
-    if checkpoint is not None:
-        state, info = read_checkpoint(Path(checkpoint))
-        if info.base_model and info.base_model != config.name:
-            raise CheckpointError(
-                f"checkpoint {checkpoint} is for {info.base_model}, not {config.name}"
-            )
-        config = replace(config, num_classes=info.num_classes)
+def _net(config: DetectorConfig) -> torch.nn.Module:
+    effdet_config = effdet.get_efficientdet_config(config.name)
+    effdet_config.image_size = (config.input_size, config.input_size)
+    effdet_config.num_classes = config.num_classes
+    return effdet.EfficientDet(effdet_config, pretrained_backbone=False)
+
+
+def _resolve_normalization(config: DetectorConfig, info: CheckpointInfo | None) -> DetectorConfig:
     normalization = config.normalization or (info and info.normalization) or "imagenet"
-    config = replace(config, normalization=normalization)
     if normalization not in NORMALIZATIONS:
         raise CheckpointError(
             f"model {config.name}: normalization {normalization!r} is not one of "
             f"{', '.join(NORMALIZATIONS)}"
         )
-    effdet_config = effdet.get_efficientdet_config(config.name)
-    effdet_config.image_size = (config.input_size, config.input_size)
-    effdet_config.num_classes = config.num_classes
-    net = effdet.EfficientDet(effdet_config, pretrained_backbone=False)
-    if state is not None:
-        own = net.state_dict()
-        missing = [k for k in own if k not in state]
-        unexpected = [k for k in state if k not in own]
-        wrong = [k for k in state if k in own and state[k].shape != own[k].shape]
-        if missing or unexpected or wrong:
-            raise CheckpointError(
-                f"checkpoint {checkpoint} does not fit {config.name}: "
-                f"{len(missing)} missing keys (e.g. {missing[:1]}), "
-                f"{len(unexpected)} unexpected (e.g. {unexpected[:1]}), "
-                f"{len(wrong)} of another shape (e.g. {wrong[:1]})"
-            )
-        net.load_state_dict(state)
+    return replace(config, normalization=normalization)
+
+
+def load_checkpoint(
+    config: DetectorConfig, checkpoint: str | Path
+) -> tuple[torch.nn.Module, DetectorConfig, CheckpointInfo]:
+    """Read a checkpoint and check that it fits `config`: its base model, its class count
+    (which must equal `num_classes` when that is fixed, else replaces it), its normalisation,
+    and every tensor's name and shape. Returns the network with the weights loaded, the
+    config as resolved, and what a profile records. Raises CheckpointError.
+
+    `build_detector` loads weights through this; `turbo-profile` calls it on every
+    `--checkpoint` before it measures anything."""
+    state, info = read_checkpoint(Path(checkpoint))
+    if info.base_model and info.base_model != config.name:
+        raise CheckpointError(
+            f"checkpoint {checkpoint} is for {info.base_model}, not {config.name}"
+        )
+    if config.fixed_num_classes and info.num_classes != config.num_classes:
+        raise CheckpointError(
+            f"checkpoint {checkpoint} has {info.num_classes} classes, but model "
+            f"{config.name} is configured with num_classes = {config.num_classes}"
+        )
+    config = _resolve_normalization(replace(config, num_classes=info.num_classes), info)
+    net = _net(config)
+    own = net.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    wrong = [k for k in state if k in own and state[k].shape != own[k].shape]
+    if missing or unexpected or wrong:
+        raise CheckpointError(
+            f"checkpoint {checkpoint} does not fit {config.name}: "
+            f"{len(missing)} missing keys (e.g. {missing[:1]}), "
+            f"{len(unexpected)} unexpected (e.g. {unexpected[:1]}), "
+            f"{len(wrong)} of another shape (e.g. {wrong[:1]})"
+        )
+    net.load_state_dict(state)
+    return net, config, info
+
+
+def build_detector(config: DetectorConfig, *, checkpoint: str | None = None) -> Detector:
+    """Build with random weights, or load a `.pth` state dict / Lightning `.ckpt`."""
+    info: CheckpointInfo | None = None
+    if checkpoint is None:
+        config = _resolve_normalization(config, None)
+        net = _net(config)
+    else:
+        net, config, info = load_checkpoint(config, checkpoint)
     bench = effdet.DetBenchPredict(net).eval()
     return Detector(bench=bench, config=config, checkpoint=info)
 

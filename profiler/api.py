@@ -5,8 +5,9 @@ Everything a request can get wrong is checked before anything is measured or wri
 
 from __future__ import annotations
 
-import sys
-from collections.abc import Sequence
+import math
+import os
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,12 +15,13 @@ from typing import Any
 import torch
 
 from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
-from models.checkpoints import CheckpointError
+from models.checkpoints import CheckpointError, CheckpointInfo
+from models.efficientdet import load_checkpoint
 from profiler import storage
 from profiler.device import DeviceError, DeviceInfo, resolve_device
 from profiler.frames import FrameError, FrameSet, resolve_frames
-from profiler.plan import Plan, build_plan, configuration_record
-from profiler.runner import ProfileRun, ResumeError, RunSettings, checkpoint_path, run_plan
+from profiler.plan import Plan, build_plan, configuration_record, model_config
+from profiler.runner import ProfileRun, ResumeError, RunSettings, run_plan
 from profiler.stats import P99_MIN_SAMPLES
 
 
@@ -38,6 +40,8 @@ class ProfileRequest:
     max_frames: int | None
     settings: RunSettings
     threads: int | None
+    checkpoints: Mapping[str, str]  # model key -> weights file, as given
+    builtin_frames: int = 4  # frames per built-in set (used when `frames` is None)
 
     @classmethod
     def from_args(
@@ -57,17 +61,19 @@ class ProfileRequest:
         checkpoints: Sequence[str] = (),
         preprocess: str = "cv2",
         threads: int | None = None,
+        builtin_frames: int = 4,
     ) -> ProfileRequest:
         for name, value, low in (
             ("--samples", samples, 1),
             ("--warmup", warmup, 0),
             ("--max-frames", max_frames, 1),
             ("--threads", threads, 1),
+            ("--builtin-frames", builtin_frames, 1),
         ):
             if value is not None and value < low:
                 raise UsageError(f"{name} must be at least {low}, got {value}")
-        if budget_s is not None and not budget_s > 0:
-            raise UsageError(f"--budget must be positive, got {budget_s}")
+        if budget_s is not None and not (math.isfinite(budget_s) and budget_s > 0):
+            raise UsageError(f"--budget must be a finite number of seconds > 0, got {budget_s}")
         try:
             cat = load_catalog(catalog)
             pairs = tuple(cat.select(services, configs))
@@ -84,8 +90,7 @@ class ProfileRequest:
                 raise UsageError(f"--checkpoint {item!r}: file {path} does not exist")
             weights[key] = path
         target = Path(out) if out else Path(f"profile-{device.replace(':', '')}-{role}.parquet")
-        if not target.name.endswith(".parquet"):
-            raise UsageError(f"--out {target}: a profile file name ends in .parquet")
+        _check_out(target)
         return cls(
             device=device,
             role=role,
@@ -94,27 +99,60 @@ class ProfileRequest:
             pairs=pairs,
             frames=tuple(frames) if frames else None,
             max_frames=max_frames,
-            settings=RunSettings(samples, warmup, budget_s, weights, preprocess),
+            settings=RunSettings(samples, warmup, budget_s, preprocess),
             threads=threads,
+            checkpoints=weights,
+            builtin_frames=builtin_frames,
         )
 
     def resolve(self) -> tuple[DeviceInfo, dict[str, FrameSet], Plan]:
-        """The device, the frames of every service, and the plan; UsageError if any is bad."""
+        """The device, the frames of every service (each of the service's size), every
+        checkpoint read and checked against its model, and the plan; UsageError if any is
+        bad. Nothing is measured or written."""
         try:
             device = resolve_device(self.device)
             services = {s.name: (s.width, s.height) for s, _ in self.pairs}
-            frame_sets = resolve_frames(self.frames, services, max_frames=self.max_frames)
+            frame_sets = resolve_frames(
+                self.frames,
+                services,
+                max_frames=self.max_frames,
+                builtin_count=self.builtin_frames,
+            )
             plan = build_plan(
                 self.catalog,
                 self.pairs,
                 frame_sets,
                 self.role,
                 implementation=self.settings.implementation,
-                weights=self.settings.checkpoints,
+                weights=self.read_checkpoints(),
             )
-        except (DeviceError, FrameError, ValueError) as exc:
+        except (DeviceError, FrameError, CheckpointError, ValueError) as exc:
             raise UsageError(str(exc)) from None
         return device, frame_sets, plan
+
+    def read_checkpoints(self) -> dict[str, CheckpointInfo]:
+        """Read every `--checkpoint` and check it fits its catalog model (architecture, class
+        count, every tensor's shape), as building the model will; CheckpointError if not."""
+        infos = {}
+        for key, path in self.checkpoints.items():
+            _, _, infos[key] = load_checkpoint(model_config(self.catalog.models[key]), path)
+        return infos
+
+
+def _check_out(target: Path) -> None:
+    """The profile, its sidecars and their folder must be writable; UsageError if not."""
+    if not target.name.endswith(".parquet"):
+        raise UsageError(f"--out {target}: a profile file name ends in .parquet")
+    for path in (target, storage.samples_path(target), storage.checkpoint_path(target)):
+        if path.is_dir():
+            raise UsageError(f"--out {target}: {path} is a directory")
+    folder = target.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent  # the folders below this one will be created
+    if not folder.is_dir():
+        raise UsageError(f"--out {target}: {folder} is not a directory")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {target}: cannot write in {folder}")
 
 
 def list_configurations(request: ProfileRequest) -> list[dict[str, Any]]:
@@ -127,20 +165,39 @@ class ProfileResult:
     run: ProfileRun
 
 
+def _quiet(_: str) -> None:
+    return None
+
+
 def profile(
-    request: ProfileRequest, *, resume: bool = False, progress: bool = True
+    request: ProfileRequest,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] = _quiet,
 ) -> ProfileResult:
-    """Measure, then write the profile atomically; the checkpoint goes once it is written."""
-    device, frame_sets, plan = request.resolve()
-    if request.settings.samples < P99_MIN_SAMPLES:
-        print(
-            f"turbo-profile: warning: {request.settings.samples} samples per stage are fewer than "
-            f"the {P99_MIN_SAMPLES} a P99 claim needs (MLPerf early stopping, 99% confidence)",
-            file=sys.stderr,
+    """Measure, then write the profile atomically; the checkpoint goes once it is written.
+
+    `log` receives one-line notes and warnings (the CLI prints them on stderr). Torch's
+    thread count is set to `request.threads` for the run and restored afterwards. OSError
+    when writing the checkpoint or the profile propagates."""
+    ckpt = storage.checkpoint_path(request.out)
+    if ckpt.exists() and not resume:
+        raise UsageError(
+            f"an unfinished run's checkpoint exists at {ckpt}: pass --resume to continue it, "
+            "or delete it"
         )
+    device, frame_sets, plan = request.resolve()
+    if device.class_warning is not None:
+        log(f"warning: {device.class_warning}")
+    if request.settings.samples < P99_MIN_SAMPLES:
+        log(
+            f"warning: {request.settings.samples} samples per stage are fewer than "
+            f"the {P99_MIN_SAMPLES} a P99 claim needs (MLPerf early stopping, 99% confidence)"
+        )
+    threads = torch.get_num_threads()
     if request.threads is not None:
         torch.set_num_threads(request.threads)
-    ckpt = checkpoint_path(request.out)
     try:
         run = run_plan(
             plan,
@@ -151,10 +208,12 @@ def profile(
             checkpoint=ckpt,
             resume=resume,
             progress=progress,
-            log=lambda msg: print(f"turbo-profile: {msg}", file=sys.stderr),
+            log=log,
         )
     except (ResumeError, CheckpointError) as exc:
         raise UsageError(str(exc)) from None
+    finally:
+        torch.set_num_threads(threads)
     storage.write_profile(request.out, run.stages, run.samples, run.meta)
     if run.meta["status"]["complete"]:
         ckpt.unlink(missing_ok=True)

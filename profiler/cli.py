@@ -41,6 +41,14 @@ def _parser() -> argparse.ArgumentParser:
         "v2 camera_image Parquet file; default: the built-in sample set",
     )
     p.add_argument("--max-frames", type=int, help="use at most this many frames per source")
+    p.add_argument(
+        "--builtin-frames",
+        type=int,
+        default=4,
+        metavar="N",
+        help="frames per built-in sample set, when no --frames are given (default 4; a payload "
+        "P99 claim needs 459)",
+    )
     p.add_argument("--samples", type=int, default=500, help="timed runs per stage (default 500)")
     p.add_argument("--warmup", type=int, default=10, help="untimed runs before (default 10)")
     p.add_argument("--budget", type=float, metavar="SECONDS", help="stop cleanly after this long")
@@ -65,6 +73,16 @@ def _fail(message: str) -> NoReturn:
     raise SystemExit(EXIT_USAGE)
 
 
+def _log(message: str) -> None:
+    print(f"turbo-profile: {message}", file=sys.stderr)
+
+
+def _os_error(exc: OSError) -> str:
+    """An OSError on one line: the file, and what went wrong."""
+    what = exc.strerror or next(iter(str(exc).splitlines()), "") or type(exc).__name__
+    return f"{exc.filename}: {what}" if exc.filename else what
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -83,6 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             checkpoints=args.checkpoint,
             preprocess=args.preprocess,
             threads=args.threads,
+            builtin_frames=args.builtin_frames,
         )
         if args.list_configs:
             rows = list_configurations(request)
@@ -92,9 +111,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for r in rows:
                     print(f"{r['service']:<12} {r['config']:<20} {r['side']}")
             return 0
-        result = profile(request, resume=args.resume, progress=not args.quiet)
+        result = profile(request, resume=args.resume, progress=not args.quiet, log=_log)
     except UsageError as exc:
         _fail(str(exc))
+    except OSError as exc:  # writing the checkpoint or the profile (disk full, permissions)
+        _fail(_os_error(exc))
     report = summary(result)
     print(json.dumps(report, indent=2) if args.json else format_summary(report))
     return 0

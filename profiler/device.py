@@ -19,6 +19,9 @@ import cv2
 import torch
 
 DEVICE_CLASSES = ("cpu", "cuda", "orin", "h100")
+#: What the CUDA device name of a named class contains (e.g. "NVIDIA H100 80GB HBM3",
+#: "Orin (nvgpu)").
+CLASS_NAME_MARKERS = {"h100": "H100", "orin": "Orin"}
 
 
 class DeviceError(ValueError):
@@ -33,10 +36,23 @@ class DeviceInfo:
     name: str
     cuda: str | None
     driver: str | None
+    #: For a named class (h100, orin): whether the device name says so; None otherwise.
+    name_matches_class: bool | None = None
 
     @property
     def is_cuda(self) -> bool:
         return self.torch_device.startswith("cuda")
+
+    @property
+    def class_warning(self) -> str | None:
+        """One line when the requested class does not match the device actually found."""
+        if self.name_matches_class is not False:
+            return None
+        return (
+            f"--device {self.requested}: {self.torch_device} is {self.name!r}, whose name does "
+            f"not contain {CLASS_NAME_MARKERS[self.device_class]!r}; the profile will still "
+            f"say class {self.device_class!r}"
+        )
 
     def sync(self) -> Callable[[], None] | None:
         """What the harness calls before reading the clock (None: nothing to wait for)."""
@@ -91,13 +107,16 @@ def resolve_device(spec: str) -> DeviceInfo:
     n = int(index or 0)
     if n >= torch.cuda.device_count():
         raise DeviceError(f"device {spec!r}: only {torch.cuda.device_count()} CUDA devices")
+    name = torch.cuda.get_device_name(n)
+    marker = CLASS_NAME_MARKERS.get(cls)
     return DeviceInfo(
         requested=spec,
         device_class=cls,
         torch_device=f"cuda:{n}",
-        name=torch.cuda.get_device_name(n),
+        name=name,
         cuda=torch.version.cuda,
         driver=_driver_version(),
+        name_matches_class=None if marker is None else marker.lower() in name.lower(),
     )
 
 

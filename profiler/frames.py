@@ -121,11 +121,6 @@ class FrameSet:
         heights = {frame.shape[0] for frame in self.frames}
         return heights.pop() if len(heights) == 1 else None
 
-    @property
-    def raw_bits(self) -> tuple[int, ...]:
-        """Per-frame size of the uncompressed RGB frame on the wire (H*W*3*8)."""
-        return tuple(frame.size * 8 for frame in self.frames)
-
     @functools.cached_property
     def sha256(self) -> str:
         """Digest of shapes and bytes of every frame in order: which pixels were measured."""
@@ -351,9 +346,33 @@ def resolve_frames(
     Nothing gives the built-in set; one ``DIR`` one set named ``frames`` for every service;
     ``SERVICE=DIR`` items must cover every requested service; a ``.parquet`` path is a Waymo
     file that must hold every requested service's camera. ``max_frames`` bounds what is read.
+    Every frame must be its service's size (``services`` maps names to (width, height)).
     """
     if not spec:
         return builtin_frames(services, builtin_count)
+    sets = _resolve_given(spec, services, max_frames)
+    for service, fs in sets.items():
+        shared = sum(1 for other in sets.values() if other is fs) > 1
+        _check_size(service, services[service], fs, shared=shared)
+    return sets
+
+
+def _check_size(service: str, size: tuple[int, int], fs: FrameSet, *, shared: bool) -> None:
+    """Every frame must have the service's (H, W): its stages' costs depend on the size."""
+    width, height = size
+    for frame, label in zip(fs.frames, fs.files, strict=True):
+        h, w = frame.shape[:2]
+        if (h, w) == (height, width):
+            continue
+        same = fs.width is not None and fs.height is not None
+        what = f"frames in {fs.origin} are" if same else f"frame {label} in {fs.origin} is"
+        hint = " (give it its own folder with SERVICE=DIR)" if shared else ""
+        raise FrameError(f"{what} {w}x{h}, service {service} is {width}x{height}{hint}")
+
+
+def _resolve_given(
+    spec: Sequence[str], services: Mapping[str, tuple[int, int]], max_frames: int | None
+) -> dict[str, FrameSet]:
     if any(not item for item in spec):
         raise FrameError(f"empty --frames entry in {list(spec)}")
     pairs = [pair for pair in map(_split_service, spec) if pair is not None]

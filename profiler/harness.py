@@ -2,7 +2,8 @@
 
 A stage offers an untimed `prepare(frame)` and a timed `run(x)`; nothing inside a stage reads a
 timer. Timing hygiene lives here: warm-up runs excluded, garbage collection off inside the timed
-loop, device synchronisation before the clock is read, a deadline for budgets.
+loop, device synchronisation before the clock is read, a deadline for budgets (checked during
+the warm-up too).
 """
 
 from __future__ import annotations
@@ -62,32 +63,38 @@ def measure(
     *,
     samples: int,
     warmup: int,
-    sync: Callable[[], None] = _no_sync,
+    sync: Callable[[], None] | None = None,
     deadline_ns: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> Measurement:
     """Time `samples` runs of `stage`, cycling over `frames`, after `warmup` untimed runs.
 
-    Stops early, keeping what it measured, once the clock passes `deadline_ns`.
+    `sync` (None: nothing to wait for) is called after every run, before the clock is read.
+    Once the clock passes `deadline_ns` it stops after the run in progress: during the timed
+    runs keeping what it measured, during the warm-up (or before it) with no samples at all.
     """
     if samples < 1:
         raise ValueError("samples must be at least 1")
     if not frames:
         raise ValueError(f"stage {stage_id}: no frames to run on")
+    sync = sync or _no_sync
     inputs = [stage.prepare(f) for f in frames]
     k = len(inputs)
     run, clock = stage.run, time.perf_counter_ns
     deadline = deadline_ns if deadline_ns is not None else np.iinfo(np.int64).max
     times = np.empty(samples, dtype=np.int64)
+    n = 0 if clock() > deadline else samples  # preparing may have used up the budget
     gc.collect()
     gc_was_enabled = gc.isenabled()
     gc.disable()
-    n = samples
     try:
-        for i in range(warmup):
+        for i in range(warmup if n else 0):
             run(inputs[i % k])
             sync()
-        for i in range(samples):
+            if clock() > deadline:
+                n = 0
+                break
+        for i in range(n):
             x = inputs[i % k]
             t0 = clock()
             run(x)

@@ -14,6 +14,13 @@ from models.efficientdet import Detector
 from profiler.preprocess import ResizePad
 from profiler.stages import Workspace
 
+#: What the network is handed: float32 NCHW in torch's default (contiguous) memory format.
+#: A permuted HWC array keeps HWC strides, i.e. channels_last, which changes which kernels
+#: cuDNN picks; the copy to NCHW is made on the device, on the uint8 tensor, before
+#: normalisation.
+INPUT_DTYPE = torch.float32
+INPUT_MEMORY_FORMAT = "contiguous (NCHW)"
+
 
 @dataclass
 class InferStage:
@@ -41,5 +48,6 @@ class InferStage:
     def run(self, x: npt.NDArray[np.uint8]) -> torch.Tensor:
         with torch.inference_mode():
             t = torch.from_numpy(x).to(self.device)
-            t = t.permute(2, 0, 1).unsqueeze(0).float().sub_(self._mean).div_(self._std)
+            t = t.permute(2, 0, 1).unsqueeze(0).contiguous()
+            t = t.to(INPUT_DTYPE).sub_(self._mean).div_(self._std)
             return self.detector.bench(t).cpu()

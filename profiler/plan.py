@@ -8,8 +8,10 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from models.catalog import Catalog, Codec, Configuration, ModelRef, Service
+from models.checkpoints import CheckpointInfo
 from models.registry import get_model_config
 from profiler.frames import FrameSet
 from profiler.preprocess import ResizePad
@@ -28,6 +30,7 @@ class StageJob:
     resize: ResizePad | None = None
     codec: Codec | None = None
     model: ModelRef | None = None
+    weights: CheckpointInfo | None = None  # infer: the checkpoint read for it; None: random
 
 
 @dataclass(frozen=True)
@@ -71,21 +74,29 @@ class Plan:
     role: str
 
     def executions(self, samples: int, warmup: int) -> tuple[int, int]:
-        """(executed, naive): stage runs with sharing, and with one loop per configuration."""
-        per_stage = samples + warmup
+        """(executed, naive) as planned: every measured stage running samples + warm-up."""
+        return self.executions_of(dict.fromkeys(self.measured, samples + warmup))
+
+    def executions_of(self, runs: Mapping[str, int]) -> tuple[int, int]:
+        """(executed, naive) for the runs (timed + warm-up) of each measured stage in `runs`:
+        their sum, and what one loop per configuration would have run for the same samples
+        (each configuration running every stage of its measured side(s) that many times)."""
         sides = _sides(self.role)
-        naive = sum(1 for ch in self.chains for _, side in ch.stages if side in sides)
-        return len(self.measured) * per_stage, naive * per_stage
+        naive = sum(runs.get(s, 0) for ch in self.chains for s, side in ch.stages if side in sides)
+        return sum(runs.get(s, 0) for s in self.measured), naive
 
 
 def _sides(role: str) -> tuple[str, ...]:
     return ("vehicle", "cloud") if role == "all" else (role,)
 
 
+def model_config(model: ModelRef) -> Any:
+    """The registered config of a catalog model, with the catalog's overrides."""
+    return get_model_config(model.architecture, **model.overrides)
+
+
 def resize_for(model: ModelRef, implementation: str) -> ResizePad:
-    cfg = get_model_config(
-        model.architecture, input_size=model.input_size, normalization=model.normalization
-    )
+    cfg = model_config(model)
     return ResizePad(cfg.input_size, cfg.fill_color, cfg.interpolation, implementation)
 
 
@@ -96,9 +107,10 @@ def build_plan(
     role: str,
     *,
     implementation: str = "cv2",
-    weights: Mapping[str, str] | None = None,
+    weights: Mapping[str, CheckpointInfo] | None = None,
 ) -> Plan:
-    """The chains of `pairs` and the distinct stages the role must time."""
+    """The chains of `pairs` and the distinct stages the role must time; `weights` are the
+    checkpoints read for model keys (the others get random weights)."""
     if role not in ROLES:
         raise ValueError(f"unknown role {role!r} (use {', '.join(ROLES)})")
     weights = weights or {}
@@ -117,11 +129,21 @@ def build_plan(
         resize = resize_for(model, implementation)
         size = resize.size
         pre = add(StageJob(preprocess_spec(source, resize), source=source, resize=resize))
+        info = weights.get(model.key)
+        # The class count the model is built with: the catalog's, else the weights' own.
+        classes = info.num_classes if info is not None else model_config(model).num_classes
         infer = add(
             StageJob(
-                infer_spec(model.key, model.architecture, size, weights.get(model.key, "random")),
+                infer_spec(
+                    model.key,
+                    model.architecture,
+                    size,
+                    classes,
+                    info.sha256 if info is not None else "random",
+                ),
                 model=model,
                 resize=resize,
+                weights=info,
             )
         )
         if config.side == "vehicle":

@@ -16,19 +16,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
 from models.catalog import Catalog
+from models.checkpoints import CheckpointError
 from models.registry import create_model
 from profiler import storage
 from profiler.device import DeviceInfo, environment
 from profiler.frames import FrameSet, frames_digest
 from profiler.harness import TIMER, Measurement, Stage, measure
-from profiler.inference import InferStage
+from profiler.inference import INPUT_DTYPE, INPUT_MEMORY_FORMAT, InferStage
 from profiler.plan import Plan, StageJob
 from profiler.stages import DecodeStage, EncodeStage, PreprocessStage, Workspace
 from profiler.stats import NOISY_IQR_RATIO, P99_MIN_SAMPLES, PERCENTILE_METHOD, summarize
@@ -45,7 +48,6 @@ class RunSettings:
     samples: int
     warmup: int
     budget_s: float | None = None
-    checkpoints: Mapping[str, str] = field(default_factory=dict)  # model key -> weights file
     implementation: str = "cv2"
 
 
@@ -58,43 +60,50 @@ class ProfileRun:
     meta: dict[str, Any]
 
 
-def checkpoint_path(out: str | Path) -> Path:
-    """`x.parquet`'s resume checkpoint is `x.checkpoint.parquet`, beside it."""
-    p = Path(out)
-    return p.with_name(f"{p.name.removesuffix('.parquet')}.checkpoint.parquet")
-
-
 def _source_frames(plan: Plan, frame_sets: Mapping[str, FrameSet]) -> dict[str, FrameSet]:
     return {fs.name: fs for fs in frame_sets.values() if fs.name in {c.source for c in plan.chains}}
 
 
-def _build(
-    job: StageJob, ws: Workspace, device: DeviceInfo, settings: RunSettings
-) -> tuple[Stage, list[int]]:
-    """The runnable stage and the frame numbers it cycles over."""
+FrameLabels = list[tuple[str, int]]
+"""Per frame number a stage cycles over: (frame source, index of the frame in that source)."""
+
+
+def _frame_labels(job: StageJob, ws: Workspace) -> FrameLabels:
+    """Inference runs on the preprocessed frames of every source, laid end to end."""
+    if job.spec.op == "infer":
+        return [(s, i) for s, fs in ws.sources.items() for i in range(fs.n_frames)]
+    assert job.source is not None
+    return [(job.source, i) for i in range(ws.sources[job.source].n_frames)]
+
+
+def _build(job: StageJob, ws: Workspace, device: DeviceInfo) -> tuple[Stage, FrameLabels]:
+    """The runnable stage and the frames it cycles over (its frame numbers index them)."""
     op = job.spec.op
+    labels = _frame_labels(job, ws)
     if op == "infer":
         assert job.model is not None and job.resize is not None
         detector = create_model(
             job.model.architecture,
-            checkpoint=settings.checkpoints.get(job.model.key),
-            input_size=job.model.input_size,
-            normalization=job.model.normalization,
+            checkpoint=job.weights.path if job.weights is not None else None,
+            **job.model.overrides,
         )
-        inputs = [(s, job.resize, i) for s, fs in ws.sources.items() for i in range(fs.n_frames)]
-        stage = InferStage(ws, detector, torch.device(device.torch_device), inputs)
-        return stage, list(range(len(inputs)))
+        loaded = detector.checkpoint
+        if job.weights is not None and (loaded is None or loaded.sha256 != job.weights.sha256):
+            raise CheckpointError(f"checkpoint {job.weights.path} changed while the run went on")
+        inputs = [(s, job.resize, i) for s, i in labels]
+        return InferStage(ws, detector, torch.device(device.torch_device), inputs), labels
     assert job.source is not None
-    frames = list(range(ws.sources[job.source].n_frames))
     if op == "preprocess":
         assert job.resize is not None
-        return PreprocessStage(ws, job.source, job.resize), frames
+        return PreprocessStage(ws, job.source, job.resize), labels
     assert job.codec is not None
     cls = EncodeStage if op == "encode" else DecodeStage
-    return cls(ws, job.source, job.codec, job.resize), frames
+    return cls(ws, job.source, job.codec, job.resize), labels
 
 
 def _fingerprint(plan: Plan, settings: RunSettings, device: DeviceInfo, frames_sha: str) -> str:
+    """What must match for a checkpoint's samples to belong to this run. The measured stages'
+    parameters include each inference stage's weights (their SHA-256) and class count."""
     blob = json.dumps(
         {
             "measured": [plan.jobs[s].spec.params_json + s for s in plan.measured],
@@ -102,19 +111,48 @@ def _fingerprint(plan: Plan, settings: RunSettings, device: DeviceInfo, frames_s
             "warmup": settings.warmup,
             "device": device.to_dict(),
             "frames": frames_sha,
-            "checkpoints": dict(settings.checkpoints),
+            "checkpoints": {
+                job.model.key: job.weights.sha256
+                for job in plan.jobs.values()
+                if job.model is not None and job.weights is not None
+            },
             "threads": torch.get_num_threads(),
+            "opencv_threads": cv2.getNumThreads(),
         },
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def _measurements_table(measurements: list[Measurement]) -> pa.Table:
-    cols: dict[str, list[Any]] = {"stage_id": [], "index": [], "frame": [], "time_ns": []}
-    for m in measurements:
+@dataclass(frozen=True)
+class _Done:
+    """A stage's samples; `sources[i]` and `m.frames[i]` name sample i's frame (its source,
+    and its index there)."""
+
+    m: Measurement
+    sources: npt.NDArray[np.object_]
+
+
+def _labelled(m: Measurement, labels: FrameLabels) -> _Done:
+    """The harness numbers frames by their position in `labels`: name them instead."""
+    sources = np.array([labels[f][0] for f in m.frames], dtype=object)
+    frames = np.array([labels[f][1] for f in m.frames], dtype=np.int64)
+    return _Done(Measurement(m.stage_id, m.times_ns, frames, m.warmup, m.requested), sources)
+
+
+def _measurements_table(done: list[_Done]) -> pa.Table:
+    cols: dict[str, list[Any]] = {
+        "stage_id": [],
+        "index": [],
+        "source": [],
+        "frame": [],
+        "time_ns": [],
+    }
+    for d in done:
+        m = d.m
         cols["stage_id"] += [m.stage_id] * m.n
         cols["index"] += list(range(m.n))
+        cols["source"] += d.sources.tolist()
         cols["frame"] += m.frames.tolist()
         cols["time_ns"] += m.times_ns.tolist()
     cols["bits"] = [None] * len(cols["stage_id"])
@@ -130,12 +168,15 @@ def _read_checkpoint(path: Path, fingerprint: str) -> _RunState:
         )
     table = pq.read_table(path).to_pandas()
     done = {
-        str(sid): Measurement(
-            str(sid),
-            g["time_ns"].to_numpy(np.int64),
-            g["frame"].to_numpy(np.int64),
-            int(meta["warmup"]),
-            int(meta["samples"]),
+        str(sid): _Done(
+            Measurement(
+                str(sid),
+                g["time_ns"].to_numpy(np.int64),
+                g["frame"].to_numpy(np.int64),
+                int(meta["warmup"]),
+                int(meta["samples"]),
+            ),
+            g["source"].to_numpy(object),
         )
         for sid, g in table.groupby("stage_id", sort=False)
     }
@@ -164,6 +205,7 @@ def _progress(total: int, enabled: bool) -> Iterator[tqdm]:
 
 
 def _stage_row(job: StageJob, m: Measurement, device: str) -> dict[str, Any]:
+    assert m.n > 0, m.stage_id  # a stage with no samples (cut in its warm-up) has no row
     s = summarize(m.times_ns, unit="ns", confidence=P99_UPPER_CONFIDENCE).to("ms")
     row: dict[str, Any] = {
         "stage_id": m.stage_id,
@@ -186,7 +228,7 @@ def _payload(job: StageJob, ws: Workspace) -> tuple[dict[str, Any], list[int]]:
     n = ws.sources[job.source].n_frames
     bits = [ws.payload_bits(job.source, job.codec, job.resize, i) for i in range(n)]
     s = summarize(bits)
-    row = {
+    row: dict[str, Any] = {
         "stage_id": job.spec.id,
         "op": "payload",
         "source": job.source,
@@ -198,6 +240,7 @@ def _payload(job: StageJob, ws: Workspace) -> tuple[dict[str, Any], list[int]]:
         "bits_p50": s.p50,
         "bits_p99": s.p99,
         "bits_max": s.max,
+        "enough_for_p99": s.enough_for_p99,
     }
     return row, bits
 
@@ -218,10 +261,10 @@ def _preprocess_meta(
 class _RunState:
     """What the measuring loop has so far: a checkpoint holds exactly this."""
 
-    done: dict[str, Measurement] = field(default_factory=dict)
+    done: dict[str, _Done] = field(default_factory=dict)
     weights: dict[str, dict[str, Any]] = field(default_factory=dict)  # loaded checkpoints
     stopped: str | None = None
-    partial: Measurement | None = None  # the stage a budget cut short
+    partial: _Done | None = None  # the stage a budget cut short in its timed runs
 
 
 def _weights_meta(stage: Stage) -> dict[str, Any] | None:
@@ -249,7 +292,7 @@ def _measure_all(
     progress: bool,
 ) -> None:
     """Measure the stages not yet done, one at a time, saving progress after each."""
-    sync = device.sync() or (lambda: None)
+    sync = device.sync()
     todo = [s for s in plan.measured if s not in state.done]
     save(state)  # a run stopped before its first stage can still be resumed
     with _progress(len(todo) * settings.samples, progress) as bar:
@@ -259,14 +302,14 @@ def _measure_all(
                 return
             bar.set_description(sid)
             job = plan.jobs[sid]
-            stage, frames = _build(job, ws, device, settings)
+            stage, labels = _build(job, ws, device)
             weights = _weights_meta(stage)
             if weights is not None and job.model is not None:
                 state.weights[job.model.key] = weights
             m = measure(
                 sid,
                 stage,
-                frames,
+                range(len(labels)),
                 samples=settings.samples,
                 warmup=settings.warmup,
                 sync=sync,
@@ -278,9 +321,11 @@ def _measure_all(
                 torch.cuda.empty_cache()
             if not m.complete:
                 state.stopped = "budget"
-                state.partial = m  # reported, not checkpointed: a resume measures it again
+                # Cut in its timed runs: reported, not checkpointed (a resume measures it
+                # again). Cut in its warm-up (no samples): neither.
+                state.partial = _labelled(m, labels) if m.n else None
                 return
-            state.done[sid] = m
+            state.done[sid] = _labelled(m, labels)
             save(state)
 
 
@@ -294,10 +339,24 @@ def _payloads(plan: Plan, ws: Workspace) -> tuple[list[dict[str, Any]], pa.Table
         n = len(bits)
         cols["stage_id"] += [pid] * n
         cols["index"] += list(range(n))
+        cols["source"] += [plan.jobs[pid].source] * n
         cols["frame"] += list(range(n))
         cols["time_ns"] += [None] * n
         cols["bits"] += bits
     return rows, pa.table(cols, schema=storage.SAMPLE_SCHEMA)
+
+
+def _numerics() -> dict[str, Any]:
+    """The settings that change what inference computes, and so its time on CUDA."""
+    return {
+        "input_dtype": str(INPUT_DTYPE).removeprefix("torch."),
+        "input_memory_format": INPUT_MEMORY_FORMAT,
+        "cudnn_allow_tf32": torch.backends.cudnn.allow_tf32,
+        "cuda_matmul_allow_tf32": torch.backends.cuda.matmul.allow_tf32,
+        "cudnn_benchmark": torch.backends.cudnn.benchmark,
+        "cudnn_deterministic": torch.backends.cudnn.deterministic,
+        "float32_matmul_precision": torch.get_float32_matmul_precision(),
+    }
 
 
 def _harness_meta(settings: RunSettings, device: DeviceInfo) -> dict[str, Any]:
@@ -311,6 +370,7 @@ def _harness_meta(settings: RunSettings, device: DeviceInfo) -> dict[str, Any]:
         "noise_threshold": NOISY_IQR_RATIO,
         "min_samples_p99": P99_MIN_SAMPLES,
         "cuda_sync": "torch.cuda.synchronize before each clock read" if device.is_cuda else None,
+        "numerics": _numerics(),
     }
 
 
@@ -351,10 +411,12 @@ def run_plan(
     frames_sha = frames_digest(sources.values())
     fingerprint = _fingerprint(plan, settings, device, frames_sha)
     state = _RunState()
-    if resume and checkpoint is not None and checkpoint.is_file():
-        state = _read_checkpoint(checkpoint, fingerprint)
-        state.done = {k: v for k, v in state.done.items() if k in plan.measured}
-        log(f"resuming: {len(state.done)} of {len(plan.measured)} stages already measured")
+    if resume and checkpoint is not None:
+        if checkpoint.is_file():
+            state = _read_checkpoint(checkpoint, fingerprint)
+            log(f"resuming: {len(state.done)} of {len(plan.measured)} stages already measured")
+        else:
+            log(f"no checkpoint at {checkpoint}: starting fresh")
 
     def save(s: _RunState) -> None:
         if checkpoint is not None:
@@ -362,21 +424,20 @@ def run_plan(
 
     ws = Workspace(sources)
     _measure_all(plan, ws, device, settings, state, deadline=deadline, save=save, progress=progress)
-    cut = {state.partial.stage_id: state.partial} if state.partial is not None else {}
-    measured = [m for s in plan.measured if (m := state.done.get(s) or cut.get(s)) is not None]
+    cut = {state.partial.m.stage_id: state.partial} if state.partial is not None else {}
+    measured = [d for s in plan.measured if (d := state.done.get(s) or cut.get(s)) is not None]
     payload_rows, payload_samples = _payloads(plan, ws)
-    ws.release()
     # Only inference runs on the accelerator; image work runs on the host's CPU.
     rows = [
         _stage_row(
-            plan.jobs[m.stage_id],
-            m,
-            device.torch_device if plan.jobs[m.stage_id].spec.op == "infer" else "cpu",
+            plan.jobs[d.m.stage_id],
+            d.m,
+            device.torch_device if plan.jobs[d.m.stage_id].spec.op == "infer" else "cpu",
         )
-        for m in measured
+        for d in measured
     ]
     samples = pa.concat_tables([_measurements_table(measured), payload_samples])
-    executed, naive = plan.executions(settings.samples, settings.warmup)
+    executed, naive = plan.executions_of({d.m.stage_id: d.m.n + d.m.warmup for d in measured})
     env = environment()
     meta = {
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),

@@ -20,8 +20,6 @@ from models.catalog import Codec
 from profiler.frames import FrameSet
 from profiler.preprocess import ResizePad
 
-OPS = ("preprocess", "encode", "decode", "infer", "payload")
-
 
 @dataclass(frozen=True)
 class StageSpec:
@@ -69,7 +67,10 @@ def codec_spec(op: str, source: str, codec: Codec, resize: ResizePad | None) -> 
     return StageSpec(id=f"{op}/{codec.key}/{target}@{source}", op=op, source=source, params=params)
 
 
-def infer_spec(model_key: str, architecture: str, input_size: int, weights: str) -> StageSpec:
+def infer_spec(
+    model_key: str, architecture: str, input_size: int, num_classes: int, weights: str
+) -> StageSpec:
+    """`weights` is the SHA-256 of the loaded weights file, or "random"."""
     return StageSpec(
         id=f"infer/{model_key}",
         op="infer",
@@ -77,6 +78,7 @@ def infer_spec(model_key: str, architecture: str, input_size: int, weights: str)
         params=(
             ("architecture", architecture),
             ("input_size", input_size),
+            ("num_classes", num_classes),
             ("weights", weights),
         ),
     )
@@ -90,12 +92,18 @@ def _encode_params(codec: Codec) -> list[int]:
     return []  # PNG without a level: cv2's defaults, as the TURBO authors used
 
 
-def encode(array: npt.NDArray[np.uint8], codec: Codec) -> bytes:
-    """PNG/JPEG bytes of the RGB array as given (channel order untouched, as the authors did)."""
+def encode_buffer(array: npt.NDArray[np.uint8], codec: Codec) -> npt.NDArray[np.uint8]:
+    """PNG/JPEG of the RGB array as given (channel order untouched, as the authors did), in
+    the buffer cv2 returns: what the encode stage times (no copy into `bytes`)."""
     ok, buf = cv2.imencode(f".{codec.format}", array, _encode_params(codec))
     if not ok:
         raise RuntimeError(f"cv2 failed to encode {codec.key}")
-    return buf.tobytes()
+    return np.asarray(buf, dtype=np.uint8)
+
+
+def encode(array: npt.NDArray[np.uint8], codec: Codec) -> bytes:
+    """The encoded payload as bytes (untimed: what the workspace caches for decoding)."""
+    return encode_buffer(array, codec).tobytes()
 
 
 def decode(data: bytes) -> npt.NDArray[np.uint8]:
@@ -140,9 +148,6 @@ class Workspace:
             return int(self.target(source, resize, i).nbytes) * 8
         return len(self.encoded(source, codec, resize, i)) * 8
 
-    def release(self) -> None:
-        self._cache.clear()
-
 
 @dataclass
 class PreprocessStage:
@@ -168,8 +173,8 @@ class EncodeStage:
     def prepare(self, frame: int) -> npt.NDArray[np.uint8]:
         return self.ws.target(self.source, self.resize, frame)
 
-    def run(self, x: npt.NDArray[np.uint8]) -> bytes:
-        return encode(x, self.codec)
+    def run(self, x: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+        return encode_buffer(x, self.codec)
 
 
 @dataclass

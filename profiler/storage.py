@@ -19,7 +19,9 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-SCHEMA_VERSION = "1.0.0"
+SCHEMA_VERSION = "1.1.0"
+"""1.1.0 added the samples file's `source` column (1.0.0 files lack it; readers of 1.x accept
+both: the stage table did not change)."""
 METADATA_KEY = b"turbo"
 
 STAGE_SCHEMA = pa.schema(
@@ -45,6 +47,7 @@ SAMPLE_SCHEMA = pa.schema(
     [
         ("stage_id", pa.string()),
         ("index", pa.int64()),
+        ("source", pa.string()),
         ("frame", pa.int64()),
         ("time_ns", pa.int64()),
         ("bits", pa.int64()),
@@ -88,18 +91,25 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
 
 
 def file_sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
+    """SHA-256 of a file's bytes (`hashlib.file_digest`, as models.checkpoints uses it)."""
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _sibling(profile_path: str | Path, kind: str) -> Path:
+    """`x.parquet` -> `x.{kind}.parquet`, beside it."""
+    p = Path(profile_path)
+    return p.with_name(f"{p.name.removesuffix('.parquet')}.{kind}.parquet")
 
 
 def samples_path(profile_path: str | Path) -> Path:
     """The sidecar of `x.parquet` is `x.samples.parquet`."""
-    p = Path(profile_path)
-    stem = p.name[: -len(".parquet")] if p.name.endswith(".parquet") else p.name
-    return p.with_name(f"{stem}.samples.parquet")
+    return _sibling(profile_path, "samples")
+
+
+def checkpoint_path(profile_path: str | Path) -> Path:
+    """The resume checkpoint of `x.parquet` is `x.checkpoint.parquet`."""
+    return _sibling(profile_path, "checkpoint")
 
 
 def _with_meta(table: pa.Table, meta: Mapping[str, Any]) -> pa.Table:

@@ -85,7 +85,7 @@ def test_default_configuration_fields(default: Catalog) -> None:
     assert configs["ed2-image-raw"].placement == "image"
     assert configs["ed2-input-raw"].placement == "input"
     for config in configs.values():
-        assert config.side in catalog_module.SIDES
+        assert config.side in ("vehicle", "cloud")
         if config.side == "cloud":
             assert config.id == f"{config.model}-{config.placement}-{config.codec}"
 
@@ -105,14 +105,16 @@ def test_default_models_and_codecs(default: Catalog) -> None:
     }
     assert sizes == {"ed1": 640, "ed2": 768, "ed4": 1024, "ed6": 1280, "ed7x": 1536}
     assert all(m.input_size is None and m.normalization is None for m in default.models.values())
+    # The TURBO authors' models detect 5 classes (shared/reference/README.md), not COCO's 90.
+    assert {m.num_classes for m in default.models.values()} == {5}
     assert default.codecs["raw"] == Codec("raw", "raw")
     # PNG keeps cv2's defaults: no level.
     assert default.codecs["png"] == Codec("png", "png", quality=None, level=None)
     for q in (95, 90, 75, 50):
         assert default.codecs[f"jpeg{q}"] == Codec(f"jpeg{q}", "jpeg", quality=q)
-    assert default.codecs["raw"].lossless
-    assert default.codecs["png"].lossless
-    assert not default.codecs["jpeg95"].lossless
+    assert default.codecs["raw"].format == "raw"
+    assert default.codecs["png"].format == "png"
+    assert default.codecs["jpeg95"].format == "jpeg"
 
 
 def test_default_catalog_path_and_digest(default: Catalog) -> None:
@@ -170,6 +172,11 @@ def test_select_unknown_service(default: Catalog) -> None:
     with pytest.raises(CatalogError, match="unknown service rear") as err:
         default.select(["front", "rear"])
     assert "front_left" in str(err.value)  # lists the known services
+
+
+def test_select_a_service_named_twice(default: Catalog) -> None:
+    with pytest.raises(CatalogError, match="service front named twice"):
+        default.select(["front", "side_left", "front"])
 
 
 def test_select_glob_matching_nothing(default: Catalog) -> None:
@@ -256,6 +263,23 @@ def test_vehicle_only_task(tmp_path: Path) -> None:
     text = edited('cloud = ["ed2"]\n', "")
     ids = [c.id for c in load_catalog(write(tmp_path, text)).services["front"].configurations]
     assert ids == ["ed1-vehicle"]
+
+
+def test_num_classes(tmp_path: Path) -> None:
+    text = edited("input_size = 256\n", "input_size = 256\nnum_classes = 5\n")
+    cat = load_catalog(write(tmp_path, text))
+    assert cat.models["ed2"].num_classes == 5
+    assert cat.models["ed1"].num_classes is None
+    assert cat.models["ed2"].overrides == {
+        "input_size": 256,
+        "normalization": None,
+        "num_classes": 5,
+        "fixed_num_classes": True,
+    }
+    built = registry.get_model_config("tf_efficientdet_d2", **cat.models["ed2"].overrides)
+    assert (built.num_classes, built.fixed_num_classes) == (5, True)
+    default = registry.get_model_config("tf_efficientdet_d1", **cat.models["ed1"].overrides)
+    assert (default.num_classes, default.fixed_num_classes) == (90, False)
 
 
 def test_png_level_and_normalization(tmp_path: Path) -> None:
@@ -458,6 +482,93 @@ BAD: list[tuple[str, str, str, tuple[str, ...]]] = [
         ("task 'detection'", "'raw'"),
     ),
     ("bad TOML", "[tasks.detection]", "[tasks.detection", ("not valid TOML",)),
+    # typos: a key no table knows is an error, not silently ignored
+    (
+        "unknown model key",
+        "input_size = 256",
+        "input_size = 256\ninput_sise = 512",
+        ("model 'ed2'", "unknown key 'input_sise'", "num_classes"),
+    ),
+    (
+        "unknown codec key",
+        "quality = 90",
+        "quality = 90\nqualty = 80",
+        ("codec 'jpeg90'", "unknown key 'qualty'"),
+    ),
+    (
+        "unknown task key",
+        'placements = ["image", "input"]',
+        'placement = ["image", "input"]',
+        ("task 'detection'", "unknown key 'placement'"),
+    ),
+    (
+        "unknown service key",
+        "width = 1920",
+        "widht = 1920",
+        ("service 'front'", "unknown key 'widht'"),
+    ),
+    (
+        "unknown top-level key",
+        "schema_version = 1\n",
+        "schema_version = 1\nversion = 2\n",
+        ("top level", "unknown key 'version'"),
+    ),
+    # booleans are not integers
+    (
+        "boolean schema_version",
+        "schema_version = 1",
+        "schema_version = true",
+        ("schema_version True",),
+    ),
+    ("boolean JPEG quality", "quality = 90", "quality = true", ("codec 'jpeg90'", "quality True")),
+    (
+        "boolean PNG level",
+        'format = "png"\n',
+        'format = "png"\nlevel = true\n',
+        ("codec 'png'", "level True"),
+    ),
+    ("boolean width", "width = 1920", "width = true", ("service 'front'", "width")),
+    ("boolean height", "height = 1280", "height = true", ("service 'front'", "height")),
+    ("boolean input_size", "input_size = 256", "input_size = true", ("model 'ed2'", "input_size")),
+    (
+        "boolean num_classes",
+        "input_size = 256",
+        "input_size = 256\nnum_classes = true",
+        ("model 'ed2'", "num_classes must be a positive integer"),
+    ),
+    (
+        "zero num_classes",
+        "input_size = 256",
+        "input_size = 256\nnum_classes = 0",
+        ("model 'ed2'", "num_classes must be a positive integer"),
+    ),
+    (
+        "fractional num_classes",
+        "input_size = 256",
+        "input_size = 256\nnum_classes = 5.0",
+        ("model 'ed2'", "num_classes must be a positive integer"),
+    ),
+    (
+        "string num_classes",
+        "input_size = 256",
+        'input_size = 256\nnum_classes = "5"',
+        ("model 'ed2'", "num_classes must be a positive integer"),
+    ),
+    # table keys become parts of configuration IDs
+    ("upper-case model key", "[models.ed2]", "[models.ED2]", ("model 'ED2'", "^[a-z0-9_]+$")),
+    (
+        "codec key with a dash",
+        "[codecs.jpeg90]",
+        "[codecs.jpeg-90]",
+        ("codec 'jpeg-90'", "^[a-z0-9_]+$"),
+    ),
+    (
+        "service key with a dash",
+        "[services.front]",
+        "[services.front-left]",
+        ("service 'front-left'", "^[a-z0-9_]+$"),
+    ),
+    ("task key with a space", "[tasks.detection]", '[tasks."de tection"]', ("task 'de tection'",)),
 ]
 
 

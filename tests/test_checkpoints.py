@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from models import create_model, load_catalog
+from models import create_model, get_model_config, load_catalog
 from models.checkpoints import (
     LIGHTNING_BENCH_PREFIX,
     LIGHTNING_NET_PREFIX,
@@ -18,7 +18,7 @@ from models.checkpoints import (
     CheckpointInfo,
     read_checkpoint,
 )
-from models.efficientdet import IMAGENET_MEAN, IMAGENET_STD, Detector
+from models.efficientdet import IMAGENET_MEAN, IMAGENET_STD, Detector, load_checkpoint
 
 D0 = "tf_efficientdet_d0"
 SIZE = 128
@@ -243,6 +243,7 @@ def test_random_bytes(tmp_path: Path) -> None:
         create_model(D0, input_size=SIZE, checkpoint=str(path))
     assert str(path) in str(err.value)
     assert "\n" not in str(err.value)
+    assert "Weights only load failed" not in str(err.value)  # the reason, not the preamble
 
 
 def test_arbitrary_objects_are_not_unpickled(tmp_path: Path, d0_state: State) -> None:
@@ -251,6 +252,12 @@ def test_arbitrary_objects_are_not_unpickled(tmp_path: Path, d0_state: State) ->
     with pytest.raises(CheckpointError, match="cannot be read") as err:
         read_checkpoint(path)
     assert "\n" not in str(err.value)
+    # torch's message is many lines of advice around one useful line, with terminal escapes.
+    assert str(err.value) == (
+        f"checkpoint {path} cannot be read: Unsupported global: GLOBAL argparse.Namespace "
+        "was not an allowed global by default"
+    )
+    assert "\x1b" not in str(err.value)
 
 
 def test_not_a_dict(tmp_path: Path) -> None:
@@ -308,6 +315,35 @@ def test_fit_errors_are_checkpoint_errors(
         torch.save(lightning_checkpoint(d0_5class, base_model="tf_efficientdet_d4"), path)
     with pytest.raises(CheckpointError):
         create_model(D0, input_size=SIZE, checkpoint=str(path))
+
+
+def test_a_fixed_class_count_must_match(files: dict[str, Path], d0_5class: Detector) -> None:
+    """A catalog's `num_classes` is fixed: weights with another head are refused."""
+    with pytest.raises(CheckpointError, match="has 90 classes") as err:
+        create_model(
+            D0, input_size=SIZE, checkpoint=str(files["pth"]), num_classes=5, fixed_num_classes=True
+        )
+    assert str(files["pth"]) in str(err.value)
+    assert "num_classes = 5" in str(err.value)
+    detector = create_model(
+        D0, input_size=SIZE, checkpoint=str(files["ckpt"]), num_classes=5, fixed_num_classes=True
+    )
+    assert detector.config.num_classes == 5
+    assert_same_weights(detector, net_state(d0_5class))
+    # Not fixed: the checkpoint's own count wins, as before.
+    free = create_model(D0, input_size=SIZE, checkpoint=str(files["pth"]), num_classes=5)
+    assert free.config.num_classes == 90
+
+
+def test_load_checkpoint_is_the_check_build_uses(files: dict[str, Path], d0_state: State) -> None:
+    """`turbo-profile` checks every --checkpoint with this before measuring anything."""
+    config = get_model_config(D0, input_size=SIZE)
+    net, resolved, info = load_checkpoint(config, files["module"])
+    assert info.sha256 == sha256(files["module"])
+    assert resolved.normalization == "imagenet" and resolved.num_classes == 90
+    assert net.state_dict().keys() == d0_state.keys()
+    with pytest.raises(CheckpointError, match="does not fit"):
+        load_checkpoint(get_model_config("tf_efficientdet_d1", input_size=SIZE), files["pth"])
 
 
 def test_unknown_normalization_in_hparams(tmp_path: Path, d0_5class: Detector) -> None:

@@ -11,6 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from models.catalog import Codec
 from profiler.frames import (
     WAYMO_CAMERA,
     WAYMO_IMAGE,
@@ -24,6 +25,7 @@ from profiler.frames import (
     load_waymo_parquet,
     resolve_frames,
 )
+from profiler.stages import Workspace
 
 WAYMO_SERVICES = {
     "front": (1920, 1280),
@@ -33,6 +35,7 @@ WAYMO_SERVICES = {
     "side_right": (1920, 886),
 }
 SMALL = {"front": (64, 48), "side_left": (64, 32)}
+SAME_SIZE = {"front": (6, 4), "side_left": (6, 4)}  # services that can share one folder
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +69,13 @@ def _solid(height: int, width: int, rgb: tuple[int, int, int]) -> np.ndarray:
     return np.full((height, width, 3), rgb, np.uint8)
 
 
+def _raw_bits(fs: FrameSet) -> tuple[int, ...]:
+    """Per-frame bits of the uncompressed frame on the wire, as the profiler computes them."""
+    ws = Workspace({fs.name: fs})
+    raw = Codec("raw", "raw")
+    return tuple(ws.payload_bits(fs.name, raw, None, i) for i in range(fs.n_frames))
+
+
 # --- built-in set --------------------------------------------------------------------------
 
 
@@ -76,7 +86,7 @@ def test_builtin_shapes_dtype_and_sharing(builtin: dict[str, FrameSet]) -> None:
         assert fs.name == f"builtin-{width}x{height}"
         assert fs.origin == "builtin"
         assert (fs.width, fs.height, fs.n_frames) == (width, height, 4)
-        assert fs.raw_bits == (width * height * 3 * 8,) * 4
+        assert _raw_bits(fs) == (width * height * 3 * 8,) * 4
         assert len(fs.files) == 4
         for frame in fs.frames:
             assert frame.shape == (height, width, 3)
@@ -86,7 +96,7 @@ def test_builtin_shapes_dtype_and_sharing(builtin: dict[str, FrameSet]) -> None:
     assert builtin["side_left"] is builtin["side_right"]
     assert builtin["front"] is not builtin["side_left"]
     assert len(set(builtin.values())) == 2  # hashable, by identity
-    assert builtin["front"].raw_bits[0] == 58_982_400  # 58.98 Mb, as the paper's raw image
+    assert _raw_bits(builtin["front"])[0] == 58_982_400  # 58.98 Mb, as the paper's raw image
 
 
 def test_builtin_frames_differ_and_are_read_only(builtin: dict[str, FrameSet]) -> None:
@@ -99,10 +109,10 @@ def test_builtin_frames_differ_and_are_read_only(builtin: dict[str, FrameSet]) -
 
 def test_builtin_content_compresses_like_photographs(builtin: dict[str, FrameSet]) -> None:
     for fs in (builtin["front"], builtin["side_left"]):
-        for frame, raw in zip(fs.frames, fs.raw_bits, strict=True):
+        for frame, raw in zip(fs.frames, _raw_bits(fs), strict=True):
             assert raw / _jpeg_bits(frame) > 5
             assert frame.std() > 20  # not flat colour
-        assert fs.raw_bits[0] / _png_bits(fs.frames[0]) > 1.2
+        assert _raw_bits(fs)[0] / _png_bits(fs.frames[0]) > 1.2
     noise = np.random.default_rng(0).integers(0, 256, (256, 256, 3), dtype=np.uint8)
     assert noise.size * 8 / _jpeg_bits(noise) < 5  # the threshold tells photographs from noise
     assert noise.size * 8 / _png_bits(noise) < 1.2
@@ -313,15 +323,15 @@ def test_resolve_builtin() -> None:
 def test_resolve_one_folder_for_all(tmp_path: Path) -> None:
     for i in range(3):
         _write(tmp_path / f"{i}.png", _solid(4, 6, (i, 0, 0)))
-    sets = resolve_frames([str(tmp_path)], SMALL, max_frames=2)
+    sets = resolve_frames([str(tmp_path)], SAME_SIZE, max_frames=2)
     assert sets["front"] is sets["side_left"]
     assert (sets["front"].name, sets["front"].n_frames) == ("frames", 2)
 
 
 def test_resolve_per_service_folders(tmp_path: Path) -> None:
-    for service in SMALL:
+    for service, (width, height) in SMALL.items():
         (tmp_path / service).mkdir()
-        _write(tmp_path / service / "0.png", _solid(4, 6, (9, 9, 9)))
+        _write(tmp_path / service / "0.png", _solid(height, width, (9, 9, 9)))
     spec = [f"{service}={tmp_path / service}" for service in SMALL]
     sets = resolve_frames(spec, SMALL)
     assert {service: fs.name for service, fs in sets.items()} == {s: s for s in SMALL}
@@ -342,8 +352,8 @@ def test_resolve_per_service_folders(tmp_path: Path) -> None:
 
 def test_services_naming_the_same_folder_share_one_set(tmp_path: Path) -> None:
     _write(tmp_path / "0.png", _solid(4, 6, (9, 9, 9)))
-    sets = resolve_frames([f"{service}={tmp_path}" for service in SMALL], SMALL)
-    first = next(iter(SMALL))
+    sets = resolve_frames([f"{service}={tmp_path}" for service in SAME_SIZE], SAME_SIZE)
+    first = next(iter(SAME_SIZE))
     assert all(fs is sets[first] for fs in sets.values())
     assert sets[first].name == first
 
@@ -357,15 +367,48 @@ def test_resolve_bad_specs(tmp_path: Path) -> None:
         resolve_frames([str(tmp_path)], SMALL)
     odd = tmp_path / "run=1"
     odd.mkdir()
-    _write(odd / "0.png", _solid(2, 2, (0, 0, 0)))
-    assert resolve_frames([str(odd)], SMALL)["front"].origin == str(odd)  # a path, not SERVICE=
+    _write(odd / "0.png", _solid(4, 6, (0, 0, 0)))
+    assert resolve_frames([str(odd)], SAME_SIZE)["front"].origin == str(odd)  # not SERVICE=
 
 
 def test_resolve_waymo(tmp_path: Path) -> None:
     path = _waymo_file(tmp_path / "seg.PARQUET")
-    services = {"front": (24, 16), "side_left": (24, 16)}
+    services = {"front": (24, 17), "side_left": (24, 17)}  # the frames of timestamp 1
     sets = resolve_frames([str(path)], services, max_frames=1)
     assert list(sets) == ["front", "side_left"]
     assert sets["front"].files == ("seg-a/1/front",)
     with pytest.raises(FrameError, match=f"service\\(s\\) side_right in{_at(path)}"):
-        resolve_frames([str(path)], {**services, "side_right": (24, 16)})
+        resolve_frames([str(path)], {**services, "side_right": (24, 17)})
+
+
+def test_frames_must_have_their_service_size(tmp_path: Path) -> None:
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    _write(shared / "0.png", _solid(48, 64, (9, 9, 9)))
+    _write(shared / "1.png", _solid(48, 64, (8, 8, 8)))
+    # One folder for services of two sizes: the side camera's frames would be the front's.
+    with pytest.raises(FrameError) as err:
+        resolve_frames([str(shared)], SMALL)
+    assert str(err.value) == (
+        f"frames in {shared} are 64x48, service side_left is 64x32 "
+        "(give it its own folder with SERVICE=DIR)"
+    )
+    with pytest.raises(FrameError, match=r"service side_left is 64x32 \(give it its own"):
+        resolve_frames([f"{s}={shared}" for s in SMALL], SMALL)
+    # A service's own folder of the wrong size: no hint to give it one.
+    side = tmp_path / "side"
+    side.mkdir()
+    _write(side / "0.png", _solid(30, 64, (9, 9, 9)))
+    with pytest.raises(FrameError) as err:
+        resolve_frames([f"front={shared}", f"side_left={side}"], SMALL)
+    assert str(err.value) == f"frames in {side} are 64x30, service side_left is 64x32"
+    # Frames of mixed sizes: the odd one is named.
+    _write(side / "1.png", _solid(32, 64, (9, 9, 9)))
+    _write(side / "0.png", _solid(32, 64, (9, 9, 9)))
+    _write(side / "2.png", _solid(32, 60, (9, 9, 9)))
+    with pytest.raises(FrameError) as err:
+        resolve_frames([f"front={shared}", f"side_left={side}"], SMALL)
+    assert str(err.value) == f"frame 2.png in {side} is 60x32, service side_left is 64x32"
+    assert "\n" not in str(err.value)
+    sets = resolve_frames([f"front={shared}", f"side_left={side}"], SMALL, max_frames=2)
+    assert (sets["side_left"].width, sets["side_left"].height) == (64, 32)

@@ -77,3 +77,48 @@ def test_progress_reports_every_sample():
 def test_bad_arguments(samples, frames):
     with pytest.raises(ValueError):
         measure("s", Recorder(), frames, samples=samples, warmup=0)
+
+
+def test_sync_comes_before_the_clock_is_read(monkeypatch):
+    """A fake clock that only moves when the device is waited for: if the harness read the
+    clock before syncing, every sample would be 0 ns."""
+    events: list[str] = []
+    now = [0]
+
+    class Device:
+        def prepare(self, frame: int) -> int:
+            return frame
+
+        def run(self, x: int) -> None:
+            events.append("run")  # asynchronous: returns before the device is done
+
+    def sync() -> None:
+        events.append("sync")
+        now[0] += 5_000  # the device finishes its queued work
+
+    def clock() -> int:
+        events.append("clock")
+        return now[0]
+
+    monkeypatch.setattr(time, "perf_counter_ns", clock)
+    m = measure("s", Device(), [0], samples=3, warmup=2, sync=sync)
+    assert m.times_ns.tolist() == [5_000] * 3
+    assert events[-12:] == ["clock", "run", "sync", "clock"] * 3  # the timed runs
+    for i, event in enumerate(events):
+        if event == "run":
+            assert events[i + 1] == "sync"  # warm-up runs are waited for too
+
+
+def test_budget_running_out_in_the_warmup_gives_no_samples():
+    stage = Recorder(sleep_s=0.005)
+    deadline = time.perf_counter_ns() + 20_000_000
+    m = measure("s", stage, [0], samples=10, warmup=1000, deadline_ns=deadline)
+    assert m.n == 0 and not m.complete and m.times_ns.size == m.frames.size == 0
+    assert len(stage.ran) < 1000  # it stopped inside the warm-up
+
+
+def test_a_deadline_passed_before_the_stage_starts_runs_nothing():
+    stage = Recorder()
+    m = measure("s", stage, [0, 1], samples=5, warmup=3, deadline_ns=time.perf_counter_ns() - 1)
+    assert m.n == 0 and stage.ran == []
+    assert stage.prepared == [0, 1]

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from pathlib import Path
 
 import pytest
 
 from models.catalog import load_catalog
+from models.checkpoints import CheckpointInfo
 from profiler.frames import builtin_frames
 from profiler.plan import build_plan
 
@@ -97,3 +99,47 @@ def test_tiny_catalog_input_sizes_follow_overrides():
     plan = build_plan(catalog, catalog.select(), frames, "all")
     assert "preprocess/s192@builtin-320x240" in plan.measured
     assert "encode/png/input192@builtin-320x160" in plan.measured
+
+
+def test_infer_params_name_the_class_count_and_the_weights_by_content(default_plan_inputs):
+    catalog, pairs, frames = default_plan_inputs
+    plan = build_plan(catalog, pairs, frames, "cloud")
+    params = json.loads(plan.jobs["infer/ed4"].spec.params_json)
+    assert params == {
+        "architecture": "tf_efficientdet_d4",
+        "input_size": 1024,
+        "num_classes": 5,  # the default catalog's: the TURBO authors' 5 Waymo classes
+        "weights": "random",
+    }
+    info = CheckpointInfo("/any/where/ed4.ckpt", "ab" * 32, "lightning", 5, None, "mean-as-std")
+    plan = build_plan(catalog, pairs, frames, "cloud", weights={"ed4": info})
+    assert json.loads(plan.jobs["infer/ed4"].spec.params_json)["weights"] == "ab" * 32
+    assert plan.jobs["infer/ed4"].weights == info
+    assert plan.jobs["infer/ed2"].weights is None
+
+
+def test_without_a_catalog_class_count_the_weights_decide():
+    catalog = load_catalog(TINY)
+    frames = builtin_frames({"front": (320, 240), "side": (320, 160)}, 1)
+    plan = build_plan(catalog, catalog.select(), frames, "all")
+    assert json.loads(plan.jobs["infer/c0"].spec.params_json)["num_classes"] == 90
+    info = CheckpointInfo("c0.pth", "cd" * 32, "effdet-state-dict", 7, None, None)
+    plan = build_plan(catalog, catalog.select(), frames, "all", weights={"c0": info})
+    assert json.loads(plan.jobs["infer/c0"].spec.params_json)["num_classes"] == 7
+
+
+def test_executions_of_what_was_measured():
+    catalog = load_catalog(TINY)
+    frames = builtin_frames({"front": (320, 240), "side": (320, 160)}, 1)
+    plan = build_plan(catalog, catalog.select(["front"], "c0-input-*"), frames, "vehicle")
+    # three configurations, each preprocessing on the vehicle; two of them also encode
+    assert plan.measured == (
+        "preprocess/s192@builtin-320x240",
+        "encode/jpeg90/input192@builtin-320x240",
+        "encode/png/input192@builtin-320x240",
+    )
+    assert plan.executions(samples=10, warmup=2) == (3 * 12, (3 + 2) * 12)
+    # a budget stopped the run in its second stage: the first ran 12 times, the second 7
+    runs = {"preprocess/s192@builtin-320x240": 12, "encode/jpeg90/input192@builtin-320x240": 7}
+    assert plan.executions_of(runs) == (12 + 7, 3 * 12 + 7)
+    assert plan.executions_of({}) == (0, 0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -12,26 +13,42 @@ import pytest
 
 from profiler import storage
 from profiler.cli import main
-from profiler.runner import checkpoint_path
+from profiler.storage import checkpoint_path
 
 TINY = str(Path(__file__).parent / "data" / "tiny_catalog.toml")
 FAST = ["--catalog", TINY, "--samples", "4", "--warmup", "1", "--quiet"]
 
 
-@pytest.fixture(scope="module")
-def frames_dir(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("frames")
+def _write_frames(d: Path, width: int, height: int) -> Path:
     rng = np.random.default_rng(0)
-    base = cv2.resize(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8), (320, 240))
+    base = cv2.resize(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8), (width, height))
     for i in range(2):
         cv2.imwrite(str(d / f"f{i}.png"), np.roll(base, 7 * i, axis=1))
     return d
 
 
 @pytest.fixture(scope="module")
-def profile_all(tmp_path_factory, frames_dir) -> Path:
+def frames_dir(tmp_path_factory) -> Path:
+    """Frames of the tiny catalog's `front` service (320x240)."""
+    return _write_frames(tmp_path_factory.mktemp("frames"), 320, 240)
+
+
+@pytest.fixture(scope="module")
+def side_dir(tmp_path_factory) -> Path:
+    """Frames of the tiny catalog's `side` service (320x160)."""
+    return _write_frames(tmp_path_factory.mktemp("side"), 320, 160)
+
+
+@pytest.fixture(scope="module")
+def both(frames_dir, side_dir) -> list[str]:
+    """--frames for both services of the tiny catalog, each at its own size."""
+    return ["--frames", f"front={frames_dir}", "--frames", f"side={side_dir}"]
+
+
+@pytest.fixture(scope="module")
+def profile_all(tmp_path_factory, both) -> Path:
     out = tmp_path_factory.mktemp("p") / "cpu.parquet"
-    assert main([*FAST, "--frames", str(frames_dir), "--out", str(out)]) == 0
+    assert main([*FAST, *both, "--out", str(out)]) == 0
     return out
 
 
@@ -55,6 +72,37 @@ def test_profile_file_is_complete_and_versioned(profile_all):
     assert ex["naive"] > ex["executed"] > 0
     timed = [r for r in prof.stages.values() if r["op"] != "payload"]
     assert all(r["n"] == 4 and r["warmup"] == 1 for r in timed)
+    # executed: the runs the stage rows stand for; naive: the same per configuration
+    assert ex["executed"] == sum(r["n"] + r["warmup"] for r in timed)
+    assert ex["naive"] == sum(
+        prof.stages[ref["stage_id"]]["n"] + prof.stages[ref["stage_id"]]["warmup"]
+        for c in prof.configurations
+        for ref in c["stages"]
+    )
+    assert ex["ratio"] == pytest.approx(ex["naive"] / ex["executed"])
+    # what changes inference time on CUDA is recorded
+    numerics = meta["harness"]["numerics"]
+    assert numerics["input_dtype"] == "float32"
+    assert numerics["input_memory_format"] == "contiguous (NCHW)"
+    for key in (
+        "cudnn_allow_tf32",
+        "cuda_matmul_allow_tf32",
+        "cudnn_benchmark",
+        "cudnn_deterministic",
+    ):
+        assert isinstance(numerics[key], bool), key
+    assert meta["schema_version"] == storage.SCHEMA_VERSION == "1.1.0"
+    assert meta["preprocess"]["implementation"] == "cv2"
+    assert set(meta["preprocess"]["filters"]) == {
+        r["stage_id"] for r in timed if r["op"] == "preprocess"
+    }
+    assert {"cudnn", "opencv_threads", "torch_threads"} <= set(meta["environment"])
+    # random weights with the tiny catalog's default head (no num_classes there)
+    params = json.loads(prof.stages["infer/c0"]["params"])
+    assert (params["weights"], params["num_classes"]) == ("random", 90)
+    # 2 frames per source: far from the 459 a payload P99 claim needs
+    payloads = [r for r in prof.stages.values() if r["op"] == "payload"]
+    assert payloads and all(r["enough_for_p99"] is False for r in payloads)
     # every stage a configuration names has a row (role all)
     for c in prof.configurations:
         for ref in c["stages"]:
@@ -64,11 +112,44 @@ def test_profile_file_is_complete_and_versioned(profile_all):
 
 def test_payload_sizes(profile_all):
     prof = storage.read_profile(profile_all)
-    raw_image = prof.stages["payload/raw/image@frames"]
+    raw_image = prof.stages["payload/raw/image@front"]
     assert raw_image["bits_p99"] == 320 * 240 * 3 * 8
-    assert prof.stages["payload/raw/input192@frames"]["bits_p99"] == 192 * 192 * 3 * 8
-    jpeg = prof.stages["payload/jpeg90/image@frames"]
+    assert prof.stages["payload/raw/image@side"]["bits_p99"] == 320 * 160 * 3 * 8
+    assert prof.stages["payload/raw/input192@front"]["bits_p99"] == 192 * 192 * 3 * 8
+    jpeg = prof.stages["payload/jpeg90/image@front"]
     assert 0 < jpeg["bits_p99"] < raw_image["bits_p99"]
+
+
+def test_samples_name_each_frame_by_source(profile_all):
+    prof = storage.read_profile(profile_all)
+    samples = prof.samples().to_pandas()
+    n_frames = {s["name"]: s["n_frames"] for s in prof.meta["frames"]["sources"]}
+    assert n_frames == {"front": 2, "side": 2}
+    for sid, row in prof.stages.items():
+        g = samples[samples["stage_id"] == sid]
+        if row["op"] == "infer":  # inference cycles over the frames of every source
+            assert set(g["source"]) == {"front", "side"}
+        else:
+            assert set(g["source"]) == {row["source"]}
+        for source, frames in g.groupby("source")["frame"]:
+            assert set(frames) <= set(range(n_frames[source]))
+    infer = samples[samples["stage_id"] == "infer/c0"]
+    assert list(zip(infer["source"], infer["frame"], strict=True)) == [
+        ("front", 0),
+        ("front", 1),
+        ("side", 0),
+        ("side", 1),
+    ]
+
+
+def test_a_1_0_0_profile_is_still_read(profile_all, tmp_path):
+    copy = tmp_path / "old.parquet"
+    table = pq.read_table(profile_all)
+    meta = json.loads(table.schema.metadata[b"turbo"]) | {"schema_version": "1.0.0"}
+    pq.write_table(table.replace_schema_metadata({b"turbo": json.dumps(meta)}), copy)
+    assert (
+        storage.read_profile(copy).stages.keys() == storage.read_profile(profile_all).stages.keys()
+    )
 
 
 def test_raw_samples_recompute_the_statistics(profile_all):
@@ -118,9 +199,9 @@ def test_list_configs_json(capsys):
     }
 
 
-def test_summary_json(tmp_path, frames_dir, capsys):
+def test_summary_json(tmp_path, side_dir, capsys):
     out = tmp_path / "s.parquet"
-    args = [*FAST, "--frames", str(frames_dir), "--services", "side", "--json", "--out", str(out)]
+    args = [*FAST, "--frames", str(side_dir), "--services", "side", "--json", "--out", str(out)]
     assert main(args) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["profile"] == str(out)
@@ -128,15 +209,18 @@ def test_summary_json(tmp_path, frames_dir, capsys):
     assert all(s["p99_ms"] is not None for s in report["stages"] if s["bits_p99"] is None)
 
 
-def test_budget_stops_cleanly_and_resume_completes(tmp_path, frames_dir):
+def test_budget_stops_cleanly_and_resume_completes(tmp_path, both):
     out = tmp_path / "b.parquet"
-    args = [*FAST, "--frames", str(frames_dir), "--out", str(out), "--samples", "60"]
+    args = [*FAST, *both, "--out", str(out), "--samples", "60"]
     assert main([*args, "--budget", "1.0"]) == 0
     partial = storage.read_profile(out)
     assert partial.meta["status"]["complete"] is False
     assert partial.meta["status"]["stopped"] == "budget"
     cut = [r for r in partial.stages.values() if r["op"] != "payload" and r["n"] < 60]
     assert len(cut) <= 1  # the stage the budget interrupted is reported with what it measured
+    # executions count what the rows stand for, not what the plan would have run
+    timed = [r for r in partial.stages.values() if r["op"] != "payload"]
+    assert partial.meta["executions"]["executed"] == sum(r["n"] + r["warmup"] for r in timed)
     ckpt = checkpoint_path(out)
     assert ckpt.is_file()
     finished = pq.read_table(ckpt).to_pandas()
@@ -153,7 +237,7 @@ def test_budget_stops_cleanly_and_resume_completes(tmp_path, frames_dir):
     )
 
 
-def test_checkpoint_weights_are_loaded_and_recorded(tmp_path, frames_dir):
+def test_checkpoint_weights_are_loaded_and_recorded(tmp_path, both):
     import torch
 
     from models import create_model
@@ -161,11 +245,16 @@ def test_checkpoint_weights_are_loaded_and_recorded(tmp_path, frames_dir):
     weights = tmp_path / "c0.pth"
     torch.save(create_model("tf_efficientdet_d0", input_size=192).bench.model.state_dict(), weights)
     out = tmp_path / "w.parquet"
-    args = [*FAST, "--frames", str(frames_dir), "--out", str(out), "--role", "cloud"]
+    args = [*FAST, *both, "--out", str(out), "--role", "cloud"]
     assert main([*args, "--configs", "c0-input-raw", "--checkpoint", f"c0={weights}"]) == 0
-    meta = storage.read_profile(out).meta
+    prof = storage.read_profile(out)
+    meta = prof.meta
     assert meta["checkpoints"]["c0"]["format"] == "effdet-state-dict"
     assert meta["checkpoints"]["c0"]["sha256"] == storage.file_sha256(weights)
+    # The weights are identified by content, not by path (and so is the resume fingerprint).
+    params = json.loads(prof.stages["infer/c0"]["params"])
+    assert params["weights"] == storage.file_sha256(weights)
+    assert params["num_classes"] == 90
 
 
 def test_interrupted_write_leaves_no_profile(tmp_path, monkeypatch):
@@ -182,9 +271,9 @@ def test_interrupted_write_leaves_no_profile(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["p.parquet"]
 
 
-def test_resume_refuses_a_checkpoint_of_other_settings(tmp_path, frames_dir, capsys):
+def test_resume_refuses_a_checkpoint_of_other_settings(tmp_path, both, capsys):
     out = tmp_path / "r.parquet"
-    args = [*FAST, "--frames", str(frames_dir), "--out", str(out)]
+    args = [*FAST, *both, "--out", str(out)]
     assert main([*args, "--samples", "60", "--budget", "0.2"]) == 0
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:
@@ -216,6 +305,11 @@ def _expect_usage_error(argv: list[str], capsys, needle: str, out: Path) -> None
         (["--samples", "0"], "--samples"),
         (["--warmup", "-1"], "--warmup"),
         (["--budget", "0"], "--budget"),
+        (["--budget", "inf"], "--budget must be a finite number"),
+        (["--budget", "nan"], "--budget must be a finite number"),
+        (["--budget=-inf"], "--budget must be a finite number"),
+        (["--builtin-frames", "0"], "--builtin-frames"),
+        (["--services", "front,front"], "service front named twice"),
         (["--frames", "/nonexistent/frames"], "/nonexistent/frames"),
         (["--checkpoint", "c0=/nonexistent.pth"], "does not exist"),
         (["--checkpoint", "zz=/nonexistent.pth"], "no model 'zz'"),
@@ -258,3 +352,227 @@ def test_bad_catalog(tmp_path, capsys, snippet, needle):
     catalog = tmp_path / "cat.toml"
     catalog.write_text(text[:start] + snippet + text[end:])
     _expect_usage_error(["--catalog", str(catalog)], capsys, needle, tmp_path / "x.parquet")
+
+
+def test_frames_of_another_size_are_refused(tmp_path, frames_dir, capsys):
+    # One 320x240 folder for both services: `side` (320x160) needs its own.
+    _expect_usage_error(
+        ["--catalog", TINY, "--frames", str(frames_dir)],
+        capsys,
+        f"frames in {frames_dir} are 320x240, service side is 320x160 "
+        "(give it its own folder with SERVICE=DIR)",
+        tmp_path / "x.parquet",
+    )
+
+
+def _d0_weights(path: Path, **overrides) -> Path:
+    import torch
+
+    from models import create_model
+
+    net = create_model("tf_efficientdet_d0", input_size=192, **overrides).bench.model
+    torch.save(net.state_dict(), path)
+    return path
+
+
+def test_a_bad_checkpoint_is_refused_before_anything_is_measured(tmp_path, both, capsys):
+    import torch
+
+    from models import create_model
+
+    d1 = tmp_path / "d1.pth"
+    torch.save(create_model("tf_efficientdet_d1", input_size=192).bench.model.state_dict(), d1)
+    _expect_usage_error(
+        [*FAST, *both, "--checkpoint", f"c0={d1}"],
+        capsys,
+        "does not fit tf_efficientdet_d0",
+        tmp_path / "x.parquet",
+    )
+    pickled = tmp_path / "pickled.pth"
+    torch.save({"state_dict": {}, "args": argparse.Namespace(lr=0.1)}, pickled)
+    _expect_usage_error(
+        [*FAST, *both, "--checkpoint", f"c0={pickled}"],
+        capsys,
+        "cannot be read: Unsupported global: GLOBAL argparse.Namespace",
+        tmp_path / "y.parquet",
+    )
+
+
+def _catalog_with(tmp_path: Path, model: str, line: str) -> Path:
+    text = Path(TINY).read_text()
+    header = f"[models.{model}]\n"
+    catalog = tmp_path / "catalog.toml"
+    catalog.write_text(text.replace(header, header + line + "\n", 1))
+    return catalog
+
+
+def test_catalog_num_classes_builds_the_head_and_checks_weights(tmp_path, frames_dir, capsys):
+    catalog = _catalog_with(tmp_path, "c0", "num_classes = 5")
+    args = [*FAST, "--catalog", str(catalog), "--frames", str(frames_dir), "--services", "front"]
+    args += ["--role", "cloud", "--configs", "c0-input-raw"]
+    out = tmp_path / "n.parquet"
+    assert main([*args, "--out", str(out)]) == 0
+    params = json.loads(storage.read_profile(out).stages["infer/c0"]["params"])
+    assert (params["num_classes"], params["weights"]) == (5, "random")
+    coco = _d0_weights(tmp_path / "coco.pth")  # effdet's 90-class head
+    capsys.readouterr()
+    _expect_usage_error(
+        [*args, "--checkpoint", f"c0={coco}"], capsys, "has 90 classes", tmp_path / "x.parquet"
+    )
+    five = _d0_weights(tmp_path / "five.pth", num_classes=5)
+    out5 = tmp_path / "five.parquet"
+    assert main([*args, "--checkpoint", f"c0={five}", "--out", str(out5)]) == 0
+    assert storage.read_profile(out5).meta["checkpoints"]["c0"]["num_classes"] == 5
+
+
+def test_out_must_be_a_writable_file(tmp_path, capsys):
+    folder = tmp_path / "taken.parquet"
+    folder.mkdir()
+    with pytest.raises(SystemExit) as exc:
+        main(["--catalog", TINY, "--samples", "2", "--out", str(folder)])
+    assert exc.value.code == 2
+    assert "is a directory" in capsys.readouterr().err
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    _expect_usage_error(
+        ["--catalog", TINY, "--samples", "2"],
+        capsys,
+        f"{blocker} is not a directory",
+        blocker / "sub" / "x.parquet",
+    )
+
+
+def test_a_failed_write_is_one_line(tmp_path, frames_dir, capsys, monkeypatch):
+    import errno
+
+    from profiler import api
+
+    out = tmp_path / "full.parquet"
+
+    def disk_full(path, *_args, **_kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(api.storage, "write_profile", disk_full)
+    argv = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--configs", "c0-input-raw", "--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"turbo-profile: error: {out}: No space left on device"
+    assert not out.exists()
+
+
+def test_a_stale_checkpoint_needs_resume(tmp_path, frames_dir, capsys):
+    out = tmp_path / "stale.parquet"
+    args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--out", str(out)]
+    args += ["--role", "vehicle", "--configs", "v0-vehicle", "--samples", "3000"]
+    assert main([*args, "--budget", "0.2"]) == 0
+    ckpt = checkpoint_path(out)
+    before = {p: p.read_bytes() for p in (out, storage.samples_path(out), ckpt)}
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(args)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"turbo-profile: error: an unfinished run's checkpoint exists at {ckpt}: pass --resume "
+        "to continue it, or delete it"
+    ]
+    assert {p: p.read_bytes() for p in before} == before  # nothing written
+
+
+def test_resume_without_a_checkpoint_starts_fresh(tmp_path, frames_dir, capsys):
+    out = tmp_path / "fresh.parquet"
+    args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--out", str(out)]
+    assert main([*args, "--role", "vehicle", "--configs", "c0-input-raw", "--resume"]) == 0
+    assert f"no checkpoint at {checkpoint_path(out)}: starting fresh" in capsys.readouterr().err
+    assert storage.read_profile(out).meta["status"]["complete"] is True
+
+
+def test_a_budget_spent_in_the_warmup_reports_and_keeps_nothing(tmp_path, frames_dir):
+    out = tmp_path / "w.parquet"
+    args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
+    args += ["--configs", "v0-vehicle", "--warmup", "20000", "--budget", "0.3"]
+    assert main([*args, "--out", str(out)]) == 0
+    prof = storage.read_profile(out)
+    assert prof.meta["status"]["stopped"] == "budget"
+    assert [r["op"] for r in prof.stages.values()] == []  # v0-vehicle has no payload
+    assert prof.meta["executions"]["executed"] == 0
+    assert pq.read_table(checkpoint_path(out)).num_rows == 0  # measured again on resume
+
+
+def test_resume_fingerprint_follows_weight_content_and_opencv_threads(tmp_path, frames_dir, capsys):
+    weights = _d0_weights(tmp_path / "c0.pth")
+    out = tmp_path / "f.parquet"
+    args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--out", str(out)]
+    args += ["--role", "cloud", "--configs", "c0-image-raw", "--samples", "3000"]
+    args += ["--checkpoint", f"c0={weights}"]
+    assert main([*args, "--budget", "0.2"]) == 0
+    _d0_weights(weights)  # new random weights at the same path
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main([*args, "--resume"])
+    assert exc.value.code == 2
+    assert "other settings" in capsys.readouterr().err
+    checkpoint_path(out).unlink()
+    assert main([*args, "--budget", "0.2"]) == 0
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(threads + 1)
+    try:
+        with pytest.raises(SystemExit) as exc:
+            main([*args, "--resume"])
+    finally:
+        cv2.setNumThreads(threads)
+    assert exc.value.code == 2
+    assert "other settings" in capsys.readouterr().err
+
+
+def test_a_device_class_that_does_not_match_warns(tmp_path, frames_dir, capsys, monkeypatch):
+    from profiler import api
+    from profiler.device import DeviceInfo
+
+    fake = DeviceInfo("h100", "h100", "cpu", "NVIDIA A100-SXM4-80GB", "12.8", "570.1", False)
+    monkeypatch.setattr(api, "resolve_device", lambda _spec: fake)
+    out = tmp_path / "d.parquet"
+    argv = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
+    assert main([*argv, "--configs", "c0-input-raw", "--out", str(out)]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "A100" in line]
+    assert warnings == [
+        "turbo-profile: warning: --device h100: cpu is 'NVIDIA A100-SXM4-80GB', whose name does "
+        "not contain 'H100'; the profile will still say class 'h100'"
+    ]
+    assert storage.read_profile(out).meta["device"]["name_matches_class"] is False
+
+
+def test_builtin_frames_sets_the_sample_set_size(tmp_path):
+    out = tmp_path / "b.parquet"
+    argv = [*FAST, "--services", "front", "--role", "vehicle", "--configs", "c0-input-raw"]
+    assert main([*argv, "--builtin-frames", "3", "--out", str(out)]) == 0
+    prof = storage.read_profile(out)
+    assert prof.meta["frames"]["sources"][0]["n_frames"] == 3
+    assert prof.stages["payload/raw/input192@builtin-320x240"]["n"] == 3
+
+
+def test_profile_api_logs_through_its_callback_and_restores_threads(tmp_path, frames_dir, capsys):
+    import torch
+
+    from profiler.api import ProfileRequest, profile
+
+    request = ProfileRequest.from_args(
+        catalog=TINY,
+        role="vehicle",
+        services=["front"],
+        configs="c0-input-raw",
+        frames=[str(frames_dir)],
+        samples=2,
+        warmup=0,
+        threads=1 if torch.get_num_threads() > 1 else 2,
+        out=str(tmp_path / "api.parquet"),
+    )
+    threads = torch.get_num_threads()
+    notes: list[str] = []
+    result = profile(request, progress=False, log=notes.append)
+    assert torch.get_num_threads() == threads
+    assert result.run.meta["environment"]["torch_threads"] == request.threads
+    assert any("fewer than the 459" in n for n in notes)
+    assert capsys.readouterr().err == ""
