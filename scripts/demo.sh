@@ -11,7 +11,7 @@ export HF_HUB_OFFLINE=1
 OUT=${OUT:-out}
 REF=artifacts/reference
 mkdir -p "$OUT"
-.venv/bin/turbo-profile --device cpu --role vehicle --samples "${SAMPLES:-30}" --warmup 2 \
+.venv/bin/turbo-profile --device cpu --role vehicle --samples "${SAMPLES:-30}" --warmup 2 --resume \
     --out "$OUT/cpu-vehicle.parquet"
 cloud=(--config-table "$REF/turbo-authors-configs.parquet")
 if [ -f artifacts/profiles/h100-cloud.parquet ]; then
