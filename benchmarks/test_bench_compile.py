@@ -35,7 +35,9 @@ def compilation(
 def test_bench_compile(benchmark, inputs) -> None:  # type: ignore[no-untyped-def]
     result = benchmark.pedantic(compile_rows, args=inputs, rounds=5, warmup_rounds=1)
     assert len(result.resolution.services) == 6 and len(result.frontiers) == 301
-    assert benchmark.stats.stats.min < TARGET_S
+    if benchmark.disabled:
+        return
+    assert benchmark.stats.stats.median < TARGET_S
 
 
 def test_bench_write(benchmark, compilation, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

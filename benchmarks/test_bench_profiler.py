@@ -29,6 +29,8 @@ def test_harness_overhead_per_sample(benchmark):
         rounds=5,
         iterations=1,
     )
+    if benchmark.disabled:
+        return
     per_sample = benchmark.stats.stats.median / SAMPLES
     timed_ns = float(m.times_ns.mean())
     benchmark.extra_info.update(per_sample_us=per_sample * 1e6, timed_interval_ns=timed_ns)
@@ -62,6 +64,8 @@ def test_preprocess_cv2_against_pil(benchmark):
     cv2_fn = ResizePad(1024, (124, 116, 104), implementation="cv2").function()
     pil_fn = ResizePad(1024, (124, 116, 104), implementation="pil").function()
     benchmark(cv2_fn, frame)
+    if benchmark.disabled:
+        return
     t0 = time.perf_counter()
     for _ in range(20):
         pil_fn(frame)

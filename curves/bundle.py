@@ -12,7 +12,6 @@ import itertools
 import json
 import re
 import zipfile
-from bisect import bisect_left
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -23,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from curves.allocate import RTT_ATOL_S, Allocation, allocate
+from curves.allocate import Allocation, FrontierPoints, allocate, as_float
 from curves.compile import (
     Compilation,
     Resolution,
@@ -36,14 +35,12 @@ from curves.errors import BundleError, CurvesInputError
 from curves.frontier import ApplicationFrontier
 from curves.profiles import STATISTICS
 from curves.tables import ACCURACY_SOURCES, CONFIG_SCHEMA, INHERITED, ConfigRow, header
-from curves.utility import AffineWeight, ServiceCurve, UtilityStep
+from curves.utility import AffineWeight, RttGrid, ServiceCurve, UtilityStep
 from profiler.storage import ProfileFormatError, atomic_output, check_schema_version
 
 SCHEMA_VERSION = "1.0.0"
 FORMAT = "turbo-curves-bundle"
 MANIFEST = "manifest.json"
-_RTT_TOL_MS = RTT_ATOL_S * 1e3
-"""A measured RTT this close above a grid point uses that point (rounding of unit changes)."""
 _REL_TOL = 1e-9
 """verify's tolerance between stored and recomputed floats (Parquet stores them exactly)."""
 _INHERITED_NOTE = re.compile(r"^from \S+ \(\w+\)(?:: )?")
@@ -404,8 +401,11 @@ def _rebuild_frontiers(
     for at, (a, b) in zip(grid, itertools.pairwise(bounds), strict=True):
         if not np.array_equal(points[a:b], np.arange(b - a)):
             raise BundleError(f"frontier points at {at:g} ms are not numbered 0, 1, ...")
+        # The RTT is the group's: rtt_ms / 1e3, as the curves of that grid point have it.
         frontiers.append(
-            ApplicationFrontier(bandwidth[a:b], utility[a:b], choice[a:b], tuple(services))
+            ApplicationFrontier(
+                bandwidth[a:b], utility[a:b], choice[a:b], tuple(services), at / 1e3
+            )
         )
     return tuple(frontiers)
 
@@ -438,15 +438,6 @@ def _service_configs(table: pa.Table) -> tuple[ServiceConfig, ...]:
     )
 
 
-def _reading(value: object) -> Any:
-    """A network reading as a float where it is one; anything else is passed on unchanged so
-    that `allocate` names the problem in its fallback."""
-    try:
-        return float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return value
-
-
 def _column(curve: ServiceCurve, name: str) -> np.ndarray:
     return np.array([getattr(step, name) for step in curve.steps])
 
@@ -469,11 +460,16 @@ class Bundle:
     rtt_grid_ms: tuple[float, ...]
     _curves: tuple[tuple[ServiceCurve, ...], ...]
     _frontiers: tuple[ApplicationFrontier, ...]
+    _points: tuple[FrontierPoints, ...]
+    """Per grid RTT, the frontier's allocations, built once: what `allocate` looks up."""
+    _grid: RttGrid
+    """The grid in seconds, as the curves hold their RTT (rtt_ms / 1e3)."""
 
     @classmethod
     def load(cls, path: str | Path) -> Bundle:
         """Read a bundle, check format, schema major and digests, and build what allocation
-        reads (curves, frontiers and their materialised points) once, here."""
+        reads (curves, frontiers and their materialised points, `FrontierPoints`) once, here.
+        """
         file = Path(path)
         manifest, tables = _read_members(file)
         try:
@@ -483,10 +479,14 @@ class Bundle:
                 services, grid, tables["steps.parquet"], tables["dropped.parquet"]
             )
             frontiers = _rebuild_frontiers(services, grid, tables["frontier.parquet"])
+            points = []
             for rtt, frontier, at_rtt in zip(grid, frontiers, curves, strict=True):
                 if (frontier.choice >= [len(c.steps) for c in at_rtt]).any():
                     raise BundleError(f"frontier at {rtt:g} ms chooses a step that is not there")
-                allocate(at_rtt, 0.0, at_rtt[0].rtt_s, frontier=frontier)  # materialise points
+                try:
+                    points.append(FrontierPoints(frontier, at_rtt))
+                except ValueError as exc:
+                    raise BundleError(f"frontier at {rtt:g} ms: {exc}") from None
         except BundleError as exc:
             raise BundleError(f"{file}: {exc}") from None
         except (*_MALFORMED, pa.ArrowException) as exc:
@@ -502,12 +502,20 @@ class Bundle:
             grid,
             curves,
             frontiers,
+            tuple(points),
+            RttGrid([r / 1e3 for r in grid]),
         )
 
+    @property
+    def rtt_grid_s(self) -> tuple[float, ...]:
+        """The RTT grid in seconds, as the curves hold it (for `curves.simulate.simulate`)."""
+        return self._grid.grid_s
+
     def grid_index(self, rtt_ms: float) -> int:
-        """The first grid RTT at or above `rtt_ms` (never promise more than the RTT allows);
+        """The first grid RTT at or above `rtt_ms` (never promise more than the RTT allows),
+        within the RTT tolerance (`curves.utility.grid_point`, as `allocate` checks it);
         len(grid) when it is above the grid."""
-        return bisect_left(self.rtt_grid_ms, rtt_ms - _RTT_TOL_MS)
+        return self._grid.locate(rtt_ms / 1e3)[0]
 
     def _index(self, rtt_ms: float) -> int:
         i = self.grid_index(rtt_ms)
@@ -531,22 +539,26 @@ class Bundle:
     ) -> Allocation:
         """The best allocation for measured readings; never raises on bad readings.
 
-        An RTT between grid points uses the next point above (noted); above the grid, or a
-        reading that is NaN, negative, infinite or not a number, gives the on-vehicle
-        allocation with `fallback` set.
+        Readings are numbers as `curves.allocate.as_float` takes them (not strings). An RTT
+        between grid points uses the next point above (noted); above the grid, or a reading
+        that is NaN, negative, infinite or not a number, gives the on-vehicle allocation with
+        `fallback` set. Only a failing ILP solver ("pulp", "highs") raises (SolverError).
         """
-        bandwidth, rtt = _reading(bandwidth_mbps), _reading(rtt_ms)
-        budget_bps = bandwidth * 1e6 if isinstance(bandwidth, float) else bandwidth
-        rtt_s = rtt / 1e3 if isinstance(rtt, float) else rtt
-        usable_rtt = isinstance(rtt, float) and rtt >= 0.0  # False for NaN
-        i = self.grid_index(rtt) if usable_rtt else len(self.rtt_grid_ms)
-        at = min(i, len(self.rtt_grid_ms) - 1)
+        bandwidth, rtt = as_float(bandwidth_mbps), as_float(rtt_ms)
+        budget_bps = None if bandwidth is None else bandwidth * 1e6
+        rtt_s = None if rtt is None else rtt / 1e3
+        n = len(self.rtt_grid_ms)
+        if rtt_s is not None and rtt_s >= 0.0:  # False for NaN
+            i, on_grid = self._grid.locate(rtt_s)
+        else:
+            i, on_grid = n, False
+        at = i if i < n else n - 1
         note = None
-        if i == at and abs(self.rtt_grid_ms[at] - rtt) > _RTT_TOL_MS:
+        if i < n and not on_grid:
             used = self.rtt_grid_ms[at]
             note = f"RTT {rtt:g} ms is between grid points: used the curves for {used:g} ms"
         return allocate(
-            self._curves[at], budget_bps, rtt_s, solver, frontier=self._frontiers[at], note=note
+            self._curves[at], budget_bps, rtt_s, solver, note=note, points=self._points[at]
         )
 
     def resolution(self) -> tuple[Settings, Resolution]:

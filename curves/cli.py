@@ -2,8 +2,9 @@
 
 A thin layer over the Python API: each subcommand is one small function, its parser added
 by a function in `SUBCOMMANDS`, so later subcommands (allocate, simulate) sit beside these.
-Bad input is one line on stderr, `turbo-curves: error: ...`, exit 2, and nothing written; a
-bundle that fails `verify` exits 1.
+Bad input, and an ILP solver that fails (`allocate --solver pulp|highs`), is one line on
+stderr, `turbo-curves: error: ...`, exit 2, and nothing written; a bundle that fails `verify`
+exits 1.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from curves.allocate import SOLVERS
+from curves.allocate import SOLVERS, SolverError
 from curves.build import build
 from curves.bundle import Bundle
 from curves.compile import DEFAULT_SLO_MS, Settings
@@ -28,7 +29,7 @@ from curves.tables import (
     write_config_table,
 )
 from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
-from curves.utility import AffineWeight
+from curves.utility import AffineWeight, grid_point
 from profiler.storage import ProfileFormatError, atomic_output
 
 PROG = "turbo-curves"
@@ -130,7 +131,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
 def _note_grid(bundle: Bundle, rtt_ms: float) -> None:
     used = bundle.show(rtt_ms)["rtt_ms"]
-    if abs(used - rtt_ms) > 1e-9:
+    if not grid_point(bundle.rtt_grid_s, rtt_ms / 1e3)[1]:
         print(
             f"{PROG}: note: RTT {rtt_ms:g} ms is between grid points: showing {used:g} ms",
             file=sys.stderr,
@@ -358,8 +359,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     bundle = _verified(args.bundle)
     services = sim.bundle_services(bundle)
     bandwidths_bps, rtts_s = [b * 1e6 for b in bandwidths], [r / 1e3 for r in rtts]
+    grid_s = None if args.exact_rtt else bundle.rtt_grid_s
     if args.heatmap:
-        rows = sim.heatmap(services, bandwidths_bps, rtts_s)
+        rows = sim.heatmap(services, bandwidths_bps, rtts_s, grid_s)
     else:
         policies = (
             sim.factor_policies(sim.bundle_compressed(bundle))
@@ -369,7 +371,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                 _cloud_config_option(args.b2_config, "ed4-input-jpeg90", "--b2-config", services),
             )
         )
-        rows = sim.simulate(services, policies, bandwidths_bps, rtts_s)
+        rows = sim.simulate(services, policies, bandwidths_bps, rtts_s, grid_s)
+    mapping = sim.rtt_mapping(rows)
+    if mapping is not None:
+        print(f"{PROG}: note: {mapping}", file=sys.stderr)
     data = args.json or args.csv
     if args.output is not None:
         plot = sim.plot_heatmap if args.heatmap else sim.plot_policies
@@ -380,7 +385,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     elif args.csv:
         import csv
 
-        writer = csv.DictWriter(sys.stdout, fieldnames=sim.ROW_COLUMNS)
+        # note and fallback are on stderr (above), not columns
+        writer = csv.DictWriter(sys.stdout, fieldnames=sim.ROW_COLUMNS, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(r.to_dict() for r in rows)
     elif args.output is None:
@@ -433,6 +439,12 @@ def _add_simulate(sub: Any) -> None:
             help=f"{name.upper()}'s cloud configuration (default {default}; a service with one "
             "cloud configuration uses it); repeatable",
         )
+    p.add_argument(
+        "--exact-rtt",
+        action="store_true",
+        help="compute the curves at each RTT itself instead of using the bundle's curves at "
+        "the grid point at or above it (on-vehicle above the grid), as the vehicle does",
+    )
     p.add_argument("-o", "--output", type=Path, metavar="FIGURE.png")
     fmt = p.add_mutually_exclusive_group()
     fmt.add_argument("--json", action="store_true", help="rows as a JSON array")
@@ -458,13 +470,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: Exception) -> str:
+    return " ".join(str(exc).split())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     func: Command = args.func
     try:
         return func(args)
-    except (CurvesInputError, ProfileFormatError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+    except (CurvesInputError, ProfileFormatError, SolverError) as exc:
+        print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. piped into head: stop quietly, as cat does
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -16,7 +16,7 @@ import numpy as np
 from curves.errors import CurvesInputError
 from curves.frontier import ApplicationFrontier, application_frontier
 from curves.tables import INHERITED, AccuracyRow, ConfigRow
-from curves.utility import AffineWeight, Candidate, ServiceCurve, service_curves
+from curves.utility import AffineWeight, Candidate, ServiceCurve, service_curves, vehicle_floor
 
 DEFAULT_SLO_MS: Mapping[str, float] = {"detection": 150.0, "motion": 250.0}
 """Paper section 4.3."""
@@ -146,9 +146,11 @@ def resolve(
     """Which services exist (those of the accuracy table) and each configuration's accuracy.
 
     Lossless configurations without a row inherit their model's accuracy (recorded as
-    `inherited`); others without one are excluded with a warning, or refused when strict. An
-    on-vehicle configuration slower than its SLO stays a candidate for the floor (the car
-    always runs its on-vehicle model), with a warning naming it, or is refused when strict.
+    `inherited`); others without one are excluded with a warning, or refused when strict.
+    On-vehicle configurations follow `curves.utility.vehicle_floor`: one slower than its SLO
+    is dropped from the curves when another meets the SLO; when none does, the fastest stays
+    the floor (the car always runs its on-vehicle model), with a warning naming it, or is
+    refused when strict.
     """
     mixed = sorted({r.key_name for r in rows if r.statistic != settings.statistic})
     if mixed:
@@ -215,11 +217,14 @@ def resolve(
                 f"service {service}: no on-vehicle configuration with an accuracy (the floor)"
             )
         slo = settings.slo_ms[tasks[0]]
-        slow.extend(
-            f"{service}/{c.row.config} ({c.row.t_exec_ms:g} ms > {tasks[0]} SLO {slo:g} ms)"
-            for c in on_vehicle
-            if c.row.t_exec_ms > slo
-        )
+        floor = vehicle_floor([_candidate(c, specs[-1]) for c in on_vehicle], slo / 1e3)
+        if floor.slow_floor:
+            kept = {c.config for c in floor.usable}
+            slow.extend(
+                f"{service}/{c.row.config} ({c.row.t_exec_ms:g} ms > {tasks[0]} SLO {slo:g} ms)"
+                for c in on_vehicle
+                if c.row.config in kept
+            )
     if not specs:
         raise CurvesInputError("no service has both configuration and accuracy rows")
     if slow:
@@ -241,20 +246,20 @@ def resolve(
     return Resolution(tuple(specs), tuple(configurations), tuple(excluded), tuple(warnings))
 
 
+def _candidate(c: ServiceConfig, spec: ServiceSpec) -> Candidate:
+    return Candidate(
+        config=c.row.config,
+        size_bits=c.row.size_bits,
+        t_exec_s=c.row.t_exec_ms / 1e3,
+        accuracy=c.accuracy,
+        utility=spec.weight(c.accuracy),
+        on_vehicle=c.row.side == "vehicle",
+    )
+
+
 def service_candidates(resolution: Resolution, spec: ServiceSpec) -> tuple[Candidate, ...]:
     """A service's resolved configurations as the curve math's candidates (utility = f_s)."""
-    return tuple(
-        Candidate(
-            config=c.row.config,
-            size_bits=c.row.size_bits,
-            t_exec_s=c.row.t_exec_ms / 1e3,
-            accuracy=c.accuracy,
-            utility=spec.weight(c.accuracy),
-            on_vehicle=c.row.side == "vehicle",
-        )
-        for c in resolution.configurations
-        if c.service == spec.name
-    )
+    return tuple(_candidate(c, spec) for c in resolution.configurations if c.service == spec.name)
 
 
 def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:

@@ -1,12 +1,15 @@
 """The application-level utility curve, eq. (application-utility), as an exact Pareto frontier.
 
 Every choice of one step per service gives a point (sum of b_s, sum of f_s(U_s)); the
-frontier keeps the points no other point beats with less or equal bandwidth. Allocating a
-budget B is then a lookup of the last frontier point within B, instead of solving the ILP.
+frontier keeps the points no other point beats with less or equal bandwidth, where "beats"
+means by more than `curves.utility.UTILITY_TOL` (a gain of rounding noise buys nothing).
+Allocating a budget B is then a lookup of the last frontier point within B, instead of solving
+the ILP.
 """
 
 from __future__ import annotations
 
+import math
 from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -15,12 +18,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from curves.utility import ServiceCurve, budget_limit
+from curves.utility import ServiceCurve, budget_limit, utility_threshold
 
 
 @dataclass(frozen=True, eq=False)
 class ApplicationFrontier:
-    """U_app at one RTT: bandwidth and utility strictly increasing, the first point at 0.
+    """U_app at one RTT (`rtt_s`, the RTT of the curves it was built from): bandwidth strictly
+    increasing from 0, utility increasing by more than the tolerance at every point
+    (`curves.utility.utility_threshold`).
 
     `choice[i, k]` indexes the step of service `services[k]` chosen at point i (into that
     service curve's `steps`), so point 0 is the all-on-vehicle allocation. The arrays are
@@ -31,6 +36,7 @@ class ApplicationFrontier:
     utility: npt.NDArray[np.float64]
     choice: npt.NDArray[np.intp]
     services: tuple[str, ...]
+    rtt_s: float
     _bandwidths: list[float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -45,8 +51,14 @@ class ApplicationFrontier:
             raise ValueError(f"choice must be non-negative indices of shape ({n}, {len(services)})")
         if bandwidth[0] != 0.0 or not (np.isfinite(bandwidth).all() and np.isfinite(utility).all()):
             raise ValueError("frontier must be finite and start at bandwidth 0")
-        if (np.diff(bandwidth) <= 0.0).any() or (np.diff(utility) <= 0.0).any():
-            raise ValueError("frontier bandwidth and utility must be strictly increasing")
+        if (np.diff(bandwidth) <= 0.0).any():
+            raise ValueError("frontier bandwidth must be strictly increasing")
+        if (utility[1:] <= utility_threshold(utility[:-1])).any():
+            raise ValueError("frontier utility must increase by more than the tolerance")
+        rtt = float(self.rtt_s)
+        if not (math.isfinite(rtt) and rtt >= 0.0):
+            raise ValueError(f"frontier RTT must be finite and >= 0 s, got {self.rtt_s}")
+        object.__setattr__(self, "rtt_s", rtt)
         object.__setattr__(self, "bandwidth_bps", bandwidth)
         object.__setattr__(self, "utility", utility)
         object.__setattr__(self, "choice", choice)
@@ -78,8 +90,10 @@ def application_frontier(curves: Sequence[ServiceCurve]) -> ApplicationFrontier:
     """Merge service staircases pairwise: Minkowski sum of step sets, then Pareto filter.
 
     The filter sorts by bandwidth (ties: higher utility first, then earlier combination) and
-    keeps strictly increasing utility, so the result is exact and deterministic. Raises
-    ValueError for no curves, duplicate services or curves from different RTTs.
+    keeps a point only if its utility beats the best of every cheaper point by more than the
+    tolerance (`utility_threshold`), so the result is deterministic and each point is the
+    cheapest way to its utility; gains below the tolerance (rounding of sums) are not points.
+    Raises ValueError for no curves, duplicate services or curves from different RTTs.
     """
     services = tuple(curve.service for curve in curves)
     if not services or len(set(services)) != len(services):
@@ -97,10 +111,12 @@ def application_frontier(curves: Sequence[ServiceCurve]) -> ApplicationFrontier:
         order = np.lexsort((-sum_utility, sum_bandwidth))
         ranked_utility = sum_utility[order]
         keep = np.ones(len(order), dtype=bool)
-        keep[1:] = ranked_utility[1:] > np.maximum.accumulate(ranked_utility)[:-1]
+        keep[1:] = ranked_utility[1:] > utility_threshold(
+            np.maximum.accumulate(ranked_utility)[:-1]
+        )
         kept = order[keep]
         prefix, step = np.divmod(kept, len(step_bandwidth))
         choice = np.column_stack((choice[prefix], step))
         bandwidth = sum_bandwidth[kept]
         utility = sum_utility[kept]
-    return ApplicationFrontier(bandwidth, utility, choice, services)
+    return ApplicationFrontier(bandwidth, utility, choice, services, curves[0].rtt_s)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import textwrap
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -13,9 +14,37 @@ from curves.errors import CurvesInputError
 from profiler.storage import atomic_output
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
     from curves.bundle import Bundle
 
 XSCALES = ("symlog", "linear")
+SUBTITLE_WIDTH = 105
+"""Characters per line of the small type under a figure's title."""
+SUBTITLE_SIZE = 6.5
+"""Font size (points) of that small type."""
+
+
+def set_title_with_provenance(
+    axes: Axes, title: str, provenance: str | None, notes: Sequence[str] = ()
+) -> None:
+    """The title, and under it in small type between title and axes: the provenance (e.g.
+    `Bundle.accuracy_provenance()`) and any notes, each wrapped to SUBTITLE_WIDTH. Every
+    figure of the toolkit (`plot`, `simulate`) lays its subtitle out with this."""
+    texts = [text for text in (provenance, *notes) if text]
+    lines = [line for text in texts for line in textwrap.wrap(text, SUBTITLE_WIDTH)]
+    if not lines:
+        axes.set_title(title)
+        return
+    axes.text(
+        0.0,
+        1.015,
+        "\n".join(lines),
+        transform=axes.transAxes,
+        fontsize=SUBTITLE_SIZE,
+        va="bottom",
+    )
+    axes.set_title(title, pad=8.0 + 1.25 * SUBTITLE_SIZE * len(lines))
 
 
 def figure_format(path: str | os.PathLike[str]) -> str:
@@ -56,13 +85,8 @@ def plot_service_curves(
         axes.set_xscale("symlog", linthresh=1.0)
     axes.set_xlabel("bandwidth allocated to the service [Mbps]")
     axes.set_ylabel("service utility $f_s(U_s)$")
-    provenance = textwrap.wrap(bundle.accuracy_provenance(), 110)
-    size = 6.5
-    axes.text(
-        0.0, 1.015, "\n".join(provenance), transform=axes.transAxes, fontsize=size, va="bottom"
-    )
-    axes.set_title(
-        f"Service utility curves at RTT {used:g} ms", pad=8.0 + 1.25 * size * len(provenance)
+    set_title_with_provenance(
+        axes, f"Service utility curves at RTT {used:g} ms", bundle.accuracy_provenance()
     )
     axes.grid(alpha=0.3)
     axes.legend(fontsize="small")

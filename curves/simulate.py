@@ -3,14 +3,17 @@
 A policy is a set of configurations a service may use (its on-vehicle ones always) and a way
 to share the bandwidth: equally, as TCP fair share would, or optimally (the application
 frontier). Baselines B0-B2, TURBO and the factor analysis D1-D3 are all such policies.
+
+Given a bundle's RTT grid, a simulation does what the vehicle does (`Bundle.allocate`): an
+RTT uses the curves of the grid point at or above it, and above the grid every service runs
+on the vehicle; the rows say so. Without a grid the curves are computed at the exact RTT.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import re
-import tempfile
-import textwrap
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,12 +21,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from curves.compile import service_candidates
 from curves.frontier import application_frontier
-from curves.utility import Candidate, ServiceCurve, service_curve
+from curves.plot import figure_format, set_title_with_provenance
+from curves.utility import Candidate, ServiceCurve, grid_point, service_curve
+from profiler.storage import atomic_output
 
 if TYPE_CHECKING:  # the vehicle imports curves.bundle; only simulations need this module
     from curves.bundle import Bundle
@@ -31,11 +35,32 @@ if TYPE_CHECKING:  # the vehicle imports curves.bundle; only simulations need th
 
 @dataclass(frozen=True)
 class Service:
-    """A service to simulate: its SLO and every candidate configuration."""
+    """A service to simulate: its SLO and every candidate configuration.
+
+    `models` gives each candidate's model key, in candidate order; empty means the model is
+    the configuration id's prefix (`{model}-...`, the catalog's id convention).
+    """
 
     name: str
     t_slo_s: float
     candidates: tuple[Candidate, ...]
+    models: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.models and len(self.models) != len(self.candidates):
+            raise ValueError(f"service {self.name}: one model per candidate, or none")
+
+    def model_keys(self) -> set[str]:
+        """The models the service's configurations run."""
+        if self.models:
+            return set(self.models)
+        return {model_of(c.config) for c in self.candidates}
+
+
+def model_of(config: str) -> str:
+    """The model key of a configuration id (`ed4-image-raw` -> `ed4`; catalog keys have no
+    `-`, docs/catalog-format.md)."""
+    return config.partition("-")[0]
 
 
 def bundle_services(bundle: Bundle) -> tuple[Service, ...]:
@@ -47,7 +72,12 @@ def bundle_services(bundle: Bundle) -> tuple[Service, ...]:
     """
     _, resolution = bundle.resolution()
     return tuple(
-        Service(spec.name, spec.slo_ms / 1e3, service_candidates(resolution, spec))
+        Service(
+            spec.name,
+            spec.slo_ms / 1e3,
+            service_candidates(resolution, spec),
+            tuple(c.row.model for c in resolution.configurations if c.service == spec.name),
+        )
         for spec in resolution.services
     )
 
@@ -81,24 +111,38 @@ ROW_COLUMNS = ["policy", "bandwidth_mbps", "rtt_ms", "mean_accuracy"]
 
 @dataclass(frozen=True)
 class SimulationRow:
-    """A policy's mean accuracy across services at one (total bandwidth, RTT)."""
+    """A policy's mean accuracy across services at one (total bandwidth, RTT).
+
+    `rtt_s` is the RTT asked for. When the curves of another grid RTT were used, `grid_rtt_s`
+    is that RTT and `note` says so; above the grid `fallback` says every service ran on the
+    vehicle (as `Allocation.note` and `.fallback` do).
+    """
 
     policy: str
     bandwidth_bps: float
     rtt_s: float
     mean_accuracy: float
+    note: str | None = None
+    fallback: str | None = None
+    grid_rtt_s: float | None = None
 
     @property
     def bandwidth_mbps(self) -> float:
         return self.bandwidth_bps / 1e6
 
     def to_dict(self) -> dict[str, object]:
-        return {
+        """ROW_COLUMNS, then `note` and `fallback` where set."""
+        shape: dict[str, object] = {
             "policy": self.policy,
             "bandwidth_mbps": self.bandwidth_mbps,
             "rtt_ms": self.rtt_s * 1e3,
             "mean_accuracy": self.mean_accuracy,
         }
+        if self.note is not None:
+            shape["note"] = self.note
+        if self.fallback is not None:
+            shape["fallback"] = self.fallback
+        return shape
 
 
 _COMPRESSED_CODEC = re.compile(r"-(?:png|jpeg\d*)$")
@@ -112,13 +156,20 @@ def is_compressed(config: str) -> bool:
 def single_cloud_config(service: Service, config: str | Mapping[str, str]) -> str:
     """The one cloud configuration a single-model baseline gives `service`.
 
-    `config` names it (or maps service names to it); a service that lacks it but has exactly
-    one cloud configuration (e.g. motion's Motion Transformer) uses that one.
+    `config` names it (or maps service names to it). A service that lacks it uses its only
+    cloud configuration only if it runs no model of that configuration's (e.g. motion's
+    Motion Transformer for `ed4-image-raw`); a service that runs the model but not that
+    configuration is a ValueError, as is one with several cloud configurations.
     """
     wanted = config if isinstance(config, str) else config.get(service.name)
     cloud = [c.config for c in service.candidates if not c.on_vehicle]
     if wanted in cloud:
         return wanted
+    if wanted is not None and model_of(wanted) in service.model_keys():
+        raise ValueError(
+            f"service {service.name} offers no cloud configuration {wanted!r}, though it runs "
+            f"model {model_of(wanted)}"
+        )
     if len(cloud) == 1:
         return cloud[0]
     raise ValueError(f"service {service.name} offers no cloud configuration {wanted!r}")
@@ -195,36 +246,103 @@ def _mean_accuracy(
     ]
 
 
+@dataclass(frozen=True)
+class _RttUse:
+    """Which curves a simulated RTT uses: those at `curves_rtt_s`, or on-vehicle only."""
+
+    curves_rtt_s: float
+    on_vehicle: bool = False
+    note: str | None = None
+    fallback: str | None = None
+    grid_rtt_s: float | None = None
+
+
+def _rtt_use(rtt_s: float, grid_s: Sequence[float] | None) -> _RttUse:
+    """The vehicle's rule (`curves.utility.grid_point`, as `Bundle.allocate` applies it)."""
+    if not (math.isfinite(rtt_s) and rtt_s >= 0.0):
+        raise ValueError(f"RTT must be finite and >= 0 s, got {rtt_s}")
+    if grid_s is None:
+        return _RttUse(rtt_s)
+    i, on_grid = grid_point(grid_s, rtt_s)
+    if i == len(grid_s):
+        fallback = (
+            f"RTT {rtt_s * 1e3:g} ms exceeds the bundle's grid (up to {grid_s[-1] * 1e3:g} ms): "
+            "on-vehicle configurations"
+        )
+        return _RttUse(grid_s[-1], on_vehicle=True, fallback=fallback)
+    if on_grid:
+        return _RttUse(grid_s[i])
+    note = (
+        f"RTT {rtt_s * 1e3:g} ms is between grid points: used the curves for {grid_s[i] * 1e3:g} ms"
+    )
+    return _RttUse(grid_s[i], note=note, grid_rtt_s=grid_s[i])
+
+
 def simulate(
     services: Sequence[Service],
     policies: Sequence[Policy],
     bandwidths_bps: npt.ArrayLike,
     rtts_s: npt.ArrayLike,
+    grid_s: Sequence[float] | None = None,
 ) -> tuple[SimulationRow, ...]:
     """Each policy's mean accuracy (not f_s-weighted utility) at every (bandwidth, RTT).
 
-    TURBO-style policies maximise the sum of utilities, which is mean accuracy only when every
-    f_s is the identity (as in the paper's evaluation).
+    With `grid_s` (a bundle's RTT grid in seconds, e.g. `Bundle.rtt_grid_s`) each RTT uses the
+    curves of the grid point at or above it and, above the grid, the on-vehicle
+    configurations, as the vehicle would; the rows carry a note or fallback saying so.
+    Without it, the curves are computed at the exact RTT. TURBO-style policies maximise the
+    sum of utilities, which is mean accuracy only when every f_s is the identity (as in the
+    paper's evaluation). Raises ValueError for a negative or non-finite RTT.
     """
     bandwidths = np.asarray(bandwidths_bps, dtype=np.float64).reshape(-1).tolist()
+    rtts = np.asarray(rtts_s, dtype=np.float64).reshape(-1).tolist()
+    uses = [_rtt_use(rtt, grid_s) for rtt in rtts]
     rows: list[SimulationRow] = []
     for policy in policies:
-        for rtt in np.asarray(rtts_s, dtype=np.float64).reshape(-1).tolist():
-            curves = _curves(services, policy, rtt)
-            accuracy = _mean_accuracy(curves, policy.optimal, bandwidths)
+        for rtt, use in zip(rtts, uses, strict=True):
+            curves = _curves(services, policy, use.curves_rtt_s)
+            if use.on_vehicle:
+                floor = float(np.mean([curve.steps[0].accuracy for curve in curves]))
+                accuracy = [floor] * len(bandwidths)
+            else:
+                accuracy = _mean_accuracy(curves, policy.optimal, bandwidths)
             rows.extend(
-                SimulationRow(policy.name, b, rtt, a)
+                SimulationRow(policy.name, b, rtt, a, use.note, use.fallback, use.grid_rtt_s)
                 for b, a in zip(bandwidths, accuracy, strict=True)
             )
     return tuple(rows)
 
 
+def rtt_mapping(rows: Iterable[SimulationRow]) -> str | None:
+    """One line on the RTTs that did not use curves of their own RTT (for the figure and the
+    CLI), or None when every RTT was a grid point (or simulated exactly)."""
+    mapped: dict[float, float] = {}
+    above: set[float] = set()
+    for row in rows:
+        if row.grid_rtt_s is not None:
+            mapped[row.rtt_s] = row.grid_rtt_s
+        elif row.fallback is not None:
+            above.add(row.rtt_s)
+    parts = []
+    if mapped:
+        pairs = ", ".join(f"{r * 1e3:g} -> {g * 1e3:g}" for r, g in sorted(mapped.items()))
+        parts.append(f"RTTs between grid points used the next grid point's curves: {pairs} ms")
+    if above:
+        rtts = ", ".join(f"{r * 1e3:g}" for r in sorted(above))
+        parts.append(f"RTTs above the grid ran on the vehicle: {rtts} ms")
+    return "; ".join(parts) + "." if parts else None
+
+
 def heatmap(
-    services: Sequence[Service], bandwidths_bps: npt.ArrayLike, rtts_s: npt.ArrayLike
+    services: Sequence[Service],
+    bandwidths_bps: npt.ArrayLike,
+    rtts_s: npt.ArrayLike,
+    grid_s: Sequence[float] | None = None,
 ) -> tuple[SimulationRow, ...]:
-    """Figure 1's data: B0 and TURBO rows over the bandwidth x RTT grid (see gain_over_b0)."""
+    """Figure 1's data: B0 and TURBO rows over the bandwidth x RTT grid (see gain_over_b0);
+    `grid_s` as in `simulate`."""
     b0, *_, turbo = baseline_policies()
-    return simulate(services, (b0, turbo), bandwidths_bps, rtts_s)
+    return simulate(services, (b0, turbo), bandwidths_bps, rtts_s, grid_s)
 
 
 def gain_over_b0(
@@ -253,8 +371,10 @@ def plot_policies(
 ) -> None:
     """Figure 5 / 7: mean accuracy versus total bandwidth, one line per policy (and RTT).
 
-    `provenance` (e.g. `Bundle.accuracy_provenance()`) is printed under the title.
+    `provenance` (e.g. `Bundle.accuracy_provenance()`) is printed under the title, and so
+    is which RTTs used another grid point's curves (`rtt_mapping`).
     """
+    rows = list(rows)
     series: dict[tuple[str, float], list[SimulationRow]] = {}
     for row in rows:
         series.setdefault((row.policy, row.rtt_s), []).append(row)
@@ -274,16 +394,17 @@ def plot_policies(
     title = "Mean accuracy across services vs bandwidth"
     if not several_rtts and series:
         title += f", RTT {next(iter(series))[1] * 1e3:g} ms"
-    _titles(figure, axes, title, provenance)
+    set_title_with_provenance(axes, title, provenance, _notes(rows))
     axes.legend()
     axes.grid(alpha=0.3)
-    _save_atomically(figure, Path(path))
+    _save(figure, path)
 
 
 def plot_heatmap(
     rows: Iterable[SimulationRow], path: str | os.PathLike[str], provenance: str | None = None
 ) -> None:
     """Figure 1: TURBO's gain over B0 (accuracy points) over bandwidth x RTT."""
+    rows = list(rows)
     bandwidths, rtts, gain = gain_over_b0(rows)
     figure = Figure(figsize=(6.4, 4.0))
     axes = figure.add_subplot()
@@ -291,33 +412,20 @@ def plot_heatmap(
     figure.colorbar(mesh, ax=axes, label="TURBO gain over B0 (accuracy points)")
     axes.set_xlabel("total uplink bandwidth (Mbps)")
     axes.set_ylabel("RTT (ms)")
-    _titles(figure, axes, "TURBO's mean accuracy gain over on-vehicle models (B0)", provenance)
-    _save_atomically(figure, Path(path))
-
-
-def _titles(figure: Figure, axes: Axes, title: str, provenance: str | None) -> None:
-    """The title, and the provenance in small type between it and the axes."""
-    if provenance is None:
-        axes.set_title(title)
-        return
-    lines = textwrap.wrap(provenance, 105)
-    size = 6.5
-    axes.text(0.0, 1.015, "\n".join(lines), transform=axes.transAxes, fontsize=size, va="bottom")
-    axes.set_title(title, pad=8.0 + 1.25 * size * len(lines))
-
-
-def _save_atomically(figure: Figure, path: Path) -> None:
-    """Write to a temporary file beside `path`, fsync, then rename: never a partial figure."""
-    file_format = path.suffix.lstrip(".") or "png"
-    descriptor, temporary = tempfile.mkstemp(
-        dir=path.parent, prefix=f".{path.name}.", suffix=".partial"
+    set_title_with_provenance(
+        axes, "TURBO's mean accuracy gain over on-vehicle models (B0)", provenance, _notes(rows)
     )
-    try:
-        with os.fdopen(descriptor, "wb") as stream:
-            figure.savefig(stream, format=file_format, bbox_inches="tight")
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        os.unlink(temporary)
-        raise
+    _save(figure, path)
+
+
+def _notes(rows: Iterable[SimulationRow]) -> tuple[str, ...]:
+    mapping = rtt_mapping(rows)
+    return () if mapping is None else (mapping,)
+
+
+def _save(figure: Figure, path: str | os.PathLike[str]) -> None:
+    """Write atomically (profiler.storage.atomic_output: temporary file beside it, fsync,
+    rename, folder fsync; the parent folder is created): never a partial figure."""
+    fmt = figure_format(path)
+    with atomic_output(Path(path)) as tmp:
+        figure.savefig(tmp, format=fmt, bbox_inches="tight")

@@ -8,7 +8,7 @@ staircase of its configurations' steps, floored by the on-vehicle model at b = 0
 from __future__ import annotations
 
 import math
-from bisect import bisect_right
+from bisect import bisect_left, bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -28,12 +28,94 @@ conversions (Mbps to bits/s, ms to s), and is far below any measurable bandwidth
 
 _SLACK = 1.0 + RTOL
 
+UTILITY_TOL = 1e-12
+"""Relative tolerance for "more useful": utility u beats `best` when
+u > best + UTILITY_TOL * max(1, |best|) (`utility_threshold`).
+
+Sums of the same step utilities added in another order differ in the last bits (4.4e-16 at a
+utility of 3), so without it the frontier keeps points whose gain is rounding noise and grants
+bandwidth that buys nothing. It is far below any accuracy difference a model can show (1e-12
+of a mAP point). The frontier, `Bundle.verify` and the ILPs' tie-breaking use it, so every
+solver returns the cheapest of the optima that differ by less.
+"""
+
+RTT_RTOL = RTOL
+RTT_ATOL_S = 1e-12
+"""A measured RTT r fits curves computed for RTT g when r <= g * (1 + RTT_RTOL) + RTT_ATOL_S
+(`rtt_fits`): unit changes (ms to s) round, and the relative part alone gives no slack at 0."""
+
 INFEASIBLE = "infeasible at this RTT"
+MISSES_SLO_ON_VEHICLE = "misses the SLO on the vehicle"
+"""The reason an on-vehicle candidate slower than the SLO is not a step (another on-vehicle
+candidate meets the SLO; when none does, the fastest stays the floor)."""
 
 
 def budget_limit(budget: float) -> float:
     """The largest total bandwidth that still fits `budget` (see RTOL)."""
     return budget * _SLACK
+
+
+@overload
+def utility_threshold(best: float) -> float: ...
+@overload
+def utility_threshold(best: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
+def utility_threshold(
+    best: float | npt.NDArray[np.float64],
+) -> float | npt.NDArray[np.float64]:
+    """The utility a choice must exceed to beat `best` (see UTILITY_TOL); non-decreasing."""
+    if isinstance(best, np.ndarray):
+        return best + UTILITY_TOL * np.maximum(1.0, np.abs(best))
+    return best + UTILITY_TOL * max(1.0, abs(best))
+
+
+def rtt_fits(rtt_s: float, curves_rtt_s: float) -> bool:
+    """Whether curves computed for `curves_rtt_s` may serve a measured RTT (see RTT_RTOL)."""
+    return rtt_s <= curves_rtt_s * (1.0 + RTT_RTOL) + RTT_ATOL_S
+
+
+def same_rtt(a_s: float, b_s: float) -> bool:
+    """Whether two RTTs are equal within the RTT tolerance (each fits the other)."""
+    return rtt_fits(a_s, b_s) and rtt_fits(b_s, a_s)
+
+
+def grid_point(grid_s: Sequence[float], rtt_s: float) -> tuple[int, bool]:
+    """Where a measured RTT (>= 0, seconds) lies on an increasing RTT grid (seconds).
+
+    Returns (index of the first grid RTT it fits, whether it equals that grid RTT within the
+    tolerance); the index is len(grid_s) when the RTT is above the grid. Every RTT lookup in
+    this package (bundle, allocation, simulation) uses it (or `RttGrid`, the same rule with
+    the thresholds computed once), so they agree on the grid point.
+    """
+    i = bisect_left(grid_s, rtt_s)
+    while i > 0 and rtt_fits(rtt_s, grid_s[i - 1]):
+        i -= 1
+    if i == len(grid_s):
+        return i, False
+    return i, same_rtt(rtt_s, grid_s[i])
+
+
+class RttGrid:
+    """`grid_point` for one grid, with each grid RTT's `rtt_fits` threshold precomputed (the
+    vehicle's lookup: one bisect)."""
+
+    __slots__ = ("_limits", "grid_s")
+
+    def __init__(self, grid_s: Sequence[float]) -> None:
+        self.grid_s = tuple(float(g) for g in grid_s)
+        if any(b <= a for a, b in pairwise(self.grid_s)):
+            raise ValueError("an RTT grid must be strictly increasing")
+        # r fits g when r <= g * (1 + RTT_RTOL) + RTT_ATOL_S: the same expression as rtt_fits
+        self._limits = [g * (1.0 + RTT_RTOL) + RTT_ATOL_S for g in self.grid_s]
+
+    def __len__(self) -> int:
+        return len(self.grid_s)
+
+    def locate(self, rtt_s: float) -> tuple[int, bool]:
+        """As grid_point(self.grid_s, rtt_s)."""
+        i = bisect_left(self._limits, rtt_s)
+        if i == len(self._limits):
+            return i, False
+        return i, rtt_fits(self.grid_s[i], rtt_s)
 
 
 @overload
@@ -66,7 +148,8 @@ def critical_bandwidth(
         - np.asarray(t_rtt_s, dtype=np.float64)
     )
     positive = slack > 0.0
-    bandwidth = np.where(positive, size / np.where(positive, slack, 1.0), np.inf)
+    with np.errstate(over="ignore"):  # a tiny positive slack needs more than any bandwidth
+        bandwidth = np.where(positive, size / np.where(positive, slack, 1.0), np.inf)
     return float(bandwidth) if bandwidth.ndim == 0 else bandwidth
 
 
@@ -96,8 +179,10 @@ class AffineWeight:
 class Candidate:
     """One configuration a service can run: its P99 payload, execution time and accuracy.
 
-    `utility` is f_s(accuracy). On-vehicle candidates are available at b = 0 at any RTT: the
-    car runs them locally and they meet the SLO by design (section 3.1).
+    `utility` is f_s(accuracy). On-vehicle candidates need no bandwidth at any RTT: the car
+    runs them locally (section 3.1). They are steps only if they meet the SLO, except that a
+    service none of whose on-vehicle candidates does keeps the fastest as its floor
+    (`vehicle_floor`).
     """
 
     config: str
@@ -174,14 +259,41 @@ class ServiceCurve:
         return self.step_at(bandwidth_bps).utility
 
 
+@dataclass(frozen=True)
+class VehicleFloor:
+    """Which on-vehicle candidates of a service may be steps (see `vehicle_floor`)."""
+
+    usable: tuple[Candidate, ...]
+    missing_slo: tuple[Candidate, ...]
+    slow_floor: bool
+    """True when no on-vehicle candidate meets the SLO and `usable` is the fastest."""
+
+
+def vehicle_floor(candidates: Sequence[Candidate], t_slo_s: float) -> VehicleFloor:
+    """The rule for on-vehicle candidates: those with t_exec <= t_SLO are usable at b = 0 and
+    the others miss the SLO (dropped, `MISSES_SLO_ON_VEHICLE`); if none meets the SLO the
+    fastest (every one tied for fastest) is kept as the floor, since the car always runs its
+    on-vehicle model. The compiler's slow-floor warning uses the same rule."""
+    on_vehicle = [c for c in candidates if c.on_vehicle]
+    meets = [c for c in on_vehicle if c.t_exec_s <= t_slo_s]
+    if meets or not on_vehicle:
+        usable = meets
+    else:
+        fastest = min(c.t_exec_s for c in on_vehicle)
+        usable = [c for c in on_vehicle if c.t_exec_s == fastest]
+    missing = [c for c in on_vehicle if c not in usable]
+    return VehicleFloor(tuple(usable), tuple(missing), bool(on_vehicle) and not meets)
+
+
 def service_curves(
     service: str, candidates: Sequence[Candidate], rtts_s: npt.ArrayLike, t_slo_s: float
 ) -> tuple[ServiceCurve, ...]:
     """U_s at every RTT of a grid, vectorised over RTTs and configurations.
 
     Per RTT: candidates sorted by b_c (ties: higher utility first, then config id), keeping
-    those that raise the running best utility. Raises ValueError without an on-vehicle
-    candidate, with duplicate config ids, or with a non-positive SLO.
+    those that raise the running best utility. On-vehicle candidates follow `vehicle_floor`:
+    b = 0 when usable, dropped as missing the SLO otherwise. Raises ValueError without an
+    on-vehicle candidate, with duplicate config ids, or with a non-positive SLO.
     """
     if not t_slo_s > 0.0:
         raise ValueError(f"{service}: SLO must be positive, got {t_slo_s} s")
@@ -191,13 +303,16 @@ def service_curves(
     on_vehicle = np.array([c.on_vehicle for c in candidates], dtype=bool)
     if not on_vehicle.any():
         raise ValueError(f"{service}: no on-vehicle configuration to fall back on")
+    usable_ids = {id(c) for c in vehicle_floor(candidates, t_slo_s).usable}
+    usable = np.array([id(c) in usable_ids for c in candidates], dtype=bool)
     size = np.array([c.size_bits for c in candidates])
     t_exec = np.array([c.t_exec_s for c in candidates])
     utility = np.array([c.utility for c in candidates])
     rtts = np.asarray(rtts_s, dtype=np.float64).reshape(-1)
 
     bandwidth = np.asarray(critical_bandwidth(size, t_slo_s, t_exec, rtts[:, None]))
-    bandwidth[:, on_vehicle] = 0.0
+    bandwidth[:, usable] = 0.0
+    bandwidth[:, on_vehicle & ~usable] = np.inf
     shape = bandwidth.shape
     config_rank = np.argsort(np.argsort(np.array(configs, dtype=object), kind="stable"))
     order = np.lexsort(
@@ -214,6 +329,10 @@ def service_curves(
     dominator = np.maximum.accumulate(np.where(keep, np.arange(len(configs)), 0), axis=1)
 
     dominated_by = [f"dominated by {config}" for config in configs]
+    unusable = [
+        MISSES_SLO_ON_VEHICLE if v and not u else INFEASIBLE
+        for v, u in zip(on_vehicle.tolist(), usable.tolist(), strict=True)
+    ]
     curves = []
     for rtt, row_order, row_bandwidth, row_keep, row_feasible, row_dominator in zip(
         rtts.tolist(),
@@ -233,7 +352,7 @@ def service_curves(
             if kept:
                 steps.append(UtilityStep(c.config, b, c.utility, c.accuracy))
             else:
-                dropped.append((c.config, dominated_by[row_order[d]] if ok else INFEASIBLE))
+                dropped.append((c.config, dominated_by[row_order[d]] if ok else unusable[i]))
         curves.append(ServiceCurve(service, rtt, tuple(steps), tuple(dropped)))
     return tuple(curves)
 

@@ -5,22 +5,36 @@ from __future__ import annotations
 import json
 import math
 import os
+import subprocess
+import sys
+import textwrap
+from decimal import Decimal
+from fractions import Fraction
+from pathlib import Path
 
 import numpy as np
+import pulp
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import curves.allocate
 from curves.allocate import (
+    ILP_TIME_LIMIT_S,
     SOLVERS,
     Allocation,
+    FrontierPoints,
+    SolverError,
     allocate,
     allocate_bruteforce,
     allocate_frontier,
     allocate_ilp,
+    as_float,
     c_stdout_to_stderr,
 )
+from curves.compile import Compilation, Settings, compile_rows
 from curves.frontier import application_frontier
+from curves.tables import AccuracyRow, ConfigRow
 from curves.utility import RTOL, ServiceCurve, UtilityStep, budget_limit
 
 # PuLP 3.3 announces that PULP_CBC_CMD (its bundled CBC) goes away in PuLP 4, which needs
@@ -42,16 +56,32 @@ CURVES = (
 )
 
 
+BOUNDARY_KS = (-2.0, -1.01, -0.99, -0.8, -0.5, 0.0, 0.5, 0.99, 1.01, 2.5)
+"""Budgets total / (1 + k * RTOL): the total fits for k < 1 and does not for k > 1, by as
+little as 1e-11 of it (k = 0.99, 1.01), far inside any ILP solver's own tolerance."""
+
+
+def on_the_boundary(total: float, k: float) -> float:
+    return total / (1 + k * RTOL)
+
+
 @st.composite
 def instances(draw: st.DrawFn) -> tuple[list[ServiceCurve], float]:
     """2-6 services of 1-8 steps (bandwidth in whole bits/s, utility in 1e-4), and a budget.
 
-    Half the budgets are the exact total of some combination, to probe the boundary.
+    Three budgets in four sit on the boundary of some combination's total (BOUNDARY_KS).
+    Services are often twins of the one before (as five cameras are: every choice comes in
+    permutations), and steps are often a few bits/s, tiny next to a budget of up to 1e10.
     """
-    curves = []
+    curves: list[ServiceCurve] = []
     for s in range(draw(st.integers(2, 6))):
+        if curves and draw(st.integers(0, 3)) == 0:
+            twin = [(step.bandwidth_bps, step.utility) for step in curves[-1].steps]
+            curves.append(staircase(f"s{s}", twin))
+            continue
         n = draw(st.integers(1, 8))
-        gaps = draw(st.lists(st.integers(1, 10**9), min_size=n - 1, max_size=n - 1))
+        gap = st.one_of(st.integers(1, 10**9), st.integers(1, 10))
+        gaps = draw(st.lists(gap, min_size=n - 1, max_size=n - 1))
         gains = draw(st.lists(st.integers(1, 3000), min_size=n - 1, max_size=n - 1))
         bandwidth = np.cumsum([0, *gaps]).tolist()
         utility = np.cumsum([draw(st.integers(0, 5000)), *gains]).tolist()
@@ -60,11 +90,12 @@ def instances(draw: st.DrawFn) -> tuple[list[ServiceCurve], float]:
                 f"s{s}", [(float(b), u / 1e4) for b, u in zip(bandwidth, utility, strict=True)]
             )
         )
-    if draw(st.booleans()):
+    if draw(st.integers(0, 3)) > 0:
         combo = [c.steps[draw(st.integers(0, len(c.steps) - 1))] for c in curves]
-        budget = sum(step.bandwidth_bps for step in combo)
+        total = sum(step.bandwidth_bps for step in combo)
+        budget = on_the_boundary(total, draw(st.sampled_from(BOUNDARY_KS)))
     else:
-        budget = float(draw(st.integers(0, 10**10)))
+        budget = float(draw(st.one_of(st.integers(0, 10**10), st.just(10**10))))
     return curves, budget
 
 
@@ -77,18 +108,21 @@ def check_feasible(allocation: Allocation, curves: list[ServiceCurve], budget: f
     assert allocation.fallback is None
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(instance=instances())
 def test_solvers_agree_on_the_optimum(instance: tuple[list[ServiceCurve], float]) -> None:
+    """Same utility and the same (cheapest) bandwidth from every solver; none raises."""
     curves, budget = instance
     frontier = application_frontier(curves)
     results = [allocate(curves, budget, RTT, solver, frontier) for solver in SOLVERS]
     for result in results:
         check_feasible(result, curves, budget)
         assert result.utility == pytest.approx(results[0].utility, abs=1e-9)
+        assert result.allocated_bps == pytest.approx(results[0].allocated_bps, rel=1e-9)
     if math.prod(len(c.steps) for c in curves) <= 5000:
         brute = allocate_bruteforce(curves, budget)
         assert results[0].utility == pytest.approx(brute.utility, abs=1e-9)
+        assert results[0].allocated_bps == brute.allocated_bps
 
 
 @settings(max_examples=200, deadline=None)
@@ -121,10 +155,18 @@ def test_known_allocation(solver: str) -> None:
     assert result.allocated_bps == pytest.approx(27.8e6)
 
 
-def test_budget_on_the_boundary_is_feasible_for_all_solvers() -> None:
-    budget = (27e6 + 0.8e6) * (1 + RTOL / 2)
-    for solver in SOLVERS:
-        assert allocate(CURVES, budget, RTT, solver).utility == pytest.approx(1.29)
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("k", BOUNDARY_KS)
+def test_budget_on_the_boundary(solver: str, k: float) -> None:
+    """front-2 + motion-1 (27.8 Mbps, utility 1.29) fits budget_limit(B) exactly when
+    k < 1; otherwise the best is side-1 + motion-1 (20.8 Mbps, 1.25)."""
+    result = allocate(CURVES, on_the_boundary(27e6 + 0.8e6, k), RTT, solver)
+    if k < 1:
+        assert [c.config for c in result.services] == ["front-2", "side-0", "motion-1"]
+        assert result.utility == pytest.approx(1.29)
+    else:
+        assert [c.config for c in result.services] == ["front-0", "side-1", "motion-1"]
+        assert result.utility == pytest.approx(1.25)
     assert allocate_ilp(CURVES, 0.0, "highs").utility == pytest.approx(1.02)
 
 
@@ -137,6 +179,16 @@ def test_budget_on_the_boundary_is_feasible_for_all_solvers() -> None:
         (math.inf, RTT, "bandwidth is infinite"),
         ("150", RTT, "bandwidth is not a number"),
         (None, RTT, "bandwidth is not a number"),
+        (True, RTT, "bandwidth is not a number"),
+        (np.array([30e6, 1.0]), RTT, "bandwidth is not a number"),
+        (np.array([30e6]), RTT, "bandwidth is not a number"),
+        (Decimal("NaN"), RTT, "bandwidth is NaN"),
+        (Decimal("sNaN"), RTT, "bandwidth is not a number"),
+        (10**400, RTT, "bandwidth is not a number"),
+        (1j, RTT, "bandwidth is not a number"),
+        (100e6, np.bool_(False), "RTT is not a number"),
+        (100e6, Decimal("-1"), "RTT is negative"),
+        (100e6, 0.020 * (1 + 2 * RTOL), "RTT 20 ms exceeds the curves' 20 ms"),
         (100e6, math.nan, "RTT is NaN"),
         (100e6, -0.001, "RTT is negative"),
         (100e6, math.inf, "RTT is infinite"),
@@ -152,6 +204,77 @@ def test_bad_readings_fall_back_on_vehicle(
     assert result.allocated_bps == 0.0
     assert result.utility == pytest.approx(1.02)
     json.dumps(result.to_dict(), allow_nan=False)
+
+
+@pytest.mark.parametrize(
+    "number",
+    [
+        30e6,
+        30_000_000,
+        np.float64(30e6),
+        np.float32(30e6),
+        np.int64(30_000_000),
+        Decimal("30000000"),
+        Fraction(30_000_000),
+        np.array(30e6),
+    ],
+)
+def test_numbers_of_any_kind_are_readings(number: object) -> None:
+    result = allocate(CURVES, number, RTT)  # type: ignore[arg-type]
+    assert result.fallback is None and result.utility == pytest.approx(1.29)
+    assert as_float(number) == pytest.approx(30e6, rel=1e-7)
+
+
+def test_an_rtt_equal_to_the_curves_within_the_tolerance_uses_them() -> None:
+    for rtt in (RTT * (1 + RTOL / 2), RTT * (1 - RTOL / 2)):
+        assert allocate(CURVES, 30e6, rtt).fallback is None
+    at_zero = [ServiceCurve(c.service, 0.0, c.steps) for c in CURVES]
+    assert allocate(at_zero, 30e6, 1e-13).fallback is None
+    assert allocate(at_zero, 30e6, 1e-9).fallback == "RTT 1e-06 ms exceeds the curves' 0 ms"
+
+
+anything = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(),
+    st.floats(),
+    st.decimals(),
+    st.fractions(),
+    st.complex_numbers(),
+    st.text(max_size=4),
+    st.binary(max_size=4),
+    st.lists(st.floats(), max_size=3).map(np.array),
+    st.floats(width=32).map(np.float32),
+    st.integers(-(2**63), 2**63 - 1).map(np.int64),
+    st.booleans().map(np.bool_),
+    st.just(object()),
+    st.just(Decimal("sNaN")),
+    st.just([30e6]),
+    st.just({"bandwidth": 30e6}),
+    st.just(float),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(bandwidth=anything, rtt=anything)
+def test_allocate_answers_any_reading(bandwidth: object, rtt: object) -> None:
+    """Whatever the readings, an allocation (never an exception): one rule for what is a
+    number (`as_float`), shared with Bundle.allocate."""
+    points = FrontierPoints(application_frontier(CURVES), CURVES)
+    for result in (
+        allocate(CURVES, bandwidth, rtt),
+        allocate(CURVES, bandwidth, rtt, points=points),
+    ):
+        json.dumps(result.to_dict(), allow_nan=False)
+        assert len(result.services) == len(CURVES)
+        number = as_float(bandwidth)
+        if isinstance(bandwidth, (bool, np.bool_, str, bytes)):
+            assert number is None
+        if result.fallback is None:
+            assert number is not None and 0 <= number < math.inf
+            assert result.allocated_bps <= budget_limit(number)
+        else:
+            assert result.allocated_bps == 0.0
 
 
 def test_rtt_below_the_curves_is_recorded_with_the_note() -> None:
@@ -201,13 +324,184 @@ def test_c_stdout_is_restored_when_the_solve_raises(capfd: pytest.CaptureFixture
 
 def test_frontier_lookup_reuses_records_and_checks_its_curves() -> None:
     frontier = application_frontier(CURVES)
-    first = allocate_frontier(frontier, CURVES, 30e6)
-    assert allocate_frontier(frontier, list(CURVES), 30e6).services is first.services
+    points = FrontierPoints(frontier, CURVES)
+    first = allocate_frontier(frontier, CURVES, 30e6, points=points)
+    assert allocate_frontier(frontier, list(CURVES), 30e6, points=points).services is (
+        first.services
+    )
+    assert allocate(CURVES, 30e6, RTT, points=points).services is first.services
+    fallback = allocate(CURVES, math.nan, RTT, points=points)
+    assert fallback.services is points.on_vehicle[1]  # the fallback reuses them too
+    assert not hasattr(curves.allocate, "_POINTS")  # no hidden module-level cache
     with pytest.raises(ValueError, match="different services"):
         allocate_frontier(frontier, CURVES[:2], 30e6)
     other = (staircase("front", [(0.0, 0.4)]), *CURVES[1:])
     with pytest.raises(ValueError, match="do not have"):
         allocate_frontier(frontier, other, 30e6)
+    with pytest.raises(ValueError, match="another frontier"):
+        allocate_frontier(application_frontier(CURVES), CURVES, 30e6, points=points)
+    with pytest.raises(ValueError, match="other curves"):
+        allocate(other, 30e6, RTT, points=points)
+
+
+def test_a_frontier_of_other_curves_is_refused() -> None:
+    """Same services and step counts, but other bandwidths or another RTT: an error, not a
+    wrong answer."""
+    frontier = application_frontier(CURVES)
+    cheaper = (staircase("front", [(0.0, 0.40), (1e6, 0.43), (2e6, 0.49), (3e6, 0.50)]),)
+    with pytest.raises(ValueError, match="bandwidth is not the sum of the steps it chooses"):
+        allocate(cheaper + CURVES[1:], 30e6, RTT, frontier=frontier)
+    later = [ServiceCurve(c.service, 0.060, c.steps) for c in CURVES]
+    with pytest.raises(ValueError, match="frontier is for RTT 20 ms, the curves for 60 ms"):
+        allocate(later, 30e6, 0.060, frontier=frontier)
+
+
+# --- the reference bundle's reproductions -------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def reference(
+    reference_tables: tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]],
+) -> Compilation:
+    """The six services of artifacts/reference/ at the default settings (0-200 ms)."""
+    return compile_rows(*reference_tables, Settings())
+
+
+def test_wrong_frontier_from_the_reference_bundle_is_refused(reference: Compilation) -> None:
+    with pytest.raises(ValueError, match="frontier is for RTT 60 ms, the curves for 20 ms"):
+        allocate(reference.curves[20], 150e6, 0.02, frontier=reference.frontiers[60])
+
+
+def test_highs_does_not_hang_on_a_frontier_total(tmp_path: Path) -> None:
+    """Found in review: Bundle.allocate(9515.967084438349, 20, "highs") on the reference
+    bundle span for minutes (HiGHS looping inside one solve). In a subprocess, so a hang
+    fails the test instead of stopping the suite."""
+    script = textwrap.dedent(
+        f"""
+        import sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from conftest import REFERENCE
+        from curves.bundle import Bundle, write_bundle
+        from curves.compile import Settings, compile_rows
+        from curves.tables import read_accuracy_table, read_config_table
+        rows = (
+            read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
+            + read_config_table(REFERENCE / "motion-configs.parquet").rows
+        )
+        accuracy = read_accuracy_table(REFERENCE / "reference-accuracy.csv")
+        path = {str(tmp_path / "ref.curves.zip")!r}
+        write_bundle(path, compile_rows(rows, accuracy, Settings()), [])
+        bundle = Bundle.load(path)
+        for solver in ("frontier", "highs", "pulp"):
+            print(bundle.allocate(9515.967084438349, 20, solver).utility)
+        """
+    )
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", script], capture_output=True, text=True, timeout=60
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("allocating 9515.967084438349 Mbps at 20 ms did not finish in 60 s")
+    assert done.returncode == 0, done.stderr
+    frontier, highs, cbc = map(float, done.stdout.split())
+    assert highs == pytest.approx(frontier, abs=1e-9) and cbc == pytest.approx(frontier, abs=1e-9)
+    assert frontier == pytest.approx(3.0355)
+
+
+@pytest.mark.parametrize("k", [0.7, 1.0, 1.5, 2.5, -0.99, 0.99, 1.01])
+@pytest.mark.parametrize("solver", ["pulp", "highs"])
+def test_ilps_follow_the_shared_budget_rule_on_the_reference_bundle(
+    reference: Compilation, solver: str, k: float
+) -> None:
+    """Found in review: at budgets total / (1 + k * RTOL), k in 0.7..2.5, HiGHS returned lower
+    optima and CBC raised "chose ... over the budget" (its RHS was B (1 + RTOL/2))."""
+    curves, frontier = reference.curves[20], reference.frontiers[20]
+    for point in (10, 40, 95, len(frontier) - 1):
+        budget = on_the_boundary(float(frontier.bandwidth_bps[point]), k)
+        want = allocate(curves, budget, 0.02, frontier=frontier)
+        got = allocate(curves, budget, 0.02, solver)
+        assert got.utility == pytest.approx(want.utility, abs=1e-9)
+        assert got.allocated_bps == pytest.approx(want.allocated_bps, rel=1e-9)
+        assert got.allocated_bps <= budget_limit(budget)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_tiny_steps_next_to_a_big_one(solver: str) -> None:
+    """Found in review: one 1e10 bit/s step and five 5 bit/s steps at B = 1e10 (HiGHS drops
+    coefficients below 1e-9 of B). The limit is 1e10 + 10 bits/s: the big step and two small
+    ones fit (1.2), not all five (1.5)."""
+    big = staircase("big", [(0.0, 0.0), (1e10, 1.0)])
+    small = [staircase(f"small{i}", [(0.0, 0.0), (5.0, 0.1)]) for i in range(5)]
+    result = allocate([big, *small], 1e10, RTT, solver)
+    brute = allocate_bruteforce([big, *small], 1e10)
+    assert result.utility == pytest.approx(brute.utility) == pytest.approx(1.2)
+    assert result.allocated_bps == brute.allocated_bps == 1e10 + 10
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_no_bandwidth_for_a_gain_of_rounding_noise(reference: Compilation, solver: str) -> None:
+    """Found in review: at RTT 0 the 1003 Mbps choice beat the 442 Mbps one by 4.4e-16 (sums
+    in another order), so the car was granted 561 Mbps that buy nothing. Every solver returns
+    the cheapest of the optima."""
+    result = allocate(reference.curves[0], 1003.0197773725919e6, 0.0, solver)
+    assert result.allocated_bps == pytest.approx(442.1920021459105e6)
+    assert result.utility == pytest.approx(2.9745)
+
+
+def test_rounding_noise_ties_go_to_the_cheapest() -> None:
+    a = staircase("a", [(0.0, 0.1), (100.0, 0.4)])
+    b = staircase("b", [(0.0, 0.2), (10.0, 0.5)])  # 0.1 + 0.5 < 0.4 + 0.2 by 1e-16
+    for solver in SOLVERS:
+        assert allocate([a, b], 100.0, RTT, solver).allocated_bps == 10.0
+    assert allocate_bruteforce([a, b], 100.0).allocated_bps == 10.0
+
+
+# --- solver failures ----------------------------------------------------------------------
+
+
+class _StoppedSolver:
+    """Stands in for a solver that stops on its time limit with a solution (PuLP reports that
+    as status Optimal, solution status Integer Feasible)."""
+
+    def actualSolve(self, lp: pulp.LpProblem) -> int:
+        for var in lp.variables():
+            var.varValue = 0.0
+        lp.assignStatus(pulp.LpStatusOptimal, pulp.LpSolutionIntegerFeasible)
+        return pulp.LpStatusOptimal
+
+
+@pytest.mark.parametrize(("solver", "name"), [("cbc", "pulp"), ("highs", "highs")])
+def test_a_solve_without_a_proven_optimum_is_an_error(
+    monkeypatch: pytest.MonkeyPatch, solver: str, name: str
+) -> None:
+    monkeypatch.setattr(curves.allocate, "_ilp_backends", lambda s: (name, _StoppedSolver()))
+    with pytest.raises(SolverError, match=f"{name} returned status Optimal \\(Solution Found\\)"):
+        allocate_ilp(CURVES, 30e6, solver)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("budget", [5e-324, 1e-300, 1.0, 1e300])
+def test_extreme_budgets(solver: str, budget: float) -> None:
+    """Found by hypothesis: a subnormal budget made the ILP's bandwidth unit 0."""
+    result = allocate(CURVES, budget, RTT, solver)
+    want = allocate_bruteforce(CURVES, budget)
+    assert result.utility == pytest.approx(want.utility) and result.fallback is None
+    assert result.allocated_bps == want.allocated_bps
+
+
+def test_the_solvers_get_a_time_limit() -> None:
+    for solver in ("cbc", "highs"):
+        assert curves.allocate._ilp_backends(solver)[1].timeLimit == ILP_TIME_LIMIT_S
+    assert 0 < ILP_TIME_LIMIT_S <= 2
+
+
+def test_cuts_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An allocation takes at least two solves (the optimum, then the cheapest of its ties),
+    more when an answer is cut off (k = 1.01: the total misses the limit by 1e-11 of it).
+    Past ILP_MAX_SOLVES that is a SolverError, not a wrong answer."""
+    monkeypatch.setattr(curves.allocate, "ILP_MAX_SOLVES", 1)
+    with pytest.raises(SolverError, match="no exact optimum after 1 solves"):
+        allocate_ilp(CURVES, on_the_boundary(27.8e6, 1.01), "cbc")
 
 
 def test_programming_errors_raise() -> None:

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -120,6 +121,30 @@ def test_highs_banner_stays_off_json_stdout(bundle: Path) -> None:
     assert json.loads(done.stdout)["solver"] == "highs"
 
 
+class _StoppedSolver:
+    """A solver that stops on its time limit with a solution (PuLP: status Optimal, solution
+    status Integer Feasible)."""
+
+    def actualSolve(self, lp: Any) -> int:
+        import pulp
+
+        lp.assignStatus(pulp.LpStatusOptimal, pulp.LpSolutionIntegerFeasible)
+        return pulp.LpStatusOptimal
+
+
+@pytest.mark.parametrize("solver", ["pulp", "highs"])
+def test_a_failing_solver_is_one_line_and_exit_2(
+    bundle: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, solver: str
+) -> None:
+    import curves.allocate
+
+    monkeypatch.setattr(curves.allocate, "_ilp_backends", lambda s: (solver, _StoppedSolver()))
+    argv = ["allocate", str(bundle), "--bandwidth", "150", "--rtt", "20", "--solver", solver]
+    code, out, err = run(capsys, *argv)
+    assert code == 2 and out == ""
+    assert err == f"turbo-curves: error: {solver} returned status Optimal (Solution Found)\n"
+
+
 def _failing_verify(bundle: Path, tmp_path: Path) -> Path:
     """The manifest is not digested: a changed SLO loads, but its curves no longer follow."""
     with zipfile.ZipFile(bundle) as archive:
@@ -185,6 +210,47 @@ def test_simulate_json_rows(bundle: Path, capsys: pytest.CaptureFixture[str]) ->
     turbo = [r["mean_accuracy"] for r in rows if r["policy"] == "TURBO"]
     b0 = [r["mean_accuracy"] for r in rows if r["policy"] == "B0"]
     assert turbo[0] == pytest.approx(b0[0]) and turbo[-1] > b0[-1] + 0.1
+
+
+def test_simulate_uses_the_vehicles_grid_rule(
+    bundle: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Found in review: simulate recompiled at the exact RTT, so above the grid TURBO gained
+    where `allocate` falls back to on-vehicle. Now it does what the vehicle does, says so,
+    and --exact-rtt recomputes."""
+    argv = ["simulate", str(bundle), "--bandwidth", "0:3000:1500", "--json"]
+    code, out, err = run(capsys, *argv, "--rtt", "15")
+    rows = json.loads(out)
+    assert code == 0
+    assert {r["note"] for r in rows} == {
+        "RTT 15 ms is between grid points: used the curves for 20 ms"
+    }
+    assert err == (
+        "turbo-curves: note: RTTs between grid points used the next grid point's curves: "
+        "15 -> 20 ms.\n"
+    )
+    code, out, _ = run(capsys, *argv, "--rtt", "20")
+    at_20 = json.loads(out)
+    assert [r["mean_accuracy"] for r in rows] == [r["mean_accuracy"] for r in at_20]
+    code, out, err = run(capsys, *argv, "--rtt", "101")
+    above = json.loads(out)
+    assert code == 0 and "RTTs above the grid ran on the vehicle: 101 ms." in err
+    assert len({r["mean_accuracy"] for r in above}) == 1  # every policy on the vehicle
+    assert all(r["fallback"].startswith("RTT 101 ms exceeds the bundle's grid") for r in above)
+    api = Bundle.load(bundle).allocate(bandwidth_mbps=3000, rtt_ms=101)
+    assert above[-1]["mean_accuracy"] == pytest.approx(
+        sum(c.accuracy for c in api.services) / len(api.services)
+    )
+    code, out, err = run(capsys, *argv, "--rtt", "101", "--exact-rtt")
+    exact = json.loads(out)
+    assert code == 0 and err == "" and all(list(r) == ROW_KEYS for r in exact)
+    turbo = [r["mean_accuracy"] for r in exact if r["policy"] == "TURBO"]
+    assert turbo[-1] > above[-1]["mean_accuracy"] + 0.01
+    code, out, err = run(
+        capsys, "simulate", str(bundle), "--bandwidth", "150", "--csv", "--rtt", "15"
+    )
+    assert code == 0 and list(next(csv.DictReader(io.StringIO(out)))) == ROW_KEYS
+    assert "15 -> 20 ms" in err
 
 
 def test_simulate_csv_and_cloud_config_options(

@@ -10,6 +10,7 @@ import math
 import tempfile
 import zipfile
 from collections.abc import Callable
+from decimal import Decimal
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,7 @@ from curves.bundle import Bundle, InputFile, write_bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
 from curves.errors import BundleError, CurvesInputError
 from curves.tables import AccuracyRow, ConfigRow
+from curves.utility import grid_point
 
 ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 
@@ -128,6 +130,14 @@ def test_allocate_between_and_above_the_grid(bundle: Bundle) -> None:
         (150, -3, "negative"),
         (150, math.inf, "infinite"),
         ("fast", 20, "not a number"),
+        ("150", 20, "not a number"),  # strings are not numbers in the Python API
+        (150, "20", "not a number"),
+        (True, 20, "not a number"),
+        (150, False, "not a number"),
+        (np.array([150.0, 1.0]), 20, "not a number"),
+        (np.array([150.0]), 20, "not a number"),
+        (Decimal("NaN"), 20, "NaN"),
+        (Decimal("sNaN"), 20, "not a number"),
         (150, None, "not a number"),
     ],
 )
@@ -137,6 +147,52 @@ def test_allocate_never_raises_on_bad_readings(
     result = bundle.allocate(bandwidth, rtt)  # type: ignore[arg-type]
     assert result.fallback is not None and reason in result.fallback
     assert all(c.bandwidth_bps == 0.0 for c in result.services)
+
+
+@pytest.mark.parametrize(
+    "reading", [np.float64(150), np.float32(150), np.int64(150), Decimal(150), np.array(150.0)]
+)
+def test_numbers_of_any_kind_are_readings(bundle: Bundle, reading: object) -> None:
+    result = bundle.allocate(reading, np.float64(20))  # type: ignore[arg-type]
+    assert result.fallback is None and result.utility == bundle.allocate(150, 20).utility
+
+
+def test_one_rtt_tolerance_for_the_grid_and_the_allocation(bundle: Bundle) -> None:
+    """Found in review: at 200.0000001 ms (top of its grid) Bundle.allocate thought the RTT
+    above the grid but answered for the grid point, with neither note nor fallback. One rule
+    (curves.utility.grid_point) now decides: within 1e-9 of a grid RTT is that grid RTT."""
+    top = bundle.rtt_grid_ms[-1]
+    on_top = bundle.allocate(150, top)
+    for rtt in (top * (1 + 5e-10), top * (1 - 5e-10), 160.0000001):
+        result = bundle.allocate(150, rtt)
+        assert (result.note, result.fallback) == (None, None)
+        assert result.services is on_top.services
+        assert bundle.grid_index(rtt) == len(bundle.rtt_grid_ms) - 1
+    above = bundle.allocate(150, top * (1 + 2e-9))
+    assert above.fallback is not None and "exceeds" in above.fallback and above.note is None
+    assert bundle.grid_index(top * (1 + 2e-9)) == len(bundle.rtt_grid_ms)
+    for rtt in (20.00000001, 19.99999999):
+        assert (bundle.allocate(150, rtt).note, bundle.allocate(150, rtt).fallback) == (None, None)
+    assert bundle.allocate(150, 20.0000001).note is not None  # 5e-9 above: not 20 ms
+    between = bundle.allocate(150, 20.001)
+    assert between.note == "RTT 20.001 ms is between grid points: used the curves for 30 ms"
+    for rtt in np.linspace(0.0, 170.0, 1001).tolist() + [10 * (1 + k * 1e-9) for k in (-2, 2)]:
+        i = bundle.grid_index(rtt)
+        result = bundle.allocate(150, rtt)
+        assert (result.fallback is None) == (i < len(bundle.rtt_grid_ms))
+        assert (result.note is None) == (
+            i == len(bundle.rtt_grid_ms) or grid_point(bundle.rtt_grid_s, rtt / 1e3)[1]
+        )
+
+
+def test_allocate_reuses_the_bundles_records(bundle: Bundle) -> None:
+    """Each grid RTT's frontier points are built once, by Bundle.load, and the fallback uses
+    point 0's records."""
+    first = bundle.allocate(150, 20)
+    assert bundle.allocate(150, 20, "frontier").services is first.services
+    assert bundle.allocate(math.nan, 20).services is bundle.allocate(0, 20).services
+    assert bundle.allocate("x", 500).services is bundle.allocate(0, 160).services
+    assert bundle.frontier(20).rtt_s == 0.02 and bundle.frontier(15).rtt_s == 0.02
 
 
 def test_curves_outside_the_grid(bundle: Bundle) -> None:
@@ -239,18 +295,20 @@ def check_solvers_agree(bundle: Bundle, bandwidth_mbps: float, rtt_ms: float) ->
     """The three solvers' allocations through Bundle.allocate; returns their common utility."""
     results = [bundle.allocate(bandwidth_mbps, rtt_ms, solver) for solver in SOLVERS]
     used = _grid_rtt(bundle, rtt_ms)
+    on_grid = used is not None and grid_point(bundle.rtt_grid_s, rtt_ms / 1e3)[1]
     for solver, result in zip(SOLVERS, results, strict=True):
         shape = result.to_dict()
         assert ALLOCATION_KEYS <= set(shape) <= ALLOCATION_KEYS | {"note", "fallback"}
         assert shape["solver"] == solver
         assert [s["service"] for s in shape["services"]] == list(bundle.services)  # type: ignore[union-attr]
         assert result.utility == pytest.approx(results[0].utility, abs=1e-9)
+        assert result.allocated_bps == pytest.approx(results[0].allocated_bps, rel=1e-9)
         if used is None:
             assert result.fallback is not None and "exceeds" in result.fallback
             continue
         assert result.fallback is None
         assert result.allocated_bps <= bandwidth_mbps * 1e6 * (1 + 1e-9)
-        assert (result.note is None) == (abs(used - rtt_ms) <= 1e-9)
+        assert (result.note is None) == on_grid
     return results[0].utility
 
 
@@ -322,17 +380,42 @@ def test_random_bundles_all_solvers_and_brute_force_agree(
         assert utility == pytest.approx(brute.utility, abs=1e-9)
 
 
-@settings(max_examples=60, deadline=None)
-@given(
-    bandwidth=st.one_of(st.floats(), st.integers(), st.none(), st.text(max_size=3)),
-    rtt=st.one_of(st.floats(), st.integers(), st.none(), st.text(max_size=3)),
+_ANYTHING = st.one_of(
+    st.floats(),
+    st.integers(),
+    st.none(),
+    st.booleans(),
+    st.text(max_size=3),
+    st.binary(max_size=3),
+    st.decimals(),
+    st.fractions(),
+    st.complex_numbers(),
+    st.lists(st.floats(0, 1000), max_size=3).map(np.array),
+    st.floats(0, 1000).map(np.array),
+    st.floats(width=32).map(np.float32),
+    st.booleans().map(np.bool_),
+    st.just(object()),
+    st.just(Decimal("sNaN")),
+    st.just([150.0]),
 )
+
+
+@settings(max_examples=100, deadline=None)
+@given(bandwidth=_ANYTHING, rtt=_ANYTHING)
 def test_allocate_answers_any_reading(bundle: Bundle, bandwidth: object, rtt: object) -> None:
+    """The vehicle API never raises on a reading, whatever it is (curves.allocate.as_float
+    decides what is a number: the same rule as allocate's)."""
     result = bundle.allocate(bandwidth, rtt)  # type: ignore[arg-type]
     json.dumps(result.to_dict(), allow_nan=False)
     assert len(result.services) == len(bundle.services)
+    if isinstance(bandwidth, (bool, np.bool_, str, bytes)):
+        assert result.fallback == "bandwidth is not a number"
+    if isinstance(rtt, (bool, np.bool_, str, bytes)):
+        assert result.fallback is not None
     if result.fallback is not None:
         assert all(c.bandwidth_bps == 0.0 for c in result.services)
+    else:
+        assert result.allocated_bps <= float(bandwidth) * 1e6 * (1 + 1e-9)  # type: ignore[arg-type]
 
 
 def test_accuracy_provenance_comes_from_the_bundle(bundle: Bundle) -> None:
@@ -406,6 +489,20 @@ def _frontier_off_grid(table: pa.Table) -> pa.Table:
 
 def _frontier_renumbered(table: pa.Table) -> pa.Table:
     return _set(table, "point", [p + 1 for p in table["point"].to_pylist()])
+
+
+def _frontier_dearer(table: pa.Table) -> pa.Table:
+    """Point 1 at 0 ms a little dearer than its steps (still increasing)."""
+    bandwidth = table["bandwidth_bps"].to_pylist()
+    bandwidth[1] *= 1 + 1e-6
+    return _set(table, "bandwidth_bps", bandwidth)
+
+
+def _frontier_noise(table: pa.Table) -> pa.Table:
+    """Point 1 at 0 ms only rounding noise above point 0."""
+    utility = table["utility"].to_pylist()
+    utility[1] = utility[0] + 1e-15
+    return _set(table, "utility", utility)
 
 
 def _configs(edit: Callable[[dict], dict]) -> Callable[[dict[str, bytes]], None]:
@@ -491,6 +588,14 @@ def _garbage(members: dict[str, bytes]) -> None:
         (
             _table_edit("frontier.parquet", _frontier_renumbered),
             "frontier points at 0 ms are not numbered 0, 1",
+        ),
+        (
+            _table_edit("frontier.parquet", _frontier_dearer),
+            "frontier at 0 ms: frontier bandwidth is not the sum of the steps it chooses",
+        ),
+        (
+            _table_edit("frontier.parquet", _frontier_noise),
+            "frontier utility must increase by more than the tolerance",
         ),
         (
             _table_edit("steps.parquet", lambda t: _strings(t, "accuracy")),

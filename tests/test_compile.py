@@ -333,6 +333,36 @@ def test_compiled_steps_match_hand_computed_b_c(authors: tuple[ConfigRow, ...]) 
     assert all(math.isclose(f.utility[0], 2.0 * 0.40 + 0.1) for f in compilation.frontiers)
 
 
+def test_on_vehicle_configurations_follow_the_slo(authors: tuple[ConfigRow, ...]) -> None:
+    """A more accurate on-vehicle model slower than the SLO is dropped while a faster one meets
+    it (no warning); when none meets it the fastest is the floor, and only that is warned
+    about (the same rule as curves.utility.vehicle_floor)."""
+    authors = tuple(r for r in authors if r.lossless)  # every configuration has an accuracy
+    ed1 = next(r for r in authors if r.config == "ed1-vehicle")  # 135.6 ms
+    ed3 = dataclasses.replace(
+        ed1, config="ed3-vehicle", model="ed3", t_exec_ms=180.0, t_vehicle_ms=180.0, source="t"
+    )
+    table = [acc("ed1", 0.40), acc("ed3", 0.45), acc("ed4", 0.49)]
+    meets = compile_rows([*authors, ed3], table, Settings(rtt_ms=(0.0, 20.0)))
+    assert not any("slower than their SLO" in w for w in meets.resolution.warnings)
+    for (curve,) in meets.curves:
+        assert curve.steps[0].config == "ed1-vehicle"
+        assert dict(curve.dropped)["ed3-vehicle"] == "misses the SLO on the vehicle"
+    resolve([*authors, ed3], table, Settings(strict=True))  # nothing to refuse
+
+    tight = Settings(slo_ms={"detection": 100.0}, rtt_ms=(0.0, 20.0))
+    slow = compile_rows([*authors, ed3], table, tight)
+    assert [w for w in slow.resolution.warnings if "slower than their SLO" in w] == [
+        "on-vehicle configurations slower than their SLO: front/ed1-vehicle (135.6 ms > "
+        "detection SLO 100 ms); kept as the floor, since the on-vehicle model always runs"
+    ]
+    for (curve,) in slow.curves:
+        assert curve.steps[0].config == "ed1-vehicle"
+        assert dict(curve.dropped)["ed3-vehicle"] == "misses the SLO on the vehicle"
+    with pytest.raises(CurvesInputError, match=r"front/ed1-vehicle \(135.6 ms"):
+        resolve([*authors, ed3], table, dataclasses.replace(tight, strict=True))
+
+
 def test_build_from_profiles(
     tmp_path: Path, profiles: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:

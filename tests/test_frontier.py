@@ -10,8 +10,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from curves.compile import Settings, compile_rows
 from curves.frontier import ApplicationFrontier, application_frontier
-from curves.utility import RTOL, Candidate, ServiceCurve, UtilityStep, service_curve
+from curves.tables import AccuracyRow, ConfigRow
+from curves.utility import (
+    RTOL,
+    UTILITY_TOL,
+    Candidate,
+    ServiceCurve,
+    UtilityStep,
+    service_curve,
+    utility_threshold,
+)
 
 RTT = 0.020
 
@@ -69,6 +79,7 @@ def test_frontier_equals_enumeration(curves: list[ServiceCurve]) -> None:
     assert (np.diff(frontier.bandwidth_bps) > 0).all()
     assert (np.diff(frontier.utility) > 0).all()
     assert frontier.choice[0].tolist() == [0] * len(curves)  # all on-vehicle at bandwidth 0
+    assert frontier.rtt_s == RTT
     for b, u, row in zip(frontier.bandwidth_bps, frontier.utility, frontier.choice, strict=True):
         steps = [c.steps[i] for c, i in zip(curves, row, strict=True)]
         assert sum(s.bandwidth_bps for s in steps) == b
@@ -144,10 +155,59 @@ def test_frontier_rejects_inconsistent_curves(curves: list[ServiceCurve]) -> Non
         ([0.0, 1.0], [0.1, 0.2], [[0, 0], [1, 0]]),  # choice of the wrong shape
         ([0.0, 1.0], [0.1, 0.2], [[0], [-1]]),
         ([0.0, math.inf], [0.1, 0.2], [[0], [1]]),
+        ([0.0, 1.0], [0.1, 0.1 + 1e-13], [[0], [1]]),  # a gain within the tolerance
+        ([0.0, 1.0], [1e3, 1e3 + 1e-10], [[0], [1]]),  # relative to |utility| above 1
     ],
 )
 def test_frontier_validates_its_arrays(
     bandwidth: list[float], utility: list[float], choice: list[list[int]]
 ) -> None:
     with pytest.raises(ValueError):
-        ApplicationFrontier(np.array(bandwidth), np.array(utility), np.array(choice), ("a",))
+        ApplicationFrontier(np.array(bandwidth), np.array(utility), np.array(choice), ("a",), RTT)
+
+
+@pytest.mark.parametrize("rtt_s", [-0.001, math.nan, math.inf])
+def test_frontier_needs_a_valid_rtt(rtt_s: float) -> None:
+    with pytest.raises(ValueError, match="RTT"):
+        ApplicationFrontier(np.array([0.0]), np.array([0.1]), np.array([[0]]), ("a",), rtt_s)
+
+
+def test_frontier_records_the_rtt_of_its_curves() -> None:
+    curve = ServiceCurve("a", 0.037, (UtilityStep("v", 0.0, 0.1, 0.1),))
+    assert application_frontier([curve]).rtt_s == 0.037
+
+
+def test_a_gain_of_rounding_noise_is_not_a_point() -> None:
+    """0.4 + 0.2 is 0.6000000000000001 but 0.1 + 0.5 is 0.6: the dearer sum is no better."""
+    a = staircase("a", [(0.0, 0.1), (100.0, 0.4)])
+    b = staircase("b", [(0.0, 0.2), (10.0, 0.5)])
+    assert 0.4 + 0.2 > 0.1 + 0.5  # the noise this is about
+    frontier = application_frontier([a, b])
+    assert frontier.bandwidth_bps.tolist() == [0.0, 10.0, 110.0]
+    assert frontier.choice.tolist() == [[0, 0], [0, 1], [1, 1]]
+    assert frontier.best_within(100.0) == 1
+
+
+def test_utility_threshold() -> None:
+    assert utility_threshold(0.5) == 0.5 + UTILITY_TOL
+    assert utility_threshold(-0.5) == -0.5 + UTILITY_TOL
+    assert utility_threshold(1e3) == pytest.approx(1e3 + 1e3 * UTILITY_TOL, rel=0, abs=1e-15)
+    np.testing.assert_array_equal(
+        utility_threshold(np.array([0.5, -3.0])), [0.5 + UTILITY_TOL, -3.0 + 3 * UTILITY_TOL]
+    )
+
+
+def test_no_frontier_step_is_within_the_tolerance_on_the_reference_bundle(
+    reference_tables: tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]],
+) -> None:
+    """Every point of every frontier (default grid, 0-200 ms) buys more than noise: before the
+    tolerance, RTT 0 had a point at 1003 Mbps only 4.4e-16 above the one at 442 Mbps."""
+    compilation = compile_rows(*reference_tables, Settings())
+    for rtt_ms, frontier in zip(compilation.settings.rtt_ms, compilation.frontiers, strict=True):
+        u = frontier.utility
+        gains = np.diff(u)
+        assert (gains > UTILITY_TOL * np.maximum(1.0, np.abs(u[:-1]))).all(), rtt_ms
+        assert frontier.rtt_s == rtt_ms / 1e3
+    at_0 = compilation.frontiers[0]
+    i = at_0.best_within(1003.0197773725919e6)
+    assert at_0.bandwidth_bps[i] == pytest.approx(442.1920021459105e6)

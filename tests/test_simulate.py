@@ -9,6 +9,7 @@ import pytest
 
 from curves.bundle import Bundle, write_bundle
 from curves.compile import Settings, compile_rows, rtt_grid
+from curves.plot import set_title_with_provenance
 from curves.simulate import (
     Service,
     SimulationRow,
@@ -21,6 +22,7 @@ from curves.simulate import (
     is_compressed,
     plot_heatmap,
     plot_policies,
+    rtt_mapping,
     simulate,
     single_cloud_config,
 )
@@ -109,10 +111,9 @@ def test_b1_config_can_be_set_per_service() -> None:
 
 def test_factor_analysis_adds_up() -> None:
     accuracy = by_policy(simulate(SERVICES, factor_policies(), BANDWIDTHS, [RTT]))
-    turbo = by_policy(simulate(SERVICES, baseline_policies()[3:], BANDWIDTHS, [RTT]))["TURBO"]
     assert (accuracy["D2"] >= accuracy["D1"] - 1e-12).all()
     assert (accuracy["D3"] >= accuracy["D2"] - 1e-12).all()
-    np.testing.assert_allclose(accuracy["D3"], turbo)
+    assert (accuracy["D3"] > accuracy["D2"] + 0.01).any()  # compression buys something
     # D1's first camera step: ED2 on the raw preprocessed input at a 163 Mbps share each.
     first = b_c(14.16, 43.2, 150)
     [below, at] = simulate(SERVICES, factor_policies()[:1], [3 * first * 0.999, 3 * first], [RTT])
@@ -154,6 +155,23 @@ def test_single_cloud_config() -> None:
         single_cloud_config(SERVICES[0], "ed6-image-raw")
 
 
+def test_the_only_cloud_configuration_stands_in_only_for_another_model() -> None:
+    """Found in review: a camera offering only ed4-input-jpeg90 silently got it for B1's
+    ed4-image-raw. Only a service without the model (motion) falls back."""
+    rear = Service("rear", 0.150, (DETECTION[0], DETECTION[7]))
+    with pytest.raises(ValueError, match="rear offers no cloud configuration 'ed4-image-raw'"):
+        single_cloud_config(rear, "ed4-image-raw")
+    assert single_cloud_config(rear, "ed2-image-raw") == "ed4-input-jpeg90"  # no ED2 there
+    assert single_cloud_config(rear, {"front": "ed4-image-raw"}) == "ed4-input-jpeg90"
+    # The models can be given (a bundle's rows), not read off the configuration ids.
+    named = Service("rear", 0.150, (DETECTION[0], DETECTION[7]), ("ed1", "ed2"))
+    with pytest.raises(ValueError, match="runs model ed2"):
+        single_cloud_config(named, "ed2-image-raw")
+    assert single_cloud_config(named, "ed4-image-raw") == "ed4-input-jpeg90"
+    with pytest.raises(ValueError, match="one model per candidate"):
+        Service("rear", 0.150, (DETECTION[0],), ("ed1", "ed2"))
+
+
 def test_is_compressed() -> None:
     assert is_compressed("ed4-input-jpeg90")
     assert is_compressed("ed4-image-png")
@@ -170,6 +188,22 @@ def test_plots_are_written_atomically(tmp_path: Path) -> None:
     with pytest.raises(ValueError):
         plot_heatmap(rows[:1], tmp_path / "broken.png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["heat.png", "policies.png"]
+    # profiler.storage.atomic_output: the folder is made, no temporary file is left behind
+    plot_policies(rows, tmp_path / "new" / "deeper" / "p.svg")
+    assert [p.name for p in (tmp_path / "new" / "deeper").iterdir()] == ["p.svg"]
+
+
+def test_subtitles_share_one_layout() -> None:
+    from matplotlib.figure import Figure
+
+    axes = Figure().add_subplot()
+    set_title_with_provenance(axes, "T", "x " * 80, ["a note"])
+    [text] = axes.texts
+    assert text.get_text().splitlines()[-1] == "a note" and len(text.get_text().splitlines()) == 3
+    assert axes.title.get_text() == "T"
+    bare = Figure().add_subplot()
+    set_title_with_provenance(bare, "T", None)
+    assert len(bare.texts) == 0 and bare.title.get_text() == "T"
 
 
 # --- from a bundle ------------------------------------------------------------------------
@@ -203,6 +237,64 @@ def test_turbo_is_the_bundles_allocation(bundle: Bundle) -> None:
         allocation = bundle.allocate(bandwidth, 40)
         accuracy = [c.accuracy for c in allocation.services]
         assert row.mean_accuracy == pytest.approx(float(np.mean(accuracy)), abs=1e-12)
+
+
+@pytest.mark.parametrize("rtt_ms", [20.0, 30.0, 100.0, 101.0, 250.0])
+def test_turbo_and_d3_do_what_the_vehicle_does(bundle: Bundle, rtt_ms: float) -> None:
+    """On the grid, between grid points (the next one up) and above it (on-vehicle), TURBO
+    and D3 are Bundle.allocate's allocations, with its note or fallback."""
+    bandwidths = [0.0, 30.0, 150.0, 700.0, 3000.0]
+    policies = (*baseline_policies()[3:], factor_policies(bundle_compressed(bundle))[2])
+    rows = simulate(
+        bundle_services(bundle),
+        policies,
+        [b * 1e6 for b in bandwidths],
+        [rtt_ms / 1e3],
+        bundle.rtt_grid_s,
+    )
+    assert [r.policy for r in rows] == ["TURBO"] * 5 + ["D3"] * 5
+    for row, bandwidth in zip(rows, bandwidths * 2, strict=True):
+        allocation = bundle.allocate(bandwidth, rtt_ms)
+        accuracy = float(np.mean([c.accuracy for c in allocation.services]))
+        assert row.mean_accuracy == pytest.approx(accuracy, abs=1e-12)
+        assert (row.note is None) == (allocation.note is None)
+        assert (row.fallback is None) == (allocation.fallback is None)
+        assert row.rtt_s == rtt_ms / 1e3
+
+
+def test_simulation_uses_the_grid_rule(bundle: Bundle) -> None:
+    """Found in review: simulate recompiled at the exact RTT (TURBO at 101 ms where the vehicle
+    falls back to on-vehicle, and 30 ms curves where the vehicle uses 40 ms)."""
+    services = bundle_services(bundle)
+    bandwidths = [0.0, 150e6, 1e9, 3e9]
+    grid = bundle.rtt_grid_s
+    mapped = simulate(services, baseline_policies(), bandwidths, [0.03, 0.101], grid)
+    at_40 = simulate(services, baseline_policies(), bandwidths, [0.04], grid)
+    exact = simulate(services, baseline_policies(), bandwidths, [0.03, 0.101])
+    between = [r for r in mapped if r.rtt_s == 0.03]
+    assert [r.mean_accuracy for r in between] == [r.mean_accuracy for r in at_40]
+    assert all(r.grid_rtt_s == 0.04 and r.fallback is None for r in between)
+    assert between[0].note == "RTT 30 ms is between grid points: used the curves for 40 ms"
+    above = [r for r in mapped if r.rtt_s == 0.101]
+    b0 = above[0].mean_accuracy
+    assert all(r.mean_accuracy == pytest.approx(b0) and r.note is None for r in above)
+    assert above[0].fallback == (
+        "RTT 101 ms exceeds the bundle's grid (up to 100 ms): on-vehicle configurations"
+    )
+    assert all(r.note is None and r.fallback is None for r in exact)
+    exact_above = {
+        r.policy: r.mean_accuracy for r in exact if r.rtt_s == 0.101 and r.bandwidth_bps == 3e9
+    }
+    assert exact_above["TURBO"] > b0 + 0.01  # what the vehicle cannot do above its grid
+    assert rtt_mapping(mapped) == (
+        "RTTs between grid points used the next grid point's curves: 30 -> 40 ms; "
+        "RTTs above the grid ran on the vehicle: 101 ms."
+    )
+    assert rtt_mapping(at_40) is None and rtt_mapping(exact) is None
+    with pytest.raises(ValueError, match="RTT"):
+        simulate(services, baseline_policies(), bandwidths, [-0.001], grid)
+    assert mapped[0].to_dict()["note"] == between[0].note
+    assert "note" not in at_40[0].to_dict() and "fallback" not in at_40[0].to_dict()
 
 
 def test_bundle_compressed_reads_the_codec(bundle: Bundle) -> None:

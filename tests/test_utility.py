@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from itertools import pairwise
 
 import numpy as np
@@ -14,11 +15,15 @@ from curves.utility import (
     RTOL,
     AffineWeight,
     Candidate,
+    RttGrid,
     ServiceCurve,
     UtilityStep,
     critical_bandwidth,
+    grid_point,
+    rtt_fits,
     service_curve,
     service_curves,
+    vehicle_floor,
 )
 
 SLO = 0.150
@@ -183,45 +188,163 @@ def test_affine_weight() -> None:
         AffineWeight(1.0, math.inf)
 
 
-candidate_lists = st.lists(
-    st.builds(
-        Candidate,
-        config=st.text("abcdefgh", min_size=1, max_size=3),
-        size_bits=st.floats(1.0, 1e8),
-        t_exec_s=st.floats(0.0, 0.3),
-        accuracy=st.just(0.0),
-        utility=st.integers(0, 20).map(lambda k: k / 20),
-        on_vehicle=st.booleans(),
-    ),
-    min_size=1,
-    max_size=12,
-    unique_by=lambda c: c.config,
-).filter(lambda cs: any(c.on_vehicle for c in cs))
+@st.composite
+def staircase_inputs(draw: st.DrawFn) -> tuple[list[Candidate], float, float]:
+    """A service's candidates, an RTT and an SLO, with execution times often exactly on the
+    boundaries: t_exec = t_SLO (an on-vehicle model just meets it), t_exec = t_SLO - t_RTT (no
+    slack: infeasible), or a hair below it (slack so small b_c overflows). Accuracy and
+    utility are drawn independently (f_s need not be the identity); utilities often tie."""
+    t_slo = draw(st.floats(0.01, 0.3))
+    rtt = draw(st.one_of(st.floats(0.0, 0.3), st.just(0.0), st.just(t_slo)))
+    boundary = [t_slo, max(t_slo - rtt, 0.0), max(math.nextafter(t_slo - rtt, 0.0), 0.0)]
+    t_exec = st.one_of(st.floats(0.0, 0.3), st.sampled_from(boundary))
+    candidates = draw(
+        st.lists(
+            st.builds(
+                Candidate,
+                config=st.text("abcdefgh", min_size=1, max_size=3),
+                size_bits=st.one_of(st.floats(1.0, 1e8), st.just(1.0)),
+                t_exec_s=t_exec,
+                accuracy=st.integers(0, 1000).map(lambda k: k / 1000),
+                utility=st.integers(0, 20).map(lambda k: k / 20),
+                on_vehicle=st.booleans(),
+            ),
+            min_size=1,
+            max_size=12,
+            unique_by=lambda c: c.config,
+        ).filter(lambda cs: any(c.on_vehicle for c in cs))
+    )
+    return candidates, rtt, t_slo
+
+
+def formula_bandwidth(c: Candidate, rtt: float, t_slo: float) -> float:
+    """b_c of eq. (bandwidth-step) written out here, not through critical_bandwidth."""
+    slack = t_slo - c.t_exec_s - rtt
+    if not slack > 0.0:
+        return math.inf
+    try:
+        return c.size_bits / slack
+    except OverflowError:  # pragma: no cover - float division returns inf, never raises
+        return math.inf
 
 
 @settings(max_examples=200, deadline=None)
-@given(candidates=candidate_lists, rtt=st.floats(0.0, 0.3), t_slo=st.floats(0.01, 0.3))
-def test_staircase_is_the_max_over_models(
-    candidates: list[Candidate], rtt: float, t_slo: float
-) -> None:
-    """U_s(b) = max over models of U_m(b), floored by the on-vehicle model (section 3.2)."""
+@given(inputs=staircase_inputs())
+def test_staircase_is_the_max_over_models(inputs: tuple[list[Candidate], float, float]) -> None:
+    """U_s(b) = max over models of U_m(b), floored by the on-vehicle model (section 3.2).
+
+    Checked against b_c from the formula, just below and just above every step, so a step
+    placed late (or early) would show; every step carries its own candidate's accuracy."""
+    candidates, rtt, t_slo = inputs
     curve = service_curve("s", candidates, rtt, t_slo)
     steps = curve.steps
+    by_config = {c.config: c for c in candidates}
     assert all(a.bandwidth_bps < b.bandwidth_bps for a, b in pairwise(steps))
     assert all(a.utility < b.utility for a, b in pairwise(steps))
-    assert steps[0].utility == max(c.utility for c in candidates if c.on_vehicle)
     assert sorted([s.config for s in steps] + [c for c, _ in curve.dropped]) == sorted(
         c.config for c in candidates
     )
+    on_vehicle = [c for c in candidates if c.on_vehicle]
+    meets = [c for c in on_vehicle if c.t_exec_s <= t_slo]
+    fastest = min(c.t_exec_s for c in on_vehicle)
+    floor = meets or [c for c in on_vehicle if c.t_exec_s == fastest]
+    assert steps[0].utility == max(c.utility for c in floor)
+    for step in steps:
+        c = by_config[step.config]
+        assert (step.accuracy, step.utility) == (c.accuracy, c.utility)
+    for config, reason in curve.dropped:
+        c = by_config[config]
+        if c.on_vehicle and c not in floor:
+            assert reason == "misses the SLO on the vehicle"
+        elif not c.on_vehicle and formula_bandwidth(c, rtt, t_slo) == math.inf:
+            assert reason == "infeasible at this RTT"
+        else:
+            assert reason.startswith("dominated by ")
 
     def brute(b: float) -> float:
-        return max(
+        cloud = (
             c.utility
             for c in candidates
-            if c.on_vehicle
-            or critical_bandwidth(c.size_bits, t_slo, c.t_exec_s, rtt) <= b * (1 + RTOL)
+            if not c.on_vehicle
+            and formula_bandwidth(c, rtt, t_slo) < math.inf
+            and formula_bandwidth(c, rtt, t_slo) <= b * (1 + RTOL)
         )
+        return max([c.utility for c in floor] + list(cloud))
 
-    for b in [s.bandwidth_bps for s in steps] + [0.0, 1e6, 1e9, 1e15]:
+    for step in steps[1:]:
+        b_c = formula_bandwidth(by_config[step.config], rtt, t_slo)
+        assert step.bandwidth_bps == pytest.approx(b_c, rel=1e-12)
+        below, above = b_c * (1 - 1e-6), b_c * (1 + 1e-6)
+        assert curve.utility_at(below) < step.utility <= curve.utility_at(above)
+    probes = [0.0, 1e6, 1e9, 1e15, math.inf]
+    for c in candidates:
+        b_c = formula_bandwidth(c, rtt, t_slo)
+        if not c.on_vehicle and b_c < math.inf:
+            probes += [b_c * (1 - 1e-6), b_c, b_c * (1 + 1e-6)]
+    for b in probes:
         assert curve.utility_at(b) == brute(b)
         assert curve.utility_at(b) >= steps[0].utility
+
+
+def test_on_vehicle_candidates_must_meet_the_slo() -> None:
+    """A more accurate on-vehicle model that misses the SLO is no step; the one that meets it
+    is the floor."""
+    slow = Candidate("ed3-vehicle", 0.0, 0.180, 0.45, 0.45, True)
+    curve = service_curve("front", (*DETECTION, slow), RTT, SLO)
+    assert curve.steps[0].config == "ed1-vehicle"
+    assert dict(curve.dropped)["ed3-vehicle"] == "misses the SLO on the vehicle"
+    exact = Candidate("ed3-vehicle", 0.0, SLO, 0.45, 0.45, True)  # t_exec = t_SLO meets it
+    assert service_curve("front", (ED1, exact), RTT, SLO).steps[0].config == "ed3-vehicle"
+
+
+def test_without_an_on_vehicle_model_within_the_slo_the_fastest_is_the_floor() -> None:
+    slower = Candidate("ed3-vehicle", 0.0, 0.300, 0.45, 0.45, True)
+    fast = Candidate("ed1-vehicle", 0.0, 0.200, 0.40, 0.40, True)
+    twin = Candidate("ed0-vehicle", 0.0, 0.200, 0.35, 0.35, True)  # tied for fastest
+    floor = vehicle_floor((slower, fast, twin, ED4_INPUT_JPEG90), SLO)
+    assert floor.slow_floor and floor.usable == (fast, twin) and floor.missing_slo == (slower,)
+    curve = service_curve("front", (slower, fast, twin, ED4_INPUT_JPEG90), RTT, SLO)
+    assert [s.config for s in curve.steps] == ["ed1-vehicle", "ed4-input-jpeg90"]
+    assert dict(curve.dropped) == {
+        "ed3-vehicle": "misses the SLO on the vehicle",
+        "ed0-vehicle": "dominated by ed1-vehicle",
+    }
+    assert not vehicle_floor(DETECTION, SLO).slow_floor
+
+
+def test_critical_bandwidth_of_a_tiny_slack_is_infinite_without_a_warning() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert critical_bandwidth(1e8, 5e-324, 0.0, 0.0) == math.inf
+        b = critical_bandwidth(1e8, np.array([5e-324, 0.1]), 0.0, 0.0)
+    assert isinstance(b, np.ndarray) and b[0] == math.inf and b[1] == pytest.approx(1e9)
+
+
+def test_grid_point_is_the_one_rtt_rule() -> None:
+    grid = (0.0, 0.010, 0.020)
+    assert grid_point(grid, 0.0) == (0, True)
+    assert grid_point(grid, 1e-13) == (0, True)  # within the absolute tolerance at 0
+    assert grid_point(grid, 1e-9) == (1, False)
+    assert grid_point(grid, 0.015) == (2, False)
+    assert grid_point(grid, 0.020 * (1 + RTOL / 2)) == (2, True)
+    assert grid_point(grid, 0.020 * (1 - RTOL / 2)) == (2, True)
+    assert grid_point(grid, 0.020 * (1 + 2 * RTOL)) == (3, False)
+    for rtt in (0.0, 1e-13, 0.005, 0.01, 0.0200000000001, 0.021):
+        i, _ = grid_point(grid, rtt)
+        assert all(not rtt_fits(rtt, g) for g in grid[:i])
+        assert i == len(grid) or rtt_fits(rtt, grid[i])
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    grid=st.lists(st.floats(0.0, 0.3), min_size=1, max_size=8, unique=True).map(sorted),
+    pick=st.integers(0, 7),
+    nudge=st.sampled_from([0.0, -2e-9, -5e-10, 5e-10, 2e-9, 1e-13, 5e-3]),
+    rtt=st.floats(0.0, 0.4),
+)
+def test_rtt_grid_is_grid_point(grid: list[float], pick: int, nudge: float, rtt: float) -> None:
+    """The bundle's precomputed lookup gives grid_point's answer, on and near grid points."""
+    lookup = RttGrid(grid)
+    near = grid[pick % len(grid)]
+    for r in (rtt, max(near * (1 + nudge), 0.0), max(near + nudge, 0.0)):
+        assert lookup.locate(r) == grid_point(grid, r)
