@@ -7,11 +7,11 @@ import io
 import json
 import subprocess
 import sys
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import pytest
+from bundle_files import rewrite
 
 from curves.bundle import Bundle, write_bundle
 from curves.cli import main
@@ -147,16 +147,13 @@ def test_a_failing_solver_is_one_line_and_exit_2(
 
 def _failing_verify(bundle: Path, tmp_path: Path) -> Path:
     """The manifest is not digested: a changed SLO loads, but its curves no longer follow."""
-    with zipfile.ZipFile(bundle) as archive:
-        members = {n: archive.read(n) for n in archive.namelist()}
-    manifest = json.loads(members["manifest.json"])
-    manifest["slo_ms"]["detection"] = 140.0
-    members["manifest.json"] = json.dumps(manifest).encode()
-    path = tmp_path / "edited.zip"
-    with zipfile.ZipFile(path, "w") as archive:
-        for name, data in members.items():
-            archive.writestr(name, data)
-    return path
+
+    def change_slo(members: dict[str, bytes]) -> None:
+        manifest = json.loads(members["manifest.json"])
+        manifest["slo_ms"]["detection"] = 140.0
+        members["manifest.json"] = json.dumps(manifest).encode()
+
+    return rewrite(bundle, tmp_path / "edited.zip", change_slo)
 
 
 @pytest.mark.parametrize(

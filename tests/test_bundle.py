@@ -8,7 +8,6 @@ import io
 import json
 import math
 import tempfile
-import zipfile
 from collections.abc import Callable
 from decimal import Decimal
 from pathlib import Path
@@ -17,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from bundle_files import rewrite
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -203,16 +203,6 @@ def test_curves_outside_the_grid(bundle: Bundle) -> None:
 
 
 # --- tampering ----------------------------------------------------------------------------
-
-
-def rewrite(src: Path, dst: Path, change: Callable[[dict[str, bytes]], None]) -> Path:
-    with zipfile.ZipFile(src) as archive:
-        members = {name: archive.read(name) for name in archive.namelist()}
-    change(members)
-    with zipfile.ZipFile(dst, "w") as archive:
-        for name, blob in members.items():
-            archive.writestr(name, blob)
-    return dst
 
 
 def _manifest_edit(edit: Callable[[dict], None]) -> Callable[[dict[str, bytes]], None]:

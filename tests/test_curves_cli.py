@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
+from bundle_files import rewrite
 
 from curves.cli import main
 from curves.errors import CurvesInputError
@@ -236,16 +236,12 @@ def test_argparse_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> Non
 
 
 def _tampered(bundle: Path, tmp_path: Path) -> Path:
-    with zipfile.ZipFile(bundle) as archive:
-        members = {n: archive.read(n) for n in archive.namelist()}
-    blob = bytearray(members["steps.parquet"])
-    blob[len(blob) // 2] ^= 0xFF
-    members["steps.parquet"] = bytes(blob)
-    path = tmp_path / "tampered.zip"
-    with zipfile.ZipFile(path, "w") as archive:
-        for name, data in members.items():
-            archive.writestr(name, data)
-    return path
+    def flip_a_byte(members: dict[str, bytes]) -> None:
+        blob = bytearray(members["steps.parquet"])
+        blob[len(blob) // 2] ^= 0xFF
+        members["steps.parquet"] = bytes(blob)
+
+    return rewrite(bundle, tmp_path / "tampered.zip", flip_a_byte)
 
 
 def test_tampered_bundle(bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -274,16 +270,6 @@ def test_plot_unknown_format(
 ) -> None:
     code, _, err = run(capsys, "plot", str(bundle), "--rtt", "20", "-o", str(tmp_path / "c.xyz"))
     assert code == 2 and "unknown image format" in err and not (tmp_path / "c.xyz").exists()
-
-
-def _rewritten(bundle: Path, path: Path, change: Callable[[dict[str, bytes]], None]) -> Path:
-    with zipfile.ZipFile(bundle) as archive:
-        members = {n: archive.read(n) for n in archive.namelist()}
-    change(members)
-    with zipfile.ZipFile(path, "w") as archive:
-        for name, data in members.items():
-            archive.writestr(name, data)
-    return path
 
 
 def _slo_edited(members: dict[str, bytes]) -> None:
@@ -322,7 +308,7 @@ def test_every_command_refuses_a_bundle_that_fails_verify(
     match: str,
 ) -> None:
     """verify: one line, exit 1; show, export and plot: one line, exit 2, nothing written."""
-    edited = _rewritten(bundle, tmp_path / "edited.zip", change)
+    edited = rewrite(bundle, tmp_path / "edited.zip", change)
     code, _, err = run(capsys, "verify", str(edited))
     assert code == 1 and err.count("\n") == 1 and match in err, err
     for argv in (
