@@ -12,10 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from curves.bundle import Bundle, write_bundle
+from curves.build import write_bundle
+from curves.bundle import Bundle
 from curves.compile import Settings, compile_rows
 from curves.simulate import Service, bundle_services
-from curves.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
+from formats.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
 
 REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 

@@ -11,9 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from curves.bundle import Bundle, write_bundle
+from curves.build import write_bundle
+from curves.bundle import Bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
-from curves.tables import AccuracyRow, ConfigRow
+from formats.tables import AccuracyRow, ConfigRow
 
 TARGET_S = 0.5
 

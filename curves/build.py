@@ -1,18 +1,31 @@
 """`turbo-curves build` as a function: gather configuration rows from tables and profiles,
-resolve accuracies, compile, and write the bundle."""
+resolve accuracies, compile, and write the bundle (the archive format is formats.bundle's)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
-from curves.bundle import InputFile, write_bundle
-from curves.compile import Compilation, Settings, compile_rows
+import numpy as np
+import pyarrow as pa
+
+from curves.compile import Compilation, ServiceConfig, Settings, compile_rows
 from curves.errors import CurvesInputError
 from curves.profiles import config_rows_from_profiles
-from curves.tables import ConfigRow, read_accuracy_table, read_config_table
-from profiler.storage import file_sha256, read_profile
+from formats.bundle import (
+    CONFIGURATIONS_SCHEMA,
+    DROPPED_SCHEMA,
+    FRONTIER_SCHEMA,
+    MEMBERS,
+    STEPS_SCHEMA,
+    InputFile,
+    write_archive,
+)
+from formats.digest import file_sha256
+from formats.profile import read_profile
+from formats.tables import CONFIG_SCHEMA, ConfigRow, read_accuracy_table, read_config_table
 
 
 @dataclass(frozen=True)
@@ -84,6 +97,99 @@ def _refuse_duplicates(rows: Sequence[ConfigRow], origins: Sequence[str]) -> Non
     if duplicates:
         more = f" (and {len(duplicates) - 1} more)" if len(duplicates) > 1 else ""
         raise CurvesInputError(duplicates[0] + more)
+
+
+def _configurations_table(configurations: Sequence[ServiceConfig]) -> pa.Table:
+    rows = [
+        {
+            **{f: getattr(c.row, f) for f in CONFIG_SCHEMA.names},
+            "service": c.service,
+            "accuracy": c.accuracy,
+            "accuracy_source": c.accuracy_source,
+            "accuracy_note": c.accuracy_note,
+        }
+        for c in configurations
+    ]
+    return pa.Table.from_pylist(rows, schema=CONFIGURATIONS_SCHEMA)
+
+
+def _long_table(rows: Sequence[tuple[Any, ...]], schema: pa.Schema) -> pa.Table:
+    columns = list(zip(*rows, strict=True)) or [()] * len(schema)
+    return pa.Table.from_arrays(
+        [pa.array(c, type=f.type) for c, f in zip(columns, schema, strict=True)], schema=schema
+    )
+
+
+def _curve_tables(compilation: Compilation) -> tuple[pa.Table, pa.Table, pa.Table]:
+    """Steps, dropped candidates and frontier points of every RTT as three long tables."""
+    per_rtt = list(zip(compilation.settings.rtt_ms, compilation.curves, strict=True))
+    steps = [
+        (rtt, curve.service, i, step.config, step.bandwidth_bps, step.utility, step.accuracy)
+        for rtt, at_rtt in per_rtt
+        for curve in at_rtt
+        for i, step in enumerate(curve.steps)
+    ]
+    dropped = [
+        (rtt, curve.service, config, reason)
+        for rtt, at_rtt in per_rtt
+        for curve in at_rtt
+        for config, reason in curve.dropped
+    ]
+    frontiers = compilation.frontiers
+    lengths = [len(f) for f in frontiers]
+    n_services = len(compilation.resolution.services)
+    choice = np.concatenate([f.choice for f in frontiers]).astype(np.int32)
+    frontier = pa.Table.from_arrays(
+        [
+            pa.array(np.repeat(compilation.settings.rtt_ms, lengths)),
+            pa.array(np.concatenate([np.arange(n, dtype=np.int32) for n in lengths])),
+            pa.array(np.concatenate([f.bandwidth_bps for f in frontiers])),
+            pa.array(np.concatenate([f.utility for f in frontiers])),
+            pa.ListArray.from_arrays(
+                pa.array(np.arange(0, choice.size + 1, n_services, dtype=np.int32)),
+                pa.array(choice.ravel()),
+            ),
+        ],
+        schema=FRONTIER_SCHEMA,
+    )
+    return _long_table(steps, STEPS_SCHEMA), _long_table(dropped, DROPPED_SCHEMA), frontier
+
+
+def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> dict[str, Any]:
+    """What the manifest says besides the header and the members: settings, services, what
+    was left out and why, and the input files."""
+    settings, resolution = compilation.settings, compilation.resolution
+    return {
+        "statistic": settings.statistic,
+        "slo_ms": dict(settings.slo_ms),
+        "rtt_ms": list(settings.rtt_ms),
+        "services": [
+            {
+                "name": s.name,
+                "task": s.task,
+                "slo_ms": s.slo_ms,
+                "weight": {"a": s.weight.a, "b": s.weight.b},
+            }
+            for s in resolution.services
+        ],
+        "excluded": [
+            {"service": e.service, "config": e.config, "reason": e.reason}
+            for e in resolution.excluded
+        ],
+        "warnings": list(resolution.warnings),
+        "inputs": [{"role": i.role, "path": i.path, "sha256": i.sha256} for i in inputs],
+    }
+
+
+def write_bundle(path: str | Path, compilation: Compilation, inputs: Sequence[InputFile]) -> None:
+    """Write the compiled curves as a bundle archive, atomically (formats.bundle)."""
+    tables = (
+        _configurations_table(compilation.resolution.configurations),
+        *_curve_tables(compilation),
+    )
+    write_archive(
+        path, dict(zip(MEMBERS, tables, strict=True)), _manifest_fields(compilation, inputs)
+    )
 
 
 def build(

@@ -24,13 +24,11 @@ from curves.compile import DEFAULT_SLO_MS, Settings
 from curves.errors import BundleError, CurvesInputError
 from curves.plot import XSCALES, figure_format, plot_service_curves
 from curves.profiles import STATISTICS
-from curves.tables import (
-    import_turbo_csv,
-    write_config_table,
-)
 from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
 from curves.utility import AffineWeight, grid_point
-from profiler.storage import ProfileFormatError, atomic_output
+from formats.atomic import atomic_output
+from formats.errors import FormatError
+from formats.tables import import_turbo_csv, write_config_table
 
 PROG = "turbo-curves"
 
@@ -154,6 +152,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(shown, allow_nan=False))
         return 0
+    print(f"bundle {shown['bundle_id']}")
     print(f"RTT {shown['rtt_ms']:g} ms")
     for curve in bundle.curves(rtt):
         print(f"\n{curve.service}")
@@ -479,7 +478,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     func: Command = args.func
     try:
         return func(args)
-    except (CurvesInputError, ProfileFormatError, SolverError) as exc:
+    except (CurvesInputError, FormatError, SolverError) as exc:
         print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. piped into head: stop quietly, as cat does

@@ -15,8 +15,8 @@ import numpy as np
 
 from curves.errors import CurvesInputError
 from curves.frontier import ApplicationFrontier, application_frontier
-from curves.tables import INHERITED, AccuracyRow, ConfigRow
 from curves.utility import AffineWeight, Candidate, ServiceCurve, service_curves, vehicle_floor
+from formats.tables import INHERITED, AccuracyRow, ConfigRow
 
 DEFAULT_SLO_MS: Mapping[str, float] = {"detection": 150.0, "motion": 250.0}
 """Paper section 4.3."""

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from curves.errors import CurvesInputError
-from profiler.storage import atomic_output
+from formats.atomic import atomic_output
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from curves.errors import CurvesInputError
-from curves.tables import ConfigRow, ConfigTable, codec_is_lossless
-from profiler.storage import Profile
+from formats.profile import Profile
+from formats.tables import ConfigRow, ConfigTable, codec_is_lossless
 
 STATISTICS = {"p99": "p99_ms", "p99_upper": "p99_upper_ms", "p50": "p50_ms"}
 """--statistic name -> profile column."""

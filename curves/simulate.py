@@ -27,7 +27,7 @@ from curves.compile import service_candidates
 from curves.frontier import application_frontier
 from curves.plot import figure_format, set_title_with_provenance
 from curves.utility import Candidate, ServiceCurve, grid_point, service_curve
-from profiler.storage import atomic_output
+from formats.atomic import atomic_output
 
 if TYPE_CHECKING:  # the vehicle imports curves.bundle; only simulations need this module
     from curves.bundle import Bundle

@@ -17,12 +17,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, TypeGuard
 
+from formats.tables import CODEC_FORMATS
 from models.efficientdet import NORMALIZATIONS
 from models.registry import UnknownModelError, get_model_config
 
 SCHEMA_VERSION = 1
 PLACEMENTS = ("image", "input")  # original image, or the preprocessed model input
-CODEC_FORMATS = ("raw", "png", "jpeg")
 #: What each table may hold; any other key is an error (a typo would otherwise be ignored).
 TOP_LEVEL_KEYS = ("schema_version", "models", "codecs", "tasks", "services")
 MODEL_KEYS = ("architecture", "input_size", "normalization", "num_classes")

@@ -14,10 +14,10 @@ from typing import Any
 
 import torch
 
+from formats.profile import checkpoint_path, samples_path, write_profile
 from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
 from models.checkpoints import CheckpointError, CheckpointInfo
 from models.efficientdet import load_checkpoint
-from profiler import storage
 from profiler.device import DeviceError, DeviceInfo, resolve_device
 from profiler.frames import FrameError, FrameSet, resolve_frames
 from profiler.plan import Plan, build_plan, configuration_record, model_config
@@ -143,7 +143,7 @@ def _check_out(target: Path) -> None:
     """The profile, its sidecars and their folder must be writable; UsageError if not."""
     if not target.name.endswith(".parquet"):
         raise UsageError(f"--out {target}: a profile file name ends in .parquet")
-    for path in (target, storage.samples_path(target), storage.checkpoint_path(target)):
+    for path in (target, samples_path(target), checkpoint_path(target)):
         if path.is_dir():
             raise UsageError(f"--out {target}: {path} is a directory")
     folder = target.parent
@@ -181,7 +181,7 @@ def profile(
     `log` receives one-line notes and warnings (the CLI prints them on stderr). Torch's
     thread count is set to `request.threads` for the run and restored afterwards. OSError
     when writing the checkpoint or the profile propagates."""
-    ckpt = storage.checkpoint_path(request.out)
+    ckpt = checkpoint_path(request.out)
     if ckpt.exists() and not resume:
         raise UsageError(
             f"an unfinished run's checkpoint exists at {ckpt}: pass --resume to continue it, "
@@ -214,7 +214,7 @@ def profile(
         raise UsageError(str(exc)) from None
     finally:
         torch.set_num_threads(threads)
-    storage.write_profile(request.out, run.stages, run.samples, run.meta)
+    write_profile(request.out, run.stages, run.samples, run.meta)
     if run.meta["status"]["complete"]:
         ckpt.unlink(missing_ok=True)
     return ProfileResult(request.out, run)

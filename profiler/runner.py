@@ -24,10 +24,12 @@ import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
+from formats.atomic import atomic_output
+from formats.metadata import read_metadata, with_metadata
+from formats.profile import SAMPLE_SCHEMA, STAGE_SCHEMA
 from models.catalog import Catalog
 from models.checkpoints import CheckpointError
 from models.registry import create_model
-from profiler import storage
 from profiler.device import DeviceInfo, environment
 from profiler.frames import FrameSet, frames_digest
 from profiler.harness import TIMER, Measurement, Stage, measure
@@ -156,11 +158,11 @@ def _measurements_table(done: list[_Done]) -> pa.Table:
         cols["frame"] += m.frames.tolist()
         cols["time_ns"] += m.times_ns.tolist()
     cols["bits"] = [None] * len(cols["stage_id"])
-    return pa.table(cols, schema=storage.SAMPLE_SCHEMA)
+    return pa.table(cols, schema=SAMPLE_SCHEMA)
 
 
 def _read_checkpoint(path: Path, fingerprint: str) -> _RunState:
-    meta = json.loads((pq.read_schema(path).metadata or {}).get(b"turbo", b"{}"))
+    meta = read_metadata(path, required=False)
     if meta.get("fingerprint") != fingerprint:
         raise ResumeError(
             f"checkpoint {path} was made by a run with other settings; "
@@ -191,8 +193,8 @@ def _write_checkpoint(path: Path, state: _RunState, fingerprint: str, s: RunSett
         "weights": state.weights,
     }
     table = _measurements_table(list(state.done.values()))
-    with storage.atomic_output(path) as tmp:
-        pq.write_table(table.replace_schema_metadata({"turbo": json.dumps(meta)}), tmp)
+    with atomic_output(path) as tmp:
+        pq.write_table(with_metadata(table, meta), tmp)
 
 
 @contextlib.contextmanager
@@ -332,7 +334,7 @@ def _measure_all(
 def _payloads(plan: Plan, ws: Workspace) -> tuple[list[dict[str, Any]], pa.Table]:
     """Payload rows and their per-frame sizes; untimed, so computed for every role."""
     rows = []
-    cols: dict[str, list[Any]] = {name: [] for name in storage.SAMPLE_SCHEMA.names}
+    cols: dict[str, list[Any]] = {name: [] for name in SAMPLE_SCHEMA.names}
     for pid in plan.payloads:
         row, bits = _payload(plan.jobs[pid], ws)
         rows.append(row)
@@ -343,7 +345,7 @@ def _payloads(plan: Plan, ws: Workspace) -> tuple[list[dict[str, Any]], pa.Table
         cols["frame"] += list(range(n))
         cols["time_ns"] += [None] * n
         cols["bits"] += bits
-    return rows, pa.table(cols, schema=storage.SAMPLE_SCHEMA)
+    return rows, pa.table(cols, schema=SAMPLE_SCHEMA)
 
 
 def _numerics() -> dict[str, Any]:
@@ -462,6 +464,4 @@ def run_plan(
             "elapsed_s": round((time.perf_counter_ns() - started) / 1e9, 3),
         },
     }
-    return ProfileRun(
-        pa.Table.from_pylist(rows + payload_rows, schema=storage.STAGE_SCHEMA), samples, meta
-    )
+    return ProfileRun(pa.Table.from_pylist(rows + payload_rows, schema=STAGE_SCHEMA), samples, meta)

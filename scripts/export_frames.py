@@ -13,9 +13,9 @@ from pathlib import Path
 
 import cv2
 
+from formats.atomic import atomic_output
 from models.catalog import load_catalog
 from profiler.frames import builtin_frames
-from profiler.storage import atomic_output
 
 
 def main() -> None:

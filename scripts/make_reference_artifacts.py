@@ -15,7 +15,9 @@ import shutil
 import tomllib
 from pathlib import Path
 
-from curves.tables import (
+from formats.atomic import atomic_output
+from formats.digest import file_sha256
+from formats.tables import (
     AccuracyRow,
     ConfigRow,
     ConfigTable,
@@ -23,7 +25,6 @@ from curves.tables import (
     write_accuracy_csv,
     write_config_table,
 )
-from profiler.storage import atomic_output, file_sha256
 
 ROOT = Path(__file__).resolve().parents[1]
 CATALOG = ROOT / "models" / "default_catalog.toml"

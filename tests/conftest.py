@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from curves.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
+from formats.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
 
 REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 

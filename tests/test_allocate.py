@@ -34,8 +34,8 @@ from curves.allocate import (
 )
 from curves.compile import Compilation, Settings, compile_rows
 from curves.frontier import application_frontier
-from curves.tables import AccuracyRow, ConfigRow
 from curves.utility import RTOL, ServiceCurve, UtilityStep, budget_limit
+from formats.tables import AccuracyRow, ConfigRow
 
 # PuLP 3.3 announces that PULP_CBC_CMD (its bundled CBC) goes away in PuLP 4, which needs
 # Python 3.12; this project pins pulp<4.
@@ -381,9 +381,10 @@ def test_highs_does_not_hang_on_a_frontier_total(tmp_path: Path) -> None:
         import sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         from conftest import REFERENCE
-        from curves.bundle import Bundle, write_bundle
+        from curves.build import write_bundle
+        from curves.bundle import Bundle
         from curves.compile import Settings, compile_rows
-        from curves.tables import read_accuracy_table, read_config_table
+        from formats.tables import read_accuracy_table, read_config_table
         rows = (
             read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
             + read_config_table(REFERENCE / "motion-configs.parquet").rows

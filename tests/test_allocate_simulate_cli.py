@@ -13,11 +13,12 @@ from typing import Any
 import pytest
 from bundle_files import rewrite
 
-from curves.bundle import Bundle, write_bundle
+from curves.build import write_bundle
+from curves.bundle import Bundle
 from curves.cli import main
 from curves.compile import Settings, compile_rows, rtt_grid
-from curves.tables import AccuracyRow, ConfigRow
 from curves.units import parse_bandwidth_mbps, parse_range
+from formats.tables import AccuracyRow, ConfigRow
 
 ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 

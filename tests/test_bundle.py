@@ -8,9 +8,12 @@ import io
 import json
 import math
 import tempfile
+import warnings
+import zipfile
 from collections.abc import Callable
 from decimal import Decimal
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -21,11 +24,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from curves.allocate import allocate_bruteforce
-from curves.bundle import Bundle, InputFile, write_bundle
+from curves.build import write_bundle
+from curves.bundle import Bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
 from curves.errors import BundleError, CurvesInputError
-from curves.tables import AccuracyRow, ConfigRow
 from curves.utility import grid_point
+from formats.bundle import InputFile, bundle_id, read_archive
+from formats.errors import FormatError
+from formats.tables import AccuracyRow, ConfigRow
 
 ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 
@@ -71,7 +77,8 @@ def test_round_trip(compilation: Compilation, bundle: Bundle) -> None:
         assert np.array_equal(got.utility, want_f.utility)
         assert np.array_equal(got.choice, want_f.choice)
     manifest = bundle.manifest
-    assert manifest["schema_version"] == "1.0.0"
+    assert manifest["schema_version"] == "1.1.0"
+    assert {"platform", "python", "libraries"} <= set(manifest["machine"])
     assert manifest["slo_ms"] == {"detection": 150.0, "motion": 250.0}
     assert manifest["inputs"] == [{"role": "accuracy-table", "path": "a.csv", "sha256": "0" * 64}]
     assert set(manifest["members"]) == {
@@ -224,16 +231,17 @@ def _steps_edit(members: dict[str, bytes], rehash: bool) -> None:
     members["steps.parquet"] = buffer.getvalue()
     if rehash:
         manifest = json.loads(members["manifest.json"])
-        manifest["members"]["steps.parquet"]["sha256"] = hashlib.sha256(
-            buffer.getvalue()
-        ).hexdigest()
+        manifest["members"]["steps.parquet"].update(
+            sha256=hashlib.sha256(buffer.getvalue()).hexdigest(), bytes=len(buffer.getvalue())
+        )
         members["manifest.json"] = json.dumps(manifest).encode()
 
 
 @pytest.mark.parametrize(
     ("change", "match"),
     [
-        (lambda m: _steps_edit(m, rehash=False), "does not match its SHA-256"),
+        (lambda m: _steps_edit(m, rehash=False), r"more than the \d+ bytes the manifest records"),
+        (lambda m: m.update({"steps.parquet": bytes(reversed(m["steps.parquet"]))}), "SHA-256"),
         (_manifest_edit(lambda m: m.update(schema_version="2.0.0")), "unknown major"),
         (_manifest_edit(lambda m: m.update(format="other")), "not a turbo-curves-bundle"),
         (lambda m: m.pop("frontier.parquet"), "do not match the manifest"),
@@ -618,15 +626,126 @@ def _extra_member(schema_version: str) -> Callable[[dict[str, bytes]], None]:
 
 
 def test_a_newer_minor_may_add_members(bundle_path: Path, tmp_path: Path) -> None:
-    """A 1.0 reader reads a 1.1 bundle with a member it does not know (digest checked)."""
-    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.1.0")))
+    """A 1.1 reader reads a 1.2 bundle with a member it does not know (digest checked)."""
+    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.2.0")))
     newer.verify()
-    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.0"):
-        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.0.3")))
+    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.1"):
+        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.1.3")))
 
     def bad_digest(members: dict[str, bytes]) -> None:
-        _extra_member("1.1.0")(members)
+        _extra_member("1.2.0")(members)
         members["extra.json"] = b"[]"
 
     with pytest.raises(BundleError, match=r"extra\.json does not match its SHA-256"):
         Bundle.load(rewrite(bundle_path, tmp_path / "bad.zip", bad_digest))
+
+
+# --- the archive reader refuses crafted archives before it decompresses them -----------------
+
+
+def _entries(path: Path) -> dict[str, bytes]:
+    with zipfile.ZipFile(path) as archive:
+        return {name: archive.read(name) for name in archive.namelist()}
+
+
+def _write_zip(
+    path: Path, entries: list[tuple[str, bytes]], method: int = zipfile.ZIP_STORED
+) -> Path:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # zipfile warns of a duplicate name
+        with zipfile.ZipFile(path, "w", method) as archive:
+            for name, blob in entries:
+                archive.writestr(name, blob)
+    return path
+
+
+@pytest.fixture
+def opened(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The names of the entries decompressed since the test last cleared the list."""
+    names: list[str] = []
+    real_open = zipfile.ZipFile.open
+
+    def spy(self: zipfile.ZipFile, name: Any, *args: Any, **kwargs: Any) -> Any:
+        names.append(name.filename if isinstance(name, zipfile.ZipInfo) else name)
+        return real_open(self, name, *args, **kwargs)
+
+    monkeypatch.setattr(zipfile.ZipFile, "open", spy)
+    return names
+
+
+def _with_manifest(
+    members: dict[str, bytes], edit: Callable[[dict], None]
+) -> list[tuple[str, bytes]]:
+    manifest = json.loads(members.pop("manifest.json"))
+    edit(manifest)
+    return [*members.items(), ("manifest.json", json.dumps(manifest).encode())]
+
+
+def test_refuses_duplicate_entry_names(
+    bundle_path: Path, tmp_path: Path, opened: list[str]
+) -> None:
+    members = _entries(bundle_path)
+    crafted = _write_zip(
+        tmp_path / "dup.zip", [*members.items(), ("steps.parquet", members["steps.parquet"])]
+    )
+    opened.clear()
+    with pytest.raises(FormatError, match=r"duplicate entry names steps\.parquet"):
+        read_archive(crafted)
+    with pytest.raises(FormatError, match="duplicate entry names"):
+        bundle_id(crafted)
+    assert opened == []
+
+
+def test_refuses_members_the_manifest_does_not_list(
+    bundle_path: Path, tmp_path: Path, opened: list[str]
+) -> None:
+    crafted = _write_zip(tmp_path / "extra.zip", [*_entries(bundle_path).items(), ("x.bin", b"1")])
+    opened.clear()
+    with pytest.raises(BundleError, match="do not match the manifest"):
+        Bundle.load(crafted)
+    assert opened == ["manifest.json"]
+
+
+def test_refuses_a_member_larger_than_recorded(
+    bundle_path: Path, tmp_path: Path, opened: list[str]
+) -> None:
+    def shrink(manifest: dict) -> None:
+        manifest["members"]["steps.parquet"]["bytes"] -= 1
+
+    crafted = _write_zip(tmp_path / "big.zip", _with_manifest(_entries(bundle_path), shrink))
+    opened.clear()
+    with pytest.raises(FormatError, match=r"steps\.parquet holds \d+ bytes, more than"):
+        read_archive(crafted)
+    assert opened == ["manifest.json"]
+
+
+def test_refuses_archives_over_the_size_cap(
+    bundle_path: Path, tmp_path: Path, opened: list[str]
+) -> None:
+    size = bundle_path.stat().st_size
+    with pytest.raises(FormatError, match="over the bundle size cap"):
+        read_archive(bundle_path, max_bytes=size - 1)
+    # A small archive that inflates past the cap (a compressed member of zeros) is refused
+    # from its directory, before anything inflates.
+    members = _entries(bundle_path)
+    bomb = _write_zip(
+        tmp_path / "bomb.zip",
+        [*members.items(), ("zeros.bin", bytes(4 * size))],
+        zipfile.ZIP_DEFLATED,
+    )
+    assert bomb.stat().st_size < 2 * size
+    opened.clear()
+    with pytest.raises(FormatError, match="uncompressed, over the cap"):
+        read_archive(bomb, max_bytes=2 * size)
+    assert opened == []
+
+
+def test_bundle_id_is_the_manifest_digest(bundle_path: Path, tmp_path: Path) -> None:
+    manifest = _entries(bundle_path)["manifest.json"]
+    loaded = Bundle.load(bundle_path)
+    assert loaded.bundle_id == bundle_id(bundle_path) == hashlib.sha256(manifest).hexdigest()
+    # Provenance no digest of a member covers (here: the warnings) still changes the ID.
+    edited = rewrite(
+        bundle_path, tmp_path / "edited.zip", _manifest_edit(lambda m: m.update(warnings=["x"]))
+    )
+    assert Bundle.load(edited).bundle_id != loaded.bundle_id

@@ -14,9 +14,9 @@ import pytest
 from curves.compile import Settings, compile_rows, resolve, rtt_grid
 from curves.errors import CurvesInputError
 from curves.profiles import config_rows_from_profiles
-from curves.tables import AccuracyRow, ConfigRow, import_turbo_csv
 from curves.utility import AffineWeight
-from profiler.storage import SAMPLE_SCHEMA, STAGE_SCHEMA, read_profile, write_profile
+from formats.profile import SAMPLE_SCHEMA, STAGE_SCHEMA, read_profile, write_profile
+from formats.tables import AccuracyRow, ConfigRow, import_turbo_csv
 
 REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 
@@ -459,7 +459,7 @@ def test_a_configuration_given_by_a_profile_and_a_service_row_is_refused(
     tmp_path: Path, profiles: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
     from curves.cli import main
-    from curves.tables import ConfigTable, write_config_table
+    from formats.tables import ConfigTable, write_config_table
 
     authors_csv = REFERENCE / "turbo-authors-experiment-model-info.csv"
     published = next(r for r in import_turbo_csv(authors_csv).rows if r.side == "vehicle")

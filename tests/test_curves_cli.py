@@ -16,6 +16,7 @@ from bundle_files import rewrite
 
 from curves.cli import main
 from curves.errors import CurvesInputError
+from formats.bundle import bundle_id
 
 REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 AUTHORS = REFERENCE / "turbo-authors-configs.parquet"
@@ -51,13 +52,15 @@ def test_build_verify_show(bundle: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert code == 0 and "valid" in out
     code, out, _ = run(capsys, "show", str(bundle), "--rtt", "20")
     assert code == 0 and "ed4-input-jpeg90" in out and "27.395" in out
+    assert out.splitlines()[0] == f"bundle {bundle_id(bundle)}"
 
 
 def test_show_json_shape(bundle: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, out, err = run(capsys, "show", str(bundle), "--rtt", "0.015s", "--json")
     shown = json.loads(out)
     assert code == 0 and "showing 20 ms" in err
-    assert set(shown) == {"rtt_ms", "services"} and shown["rtt_ms"] == 20.0
+    assert set(shown) == {"bundle_id", "rtt_ms", "services"} and shown["rtt_ms"] == 20.0
+    assert shown["bundle_id"] == bundle_id(bundle)
     assert [s["service"] for s in shown["services"]][-1] == "motion"
     for service in shown["services"]:
         assert set(service) == {"service", "steps"}
@@ -140,7 +143,7 @@ def _accuracy_strings(tmp_path: Path) -> Path:
 
 
 def _profile_with_major_2(tmp_path: Path) -> Path:
-    from profiler.storage import SAMPLE_SCHEMA, STAGE_SCHEMA, write_profile
+    from formats.profile import SAMPLE_SCHEMA, STAGE_SCHEMA, write_profile
 
     path = tmp_path / "p.parquet"
     write_profile(path, STAGE_SCHEMA.empty_table(), SAMPLE_SCHEMA.empty_table(), {"role": "all"})

@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 
 from curves.compile import Settings, compile_rows
 from curves.frontier import ApplicationFrontier, application_frontier
-from curves.tables import AccuracyRow, ConfigRow
 from curves.utility import (
     RTOL,
     UTILITY_TOL,
@@ -22,6 +21,7 @@ from curves.utility import (
     service_curve,
     utility_threshold,
 )
+from formats.tables import AccuracyRow, ConfigRow
 
 RTT = 0.020
 

@@ -11,9 +11,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from profiler import storage
+from formats.atomic import atomic_output
+from formats.digest import file_sha256
+from formats.errors import FormatError
+from formats.profile import SCHEMA_VERSION, checkpoint_path, read_profile, samples_path
 from profiler.cli import main
-from profiler.storage import checkpoint_path
 
 TINY = str(Path(__file__).parent / "data" / "tiny_catalog.toml")
 FAST = ["--catalog", TINY, "--samples", "4", "--warmup", "1", "--quiet"]
@@ -53,7 +55,7 @@ def profile_all(tmp_path_factory, both) -> Path:
 
 
 def test_profile_file_is_complete_and_versioned(profile_all):
-    prof = storage.read_profile(profile_all)
+    prof = read_profile(profile_all)
     meta = prof.meta
     assert meta["kind"] == "profile" and meta["schema_version"].startswith("1.")
     assert meta["device"]["class"] == "cpu" and meta["role"] == "all"
@@ -91,7 +93,7 @@ def test_profile_file_is_complete_and_versioned(profile_all):
         "cudnn_deterministic",
     ):
         assert isinstance(numerics[key], bool), key
-    assert meta["schema_version"] == storage.SCHEMA_VERSION == "1.1.0"
+    assert meta["schema_version"] == SCHEMA_VERSION == "1.2.0"
     assert meta["preprocess"]["implementation"] == "cv2"
     assert set(meta["preprocess"]["filters"]) == {
         r["stage_id"] for r in timed if r["op"] == "preprocess"
@@ -111,7 +113,7 @@ def test_profile_file_is_complete_and_versioned(profile_all):
 
 
 def test_payload_sizes(profile_all):
-    prof = storage.read_profile(profile_all)
+    prof = read_profile(profile_all)
     raw_image = prof.stages["payload/raw/image@front"]
     assert raw_image["bits_p99"] == 320 * 240 * 3 * 8
     assert prof.stages["payload/raw/image@side"]["bits_p99"] == 320 * 160 * 3 * 8
@@ -121,7 +123,7 @@ def test_payload_sizes(profile_all):
 
 
 def test_samples_name_each_frame_by_source(profile_all):
-    prof = storage.read_profile(profile_all)
+    prof = read_profile(profile_all)
     samples = prof.samples().to_pandas()
     n_frames = {s["name"]: s["n_frames"] for s in prof.meta["frames"]["sources"]}
     assert n_frames == {"front": 2, "side": 2}
@@ -147,13 +149,11 @@ def test_a_1_0_0_profile_is_still_read(profile_all, tmp_path):
     table = pq.read_table(profile_all)
     meta = json.loads(table.schema.metadata[b"turbo"]) | {"schema_version": "1.0.0"}
     pq.write_table(table.replace_schema_metadata({b"turbo": json.dumps(meta)}), copy)
-    assert (
-        storage.read_profile(copy).stages.keys() == storage.read_profile(profile_all).stages.keys()
-    )
+    assert read_profile(copy).stages.keys() == read_profile(profile_all).stages.keys()
 
 
 def test_raw_samples_recompute_the_statistics(profile_all):
-    prof = storage.read_profile(profile_all)
+    prof = read_profile(profile_all)
     samples = prof.samples().to_pandas()
     for sid, row in prof.stages.items():
         g = samples[samples["stage_id"] == sid]
@@ -167,20 +167,20 @@ def test_raw_samples_recompute_the_statistics(profile_all):
 def test_tampered_samples_are_detected(profile_all, tmp_path):
     import shutil
 
-    for p in (profile_all, storage.samples_path(profile_all)):
+    for p in (profile_all, samples_path(profile_all)):
         shutil.copy(p, tmp_path / p.name)
     copy = tmp_path / profile_all.name
-    table = pq.read_table(storage.samples_path(copy))
-    pq.write_table(table.slice(1), storage.samples_path(copy))
-    with pytest.raises(storage.ProfileFormatError, match="digest"):
-        storage.read_profile(copy).samples()
+    table = pq.read_table(samples_path(copy))
+    pq.write_table(table.slice(1), samples_path(copy))
+    with pytest.raises(FormatError, match="digest"):
+        read_profile(copy).samples()
 
 
 def test_roles_and_filters(tmp_path, frames_dir):
     out = tmp_path / "v.parquet"
     args = [*FAST, "--frames", str(frames_dir), "--role", "vehicle", "--services", "front"]
     assert main([*args, "--configs", "c0-input-*", "--out", str(out)]) == 0
-    prof = storage.read_profile(out)
+    prof = read_profile(out)
     ops = {r["op"] for r in prof.stages.values()}
     assert ops == {"preprocess", "encode", "payload"}
     assert {c["config"] for c in prof.configurations} == {
@@ -213,7 +213,7 @@ def test_budget_stops_cleanly_and_resume_completes(tmp_path, both):
     out = tmp_path / "b.parquet"
     args = [*FAST, *both, "--out", str(out), "--samples", "60"]
     assert main([*args, "--budget", "1.0"]) == 0
-    partial = storage.read_profile(out)
+    partial = read_profile(out)
     assert partial.meta["status"]["complete"] is False
     assert partial.meta["status"]["stopped"] == "budget"
     cut = [r for r in partial.stages.values() if r["op"] != "payload" and r["n"] < 60]
@@ -225,7 +225,7 @@ def test_budget_stops_cleanly_and_resume_completes(tmp_path, both):
     assert ckpt.is_file()
     finished = pq.read_table(ckpt).to_pandas()
     assert main([*args, "--resume"]) == 0
-    full = storage.read_profile(out)
+    full = read_profile(out)
     assert full.meta["status"]["complete"] is True
     assert not ckpt.exists()
     samples = full.samples().to_pandas()
@@ -247,13 +247,13 @@ def test_checkpoint_weights_are_loaded_and_recorded(tmp_path, both):
     out = tmp_path / "w.parquet"
     args = [*FAST, *both, "--out", str(out), "--role", "cloud"]
     assert main([*args, "--configs", "c0-input-raw", "--checkpoint", f"c0={weights}"]) == 0
-    prof = storage.read_profile(out)
+    prof = read_profile(out)
     meta = prof.meta
     assert meta["checkpoints"]["c0"]["format"] == "effdet-state-dict"
-    assert meta["checkpoints"]["c0"]["sha256"] == storage.file_sha256(weights)
+    assert meta["checkpoints"]["c0"]["sha256"] == file_sha256(weights)
     # The weights are identified by content, not by path (and so is the resume fingerprint).
     params = json.loads(prof.stages["infer/c0"]["params"])
-    assert params["weights"] == storage.file_sha256(weights)
+    assert params["weights"] == file_sha256(weights)
     assert params["num_classes"] == 90
 
 
@@ -264,7 +264,7 @@ def test_interrupted_write_leaves_no_profile(tmp_path, monkeypatch):
     def fail(*_a, **_k):
         raise KeyboardInterrupt
 
-    with pytest.raises(KeyboardInterrupt), storage.atomic_output(target) as tmp:
+    with pytest.raises(KeyboardInterrupt), atomic_output(target) as tmp:
         tmp.write_bytes(b"half")
         fail()
     assert target.read_bytes() == b"previous"
@@ -289,7 +289,7 @@ def _expect_usage_error(argv: list[str], capsys, needle: str, out: Path) -> None
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("turbo-profile: error:"), err
     assert needle in err[0]
-    assert not out.exists() and not storage.samples_path(out).exists()
+    assert not out.exists() and not samples_path(out).exists()
     assert not checkpoint_path(out).exists()
 
 
@@ -412,7 +412,7 @@ def test_catalog_num_classes_builds_the_head_and_checks_weights(tmp_path, frames
     args += ["--role", "cloud", "--configs", "c0-input-raw"]
     out = tmp_path / "n.parquet"
     assert main([*args, "--out", str(out)]) == 0
-    params = json.loads(storage.read_profile(out).stages["infer/c0"]["params"])
+    params = json.loads(read_profile(out).stages["infer/c0"]["params"])
     assert (params["num_classes"], params["weights"]) == (5, "random")
     coco = _d0_weights(tmp_path / "coco.pth")  # effdet's 90-class head
     capsys.readouterr()
@@ -422,7 +422,7 @@ def test_catalog_num_classes_builds_the_head_and_checks_weights(tmp_path, frames
     five = _d0_weights(tmp_path / "five.pth", num_classes=5)
     out5 = tmp_path / "five.parquet"
     assert main([*args, "--checkpoint", f"c0={five}", "--out", str(out5)]) == 0
-    assert storage.read_profile(out5).meta["checkpoints"]["c0"]["num_classes"] == 5
+    assert read_profile(out5).meta["checkpoints"]["c0"]["num_classes"] == 5
 
 
 def test_out_must_be_a_writable_file(tmp_path, capsys):
@@ -452,7 +452,7 @@ def test_a_failed_write_is_one_line(tmp_path, frames_dir, capsys, monkeypatch):
     def disk_full(path, *_args, **_kwargs):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-    monkeypatch.setattr(api.storage, "write_profile", disk_full)
+    monkeypatch.setattr(api, "write_profile", disk_full)
     argv = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
     with pytest.raises(SystemExit) as exc:
         main([*argv, "--configs", "c0-input-raw", "--out", str(out)])
@@ -468,7 +468,7 @@ def test_a_stale_checkpoint_needs_resume(tmp_path, frames_dir, capsys):
     args += ["--role", "vehicle", "--configs", "v0-vehicle", "--samples", "3000"]
     assert main([*args, "--budget", "0.2"]) == 0
     ckpt = checkpoint_path(out)
-    before = {p: p.read_bytes() for p in (out, storage.samples_path(out), ckpt)}
+    before = {p: p.read_bytes() for p in (out, samples_path(out), ckpt)}
     capsys.readouterr()
     with pytest.raises(SystemExit) as exc:
         main(args)
@@ -486,7 +486,7 @@ def test_resume_without_a_checkpoint_starts_fresh(tmp_path, frames_dir, capsys):
     args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--out", str(out)]
     assert main([*args, "--role", "vehicle", "--configs", "c0-input-raw", "--resume"]) == 0
     assert f"no checkpoint at {checkpoint_path(out)}: starting fresh" in capsys.readouterr().err
-    assert storage.read_profile(out).meta["status"]["complete"] is True
+    assert read_profile(out).meta["status"]["complete"] is True
 
 
 def test_a_budget_spent_in_the_warmup_reports_and_keeps_nothing(tmp_path, frames_dir):
@@ -494,7 +494,7 @@ def test_a_budget_spent_in_the_warmup_reports_and_keeps_nothing(tmp_path, frames
     args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
     args += ["--configs", "v0-vehicle", "--warmup", "20000", "--budget", "0.3"]
     assert main([*args, "--out", str(out)]) == 0
-    prof = storage.read_profile(out)
+    prof = read_profile(out)
     assert prof.meta["status"]["stopped"] == "budget"
     assert [r["op"] for r in prof.stages.values()] == []  # v0-vehicle has no payload
     assert prof.meta["executions"]["executed"] == 0
@@ -541,14 +541,14 @@ def test_a_device_class_that_does_not_match_warns(tmp_path, frames_dir, capsys, 
         "turbo-profile: warning: --device h100: cpu is 'NVIDIA A100-SXM4-80GB', whose name does "
         "not contain 'H100'; the profile will still say class 'h100'"
     ]
-    assert storage.read_profile(out).meta["device"]["name_matches_class"] is False
+    assert read_profile(out).meta["device"]["name_matches_class"] is False
 
 
 def test_builtin_frames_sets_the_sample_set_size(tmp_path):
     out = tmp_path / "b.parquet"
     argv = [*FAST, "--services", "front", "--role", "vehicle", "--configs", "c0-input-raw"]
     assert main([*argv, "--builtin-frames", "3", "--out", str(out)]) == 0
-    prof = storage.read_profile(out)
+    prof = read_profile(out)
     assert prof.meta["frames"]["sources"][0]["n_frames"] == 3
     assert prof.stages["payload/raw/input192@builtin-320x240"]["n"] == 3
 

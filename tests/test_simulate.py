@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from curves.bundle import Bundle, write_bundle
+from curves.build import write_bundle
+from curves.bundle import Bundle
 from curves.compile import Settings, compile_rows, rtt_grid
 from curves.plot import set_title_with_provenance
 from curves.simulate import (
@@ -26,8 +27,8 @@ from curves.simulate import (
     simulate,
     single_cloud_config,
 )
-from curves.tables import AccuracyRow, ConfigRow
 from curves.utility import AffineWeight, Candidate, service_curve
+from formats.tables import AccuracyRow, ConfigRow
 
 ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 
@@ -188,7 +189,7 @@ def test_plots_are_written_atomically(tmp_path: Path) -> None:
     with pytest.raises(ValueError):
         plot_heatmap(rows[:1], tmp_path / "broken.png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["heat.png", "policies.png"]
-    # profiler.storage.atomic_output: the folder is made, no temporary file is left behind
+    # formats.atomic.atomic_output: the folder is made, no temporary file is left behind
     plot_policies(rows, tmp_path / "new" / "deeper" / "p.svg")
     assert [p.name for p in (tmp_path / "new" / "deeper").iterdir()] == ["p.svg"]
 

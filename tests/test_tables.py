@@ -10,8 +10,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from curves.errors import CurvesInputError
-from curves.tables import (
+from curves.utility import critical_bandwidth
+from formats.errors import FormatError
+from formats.tables import (
     AccuracyRow,
     ConfigRow,
     ConfigTable,
@@ -21,7 +22,6 @@ from curves.tables import (
     write_accuracy_csv,
     write_config_table,
 )
-from curves.utility import critical_bandwidth
 
 REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 AUTHORS_CSV = REFERENCE / "turbo-authors-experiment-model-info.csv"
@@ -86,7 +86,7 @@ def test_hand_computed_critical_bandwidth(authors: dict[str, ConfigRow]) -> None
 def test_import_refuses_a_third_uncompressed_row(tmp_path: Path) -> None:
     text = AUTHORS_CSV.read_text() + "edd4-imgcompNone-inpcompNone,10.0,50.0\n"
     (tmp_path / "a.csv").write_text(text)
-    with pytest.raises(CurvesInputError, match="more than two uncompressed"):
+    with pytest.raises(FormatError, match="more than two uncompressed"):
         import_turbo_csv(tmp_path / "a.csv")
 
 
@@ -101,7 +101,7 @@ def test_import_refuses_a_third_uncompressed_row(tmp_path: Path) -> None:
 )
 def test_import_refuses_bad_rows(tmp_path: Path, line: str) -> None:
     (tmp_path / "a.csv").write_text("Model,Network Transport Size [Mb],Runtime [ms]\n" + line)
-    with pytest.raises(CurvesInputError, match=r"a\.csv:2"):
+    with pytest.raises(FormatError, match=r"a\.csv:2"):
         import_turbo_csv(tmp_path / "a.csv")
 
 
@@ -123,7 +123,7 @@ def _rewrite_meta(path: Path, **changes: object) -> None:
 def test_config_table_refuses_unknown_major(tmp_path: Path) -> None:
     write_config_table(tmp_path / "t.parquet", import_turbo_csv(AUTHORS_CSV))
     _rewrite_meta(tmp_path / "t.parquet", schema_version="2.0.0")
-    with pytest.raises(CurvesInputError, match="unknown major"):
+    with pytest.raises(FormatError, match="unknown major"):
         read_config_table(tmp_path / "t.parquet")
 
 
@@ -131,7 +131,7 @@ def test_config_table_refuses_missing_columns_and_bad_values(tmp_path: Path) -> 
     write_config_table(tmp_path / "t.parquet", import_turbo_csv(AUTHORS_CSV))
     table = pq.read_table(tmp_path / "t.parquet")
     pq.write_table(table.drop(["t_exec_ms"]), tmp_path / "missing.parquet")
-    with pytest.raises(CurvesInputError, match="missing columns t_exec_ms"):
+    with pytest.raises(FormatError, match="missing columns t_exec_ms"):
         read_config_table(tmp_path / "missing.parquet")
     for value in (math.nan, -1.0):
         times = table["t_exec_ms"].to_pylist()
@@ -140,7 +140,7 @@ def test_config_table_refuses_missing_columns_and_bad_values(tmp_path: Path) -> 
             table.schema.get_field_index("t_exec_ms"), "t_exec_ms", pa.array(times)
         )
         pq.write_table(bad, tmp_path / "bad.parquet")
-        with pytest.raises(CurvesInputError, match="t_exec_ms is"):
+        with pytest.raises(FormatError, match="t_exec_ms is"):
             read_config_table(tmp_path / "bad.parquet")
 
 
@@ -152,14 +152,14 @@ def test_config_row_invariants() -> None:
         "statistic": "p99",
         "source": "test",
     }
-    with pytest.raises(CurvesInputError, match="sends 0 bits"):
+    with pytest.raises(FormatError, match="sends 0 bits"):
         ConfigRow(config="x", side="cloud", size_bits=0.0, **common)
-    with pytest.raises(CurvesInputError, match="is not t_exec_ms"):
+    with pytest.raises(FormatError, match="is not t_exec_ms"):
         ConfigRow(
             config="x", side="cloud", size_bits=1.0, t_vehicle_ms=1.0, t_cloud_ms=2.0, **common
         )
     row = ConfigRow(config="x", side="cloud", size_bits=1.0, **common)
-    with pytest.raises(CurvesInputError, match="duplicate configuration rows: x"):
+    with pytest.raises(FormatError, match="duplicate configuration rows: x"):
         ConfigTable((row, row))
 
 
@@ -190,13 +190,13 @@ def test_accuracy_csv_and_parquet(tmp_path: Path) -> None:
 )
 def test_accuracy_table_refusals(tmp_path: Path, body: str, match: str) -> None:
     (tmp_path / "a.csv").write_text("service,config,accuracy,source\n" + body)
-    with pytest.raises(CurvesInputError, match=match):
+    with pytest.raises(FormatError, match=match):
         read_accuracy_table(tmp_path / "a.csv")
 
 
 def test_accuracy_table_missing_columns(tmp_path: Path) -> None:
     (tmp_path / "a.csv").write_text("service,config,accuracy\nfront,ed4,0.4\n")
-    with pytest.raises(CurvesInputError, match="missing columns source"):
+    with pytest.raises(FormatError, match="missing columns source"):
         read_accuracy_table(tmp_path / "a.csv")
 
 
@@ -226,22 +226,22 @@ def test_a_lossless_claim_that_contradicts_the_codec_is_refused(tmp_path: Path) 
     claims = [c == "ed4-image-jpeg50" or v for c, v in zip(configs, lossless, strict=True)]
     index = table.schema.get_field_index("lossless")
     pq.write_table(table.set_column(index, "lossless", pa.array(claims, pa.bool_())), path)
-    with pytest.raises(CurvesInputError, match="ed4-image-jpeg50: lossless True contradicts codec"):
+    with pytest.raises(FormatError, match="ed4-image-jpeg50: lossless True contradicts codec"):
         read_config_table(path)
-    with pytest.raises(CurvesInputError, match="contradicts an on-vehicle row"):
+    with pytest.raises(FormatError, match="contradicts an on-vehicle row"):
         ConfigRow("detection", "v", "m", "vehicle", 0.0, 5.0, "p99", lossless=False, source="s")
 
 
 def test_source_is_required(tmp_path: Path) -> None:
     path, table = _authors_table(tmp_path)
     pq.write_table(table.drop(["source"]), tmp_path / "none.parquet")
-    with pytest.raises(CurvesInputError, match="missing columns source"):
+    with pytest.raises(FormatError, match="missing columns source"):
         read_config_table(tmp_path / "none.parquet")
     sources = table["source"].to_pylist()
     sources[4] = ""
     index = table.schema.get_field_index("source")
     pq.write_table(table.set_column(index, "source", pa.array(sources)), path)
-    with pytest.raises(CurvesInputError, match="ed2-image-jpeg75: source is empty"):
+    with pytest.raises(FormatError, match="ed2-image-jpeg75: source is empty"):
         read_config_table(path)
 
 
@@ -257,18 +257,18 @@ def test_config_table_metadata_must_be_a_json_object(
 ) -> None:
     path, table = _authors_table(tmp_path)
     pq.write_table(table.replace_schema_metadata({b"turbo": meta}), path)
-    with pytest.raises(CurvesInputError, match=match):
+    with pytest.raises(FormatError, match=match):
         read_config_table(path)
 
 
 def test_parquet_accuracy_of_the_wrong_kind(tmp_path: Path) -> None:
     rows = [{"service": "front", "config": "ed4", "accuracy": "0.49", "source": "published"}]
     pq.write_table(pa.Table.from_pylist(rows), tmp_path / "a.parquet")
-    with pytest.raises(CurvesInputError, match="column accuracy holds string, not numbers"):
+    with pytest.raises(FormatError, match="column accuracy holds string, not numbers"):
         read_accuracy_table(tmp_path / "a.parquet")
     rows[0] |= {"accuracy": 0.49, "service": 7}
     pq.write_table(pa.Table.from_pylist(rows), tmp_path / "a.parquet")
-    with pytest.raises(CurvesInputError, match="column service holds int64, not strings"):
+    with pytest.raises(FormatError, match="column service holds int64, not strings"):
         read_accuracy_table(tmp_path / "a.parquet")
 
 
@@ -304,7 +304,7 @@ def test_a_shuffled_csv_maps_the_same_or_fails(
     }
     assert shuffled["ed4-image-raw"].size_bits == 58.98e6
     with pytest.raises(
-        CurvesInputError,
+        FormatError,
         match=r"reversed\.csv:\d+: edd7x-imgcompNone-inpcompNone: the first uncompressed row "
         r"\(line \d+, 56\.62 Mb\) must be the original image, larger than the second",
     ):
@@ -314,7 +314,7 @@ def test_a_shuffled_csv_maps_the_same_or_fails(
 def test_reference_artifacts_are_self_contained() -> None:
     """artifacts/reference/ holds byte-for-byte copies of its sources, and its tables record
     repo-relative origins with digests (regenerated by scripts/make_reference_artifacts.py)."""
-    from profiler.storage import file_sha256
+    from formats.digest import file_sha256
 
     root = REFERENCE.parents[1]
     listed = {

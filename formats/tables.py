@@ -1,21 +1,20 @@
-"""The compiler's input tables: configurations (sizes, times) and accuracies.
+"""Configuration and accuracy tables: the compiler's inputs, the profiler's and evaluator's
+outputs (docs/catalog-format.md, docs/bundle-format.md).
 
-A configuration table is Parquet with a `turbo` metadata key, like profiles
-(docs/bundle-format.md). An accuracy table is CSV or Parquet written by people. Both are read
-into frozen records that validate themselves, so every later stage can trust them.
+A configuration table is Parquet with a `turbo` metadata key, like profiles. An accuracy
+table is CSV or Parquet, written by people or by an evaluator. Both are read into frozen
+records that validate themselves, so every later stage can trust them. This module is also
+the one place that knows codec formats and which of them are lossless.
 """
 
 from __future__ import annotations
 
 import csv
-import json
 import math
 import re
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
-from datetime import UTC, datetime
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -23,16 +22,14 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from curves.errors import CurvesInputError
-from profiler.storage import (
-    METADATA_KEY,
-    ProfileFormatError,
-    atomic_output,
-    check_schema_version,
-    file_sha256,
-)
+from formats.atomic import atomic_output
+from formats.digest import file_sha256
+from formats.errors import FormatError
+from formats.header import header
+from formats.metadata import read_metadata, with_metadata
 
-TABLE_SCHEMA_VERSION = "1.0.0"
+SCHEMA_VERSION = "1.1.0"
+"""1.1.0 added the header's `machine` field; readers of 1.x accept every 1.y."""
 CONFIG_TABLE_KIND = "config-table"
 ACCURACY_TABLE_KIND = "accuracy-table"
 SIDES = ("vehicle", "cloud")
@@ -40,9 +37,10 @@ ACCURACY_SOURCES = ("measured", "published", "assumed")
 INHERITED = "inherited"
 """Source recorded for a lossless configuration that takes its model's accuracy."""
 
+CODEC_FORMATS = ("raw", "png", "jpeg")
+"""Codec formats the toolkit knows (a codec id is a format and an optional number: `jpeg90`)."""
 LOSSLESS_FORMATS = ("raw", "png")
-KNOWN_FORMATS = (*LOSSLESS_FORMATS, "jpeg")
-"""Codec formats whose losslessness is known: a row's `lossless` must agree with them."""
+"""Formats that deliver the model's exact input; a row's `lossless` must agree with them."""
 
 CONFIG_SCHEMA = pa.schema(
     [
@@ -83,23 +81,6 @@ ACCURACY_SCHEMA = pa.schema(
         ("note", pa.string()),
     ]
 )
-
-
-def toolkit_version() -> str:
-    try:
-        return metadata.version("turbo-toolkit")
-    except metadata.PackageNotFoundError:
-        return "unknown"
-
-
-def header(kind: str, schema_version: str = TABLE_SCHEMA_VERSION) -> dict[str, Any]:
-    """The `turbo` metadata fields every file this package writes starts with."""
-    return {
-        "schema_version": schema_version,
-        "kind": kind,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "toolkit": {"name": "turbo-toolkit", "version": toolkit_version()},
-    }
 
 
 def codec_is_lossless(codec_format: str | None) -> bool:
@@ -151,26 +132,26 @@ class ConfigRow:
         name = self.key_name
         for column in ("task", "config", "model", "statistic", "source"):
             if not getattr(self, column):
-                raise CurvesInputError(f"{name}: {column} is empty")
+                raise FormatError(f"{name}: {column} is empty")
         if self.side not in SIDES:
-            raise CurvesInputError(f"{name}: side {self.side!r} is not one of {', '.join(SIDES)}")
+            raise FormatError(f"{name}: side {self.side!r} is not one of {', '.join(SIDES)}")
         self._resolve_lossless(name)
         for column in ("size_bits", "t_exec_ms"):
             if not _finite_nonnegative(getattr(self, column)):
-                raise CurvesInputError(f"{name}: {column} is {getattr(self, column)!r}")
+                raise FormatError(f"{name}: {column} is {getattr(self, column)!r}")
         for column in ("t_vehicle_ms", "t_cloud_ms", "output_bits"):
             value = getattr(self, column)
             if value is not None and not _finite_nonnegative(value):
-                raise CurvesInputError(f"{name}: {column} is {value!r}")
+                raise FormatError(f"{name}: {column} is {value!r}")
         if (self.side == "vehicle") != (self.size_bits == 0.0):
-            raise CurvesInputError(
+            raise FormatError(
                 f"{name}: an on-vehicle configuration sends 0 bits and a cloud one more than 0 "
                 f"(side {self.side}, size_bits {self.size_bits})"
             )
         if self.t_vehicle_ms is not None and self.t_cloud_ms is not None:
             split = self.t_vehicle_ms + self.t_cloud_ms
             if not math.isclose(split, self.t_exec_ms, rel_tol=1e-9, abs_tol=1e-9):
-                raise CurvesInputError(
+                raise FormatError(
                     f"{name}: t_vehicle_ms + t_cloud_ms = {split} is not t_exec_ms {self.t_exec_ms}"
                 )
 
@@ -180,10 +161,10 @@ class ConfigRow:
         if self.lossless is None:
             object.__setattr__(self, "lossless", derived)
         elif self.lossless != derived and (
-            fmt in KNOWN_FORMATS or (fmt is None and self.side == "vehicle")
+            fmt in CODEC_FORMATS or (fmt is None and self.side == "vehicle")
         ):
             what = f"codec {self.codec}" if fmt is not None else "an on-vehicle row"
-            raise CurvesInputError(
+            raise FormatError(
                 f"{name}: lossless {self.lossless} contradicts {what} (lossless {derived})"
             )
 
@@ -203,7 +184,7 @@ class ConfigTable:
         counts = Counter((row.service, row.config) for row in self.rows)
         duplicates = sorted(f"{s}/{c}" if s else c for (s, c), n in counts.items() if n > 1)
         if duplicates:
-            raise CurvesInputError(f"duplicate configuration rows: {', '.join(duplicates)}")
+            raise FormatError(f"duplicate configuration rows: {', '.join(duplicates)}")
 
 
 def config_table_to_arrow(table: ConfigTable) -> pa.Table:
@@ -212,49 +193,21 @@ def config_table_to_arrow(table: ConfigTable) -> pa.Table:
 
 def write_config_table(path: str | Path, table: ConfigTable) -> None:
     """Write atomically, with the table's provenance under the `turbo` metadata key."""
-    meta = {**table.meta, **header(CONFIG_TABLE_KIND)}
-    arrow = config_table_to_arrow(table).replace_schema_metadata(
-        {METADATA_KEY: json.dumps(meta, sort_keys=True)}
-    )
+    meta = {**table.meta, **header(CONFIG_TABLE_KIND, SCHEMA_VERSION)}
+    arrow = with_metadata(config_table_to_arrow(table), meta)
     with atomic_output(path) as tmp:
         pq.write_table(arrow, tmp)
 
 
-def _turbo_meta(path: Path, kind: str, required: bool) -> dict[str, Any]:
-    try:
-        raw = pq.read_schema(path).metadata or {}
-    except (OSError, pa.ArrowException) as exc:
-        raise CurvesInputError(f"{path}: not a readable Parquet file ({exc})") from None
-    if METADATA_KEY not in raw:
-        if required:
-            raise CurvesInputError(f"{path}: no 'turbo' metadata: not a TURBO {kind}")
-        return {}
-    try:
-        meta = json.loads(raw[METADATA_KEY])
-    except ValueError as exc:
-        raise CurvesInputError(f"{path}: 'turbo' metadata is not JSON ({exc})") from None
-    if not isinstance(meta, dict):
-        raise CurvesInputError(
-            f"{path}: 'turbo' metadata is a JSON {type(meta).__name__}, not an object"
-        )
-    if meta.get("kind") != kind:
-        raise CurvesInputError(f"{path}: kind is {meta.get('kind')!r}, expected {kind!r}")
-    try:
-        check_schema_version(str(path), meta.get("schema_version"), TABLE_SCHEMA_VERSION)
-    except ProfileFormatError as exc:
-        raise CurvesInputError(str(exc)) from None
-    return meta
-
-
 def _require_file(path: Path) -> None:
     if not path.is_file():
-        raise CurvesInputError(f"{path}: no such file")
+        raise FormatError(f"{path}: no such file")
 
 
 def _check_columns(path: Path, present: Iterable[str], required: Iterable[str]) -> None:
     missing = [c for c in required if c not in set(present)]
     if missing:
-        raise CurvesInputError(f"{path}: missing columns {', '.join(missing)}")
+        raise FormatError(f"{path}: missing columns {', '.join(missing)}")
 
 
 def _kind_of(data_type: pa.DataType) -> str:
@@ -279,18 +232,18 @@ def _check_types(path: Path, arrow: pa.Table, schema: pa.Schema) -> None:
         found = arrow.schema.field(field_.name).type
         want = _kind_of(field_.type)
         if not pa.types.is_null(found) and _kind_of(found) != want:
-            raise CurvesInputError(f"{path}: column {field_.name} holds {found}, not {want}s")
+            raise FormatError(f"{path}: column {field_.name} holds {found}, not {want}s")
 
 
 def read_config_table(path: str | Path) -> ConfigTable:
     """Read and validate a configuration table: kind, schema major, columns, values."""
     file = Path(path)
     _require_file(file)
-    meta = _turbo_meta(file, CONFIG_TABLE_KIND, required=True)
+    meta = read_metadata(file, CONFIG_TABLE_KIND, SCHEMA_VERSION)
     try:
         arrow = pq.read_table(file)
     except (OSError, pa.ArrowException) as exc:
-        raise CurvesInputError(f"{file}: not a readable Parquet file ({exc})") from None
+        raise FormatError(f"{file}: not a readable Parquet file ({exc})") from None
     _check_columns(file, arrow.column_names, _REQUIRED_CONFIG)
     _check_types(file, arrow, CONFIG_SCHEMA)
     known = {f.name for f in fields(ConfigRow)}
@@ -300,10 +253,10 @@ def read_config_table(path: str | Path) -> ConfigTable:
             for row in arrow.to_pylist()
         )
         return ConfigTable(rows, meta)
-    except CurvesInputError as exc:
-        raise CurvesInputError(f"{file}: {exc}") from None
+    except FormatError as exc:
+        raise FormatError(f"{file}: {exc}") from None
     except TypeError as exc:  # a null in a required column
-        raise CurvesInputError(f"{file}: {exc}") from None
+        raise FormatError(f"{file}: {exc}") from None
 
 
 # --- the TURBO authors' table -------------------------------------------------------------
@@ -333,24 +286,24 @@ def _authors_config(
     """
     match = _AUTHORS_NAME.match(name)
     if match is None:
-        raise CurvesInputError(f"unknown configuration name {name!r}")
+        raise FormatError(f"unknown configuration name {name!r}")
     model = f"ed{match['model']}"
     image, model_input = match["image"], match["input"]
     where = f"line {line}, {name!r}"
     if size_bits == 0.0:
         if (image, model_input) != ("None", "None"):
-            raise CurvesInputError(f"{name}: a compressed configuration cannot send 0 bits")
+            raise FormatError(f"{name}: a compressed configuration cannot send 0 bits")
         return f"{model}-vehicle", {"model": model, "side": "vehicle"}, where
     if image != "None" and model_input != "None":
-        raise CurvesInputError(f"{name}: compresses both the image and the input")
+        raise FormatError(f"{name}: compresses both the image and the input")
     if image == model_input == "None":
         codec = "raw"
         pair = raw_rows.setdefault(name, [])
         if len(pair) == 2:
-            raise CurvesInputError(f"{name}: more than two uncompressed rows")
+            raise FormatError(f"{name}: more than two uncompressed rows")
         if pair and not pair[0][1] > size_bits:
             first_line, first_bits = pair[0]
-            raise CurvesInputError(
+            raise FormatError(
                 f"{name}: the first uncompressed row (line {first_line}, {first_bits / 1e6:g} Mb) "
                 f"must be the original image, larger than the second (line {line}, "
                 f"{size_bits / 1e6:g} Mb), the preprocessed input"
@@ -367,7 +320,7 @@ def _authors_config(
         try:
             codec = _authors_codec(image if image != "None" else model_input)
         except ValueError:
-            raise CurvesInputError(f"unknown compression in {name!r}") from None
+            raise FormatError(f"unknown compression in {name!r}") from None
     return (
         f"{model}-{placement}-{codec}",
         {"model": model, "side": "cloud", "placement": placement, "codec": codec},
@@ -379,7 +332,7 @@ def _read_csv(path: Path, types: Mapping[str, pa.DataType]) -> pa.Table:
     try:
         return pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types=types))
     except (OSError, pa.ArrowException) as exc:
-        raise CurvesInputError(f"{path}: not a readable CSV table ({exc})") from None
+        raise FormatError(f"{path}: not a readable CSV table ({exc})") from None
 
 
 def import_turbo_csv(path: str | Path) -> ConfigTable:
@@ -399,7 +352,7 @@ def import_turbo_csv(path: str | Path) -> ConfigTable:
     for line, record in enumerate(arrow.to_pylist(), start=2):
         name, size_mb, t_ms = record["Model"], record[size_col], record[time_col]
         if name is None or not (_finite_nonnegative(size_mb) and _finite_nonnegative(t_ms)):
-            raise CurvesInputError(f"{file}:{line}: bad row {record}")
+            raise FormatError(f"{file}:{line}: bad row {record}")
         size_bits = float(round(size_mb * 1e6))
         try:
             config, extra, where = _authors_config(name, line, size_bits, raw_rows)
@@ -416,12 +369,12 @@ def import_turbo_csv(path: str | Path) -> ConfigTable:
                     **extra,
                 )
             )
-        except CurvesInputError as exc:
-            raise CurvesInputError(f"{file}:{line}: {exc}") from None
+        except FormatError as exc:
+            raise FormatError(f"{file}:{line}: {exc}") from None
     try:
         table = ConfigTable(tuple(rows))
-    except CurvesInputError as exc:
-        raise CurvesInputError(f"{file}: {exc}") from None
+    except FormatError as exc:
+        raise FormatError(f"{file}: {exc}") from None
     origin = {"path": str(file), "sha256": file_sha256(file), "format": "turbo-authors-csv"}
     return ConfigTable(table.rows, {"origin": origin, "source": AUTHORS_SOURCE})
 
@@ -443,11 +396,11 @@ class AccuracyRow:
     def __post_init__(self) -> None:
         name = f"{self.service}/{self.config}"
         if not self.service or not self.config:
-            raise CurvesInputError(f"{name}: service and config must not be empty")
+            raise FormatError(f"{name}: service and config must not be empty")
         if not _finite_nonnegative(self.accuracy):
-            raise CurvesInputError(f"{name}: accuracy is {self.accuracy!r}")
+            raise FormatError(f"{name}: accuracy is {self.accuracy!r}")
         if self.source not in (*ACCURACY_SOURCES, INHERITED):
-            raise CurvesInputError(
+            raise FormatError(
                 f"{name}: source {self.source!r} is not one of {', '.join(ACCURACY_SOURCES)}"
             )
 
@@ -461,11 +414,11 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
     file = Path(path)
     _require_file(file)
     if file.suffix.lower() == ".parquet":
-        _turbo_meta(file, ACCURACY_TABLE_KIND, required=False)
+        read_metadata(file, ACCURACY_TABLE_KIND, SCHEMA_VERSION, required=False)
         try:
             arrow = pq.read_table(file)
         except (OSError, pa.ArrowException) as exc:
-            raise CurvesInputError(f"{file}: not a readable Parquet file ({exc})") from None
+            raise FormatError(f"{file}: not a readable Parquet file ({exc})") from None
         _check_types(file, arrow, ACCURACY_SCHEMA)
     else:
         types = {c: pa.string() for c in ("service", "config", "source", "note")}
@@ -475,9 +428,9 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
     for line, record in enumerate(arrow.to_pylist(), start=2):
         try:
             if record["source"] == INHERITED:
-                raise CurvesInputError("source 'inherited' is set by the compiler, not given")
+                raise FormatError("source 'inherited' is set by the compiler, not given")
             if any(record[c] is None for c in ACCURACY_COLUMNS):
-                raise CurvesInputError(f"missing value (empty or NaN) in {record}")
+                raise FormatError(f"missing value (empty or NaN) in {record}")
             rows.append(
                 AccuracyRow(
                     service=record["service"],
@@ -487,14 +440,14 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
                     note=record.get("note") or "",
                 )
             )
-        except CurvesInputError as exc:
-            raise CurvesInputError(f"{file}: row {line}: {exc}") from None
+        except FormatError as exc:
+            raise FormatError(f"{file}: row {line}: {exc}") from None
     counts = Counter((r.service, r.config) for r in rows)
     duplicates = sorted(f"{s}/{c}" for (s, c), n in counts.items() if n > 1)
     if duplicates:
-        raise CurvesInputError(f"{file}: duplicate accuracy rows: {', '.join(duplicates)}")
+        raise FormatError(f"{file}: duplicate accuracy rows: {', '.join(duplicates)}")
     if not rows:
-        raise CurvesInputError(f"{file}: no accuracy rows")
+        raise FormatError(f"{file}: no accuracy rows")
     return tuple(rows)
 
 

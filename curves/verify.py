@@ -1,0 +1,176 @@
+"""Bundle verification: recompute every curve and frontier from the stored configurations
+and settings with the compiler, and compare with what the bundle holds.
+
+Loading (curves.bundle) already checks digests; this adds what a digest cannot: that the
+stored curves are the ones their configurations give.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from curves.bundle import MALFORMED, Bundle
+from curves.compile import Resolution, ServiceConfig, ServiceSpec, Settings, compile_curves
+from curves.errors import BundleError, CurvesInputError
+from curves.profiles import STATISTICS
+from curves.utility import AffineWeight, ServiceCurve
+from formats.tables import ACCURACY_SOURCES, CONFIG_SCHEMA, INHERITED, ConfigRow
+
+_REL_TOL = 1e-9
+"""verify's tolerance between stored and recomputed floats (Parquet stores them exactly)."""
+_INHERITED_FROM = re.compile(r"^from (?P<service>[^/\s]+)/(?P<config>\S+) \((?P<source>\w+)\)")
+"""The row an inherited accuracy's note names: service, configuration or model, source."""
+
+
+def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec, ...]]:
+    specs = tuple(
+        ServiceSpec(s["name"], s["task"], float(s["slo_ms"]), AffineWeight(**s["weight"]))
+        for s in manifest["services"]
+    )
+    settings = Settings(
+        slo_ms={k: float(v) for k, v in manifest["slo_ms"].items()},
+        rtt_ms=tuple(float(r) for r in manifest["rtt_ms"]),
+        weights={s.name: s.weight for s in specs},
+        statistic=str(manifest["statistic"]),
+    )
+    return settings, specs
+
+
+def _service_configs(table: pa.Table) -> tuple[ServiceConfig, ...]:
+    names = set(CONFIG_SCHEMA.names)
+    return tuple(
+        ServiceConfig(
+            service=r["service"],
+            row=ConfigRow(**{k: v for k, v in r.items() if k in names}),
+            accuracy=r["accuracy"],
+            accuracy_source=r["accuracy_source"],
+            accuracy_note=r["accuracy_note"],
+        )
+        for r in table.to_pylist()
+    )
+
+
+def _column(curve: ServiceCurve, name: str) -> np.ndarray:
+    return np.array([getattr(step, name) for step in curve.steps])
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=_REL_TOL, atol=0.0))
+
+
+def resolution(bundle: Bundle) -> tuple[Settings, Resolution]:
+    """The settings and configurations (with their accuracies) the bundle was compiled
+    from, as the compiler's records: what `verify` recomputes the curves from and what
+    simulations start from. Raises BundleError when they cannot be read back."""
+    try:
+        settings, specs = _settings(bundle.manifest)
+        configs = _service_configs(bundle.configurations)
+    except (CurvesInputError, *MALFORMED) as exc:
+        raise BundleError(f"{bundle.path}: cannot read the stored settings ({exc})") from None
+    return settings, Resolution(specs, configs, (), ())
+
+
+def verify(bundle: Bundle) -> None:
+    """Recompute every curve and frontier from the stored configurations and settings and
+    compare with what is stored; raises BundleError naming the first difference."""
+    settings, stored = resolution(bundle)
+    specs = stored.services
+    _check_provenance(bundle, settings, stored)
+    try:
+        expected = compile_curves(stored, settings)
+    except (CurvesInputError, *MALFORMED) as exc:
+        raise BundleError(f"{bundle.path}: cannot recompute the curves ({exc})") from None
+    for spec in specs:
+        if settings.slo_ms.get(spec.task) != spec.slo_ms:
+            raise BundleError(
+                f"{bundle.path}: SLO of service {spec.name} differs from its task {spec.task}'s"
+            )
+    for rtt, want in zip(bundle.rtt_grid_ms, expected.curves, strict=True):
+        for w, g in zip(want, bundle.curves(rtt), strict=True):
+            if not (
+                [s.config for s in w.steps] == [s.config for s in g.steps]
+                and _same(_column(w, "bandwidth_bps"), _column(g, "bandwidth_bps"))
+                and _same(_column(w, "utility"), _column(g, "utility"))
+                and _same(_column(w, "accuracy"), _column(g, "accuracy"))
+                and sorted(w.dropped) == sorted(g.dropped)
+            ):
+                raise BundleError(
+                    f"{bundle.path}: steps of {g.service} at {rtt:g} ms differ from the "
+                    "ones its configurations give"
+                )
+    for rtt, want_f in zip(bundle.rtt_grid_ms, expected.frontiers, strict=True):
+        got_f = bundle.frontier(rtt)
+        if not (
+            _same(want_f.bandwidth_bps, got_f.bandwidth_bps)
+            and _same(want_f.utility, got_f.utility)
+        ):
+            raise BundleError(f"{bundle.path}: application frontier at {rtt:g} ms is not exact")
+    _check_choices(bundle)
+
+
+def _check_provenance(bundle: Bundle, settings: Settings, resolution: Resolution) -> None:
+    """The configurations' services, statistics and accuracy sources agree with the
+    manifest and with each other: an inherited accuracy is the one of the row its note
+    names (a configuration of the service, or its model, which all inheritors share)."""
+    if settings.statistic not in STATISTICS:
+        raise BundleError(f"{bundle.path}: unknown statistic {settings.statistic!r}")
+    names = {spec.name for spec in resolution.services}
+    sources = (*ACCURACY_SOURCES, INHERITED)
+    by_key = {(c.service, c.row.config): c for c in resolution.configurations}
+    model_rows: dict[tuple[str, str], float] = {}
+    for c in resolution.configurations:
+        where = f"{bundle.path}: configuration {c.service}/{c.row.config}"
+        if c.service not in names:
+            raise BundleError(f"{where}: service {c.service} is not in the manifest")
+        if c.row.statistic != settings.statistic:
+            raise BundleError(
+                f"{where}: statistic {c.row.statistic}, the manifest's is {settings.statistic}"
+            )
+        if c.accuracy_source not in sources:
+            raise BundleError(
+                f"{where}: accuracy_source {c.accuracy_source!r} is not one of {', '.join(sources)}"
+            )
+        if c.accuracy_source != INHERITED:
+            continue
+        named = _INHERITED_FROM.match(c.accuracy_note or "")
+        if named is None or named["service"] != c.service or not c.row.lossless:
+            raise BundleError(f"{where}: inherited accuracy without a lossless source row")
+        row = by_key.get((c.service, named["config"]))
+        if row is None and named["config"] == c.row.model:
+            value = model_rows.setdefault((c.service, c.row.model), c.accuracy)
+            consistent = value == c.accuracy and named["source"] in ACCURACY_SOURCES
+        else:
+            consistent = (
+                row is not None
+                and row.row.model == c.row.model
+                and row.accuracy_source == named["source"]
+                and row.accuracy_source != INHERITED
+                and row.accuracy == c.accuracy
+            )
+        if not consistent:
+            raise BundleError(
+                f"{where}: inherited accuracy {c.accuracy:g} is not that of "
+                f"{c.service}/{named['config']}, the row its note names"
+            )
+
+
+def _check_choices(bundle: Bundle) -> None:
+    """Each frontier point's bandwidth and utility are the sums of the steps it chooses."""
+    for rtt in bundle.rtt_grid_ms:
+        at_rtt, frontier = bundle.curves(rtt), bundle.frontier(rtt)
+        step_b = [_column(c, "bandwidth_bps") for c in at_rtt]
+        step_u = [_column(c, "utility") for c in at_rtt]
+        cols = frontier.choice.T
+        b = sum(sb[col] for sb, col in zip(step_b, cols, strict=True))
+        u = sum(su[col] for su, col in zip(step_u, cols, strict=True))
+        if not (
+            _same(np.asarray(b), frontier.bandwidth_bps) and _same(np.asarray(u), frontier.utility)
+        ):
+            raise BundleError(
+                f"{bundle.path}: frontier at {rtt:g} ms does not add up to its chosen steps"
+            )
