@@ -153,8 +153,9 @@ class Bundle:
 
     @classmethod
     def load(cls, path: str | Path) -> Bundle:
-        """Read a bundle, check format, schema major and digests, and build what allocation
-        reads (curves, frontiers and their materialised points, `FrontierPoints`) once, here.
+        """Read a bundle (formats.bundle.read_archive: the archive checks, format, schema
+        major and every member's digest), and build what allocation reads (curves, frontiers
+        and their materialised points, `FrontierPoints`) once, here.
         """
         file = Path(path)
         try:
