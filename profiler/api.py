@@ -42,6 +42,7 @@ class ProfileRequest:
     threads: int | None
     checkpoints: Mapping[str, str]  # model key -> weights file, as given
     builtin_frames: int = 4  # frames per built-in set (used when `frames` is None)
+    force: bool = False  # profile as `device` even if this machine is not that class
 
     @classmethod
     def from_args(
@@ -62,6 +63,7 @@ class ProfileRequest:
         preprocess: str = "cv2",
         threads: int | None = None,
         builtin_frames: int = 4,
+        force: bool = False,
     ) -> ProfileRequest:
         for name, value, low in (
             ("--samples", samples, 1),
@@ -103,6 +105,7 @@ class ProfileRequest:
             threads=threads,
             checkpoints=weights,
             builtin_frames=builtin_frames,
+            force=force,
         )
 
     def resolve(self) -> tuple[DeviceInfo, dict[str, FrameSet], Plan]:
@@ -110,7 +113,7 @@ class ProfileRequest:
         checkpoint read and checked against its model, and the plan; UsageError if any is
         bad. Nothing is measured or written."""
         try:
-            device = resolve_device(self.device)
+            device = resolve_device(self.device, force=self.force)
             services = {s.name: (s.width, s.height) for s, _ in self.pairs}
             frame_sets = resolve_frames(
                 self.frames,

@@ -27,7 +27,17 @@ def _parser() -> argparse.ArgumentParser:
         description="Measure preprocessing, PNG/JPEG encode/decode and inference of every "
         "configuration on this device, sharing stages, and write a Parquet profile.",
     )
-    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N, orin or h100 (default cpu)")
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="cpu, cuda[:N], or a class: orin-agx, orin-nx, orin-nano, h100-pcie, h100-sxm, "
+        "h100-nvl, or a family: orin, h100 (default cpu)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="profile as --device even on a machine of another class (recorded as forced)",
+    )
     p.add_argument("--role", default="all", choices=["vehicle", "cloud", "all"])
     p.add_argument("--out", help="profile file to write (default: profile-<device>-<role>.parquet)")
     p.add_argument("--catalog", help="configuration catalog (TOML); default: the TURBO space")
@@ -102,6 +112,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             preprocess=args.preprocess,
             threads=args.threads,
             builtin_frames=args.builtin_frames,
+            force=args.force,
         )
         if args.list_configs:
             rows = list_configurations(request)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -527,21 +528,44 @@ def test_resume_fingerprint_follows_weight_content_and_opencv_threads(tmp_path, 
     assert "other settings" in capsys.readouterr().err
 
 
-def test_a_device_class_that_does_not_match_warns(tmp_path, frames_dir, capsys, monkeypatch):
+def test_a_forced_device_class_warns_and_is_recorded(tmp_path, frames_dir, capsys, monkeypatch):
     from profiler import api
-    from profiler.device import DeviceInfo
+    from profiler.device import resolve_device
 
-    fake = DeviceInfo("h100", "h100", "cpu", "NVIDIA A100-SXM4-80GB", "12.8", "570.1", False)
-    monkeypatch.setattr(api, "resolve_device", lambda _spec: fake)
+    class A100:
+        version = "12.8"
+
+        def count(self) -> int:
+            return 1
+
+        def name(self, _index: int) -> str:
+            return "NVIDIA A100-SXM4-80GB"
+
+        def uuid(self, _index: int) -> None:
+            return None
+
+    def on_an_a100(spec: str, force: bool = False):
+        # profile the forced class on the CPU: the class check is what is under test
+        info = resolve_device(spec, force=force, cuda=A100(), nvml=None, root=tmp_path)
+        return replace(info, torch_device="cpu")
+
+    monkeypatch.setattr(api, "resolve_device", on_an_a100)
     out = tmp_path / "d.parquet"
     argv = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
-    assert main([*argv, "--configs", "c0-input-raw", "--out", str(out)]) == 0
+    argv += ["--configs", "c0-input-raw", "--device", "h100-sxm", "--out", str(out)]
+    _expect_usage_error(argv[:-2], capsys, "class 'cuda', not 'h100-sxm'", out)
+    assert main([*argv, "--force"]) == 0
     warnings = [line for line in capsys.readouterr().err.splitlines() if "A100" in line]
     assert warnings == [
-        "turbo-profile: warning: --device h100: cpu is 'NVIDIA A100-SXM4-80GB', whose name does "
-        "not contain 'H100'; the profile will still say class 'h100'"
+        "turbo-profile: warning: --device h100-sxm forced on cpu 'NVIDIA A100-SXM4-80GB' "
+        "(detected class 'cuda'); the profile says class 'h100-sxm', forced"
     ]
-    assert storage.read_profile(out).meta["device"]["name_matches_class"] is False
+    device = storage.read_profile(out).meta["device"]
+    assert (device["class"], device["detected_class"], device["forced"]) == (
+        "h100-sxm",
+        "cuda",
+        True,
+    )
 
 
 def test_builtin_frames_sets_the_sample_set_size(tmp_path):
