@@ -276,7 +276,8 @@ def resolve_device(
             "optionally with :N)"
         )
     if cls == "cpu":
-        return DeviceInfo(requested, "cpu", "cpu", False, "cpu", cpu_model(root), None, None, None)
+        model = jetson_model(root)  # a CPU profile on a Jetson still says which module
+        return DeviceInfo(requested, "cpu", "cpu", False, "cpu", cpu_model(root), model, None, None)
     probe = cuda if cuda is not None else TorchCuda()
     count = probe.count()
     if count == 0:

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import cv2
 import numpy as np
@@ -236,6 +236,7 @@ class Evidence:
     def summary(self) -> dict[str, Any]:
         """The evidence as profile metadata (per-sample CPU times go to the samples file)."""
         return {
+            "host": self.host,
             "cpu_per_wall": _cpu_per_wall(self),
             "starved_share": _starved_share(self),
             "before": self.before.to_dict(),
@@ -281,3 +282,49 @@ def interfered(e: Evidence) -> str | None:
     if ratio is not None and ratio < CPU_PER_WALL_MIN:
         return f"process CPU time is {ratio:.0%} of wall time (minimum {CPU_PER_WALL_MIN:.0%})"
     return None
+
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Watched(Generic[T]):
+    """A measurement with its evidence, after at most one re-measurement."""
+
+    result: T
+    evidence: Evidence
+    #: Why the first measurement was judged interfered (it was then measured again), or None.
+    remeasured: str | None
+
+    @property
+    def interfered(self) -> str | None:
+        """Why the kept measurement is interfered, or None: what the profile flags."""
+        return interfered(self.evidence)
+
+    def summary(self) -> dict[str, Any]:
+        return {**self.evidence.summary(), "remeasured": self.remeasured}
+
+
+def watched(
+    measure_once: Callable[[], T],
+    samples: Callable[[T], tuple[npt.NDArray[np.int64], npt.NDArray[np.int64] | None]],
+    *,
+    host: bool,
+    load: Callable[[], HostLoad] = host_load,
+    cpus_online: int | None = None,
+) -> Watched[T]:
+    """Measure between two `load()` readings; when the evidence says interfered, measure once
+    more and keep the second (still flagged if it is interfered too). `samples` gives a
+    result's wall and CPU times per sample."""
+    online = cpus_online or os.cpu_count() or 1
+    first_reason = None
+    for _ in range(2):
+        before = load()
+        result = measure_once()
+        after = load()
+        evidence = Evidence(*samples(result), host, before, after, online)
+        reason = interfered(evidence)
+        if reason is None or first_reason is not None:
+            break
+        first_reason = reason
+    return Watched(result, evidence, first_reason)

@@ -187,3 +187,41 @@ def test_cpu_time_well_below_wall_time_flags_a_host_stage() -> None:
 def test_no_cpu_times_leaves_only_the_host_rules() -> None:
     e = Evidence(np.ones(4, dtype=np.int64), None, True, _load(), _load(), 2)
     assert interfered(e) is None and e.summary()["cpu_per_wall"] is None
+
+
+def _watch(loads: list[HostLoad]):
+    runs: list[int] = []
+    readings = iter(loads)
+
+    def measure_once() -> int:
+        runs.append(len(runs))
+        return len(runs)
+
+    def samples(_result: int):
+        wall = np.full(10, 1000, dtype=np.int64)
+        return wall, wall.copy()
+
+    result = itf.watched(
+        measure_once, samples, host=True, load=lambda: next(readings), cpus_online=2
+    )
+    return result, runs
+
+
+def test_a_quiet_stage_is_measured_once() -> None:
+    w, runs = _watch([_load(), _load()])
+    assert runs == [0] and w.result == 1 and w.remeasured is None and w.interfered is None
+    assert w.summary()["remeasured"] is None and w.summary()["host"] is True
+
+
+def test_an_interfered_stage_is_measured_again_and_the_second_kept() -> None:
+    w, runs = _watch([_load(share=0.5), _load(), _load(), _load()])
+    assert runs == [0, 1] and w.result == 2 and w.interfered is None
+    assert w.remeasured is not None and "50%" in w.remeasured
+
+
+def test_a_stage_interfered_twice_is_flagged() -> None:
+    w, runs = _watch([_load(loadavg=9), _load(), _load(), _load(share=0.9)])
+    assert runs == [0, 1] and w.result == 2
+    assert w.remeasured is not None and "load average" in w.remeasured
+    assert w.interfered is not None and "90%" in w.interfered
+    assert w.summary()["interfered"] == w.interfered
