@@ -12,9 +12,10 @@ All `/proc` reads go through a root directory so tests can fake a machine.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Generic, TypeVar
@@ -205,12 +206,31 @@ def pin_cpus(spec: str, *, root: str | os.PathLike[str] = "/") -> frozenset[int]
     """Pin this process to `spec`'s CPUs (every thread it has now, and so every thread it
     starts later); CpuSpecError if a CPU does not exist or is not allowed to this process."""
     cpus = parse_cpus(spec, os.sched_getaffinity(0))
+    _set_affinity(cpus, root)
+    return cpus
+
+
+@contextlib.contextmanager
+def pinned(spec: str | None, *, root: str | os.PathLike[str] = "/") -> Iterator[frozenset[int]]:
+    """`pin_cpus(spec)` for the duration of the block, then the previous affinity again
+    (None: the affinity is left as it is)."""
+    previous = frozenset(os.sched_getaffinity(0))
+    if spec is None:
+        yield previous
+        return
+    cpus = pin_cpus(spec, root=root)
+    try:
+        yield cpus
+    finally:
+        _set_affinity(previous, root)
+
+
+def _set_affinity(cpus: frozenset[int], root: str | os.PathLike[str]) -> None:
     for tid in _threads(root):
         try:
             os.sched_setaffinity(tid, cpus)
         except ProcessLookupError:
             continue  # the thread ended
-    return cpus
 
 
 def _threads(root: str | os.PathLike[str]) -> list[int]:

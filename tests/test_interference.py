@@ -225,3 +225,15 @@ def test_a_stage_interfered_twice_is_flagged() -> None:
     assert w.remeasured is not None and "load average" in w.remeasured
     assert w.interfered is not None and "90%" in w.interfered
     assert w.summary()["interfered"] == w.interfered
+
+
+def test_pinned_restores_the_affinity_it_found(monkeypatch, tmp_path) -> None:
+    (tmp_path / "proc/self/task/11").mkdir(parents=True)
+    affinity = {11: frozenset({0, 1, 2, 3})}
+    monkeypatch.setattr(itf.os, "sched_getaffinity", lambda _pid: affinity[11])
+    monkeypatch.setattr(itf.os, "sched_setaffinity", lambda tid, cpus: affinity.update({tid: cpus}))
+    with itf.pinned("2-3", root=tmp_path) as cpus:
+        assert cpus == {2, 3} and affinity[11] == {2, 3}
+    assert affinity[11] == {0, 1, 2, 3}
+    with itf.pinned(None, root=tmp_path) as cpus:
+        assert cpus == {0, 1, 2, 3}
