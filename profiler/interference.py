@@ -126,6 +126,7 @@ def host_load(
     cpus: Iterable[int] | None = None,
     window_s: float = WINDOW_S,
     sleep: Callable[[float], None] = time.sleep,
+    clock: Callable[[], float] = time.monotonic,
     ticks_per_s: int | None = None,
 ) -> HostLoad:
     """Watch `/proc` for `window_s`: the load average, the busy ticks of `cpus` (default: this
@@ -134,12 +135,12 @@ def host_load(
     own = os.getpid() if pid is None else pid
     watched = tuple(sorted(os.sched_getaffinity(0) if cpus is None else cpus))
     hz = ticks_per_s or os.sysconf("SC_CLK_TCK")
-    cpu0, procs0 = _cpu_ticks(root, watched), _process_ticks(root)
+    t0, cpu0, procs0 = clock(), _cpu_ticks(root, watched), _process_ticks(root)
     sleep(window_s)
-    cpu1, procs1 = _cpu_ticks(root, watched), _process_ticks(root)
+    t1, cpu1, procs1 = clock(), _cpu_ticks(root, watched), _process_ticks(root)
     loadavg = float(_read(root, "/proc/loadavg").split()[0])
     delta = {p: (c, t - procs0[p][1]) for p, (c, t) in procs1.items() if p in procs0}
-    seconds = hz * window_s
+    seconds = hz * max(t1 - t0, window_s / 2)  # the window as it was (reading /proc takes time)
     busy = (cpu1 - cpu0) / seconds
     own_cores = delta.get(own, ("", 0))[1] / seconds
     others = sorted(
@@ -148,7 +149,7 @@ def host_load(
     )
     return HostLoad(
         loadavg_1m=loadavg,
-        window_s=window_s,
+        window_s=round(t1 - t0, 4),
         cpus=watched,
         busy_cores=busy,
         own_cores=own_cores,

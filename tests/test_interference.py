@@ -45,9 +45,24 @@ def _write_proc(root: Path, cpus: dict[int, tuple[int, int]], procs: dict[int, t
     (proc / "self").mkdir(exist_ok=True)
 
 
-def _fake_window(root: Path, before: tuple, after: tuple):
-    _write_proc(root, *before)
-    return lambda _s: _write_proc(root, *after)
+class _Window:
+    """A fake 0.2 s window: the clock advances and /proc changes while `host_load` sleeps."""
+
+    def __init__(self, root: Path, before: tuple, after: tuple) -> None:
+        self.root, self.after, self.now = root, after, 100.0
+        _write_proc(root, *before)
+
+    def sleep(self, seconds: float) -> None:
+        self.now += seconds
+        _write_proc(self.root, *self.after)
+
+    def clock(self) -> float:
+        return self.now
+
+    def load(self, cpus: list[int]) -> HostLoad:
+        return host_load(
+            root=self.root, pid=OWN, cpus=cpus, sleep=self.sleep, clock=self.clock, ticks_per_s=HZ
+        )
 
 
 def test_host_load_separates_own_and_others_busy_time(tmp_path) -> None:
@@ -55,9 +70,8 @@ def test_host_load_separates_own_and_others_busy_time(tmp_path) -> None:
     # CPU 1: 4 busy; CPU 2 (not watched): fully busy.
     before = ({0: (100, 0), 1: (100, 0), 2: (0, 0)}, {OWN: ("python", 50), 7: ("a) b", 10)})
     after = ({0: (120, 0), 1: (104, 16), 2: (20, 0)}, {OWN: ("python", 60), 7: ("a) b", 24)})
-    sleep = _fake_window(tmp_path, before, after)
-    load = host_load(root=tmp_path, pid=OWN, cpus=[0, 1], sleep=sleep, ticks_per_s=HZ)
-    assert load.loadavg_1m == 0.5 and load.cpus == (0, 1)
+    load = _Window(tmp_path, before, after).load([0, 1])
+    assert load.loadavg_1m == 0.5 and load.cpus == (0, 1) and load.window_s == 0.2
     assert load.busy_cores == pytest.approx(1.2) and load.own_cores == pytest.approx(0.5)
     assert load.others_share == pytest.approx(0.35)
     assert load.top == ((7, "a) b", pytest.approx(0.7)),)
@@ -67,13 +81,7 @@ def test_host_load_separates_own_and_others_busy_time(tmp_path) -> None:
 def test_host_load_ignores_processes_that_come_and_go(tmp_path) -> None:
     before = ({0: (0, 0)}, {OWN: ("python", 0), 8: ("gone", 5)})
     after = ({0: (2, 18)}, {OWN: ("python", 2), 9: ("new", 3)})
-    load = host_load(
-        root=tmp_path,
-        pid=OWN,
-        cpus=[0],
-        sleep=_fake_window(tmp_path, before, after),
-        ticks_per_s=HZ,
-    )
+    load = _Window(tmp_path, before, after).load([0])
     assert load.others_share == 0.0 and load.top == ()
 
 
