@@ -1,51 +1,13 @@
-"""Shared builders: the six-service reference bundle, built from artifacts/reference/.
-
-Five cameras with the TURBO authors' 49 detection configurations and a motion service, the
-reference accuracy table (COCO stand-ins and stated assumptions, see its README), the default
-settings (SLOs 150/250 ms, RTT grid 0-200 ms at 1 ms), compiled with the curves API into a
-temporary directory.
-"""
+"""Benchmark fixtures beside the root conftest.py's reference bundle (five cameras with the
+TURBO authors' 49 detection configurations and a motion service, default settings): its
+services as simulation candidates, and a summary printed at the end of the run."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
-from curves.bundle import Bundle, write_bundle
-from curves.compile import Settings, compile_rows
+from curves.bundle import Bundle
 from curves.simulate import Service, bundle_services
-from curves.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
-
-REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
-
-ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
-
-
-@pytest.fixture(scope="session")
-def reference_tables() -> ReferenceTables:
-    """The configuration rows (authors' table and motion) and the accuracy rows."""
-    rows = (
-        read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
-        + read_config_table(REFERENCE / "motion-configs.parquet").rows
-    )
-    return rows, read_accuracy_table(REFERENCE / "reference-accuracy.csv")
-
-
-@pytest.fixture(scope="session")
-def reference_bundle_path(
-    reference_tables: ReferenceTables, tmp_path_factory: pytest.TempPathFactory
-) -> Path:
-    path = tmp_path_factory.mktemp("reference") / "reference.curves.zip"
-    write_bundle(path, compile_rows(*reference_tables, Settings()), [])
-    return path
-
-
-@pytest.fixture(scope="session")
-def reference_bundle(reference_bundle_path: Path) -> Bundle:
-    bundle = Bundle.load(reference_bundle_path)
-    assert len(bundle.services) == 6
-    return bundle
 
 
 @pytest.fixture(scope="session")

@@ -17,8 +17,6 @@ import pytest
 
 from curves.bundle import Bundle
 
-pytestmark = pytest.mark.filterwarnings("ignore:PULP_CBC_CMD is deprecated:DeprecationWarning")
-
 SOLVERS = ("frontier", "pulp", "highs")
 BANDWIDTH_MBPS = 150.0
 RTTS_MS = (20.0, 19.5)

@@ -32,10 +32,10 @@ from curves.compile import (
     compile_curves,
 )
 from curves.errors import BundleError, CurvesInputError
-from curves.frontier import ApplicationFrontier
+from curves.frontier import ApplicationFrontier, sums_mismatch
 from curves.profiles import STATISTICS
 from curves.tables import ACCURACY_SOURCES, CONFIG_SCHEMA, INHERITED, ConfigRow, header
-from curves.utility import AffineWeight, RttGrid, ServiceCurve, UtilityStep
+from curves.utility import AffineWeight, RttGrid, ServiceCurve, UtilityStep, between_grid_points
 from profiler.storage import ProfileFormatError, atomic_output, check_schema_version
 
 SCHEMA_VERSION = "1.0.0"
@@ -556,7 +556,7 @@ class Bundle:
         note = None
         if i < n and not on_grid:
             used = self.rtt_grid_ms[at]
-            note = f"RTT {rtt:g} ms is between grid points: used the curves for {used:g} ms"
+            note = between_grid_points(rtt, used)  # type: ignore[arg-type]
         return allocate(
             self._curves[at], budget_bps, rtt_s, solver, note=note, points=self._points[at]
         )
@@ -678,15 +678,7 @@ class Bundle:
         for rtt, at_rtt, frontier in zip(
             self.rtt_grid_ms, self._curves, self._frontiers, strict=True
         ):
-            step_b = [_column(c, "bandwidth_bps") for c in at_rtt]
-            step_u = [_column(c, "utility") for c in at_rtt]
-            cols = frontier.choice.T
-            b = sum(sb[col] for sb, col in zip(step_b, cols, strict=True))
-            u = sum(su[col] for su, col in zip(step_u, cols, strict=True))
-            if not (
-                _same(np.asarray(b), frontier.bandwidth_bps)
-                and _same(np.asarray(u), frontier.utility)
-            ):
+            if sums_mismatch(frontier, at_rtt) is not None:
                 raise BundleError(
                     f"{self.path}: frontier at {rtt:g} ms does not add up to its chosen steps"
                 )

@@ -17,19 +17,19 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from curves.allocate import SOLVERS, SolverError
+from curves.allocate import SOLVERS
 from curves.build import build
 from curves.bundle import Bundle
 from curves.compile import DEFAULT_SLO_MS, Settings
-from curves.errors import BundleError, CurvesInputError
-from curves.plot import XSCALES, figure_format, plot_service_curves
+from curves.errors import BundleError, CurvesInputError, SolverError
+from curves.plot import XSCALES, figure_format, plot_heatmap, plot_policies, plot_service_curves
 from curves.profiles import STATISTICS
 from curves.tables import (
     import_turbo_csv,
     write_config_table,
 )
 from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
-from curves.utility import AffineWeight, grid_point
+from curves.utility import AffineWeight, between_grid_points, grid_point
 from profiler.storage import ProfileFormatError, atomic_output
 
 PROG = "turbo-curves"
@@ -132,10 +132,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 def _note_grid(bundle: Bundle, rtt_ms: float) -> None:
     used = bundle.show(rtt_ms)["rtt_ms"]
     if not grid_point(bundle.rtt_grid_s, rtt_ms / 1e3)[1]:
-        print(
-            f"{PROG}: note: RTT {rtt_ms:g} ms is between grid points: showing {used:g} ms",
-            file=sys.stderr,
-        )
+        print(f"{PROG}: note: {between_grid_points(rtt_ms, used, 'showing')}", file=sys.stderr)
 
 
 def _verified(path: Path) -> Bundle:
@@ -377,7 +374,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"{PROG}: note: {mapping}", file=sys.stderr)
     data = args.json or args.csv
     if args.output is not None:
-        plot = sim.plot_heatmap if args.heatmap else sim.plot_policies
+        plot = plot_heatmap if args.heatmap else plot_policies
         plot(rows, args.output, bundle.accuracy_provenance())
         print(f"wrote {args.output}", file=sys.stderr if data else sys.stdout)
     if args.json:

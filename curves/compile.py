@@ -16,6 +16,7 @@ import numpy as np
 from curves.errors import CurvesInputError
 from curves.frontier import ApplicationFrontier, application_frontier
 from curves.tables import INHERITED, AccuracyRow, ConfigRow
+from curves.units import inclusive_range
 from curves.utility import AffineWeight, Candidate, ServiceCurve, service_curves, vehicle_floor
 
 DEFAULT_SLO_MS: Mapping[str, float] = {"detection": 150.0, "motion": 250.0}
@@ -25,15 +26,11 @@ DEFAULT_RTT_GRID_MS = (0.0, 200.0, 1.0)
 
 
 def rtt_grid(start_ms: float, stop_ms: float, step_ms: float) -> tuple[float, ...]:
-    """start, start + step, ... up to stop inclusive; exact multiples, no accumulated drift."""
-    if not all(math.isfinite(v) for v in (start_ms, stop_ms, step_ms)):
-        raise CurvesInputError("RTT grid bounds and step must be finite numbers")
-    if step_ms <= 0.0:
-        raise CurvesInputError(f"RTT grid step must be positive, got {step_ms:g} ms")
-    if stop_ms < start_ms:
-        raise CurvesInputError(f"RTT grid {start_ms:g}:{stop_ms:g} is empty")
-    n = math.floor((stop_ms - start_ms) / step_ms * (1 + 1e-12)) + 1
-    return tuple(round(start_ms + i * step_ms, 9) for i in range(n))
+    """The RTT grid start, start + step, ... up to stop inclusive, in ms (the range rule of
+    `curves.units.inclusive_range`)."""
+    return inclusive_range(
+        start_ms, stop_ms, step_ms, f"RTT grid {start_ms:g}:{stop_ms:g}:{step_ms:g}", "ms"
+    )
 
 
 @dataclass(frozen=True)

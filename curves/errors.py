@@ -9,3 +9,7 @@ class CurvesInputError(ValueError):
 
 class BundleError(CurvesInputError):
     """A bundle that does not verify: unreadable, tampered, or internally inconsistent."""
+
+
+class SolverError(RuntimeError):
+    """An ILP solver did not prove an optimum (status, time limit, or too many re-solves)."""

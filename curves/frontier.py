@@ -86,6 +86,35 @@ def _frozen(values: npt.ArrayLike, dtype: type) -> npt.NDArray[Any]:
     return array
 
 
+def check_curves(curves: Sequence[ServiceCurve]) -> None:
+    """ValueError unless the curves are for unique services at one RTT: what a frontier and
+    every allocation solver take."""
+    services = [curve.service for curve in curves]
+    if not services or len(set(services)) != len(services):
+        raise ValueError("needs at least one curve and unique service names")
+    if len({curve.rtt_s for curve in curves}) != 1:
+        raise ValueError("all service curves must be for the same RTT")
+
+
+SUMS_RTOL = 1e-9
+"""How close a frontier point's bandwidth and utility must be to the sums of its steps."""
+
+
+def sums_mismatch(frontier: ApplicationFrontier, curves: Sequence[ServiceCurve]) -> str | None:
+    """None when every point chooses steps the curves have and its bandwidth and utility are
+    the sums of those steps (in service order, within SUMS_RTOL); else what is wrong. The one
+    check that a frontier belongs to its curves (allocation and bundles use it)."""
+    if (frontier.choice.max(axis=0) >= [len(curve.steps) for curve in curves]).any():
+        return "frontier chooses steps the curves do not have"
+    for name, want in (("bandwidth_bps", frontier.bandwidth_bps), ("utility", frontier.utility)):
+        got = np.zeros(len(frontier))
+        for curve, column in zip(curves, frontier.choice.T, strict=True):
+            got = got + np.array([getattr(step, name) for step in curve.steps])[column]
+        if not np.allclose(got, want, rtol=SUMS_RTOL, atol=0.0):
+            return f"frontier {name.split('_')[0]} is not the sum of the steps it chooses"
+    return None
+
+
 def application_frontier(curves: Sequence[ServiceCurve]) -> ApplicationFrontier:
     """Merge service staircases pairwise: Minkowski sum of step sets, then Pareto filter.
 
@@ -95,11 +124,8 @@ def application_frontier(curves: Sequence[ServiceCurve]) -> ApplicationFrontier:
     cheapest way to its utility; gains below the tolerance (rounding of sums) are not points.
     Raises ValueError for no curves, duplicate services or curves from different RTTs.
     """
+    check_curves(curves)
     services = tuple(curve.service for curve in curves)
-    if not services or len(set(services)) != len(services):
-        raise ValueError("frontier needs at least one curve and unique service names")
-    if len({curve.rtt_s for curve in curves}) != 1:
-        raise ValueError("all service curves must be for the same RTT")
     bandwidth = np.zeros(1)
     utility = np.zeros(1)
     choice = np.zeros((1, 0), dtype=np.intp)

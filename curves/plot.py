@@ -1,20 +1,24 @@
-"""The service utility curves of a bundle at one RTT, drawn like the paper's utility-curve
-figures (`turbo-curves plot`). matplotlib is imported on first use, so importing this module
-(as the CLI does) stays cheap; the vehicle's `curves.bundle` needs neither."""
+"""Every figure of the toolkit: a bundle's service utility curves at one RTT, drawn like the
+paper's utility-curve figures (`turbo-curves plot`), and the simulation figures of
+`curves.simulate` (`turbo-curves simulate --output`). matplotlib is imported here only, on
+first use, so importing this module (as the CLI does) stays cheap; the vehicle's
+`curves.bundle` needs neither."""
 
 from __future__ import annotations
 
 import os
 import textwrap
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from curves.errors import CurvesInputError
+from curves.simulate import SimulationRow, gain_over_b0, rtt_mapping
 from profiler.storage import atomic_output
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
     from curves.bundle import Bundle
 
@@ -90,6 +94,75 @@ def plot_service_curves(
     )
     axes.grid(alpha=0.3)
     axes.legend(fontsize="small")
-    with atomic_output(Path(path)) as tmp:
-        figure.savefig(tmp, format=fmt, dpi=150, bbox_inches="tight")
+    _save(figure, path, fmt, dpi=150)
     return used
+
+
+def plot_policies(
+    rows: Iterable[SimulationRow], path: str | os.PathLike[str], provenance: str | None = None
+) -> None:
+    """Figure 5 / 7: mean accuracy versus total bandwidth, one line per policy (and RTT).
+
+    `provenance` (e.g. `Bundle.accuracy_provenance()`) is printed under the title, and so
+    is which RTTs used another grid point's curves (`curves.simulate.rtt_mapping`).
+    """
+    fmt = figure_format(path)
+    from matplotlib.figure import Figure
+
+    rows = list(rows)
+    series: dict[tuple[str, float], list[SimulationRow]] = {}
+    for row in rows:
+        series.setdefault((row.policy, row.rtt_s), []).append(row)
+    several_rtts = len({rtt for _, rtt in series}) > 1
+    figure = Figure(figsize=(6.4, 4.0))
+    axes = figure.add_subplot()
+    for (policy, rtt), points in series.items():
+        points.sort(key=lambda r: r.bandwidth_bps)
+        axes.plot(
+            [p.bandwidth_mbps for p in points],
+            [100.0 * p.mean_accuracy for p in points],
+            label=f"{policy}, RTT {rtt * 1e3:g} ms" if several_rtts else policy,
+            drawstyle="steps-post",
+        )
+    axes.set_xlabel("total uplink bandwidth (Mbps)")
+    axes.set_ylabel("mean accuracy across services (%)")
+    title = "Mean accuracy across services vs bandwidth"
+    if not several_rtts and series:
+        title += f", RTT {next(iter(series))[1] * 1e3:g} ms"
+    set_title_with_provenance(axes, title, provenance, _notes(rows))
+    axes.legend()
+    axes.grid(alpha=0.3)
+    _save(figure, path, fmt)
+
+
+def plot_heatmap(
+    rows: Iterable[SimulationRow], path: str | os.PathLike[str], provenance: str | None = None
+) -> None:
+    """Figure 1: TURBO's gain over B0 (accuracy points) over bandwidth x RTT."""
+    fmt = figure_format(path)
+    from matplotlib.figure import Figure
+
+    rows = list(rows)
+    bandwidths, rtts, gain = gain_over_b0(rows)
+    figure = Figure(figsize=(6.4, 4.0))
+    axes = figure.add_subplot()
+    mesh = axes.pcolormesh(bandwidths / 1e6, rtts * 1e3, gain, shading="nearest", cmap="viridis")
+    figure.colorbar(mesh, ax=axes, label="TURBO gain over B0 (accuracy points)")
+    axes.set_xlabel("total uplink bandwidth (Mbps)")
+    axes.set_ylabel("RTT (ms)")
+    set_title_with_provenance(
+        axes, "TURBO's mean accuracy gain over on-vehicle models (B0)", provenance, _notes(rows)
+    )
+    _save(figure, path, fmt)
+
+
+def _notes(rows: Iterable[SimulationRow]) -> tuple[str, ...]:
+    mapping = rtt_mapping(rows)
+    return () if mapping is None else (mapping,)
+
+
+def _save(figure: Figure, path: str | os.PathLike[str], fmt: str, dpi: float | None = None) -> None:
+    """Write atomically (profiler.storage.atomic_output: temporary file beside it, fsync,
+    rename, folder fsync; the parent folder is created): never a partial figure."""
+    with atomic_output(Path(path)) as tmp:
+        figure.savefig(tmp, format=fmt, dpi=dpi, bbox_inches="tight")

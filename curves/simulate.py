@@ -12,22 +12,17 @@ on the vehicle; the rows say so. Without a grid the curves are computed at the e
 from __future__ import annotations
 
 import math
-import os
 import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-from matplotlib.figure import Figure
 
 from curves.compile import service_candidates
 from curves.frontier import application_frontier
-from curves.plot import figure_format, set_title_with_provenance
-from curves.utility import Candidate, ServiceCurve, grid_point, service_curve
-from profiler.storage import atomic_output
+from curves.utility import Candidate, ServiceCurve, between_grid_points, grid_point, service_curve
 
 if TYPE_CHECKING:  # the vehicle imports curves.bundle; only simulations need this module
     from curves.bundle import Bundle
@@ -272,9 +267,7 @@ def _rtt_use(rtt_s: float, grid_s: Sequence[float] | None) -> _RttUse:
         return _RttUse(grid_s[-1], on_vehicle=True, fallback=fallback)
     if on_grid:
         return _RttUse(grid_s[i])
-    note = (
-        f"RTT {rtt_s * 1e3:g} ms is between grid points: used the curves for {grid_s[i] * 1e3:g} ms"
-    )
+    note = between_grid_points(rtt_s * 1e3, grid_s[i] * 1e3)
     return _RttUse(grid_s[i], note=note, grid_rtt_s=grid_s[i])
 
 
@@ -364,68 +357,3 @@ def gain_over_b0(
     except KeyError as missing:
         raise ValueError(f"rows lack the grid point {missing}") from None
     return np.array(bandwidths), np.array(rtts), np.array(gain)
-
-
-def plot_policies(
-    rows: Iterable[SimulationRow], path: str | os.PathLike[str], provenance: str | None = None
-) -> None:
-    """Figure 5 / 7: mean accuracy versus total bandwidth, one line per policy (and RTT).
-
-    `provenance` (e.g. `Bundle.accuracy_provenance()`) is printed under the title, and so
-    is which RTTs used another grid point's curves (`rtt_mapping`).
-    """
-    rows = list(rows)
-    series: dict[tuple[str, float], list[SimulationRow]] = {}
-    for row in rows:
-        series.setdefault((row.policy, row.rtt_s), []).append(row)
-    several_rtts = len({rtt for _, rtt in series}) > 1
-    figure = Figure(figsize=(6.4, 4.0))
-    axes = figure.add_subplot()
-    for (policy, rtt), points in series.items():
-        points.sort(key=lambda r: r.bandwidth_bps)
-        axes.plot(
-            [p.bandwidth_mbps for p in points],
-            [100.0 * p.mean_accuracy for p in points],
-            label=f"{policy}, RTT {rtt * 1e3:g} ms" if several_rtts else policy,
-            drawstyle="steps-post",
-        )
-    axes.set_xlabel("total uplink bandwidth (Mbps)")
-    axes.set_ylabel("mean accuracy across services (%)")
-    title = "Mean accuracy across services vs bandwidth"
-    if not several_rtts and series:
-        title += f", RTT {next(iter(series))[1] * 1e3:g} ms"
-    set_title_with_provenance(axes, title, provenance, _notes(rows))
-    axes.legend()
-    axes.grid(alpha=0.3)
-    _save(figure, path)
-
-
-def plot_heatmap(
-    rows: Iterable[SimulationRow], path: str | os.PathLike[str], provenance: str | None = None
-) -> None:
-    """Figure 1: TURBO's gain over B0 (accuracy points) over bandwidth x RTT."""
-    rows = list(rows)
-    bandwidths, rtts, gain = gain_over_b0(rows)
-    figure = Figure(figsize=(6.4, 4.0))
-    axes = figure.add_subplot()
-    mesh = axes.pcolormesh(bandwidths / 1e6, rtts * 1e3, gain, shading="nearest", cmap="viridis")
-    figure.colorbar(mesh, ax=axes, label="TURBO gain over B0 (accuracy points)")
-    axes.set_xlabel("total uplink bandwidth (Mbps)")
-    axes.set_ylabel("RTT (ms)")
-    set_title_with_provenance(
-        axes, "TURBO's mean accuracy gain over on-vehicle models (B0)", provenance, _notes(rows)
-    )
-    _save(figure, path)
-
-
-def _notes(rows: Iterable[SimulationRow]) -> tuple[str, ...]:
-    mapping = rtt_mapping(rows)
-    return () if mapping is None else (mapping,)
-
-
-def _save(figure: Figure, path: str | os.PathLike[str]) -> None:
-    """Write atomically (profiler.storage.atomic_output: temporary file beside it, fsync,
-    rename, folder fsync; the parent folder is created): never a partial figure."""
-    fmt = figure_format(path)
-    with atomic_output(Path(path)) as tmp:
-        figure.savefig(tmp, format=fmt, bbox_inches="tight")

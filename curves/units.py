@@ -7,7 +7,6 @@ import math
 import re
 from collections.abc import Callable
 
-from curves.compile import rtt_grid
 from curves.errors import CurvesInputError
 
 _UNITS_MS = {"ms": 1.0, "s": 1e3, "us": 1e-3}
@@ -77,14 +76,27 @@ def parse_range(
     if len(parts) != 3:
         raise CurvesInputError(f"{what} {text!r} is neither a value nor START:STOP:STEP")
     start, stop, step = (_parse_part(p, parse, what) for p in parts)
+    return inclusive_range(start, stop, step, f"{what} {text!r}", unit)
+
+
+def inclusive_range(
+    start: float, stop: float, step: float, what: str, unit: str
+) -> tuple[float, ...]:
+    """start, start + step, ... up to stop inclusive; exact multiples, no accumulated drift.
+
+    The one rule for ranges (the CLI's START:STOP:STEP options, `curves.compile.rtt_grid`):
+    CurvesInputError naming `what` unless bounds and step are finite, start >= 0, step > 0,
+    stop >= start and the range has at most MAX_RANGE_POINTS values.
+    """
     if not all(math.isfinite(v) for v in (start, stop, step)):
-        raise CurvesInputError(f"{what} {text!r}: bounds and step must be finite")
+        raise CurvesInputError(f"{what}: bounds and step must be finite")
     if start < 0.0:
-        raise CurvesInputError(f"{what} {text!r} starts below 0 {unit}")
+        raise CurvesInputError(f"{what} starts below 0 {unit}")
     if step <= 0.0:
-        raise CurvesInputError(f"{what} {text!r}: step must be positive")
+        raise CurvesInputError(f"{what}: step must be positive")
     if stop < start:
-        raise CurvesInputError(f"{what} {text!r} is empty (stop below start)")
+        raise CurvesInputError(f"{what} is empty (stop below start)")
     if (stop - start) / step >= MAX_RANGE_POINTS:
-        raise CurvesInputError(f"{what} {text!r} has more than {MAX_RANGE_POINTS:,} points")
-    return rtt_grid(start, stop, step)
+        raise CurvesInputError(f"{what} has more than {MAX_RANGE_POINTS:,} points")
+    n = math.floor((stop - start) / step * (1 + 1e-12)) + 1
+    return tuple(round(start + i * step, 9) for i in range(n))

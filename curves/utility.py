@@ -26,7 +26,8 @@ conversions (Mbps to bits/s, ms to s), and is far below any measurable bandwidth
 1 Gbit/s). Every solver and lookup in this package uses it, so they agree on feasibility.
 """
 
-_SLACK = 1.0 + RTOL
+SLACK = 1.0 + RTOL
+"""`budget_limit`'s factor, for lookups that inline it."""
 
 UTILITY_TOL = 1e-12
 """Relative tolerance for "more useful": utility u beats `best` when
@@ -52,7 +53,7 @@ candidate meets the SLO; when none does, the fastest stays the floor)."""
 
 def budget_limit(budget: float) -> float:
     """The largest total bandwidth that still fits `budget` (see RTOL)."""
-    return budget * _SLACK
+    return budget * SLACK
 
 
 @overload
@@ -92,6 +93,12 @@ def grid_point(grid_s: Sequence[float], rtt_s: float) -> tuple[int, bool]:
     if i == len(grid_s):
         return i, False
     return i, same_rtt(rtt_s, grid_s[i])
+
+
+def between_grid_points(rtt_ms: float, grid_ms: float, used: str = "used the curves for") -> str:
+    """The note for an RTT between grid points that uses the next grid point's curves: every
+    API and command that maps an RTT onto a bundle's grid says it in these words."""
+    return f"RTT {rtt_ms:g} ms is between grid points: {used} {grid_ms:g} ms"
 
 
 class RttGrid:

@@ -12,16 +12,13 @@ from typing import Final
 
 import numpy as np
 import numpy.typing as npt
+from scipy.stats import binom
 
 PERCENTILE_METHOD: Final = "linear"
 """numpy's default quantile method (Hyndman-Fan type 7); recorded in profiles."""
 
 NOISY_IQR_RATIO = 0.1
 """IQR/median above this flags a noisy stage (torch.utils.benchmark warns at the same ratio)."""
-
-# Binomial mass this many standard deviations (plus a floor for tiny variances) beyond the
-# mean is below 1e-26 (Bernstein's inequality), far under any confidence we resolve.
-_TAIL_SDS = 40.0
 
 _SECONDS_PER_UNIT = {"ns": 1e-9, "us": 1e-6, "ms": 1e-3, "s": 1.0}
 
@@ -31,35 +28,18 @@ def _check_probability(name: str, value: float) -> None:
         raise ValueError(f"{name} must be in (0, 1), got {value}")
 
 
-def _binom_pmf(n: int, p: float, ks: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
-    """P(Binomial(n, p) = k) for each k, via lgamma so that n ~ 10^6 neither overflows nor
-    underflows before the final exp."""
-    log_p, log_q = math.log(p), math.log1p(-p)
-    log_n = math.lgamma(n + 1)
-    log_pmf = [
-        log_n - math.lgamma(k + 1) - math.lgamma(n - k + 1) + k * log_p + (n - k) * log_q
-        for k in ks.tolist()
-    ]
-    return np.exp(np.array(log_pmf, dtype=np.float64))
-
-
 def quantile_upper_bound_rank(n: int, q: float, confidence: float) -> int | None:
     """Smallest 1-based rank k with P(X_(k) >= x_q) = P(Binomial(n, q) <= k-1) >= confidence.
 
     Distribution-free (holds for any continuous distribution); None when even the maximum
-    of n samples does not reach that confidence. Only the binomial's non-negligible window
-    around its mean is summed, so n = 10^6 costs milliseconds.
+    of n samples does not reach that confidence. k - 1 is the binomial's `confidence`
+    quantile (scipy.stats.binom.ppf).
     """
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n}")
     _check_probability("q", q)
     _check_probability("confidence", confidence)
-    mean, sd = n * q, math.sqrt(n * q * (1.0 - q))
-    half_width = _TAIL_SDS * (sd + 1.0)
-    lo = max(0, math.floor(mean - half_width))
-    hi = min(n, math.ceil(mean + half_width))
-    cdf = np.cumsum(_binom_pmf(n, q, np.arange(lo, hi + 1, dtype=np.int64)))
-    rank = lo + int(np.searchsorted(cdf, confidence, side="left")) + 1
+    rank = int(binom.ppf(confidence, n, q)) + 1
     return rank if rank <= n else None
 
 
@@ -73,10 +53,9 @@ def min_samples(q: float = 0.99, confidence: float = 0.99, overruns: int = 0) ->
     _check_probability("confidence", confidence)
     if overruns < 0:
         raise ValueError(f"overruns must be non-negative, got {overruns}")
-    ks = np.arange(overruns + 1, dtype=np.int64)
 
     def bounds(n: int) -> bool:
-        return float(_binom_pmf(n, 1.0 - q, ks).sum()) <= 1.0 - confidence
+        return float(binom.cdf(overruns, n, 1.0 - q)) <= 1.0 - confidence
 
     # The CDF at a fixed k falls as n grows (and is 1 for n <= overruns): double to bracket
     # with lo never bounding, then bisect.

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 import textwrap
@@ -13,33 +12,19 @@ from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
-import pulp
 import pytest
+from helpers import allocate_bruteforce
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import curves.allocate
-from curves.allocate import (
-    ILP_TIME_LIMIT_S,
-    SOLVERS,
-    Allocation,
-    FrontierPoints,
-    SolverError,
-    allocate,
-    allocate_bruteforce,
-    allocate_frontier,
-    allocate_ilp,
-    as_float,
-    c_stdout_to_stderr,
-)
-from curves.compile import Compilation, Settings, compile_rows
+import curves.solvers
+from curves.allocate import SOLVERS, Allocation, FrontierPoints, allocate, as_float
+from curves.compile import Compilation
+from curves.errors import SolverError
 from curves.frontier import application_frontier
-from curves.tables import AccuracyRow, ConfigRow
+from curves.solvers import ILP_TIME_LIMIT_S, allocate_ilp
 from curves.utility import RTOL, ServiceCurve, UtilityStep, budget_limit
-
-# PuLP 3.3 announces that PULP_CBC_CMD (its bundled CBC) goes away in PuLP 4, which needs
-# Python 3.12; this project pins pulp<4.
-pytestmark = pytest.mark.filterwarnings("ignore:PULP_CBC_CMD is deprecated:DeprecationWarning")
 
 RTT = 0.020
 
@@ -136,7 +121,7 @@ def test_frontier_equals_brute_force(instance: tuple[list[ServiceCurve], float])
     assert result.utility == pytest.approx(allocate_bruteforce(curves, budget).utility, abs=1e-9)
 
 
-@pytest.mark.parametrize("backend", ["cbc", "highs"])
+@pytest.mark.parametrize("backend", ["pulp", "highs"])
 def test_ilp_tolerances_stay_within_the_budget(backend: str) -> None:
     # Found by hypothesis: with default tolerances HiGHS took s1-6, 1 bit/s (1 ppm) over.
     a = staircase("a", [(0.0, 0.0), (1.0, 1e-4), (2.0, 2e-4)])
@@ -304,42 +289,21 @@ def test_to_dict_shape() -> None:
     assert fallback["fallback"] == "bandwidth is NaN" and fallback["bandwidth_mbps"] is None
 
 
-def test_c_stdout_goes_to_stderr_inside_and_comes_back(capfd: pytest.CaptureFixture[str]) -> None:
-    print("before", flush=False)  # still buffered when the redirection starts
-    with c_stdout_to_stderr():
-        os.write(1, b"native banner\n")
-    print("after", flush=True)
-    os.write(1, b"native again\n")
-    out, err = capfd.readouterr()
-    assert out == "before\nafter\nnative again\n"
-    assert err == "native banner\n"
-
-
-def test_c_stdout_is_restored_when_the_solve_raises(capfd: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(RuntimeError), c_stdout_to_stderr():
-        raise RuntimeError("solver failed")
-    os.write(1, b"still stdout\n")
-    assert capfd.readouterr().out == "still stdout\n"
-
-
 def test_frontier_lookup_reuses_records_and_checks_its_curves() -> None:
     frontier = application_frontier(CURVES)
     points = FrontierPoints(frontier, CURVES)
-    first = allocate_frontier(frontier, CURVES, 30e6, points=points)
-    assert allocate_frontier(frontier, list(CURVES), 30e6, points=points).services is (
-        first.services
-    )
-    assert allocate(CURVES, 30e6, RTT, points=points).services is first.services
+    first = allocate(CURVES, 30e6, RTT, frontier=frontier, points=points)
+    assert allocate(list(CURVES), 30e6, RTT, points=points).services is first.services
     fallback = allocate(CURVES, math.nan, RTT, points=points)
     assert fallback.services is points.on_vehicle[1]  # the fallback reuses them too
     assert not hasattr(curves.allocate, "_POINTS")  # no hidden module-level cache
     with pytest.raises(ValueError, match="different services"):
-        allocate_frontier(frontier, CURVES[:2], 30e6)
+        allocate(CURVES[:2], 30e6, RTT, frontier=frontier)
     other = (staircase("front", [(0.0, 0.4)]), *CURVES[1:])
     with pytest.raises(ValueError, match="do not have"):
-        allocate_frontier(frontier, other, 30e6)
+        allocate(other, 30e6, RTT, frontier=frontier)
     with pytest.raises(ValueError, match="another frontier"):
-        allocate_frontier(application_frontier(CURVES), CURVES, 30e6, points=points)
+        allocate(CURVES, 30e6, RTT, frontier=application_frontier(CURVES), points=points)
     with pytest.raises(ValueError, match="other curves"):
         allocate(other, 30e6, RTT, points=points)
 
@@ -360,11 +324,9 @@ def test_a_frontier_of_other_curves_is_refused() -> None:
 
 
 @pytest.fixture(scope="module")
-def reference(
-    reference_tables: tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]],
-) -> Compilation:
+def reference(reference_compilation: Compilation) -> Compilation:
     """The six services of artifacts/reference/ at the default settings (0-200 ms)."""
-    return compile_rows(*reference_tables, Settings())
+    return reference_compilation
 
 
 def test_wrong_frontier_from_the_reference_bundle_is_refused(reference: Compilation) -> None:
@@ -379,16 +341,11 @@ def test_highs_does_not_hang_on_a_frontier_total(tmp_path: Path) -> None:
     script = textwrap.dedent(
         f"""
         import sys
-        sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from conftest import REFERENCE
+        sys.path.insert(0, {str(Path(__file__).parents[1])!r})
+        from conftest import read_reference_tables
         from curves.bundle import Bundle, write_bundle
         from curves.compile import Settings, compile_rows
-        from curves.tables import read_accuracy_table, read_config_table
-        rows = (
-            read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
-            + read_config_table(REFERENCE / "motion-configs.parquet").rows
-        )
-        accuracy = read_accuracy_table(REFERENCE / "reference-accuracy.csv")
+        rows, accuracy = read_reference_tables()
         path = {str(tmp_path / "ref.curves.zip")!r}
         write_bundle(path, compile_rows(rows, accuracy, Settings()), [])
         bundle = Bundle.load(path)
@@ -459,24 +416,13 @@ def test_rounding_noise_ties_go_to_the_cheapest() -> None:
 # --- solver failures ----------------------------------------------------------------------
 
 
-class _StoppedSolver:
-    """Stands in for a solver that stops on its time limit with a solution (PuLP reports that
-    as status Optimal, solution status Integer Feasible)."""
-
-    def actualSolve(self, lp: pulp.LpProblem) -> int:
-        for var in lp.variables():
-            var.varValue = 0.0
-        lp.assignStatus(pulp.LpStatusOptimal, pulp.LpSolutionIntegerFeasible)
-        return pulp.LpStatusOptimal
-
-
-@pytest.mark.parametrize(("solver", "name"), [("cbc", "pulp"), ("highs", "highs")])
-def test_a_solve_without_a_proven_optimum_is_an_error(
-    monkeypatch: pytest.MonkeyPatch, solver: str, name: str
-) -> None:
-    monkeypatch.setattr(curves.allocate, "_ilp_backends", lambda s: (name, _StoppedSolver()))
-    with pytest.raises(SolverError, match=f"{name} returned status Optimal \\(Solution Found\\)"):
-        allocate_ilp(CURVES, 30e6, solver)
+@pytest.mark.parametrize("solver", ["pulp", "highs"])
+def test_a_solve_without_a_proven_optimum_is_an_error(solver: str) -> None:
+    """A solve that stops on its time limit (here at once) is a SolverError, never its
+    incumbent: CBC reports that as status Not Solved, or Optimal with solution status
+    Integer Feasible ("Solution Found"); HiGHS as "Time limit reached"."""
+    with pytest.raises(SolverError, match=f"^{solver} returned status "):
+        allocate_ilp(CURVES, 30e6, solver, time_limit_s=0.0)
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -489,19 +435,20 @@ def test_extreme_budgets(solver: str, budget: float) -> None:
     assert result.allocated_bps == want.allocated_bps
 
 
-def test_the_solvers_get_a_time_limit() -> None:
-    for solver in ("cbc", "highs"):
-        assert curves.allocate._ilp_backends(solver)[1].timeLimit == ILP_TIME_LIMIT_S
+def test_the_solvers_get_a_time_limit(monkeypatch: pytest.MonkeyPatch) -> None:
     assert 0 < ILP_TIME_LIMIT_S <= 2
+    monkeypatch.setattr(curves.solvers, "ILP_TIME_LIMIT_S", 0.0)  # the default, read per call
+    for solver in ("pulp", "highs"):
+        with pytest.raises(SolverError):
+            allocate(CURVES, 30e6, RTT, solver)
 
 
-def test_cuts_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_cuts_are_bounded() -> None:
     """An allocation takes at least two solves (the optimum, then the cheapest of its ties),
     more when an answer is cut off (k = 1.01: the total misses the limit by 1e-11 of it).
     Past ILP_MAX_SOLVES that is a SolverError, not a wrong answer."""
-    monkeypatch.setattr(curves.allocate, "ILP_MAX_SOLVES", 1)
     with pytest.raises(SolverError, match="no exact optimum after 1 solves"):
-        allocate_ilp(CURVES, on_the_boundary(27.8e6, 1.01), "cbc")
+        allocate_ilp(CURVES, on_the_boundary(27.8e6, 1.01), "pulp", max_solves=1)
 
 
 def test_programming_errors_raise() -> None:

@@ -8,29 +8,17 @@ import json
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
 
 import pytest
 from bundle_files import rewrite
+from helpers import ReferenceTables, run
 
 from curves.bundle import Bundle, write_bundle
-from curves.cli import main
 from curves.compile import Settings, compile_rows, rtt_grid
-from curves.tables import AccuracyRow, ConfigRow
 from curves.units import parse_bandwidth_mbps, parse_range
-
-ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
-
-pytestmark = pytest.mark.filterwarnings("ignore:PULP_CBC_CMD is deprecated:DeprecationWarning")
 
 ALLOCATION_KEYS = {"bandwidth_mbps", "rtt_ms", "solver", "utility", "services"}
 ROW_KEYS = ["policy", "bandwidth_mbps", "rtt_ms", "mean_accuracy"]
-
-
-def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")
@@ -121,28 +109,18 @@ def test_highs_banner_stays_off_json_stdout(bundle: Path) -> None:
     assert json.loads(done.stdout)["solver"] == "highs"
 
 
-class _StoppedSolver:
-    """A solver that stops on its time limit with a solution (PuLP: status Optimal, solution
-    status Integer Feasible)."""
-
-    def actualSolve(self, lp: Any) -> int:
-        import pulp
-
-        lp.assignStatus(pulp.LpStatusOptimal, pulp.LpSolutionIntegerFeasible)
-        return pulp.LpStatusOptimal
-
-
 @pytest.mark.parametrize("solver", ["pulp", "highs"])
 def test_a_failing_solver_is_one_line_and_exit_2(
     bundle: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, solver: str
 ) -> None:
-    import curves.allocate
+    import curves.solvers
 
-    monkeypatch.setattr(curves.allocate, "_ilp_backends", lambda s: (solver, _StoppedSolver()))
+    monkeypatch.setattr(curves.solvers, "ILP_TIME_LIMIT_S", 0.0)  # stops before an optimum
     argv = ["allocate", str(bundle), "--bandwidth", "150", "--rtt", "20", "--solver", solver]
     code, out, err = run(capsys, *argv)
     assert code == 2 and out == ""
-    assert err == f"turbo-curves: error: {solver} returned status Optimal (Solution Found)\n"
+    assert err.startswith(f"turbo-curves: error: {solver} returned status ")
+    assert err.count("\n") == 1
 
 
 def _failing_verify(bundle: Path, tmp_path: Path) -> Path:

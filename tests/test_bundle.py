@@ -17,20 +17,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from bundle_files import rewrite
+from helpers import ReferenceTables, allocate_bruteforce
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from curves.allocate import allocate_bruteforce
 from curves.bundle import Bundle, InputFile, write_bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
 from curves.errors import BundleError, CurvesInputError
 from curves.tables import AccuracyRow, ConfigRow
 from curves.utility import grid_point
-
-ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
-
-# PuLP 3.3 announces that PULP_CBC_CMD goes away in PuLP 4 (needs Python 3.12; pinned <4).
-pytestmark = pytest.mark.filterwarnings("ignore:PULP_CBC_CMD is deprecated:DeprecationWarning")
 
 GRID = rtt_grid(0, 160, 10)
 

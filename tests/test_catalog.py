@@ -302,10 +302,10 @@ class _MotionConfig:
     family: str = "motion"
 
 
+@pytest.mark.usefixtures("isolated_registry")
 def test_motion_ids_fit_the_scheme(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Once motion families are registered (and `tracks` is a placement), the same scheme
     gives `motioncnn-vehicle` and `mtr-tracks-raw`."""
-    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
     for name in ("motioncnn_xception71", "mtr_waymo"):
         registry.register_model(_MotionConfig(name), lambda config, checkpoint=None: config)
     monkeypatch.setattr(catalog_module, "PLACEMENTS", (*catalog_module.PLACEMENTS, "tracks"))

@@ -10,6 +10,7 @@ from typing import Any
 
 import pyarrow as pa
 import pytest
+from helpers import ReferenceTables
 
 from curves.compile import Settings, compile_rows, resolve, rtt_grid
 from curves.errors import CurvesInputError
@@ -491,7 +492,7 @@ def test_a_profile_row_replaces_the_service_less_table_row(
 
 
 def test_equal_jpeg_penalties_leave_only_ed6_image_jpeg_steps(
-    reference_tables: tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]],
+    reference_tables: ReferenceTables,
 ) -> None:
     """artifacts/reference/README.md: at the same model and quality the input-JPEG twin is as
     accurate and smaller; it is also faster for ED2 and ED4, so their image-JPEG

@@ -13,6 +13,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 import pytest
 from bundle_files import rewrite
+from helpers import run
 
 from curves.cli import main
 from curves.errors import CurvesInputError
@@ -31,12 +32,6 @@ BASE = [
     "--rtt",
     "0:100:10",
 ]
-
-
-def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
-    code = main(list(argv))
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")

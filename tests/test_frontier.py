@@ -7,12 +7,12 @@ import math
 
 import numpy as np
 import pytest
+from helpers import ReferenceTables
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from curves.compile import Settings, compile_rows
 from curves.frontier import ApplicationFrontier, application_frontier
-from curves.tables import AccuracyRow, ConfigRow
 from curves.utility import (
     RTOL,
     UTILITY_TOL,
@@ -198,7 +198,7 @@ def test_utility_threshold() -> None:
 
 
 def test_no_frontier_step_is_within_the_tolerance_on_the_reference_bundle(
-    reference_tables: tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]],
+    reference_tables: ReferenceTables,
 ) -> None:
     """Every point of every frontier (default grid, 0-200 ms) buys more than noise: before the
     tolerance, RTT 0 had a point at 1003 Mbps only 4.4e-16 above the one at 442 Mbps."""

@@ -9,7 +9,7 @@ import effdet
 import pytest
 import torch
 
-from models import create_model, get_model_config, list_models, register_model, registry
+from models import create_model, get_model_config, list_models, register_model
 from models.efficientdet import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -31,14 +31,6 @@ INPUT_SIZES = {
     "tf_efficientdet_d7": 1536,
     "tf_efficientdet_d7x": 1536,
 }
-
-
-@pytest.fixture()
-def isolated_registry(monkeypatch: pytest.MonkeyPatch) -> dict[str, Any]:
-    """A copy of the registry, so test registrations do not leak."""
-    copy = dict(registry._REGISTRY)
-    monkeypatch.setattr(registry, "_REGISTRY", copy)
-    return copy
 
 
 # --- registry -----------------------------------------------------------------------------

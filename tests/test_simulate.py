@@ -6,10 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ReferenceTables
 
 from curves.bundle import Bundle, write_bundle
 from curves.compile import Settings, compile_rows, rtt_grid
-from curves.plot import set_title_with_provenance
+from curves.plot import plot_heatmap, plot_policies, set_title_with_provenance
 from curves.simulate import (
     Service,
     SimulationRow,
@@ -20,16 +21,11 @@ from curves.simulate import (
     gain_over_b0,
     heatmap,
     is_compressed,
-    plot_heatmap,
-    plot_policies,
     rtt_mapping,
     simulate,
     single_cloud_config,
 )
-from curves.tables import AccuracyRow, ConfigRow
 from curves.utility import AffineWeight, Candidate, service_curve
-
-ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 
 RTT = 0.020
 

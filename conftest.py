@@ -1,0 +1,70 @@
+"""The one fixture set of tests/ and benchmarks/: the shipped reference tables
+(artifacts/reference/), their compilation at the default settings, the compiled reference
+bundle, and an isolated model registry."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from curves.bundle import Bundle, write_bundle
+from curves.compile import Compilation, Settings, compile_rows
+from curves.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
+
+REFERENCE = Path(__file__).resolve().parent / "artifacts" / "reference"
+
+ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
+"""As tests/helpers.py names it for the tests."""
+
+
+def read_reference_tables() -> ReferenceTables:
+    """The authors' 49 detection configurations plus motion, and the reference accuracies
+    (for subprocesses too, which get no fixtures)."""
+    rows = (
+        read_config_table(REFERENCE / "turbo-authors-configs.parquet").rows
+        + read_config_table(REFERENCE / "motion-configs.parquet").rows
+    )
+    return rows, tuple(read_accuracy_table(REFERENCE / "reference-accuracy.csv"))
+
+
+@pytest.fixture(scope="session")
+def reference_tables() -> ReferenceTables:
+    """See read_reference_tables."""
+    return read_reference_tables()
+
+
+@pytest.fixture(scope="session")
+def reference_compilation(reference_tables: ReferenceTables) -> Compilation:
+    """The six reference services at the default settings (SLOs 150/250 ms, RTT 0-200 ms at
+    1 ms)."""
+    return compile_rows(*reference_tables, Settings())
+
+
+@pytest.fixture(scope="session")
+def reference_bundle_path(
+    reference_compilation: Compilation, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
+    """reference_compilation written as a bundle."""
+    path = tmp_path_factory.mktemp("reference") / "reference.curves.zip"
+    write_bundle(path, reference_compilation, [])
+    return path
+
+
+@pytest.fixture(scope="session")
+def reference_bundle(reference_bundle_path: Path) -> Bundle:
+    bundle = Bundle.load(reference_bundle_path)
+    assert len(bundle.services) == 6
+    return bundle
+
+
+@pytest.fixture()
+def isolated_registry(monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[str, Any]]:
+    """A copy of the model registry, so test registrations do not leak."""
+    from models import registry
+
+    copy = dict(registry._REGISTRY)
+    monkeypatch.setattr(registry, "_REGISTRY", copy)
+    yield copy

@@ -1,0 +1,53 @@
+"""Helpers the tests share: running the curves CLI in-process, the brute-force oracle of
+allocation, and the reference fixtures' type."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+
+import pytest
+
+from curves.allocate import Allocation, choices
+from curves.cli import main
+from curves.frontier import check_curves
+from curves.tables import AccuracyRow, ConfigRow
+from curves.utility import ServiceCurve, budget_limit, utility_threshold
+
+ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
+"""The `reference_tables` fixture (conftest.py at the repository root)."""
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    """`turbo-curves ARGV...` in this process: (exit code, stdout, stderr)."""
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def allocate_bruteforce(curves: Sequence[ServiceCurve], budget_bps: float) -> Allocation:
+    """Enumerate every combination of steps (exponential in services).
+
+    The frontier's definition applied to all combinations: sorted by bandwidth (ties: higher
+    utility first, then enumeration order), a combination counts only if it beats every
+    cheaper one by more than the tolerance; the answer is the last that fits the budget.
+    Sums run in service order, as every solver's do.
+    """
+    check_curves(curves)
+    limit = budget_limit(budget_bps)
+    combos = []
+    for indices in itertools.product(*(range(len(curve.steps)) for curve in curves)):
+        steps = [curve.steps[i] for curve, i in zip(curves, indices, strict=True)]
+        bandwidth = sum(s.bandwidth_bps for s in steps)
+        utility = sum(s.utility for s in steps)
+        if bandwidth <= limit:
+            combos.append((bandwidth, -utility, indices))
+    combos.sort(key=lambda c: (c[0], c[1]))
+    best_seen, answer = -math.inf, combos[0]
+    for combo in combos:
+        if -combo[1] > utility_threshold(best_seen):
+            answer = combo
+        best_seen = max(best_seen, -combo[1])
+    services = choices(curves, answer[2])
+    return Allocation(budget_bps, curves[0].rtt_s, "bruteforce", -answer[1], services)
