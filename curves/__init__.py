@@ -6,6 +6,6 @@ allocation = Bundle.load("demo.curves.zip").allocate(bandwidth_mbps=150, rtt_ms=
 
 from curves.allocate import Allocation
 from curves.bundle import Bundle
-from curves.errors import BundleError, CurvesInputError
+from curves.errors import BundleError, CurvesInputError, SolverError
 
-__all__ = ["Allocation", "Bundle", "BundleError", "CurvesInputError"]
+__all__ = ["Allocation", "Bundle", "BundleError", "CurvesInputError", "SolverError"]

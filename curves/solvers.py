@@ -27,9 +27,11 @@ from curves.utility import UTILITY_TOL, ServiceCurve, budget_limit, utility_thre
 
 ILP_TIME_LIMIT_S = 2.0
 """Wall-clock limit of one ILP solve; a solve that stops on it is a SolverError."""
-ILP_UNIT = 1e-10
-"""HiGHS's bandwidth row counts whole units of this fraction of the budget (1 bit/s at 10
-Gbit/s): up to ~1e10 units a step, exact in a double."""
+ILP_UNIT = 1e-8
+"""HiGHS's bandwidth row counts whole units of this fraction of the budget (10 bit/s at 1
+Gbit/s): up to ~1e8 units a step, exact in a double. With 1e-10 (1e10 units a step) HiGHS
+1.16 ended first solves on the reference bundle in "Solve error" (e.g. 520405251.53118414
+bit/s at 11 ms); choices that the rounding lets over the budget are cut (allocate_ilp)."""
 ILP_UTILITY_MARGIN = 1e-6
 """How far below the optimum phase 2 lets the solver look (see _solver_floor)."""
 ILP_MAX_SOLVES = 100
@@ -111,10 +113,14 @@ class _Cbc:
 
 
 class _Highs:
-    """HiGHS through scipy.optimize.milp (zero relative gap, a time limit, no output).
+    """HiGHS through scipy.optimize.milp (zero relative gap, a time limit, no presolve).
 
     Found with HiGHS 1.16: a fractional right-hand side on the integral bandwidth row made its
-    postsolve fail, so the caller counts bandwidth in whole units (allocate_ilp)."""
+    postsolve fail, so the caller counts bandwidth in whole units (allocate_ilp, ILP_UNIT).
+    With presolve on, random budgets on the reference bundle sometimes ended in "Solve error"
+    and a failed solution transform printed a line to the C-level stdout (e.g. 11326169503.2
+    bit/s at 72 ms), which would corrupt `turbo-curves allocate --json`; without presolve
+    neither happened in 900 such budgets. These models are small (tens of columns)."""
 
     name = "highs"
 
@@ -128,7 +134,9 @@ class _Highs:
     def add_row(
         self, columns: Sequence[int], coefficients: Sequence[float], lower: float, upper: float
     ) -> int:
-        self._rows.append((columns, coefficients))
+        # No explicit zeros (the b = 0 steps): with them HiGHS has ended in "Solve error".
+        kept = [(j, c) for j, c in zip(columns, coefficients, strict=True) if c != 0.0]
+        self._rows.append(([j for j, _ in kept], [c for _, c in kept]))
         self._lower.append(lower)
         self._upper.append(upper)
         return len(self._rows) - 1
@@ -154,7 +162,7 @@ class _Highs:
             integrality=np.ones(self._n),
             bounds=Bounds(0.0, 1.0),
             constraints=LinearConstraint(matrix, self._lower, self._upper),
-            options={"time_limit": self._time_limit_s, "mip_rel_gap": 0.0},
+            options={"time_limit": self._time_limit_s, "mip_rel_gap": 0.0, "presolve": False},
         )
         if result.status != 0 or result.x is None:
             raise SolverError(f"{self.name} returned status {result.status} ({result.message})")

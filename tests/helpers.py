@@ -1,13 +1,16 @@
 """Helpers the tests share: running the curves CLI in-process, the brute-force oracle of
-allocation, and the reference fixtures' type."""
+allocation, any reading a network may give, and the reference fixtures' type."""
 
 from __future__ import annotations
 
 import itertools
 import math
 from collections.abc import Sequence
+from decimal import Decimal
 
+import numpy as np
 import pytest
+from hypothesis import strategies as st
 
 from curves.allocate import Allocation, choices
 from curves.cli import main
@@ -17,6 +20,30 @@ from curves.utility import ServiceCurve, budget_limit, utility_threshold
 
 ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 """The `reference_tables` fixture (conftest.py at the repository root)."""
+
+
+ANY_READING = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(),
+    st.floats(),
+    st.decimals(),
+    st.fractions(),
+    st.complex_numbers(),
+    st.text(max_size=4),
+    st.binary(max_size=4),
+    st.lists(st.floats(), max_size=3).map(np.array),
+    st.floats(0, 1000).map(np.array),
+    st.floats(width=32).map(np.float32),
+    st.integers(-(2**63), 2**63 - 1).map(np.int64),
+    st.booleans().map(np.bool_),
+    st.just(object()),
+    st.just(Decimal("sNaN")),
+    st.just([150.0]),
+    st.just({"bandwidth": 150.0}),
+    st.just(float),
+)
+"""Whatever a network reading might be: numbers of every kind, and things that are not."""
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import allocate_bruteforce
+from helpers import ANY_READING, allocate_bruteforce
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -218,30 +218,8 @@ def test_an_rtt_equal_to_the_curves_within_the_tolerance_uses_them() -> None:
     assert allocate(at_zero, 30e6, 1e-9).fallback == "RTT 1e-06 ms exceeds the curves' 0 ms"
 
 
-anything = st.one_of(
-    st.none(),
-    st.booleans(),
-    st.integers(),
-    st.floats(),
-    st.decimals(),
-    st.fractions(),
-    st.complex_numbers(),
-    st.text(max_size=4),
-    st.binary(max_size=4),
-    st.lists(st.floats(), max_size=3).map(np.array),
-    st.floats(width=32).map(np.float32),
-    st.integers(-(2**63), 2**63 - 1).map(np.int64),
-    st.booleans().map(np.bool_),
-    st.just(object()),
-    st.just(Decimal("sNaN")),
-    st.just([30e6]),
-    st.just({"bandwidth": 30e6}),
-    st.just(float),
-)
-
-
 @settings(max_examples=150, deadline=None)
-@given(bandwidth=anything, rtt=anything)
+@given(bandwidth=ANY_READING, rtt=ANY_READING)
 def test_allocate_answers_any_reading(bandwidth: object, rtt: object) -> None:
     """Whatever the readings, an allocation (never an exception): one rule for what is a
     number (`as_float`), shared with Bundle.allocate."""
@@ -363,6 +341,29 @@ def test_highs_does_not_hang_on_a_frontier_total(tmp_path: Path) -> None:
     frontier, highs, cbc = map(float, done.stdout.split())
     assert highs == pytest.approx(frontier, abs=1e-9) and cbc == pytest.approx(frontier, abs=1e-9)
     assert frontier == pytest.approx(3.0355)
+
+
+@pytest.mark.parametrize(
+    ("rtt_ms", "budget_bps"),
+    [
+        (11, 520405251.53118414),
+        (38, 264801639.06830463),
+        (77, 151434789.8951105),
+        (72, 11326169503.169918),
+    ],
+)
+def test_highs_solves_quietly_where_it_failed(
+    reference: Compilation, capfd: pytest.CaptureFixture[str], rtt_ms: int, budget_bps: float
+) -> None:
+    """Found in review: with a bandwidth unit of 1e-10 of the budget, explicit zeros or
+    presolve, HiGHS 1.16 ended these first solves in "Solve error", or printed a line to the
+    C-level stdout (the last). Each now gives the frontier's optimum, and stdout stays empty."""
+    curves, frontier = reference.curves[rtt_ms], reference.frontiers[rtt_ms]
+    want = allocate(curves, budget_bps, rtt_ms / 1e3, frontier=frontier)
+    got = allocate(curves, budget_bps, rtt_ms / 1e3, "highs")
+    assert got.utility == pytest.approx(want.utility, abs=1e-9)
+    assert got.allocated_bps == pytest.approx(want.allocated_bps, rel=1e-12)
+    assert capfd.readouterr().out == ""
 
 
 @pytest.mark.parametrize("k", [0.7, 1.0, 1.5, 2.5, -0.99, 0.99, 1.01])

@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from bundle_files import rewrite
-from helpers import ReferenceTables, allocate_bruteforce
+from helpers import ANY_READING, ReferenceTables, allocate_bruteforce
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -365,28 +365,8 @@ def test_random_bundles_all_solvers_and_brute_force_agree(
         assert utility == pytest.approx(brute.utility, abs=1e-9)
 
 
-_ANYTHING = st.one_of(
-    st.floats(),
-    st.integers(),
-    st.none(),
-    st.booleans(),
-    st.text(max_size=3),
-    st.binary(max_size=3),
-    st.decimals(),
-    st.fractions(),
-    st.complex_numbers(),
-    st.lists(st.floats(0, 1000), max_size=3).map(np.array),
-    st.floats(0, 1000).map(np.array),
-    st.floats(width=32).map(np.float32),
-    st.booleans().map(np.bool_),
-    st.just(object()),
-    st.just(Decimal("sNaN")),
-    st.just([150.0]),
-)
-
-
 @settings(max_examples=100, deadline=None)
-@given(bandwidth=_ANYTHING, rtt=_ANYTHING)
+@given(bandwidth=ANY_READING, rtt=ANY_READING)
 def test_allocate_answers_any_reading(bundle: Bundle, bandwidth: object, rtt: object) -> None:
     """The vehicle API never raises on a reading, whatever it is (curves.allocate.as_float
     decides what is a number: the same rule as allocate's)."""
