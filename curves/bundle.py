@@ -21,7 +21,7 @@ import pyarrow as pa
 from curves.allocate import Allocation, FrontierPoints, allocate, as_float
 from curves.errors import BundleError, CurvesInputError
 from curves.frontier import ApplicationFrontier
-from curves.utility import RttGrid, ServiceCurve, UtilityStep
+from curves.utility import RttGrid, ServiceCurve, UtilityStep, between_grid_points
 from formats.bundle import read_archive
 from formats.errors import FormatError
 
@@ -248,7 +248,7 @@ class Bundle:
         note = None
         if i < n and not on_grid:
             used = self.rtt_grid_ms[at]
-            note = f"RTT {rtt:g} ms is between grid points: used the curves for {used:g} ms"
+            note = between_grid_points(rtt, used)  # type: ignore[arg-type]
         return allocate(
             self._curves[at], budget_bps, rtt_s, solver, note=note, points=self._points[at]
         )

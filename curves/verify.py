@@ -17,6 +17,7 @@ import pyarrow as pa
 from curves.bundle import MALFORMED, Bundle
 from curves.compile import Resolution, ServiceConfig, ServiceSpec, Settings, compile_curves
 from curves.errors import BundleError, CurvesInputError
+from curves.frontier import sums_mismatch
 from curves.profiles import STATISTICS
 from curves.utility import AffineWeight, ServiceCurve
 from formats.tables import ACCURACY_SOURCES, CONFIG_SCHEMA, INHERITED, ConfigRow
@@ -162,15 +163,6 @@ def _check_provenance(bundle: Bundle, settings: Settings, resolution: Resolution
 def _check_choices(bundle: Bundle) -> None:
     """Each frontier point's bandwidth and utility are the sums of the steps it chooses."""
     for rtt in bundle.rtt_grid_ms:
-        at_rtt, frontier = bundle.curves(rtt), bundle.frontier(rtt)
-        step_b = [_column(c, "bandwidth_bps") for c in at_rtt]
-        step_u = [_column(c, "utility") for c in at_rtt]
-        cols = frontier.choice.T
-        b = sum(sb[col] for sb, col in zip(step_b, cols, strict=True))
-        u = sum(su[col] for su, col in zip(step_u, cols, strict=True))
-        if not (
-            _same(np.asarray(b), frontier.bandwidth_bps) and _same(np.asarray(u), frontier.utility)
-        ):
-            raise BundleError(
-                f"{bundle.path}: frontier at {rtt:g} ms does not add up to its chosen steps"
-            )
+        problem = sums_mismatch(bundle.frontier(rtt), bundle.curves(rtt))
+        if problem is not None:
+            raise BundleError(f"{bundle.path}: frontier at {rtt:g} ms: {problem}")

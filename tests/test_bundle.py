@@ -20,10 +20,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from bundle_files import rewrite
+from helpers import ANY_READING, ReferenceTables, allocate_bruteforce
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from curves.allocate import allocate_bruteforce
 from curves.build import write_bundle
 from curves.bundle import Bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
@@ -32,11 +32,6 @@ from curves.utility import grid_point
 from formats.bundle import InputFile, bundle_id, read_archive
 from formats.errors import FormatError
 from formats.tables import AccuracyRow, ConfigRow
-
-ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
-
-# PuLP 3.3 announces that PULP_CBC_CMD goes away in PuLP 4 (needs Python 3.12; pinned <4).
-pytestmark = pytest.mark.filterwarnings("ignore:PULP_CBC_CMD is deprecated:DeprecationWarning")
 
 GRID = rtt_grid(0, 160, 10)
 
@@ -378,28 +373,8 @@ def test_random_bundles_all_solvers_and_brute_force_agree(
         assert utility == pytest.approx(brute.utility, abs=1e-9)
 
 
-_ANYTHING = st.one_of(
-    st.floats(),
-    st.integers(),
-    st.none(),
-    st.booleans(),
-    st.text(max_size=3),
-    st.binary(max_size=3),
-    st.decimals(),
-    st.fractions(),
-    st.complex_numbers(),
-    st.lists(st.floats(0, 1000), max_size=3).map(np.array),
-    st.floats(0, 1000).map(np.array),
-    st.floats(width=32).map(np.float32),
-    st.booleans().map(np.bool_),
-    st.just(object()),
-    st.just(Decimal("sNaN")),
-    st.just([150.0]),
-)
-
-
 @settings(max_examples=100, deadline=None)
-@given(bandwidth=_ANYTHING, rtt=_ANYTHING)
+@given(bandwidth=ANY_READING, rtt=ANY_READING)
 def test_allocate_answers_any_reading(bundle: Bundle, bandwidth: object, rtt: object) -> None:
     """The vehicle API never raises on a reading, whatever it is (curves.allocate.as_float
     decides what is a number: the same rule as allocate's)."""

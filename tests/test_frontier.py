@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import ReferenceTables
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -21,7 +22,6 @@ from curves.utility import (
     service_curve,
     utility_threshold,
 )
-from formats.tables import AccuracyRow, ConfigRow
 
 RTT = 0.020
 
@@ -198,7 +198,7 @@ def test_utility_threshold() -> None:
 
 
 def test_no_frontier_step_is_within_the_tolerance_on_the_reference_bundle(
-    reference_tables: tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]],
+    reference_tables: ReferenceTables,
 ) -> None:
     """Every point of every frontier (default grid, 0-200 ms) buys more than noise: before the
     tolerance, RTT 0 had a point at 1003 Mbps only 4.4e-16 above the one at 442 Mbps."""

@@ -6,11 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ReferenceTables
 
 from curves.build import write_bundle
 from curves.bundle import Bundle
 from curves.compile import Settings, compile_rows, rtt_grid
-from curves.plot import set_title_with_provenance
+from curves.plot import plot_heatmap, plot_policies, set_title_with_provenance
 from curves.simulate import (
     Service,
     SimulationRow,
@@ -21,16 +22,11 @@ from curves.simulate import (
     gain_over_b0,
     heatmap,
     is_compressed,
-    plot_heatmap,
-    plot_policies,
     rtt_mapping,
     simulate,
     single_cloud_config,
 )
 from curves.utility import AffineWeight, Candidate, service_curve
-from formats.tables import AccuracyRow, ConfigRow
-
-ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 
 RTT = 0.020
 
