@@ -321,6 +321,8 @@ class MTRInputs:
 class MTR(nn.Module):
     """Encoder + decoder; `forward` returns the NMS-reduced modes in each centre agent's frame."""
 
+    intention_points: torch.Tensor  # (types, queries, 2), a buffer outside the state dict
+
     def __init__(self, config: MTRConfig):
         super().__init__()
         c = self.config = config
@@ -537,7 +539,7 @@ def build_mtr_inputs(
     types = np.zeros(n, np.int64) if agent_types is None else np.asarray(agent_types, np.int64)
     now = tracks[centres, -1]
     origin, heading = now[:, [X, Y, Z]], now[:, HEADING]  # (C, 3), (C,)
-    valid = tracks[..., VALID] > 0.5  # (N, T)
+    valid = np.asarray(tracks[..., VALID] > 0.5)  # (N, T)
 
     pos = tracks[None, ..., [X, Y, Z]] - origin[:, None, None]
     pos[..., :2] = _rotate(pos[..., :2], heading)
@@ -565,8 +567,9 @@ def build_mtr_inputs(
         axis=-1,
     ).astype(np.float32)
     feats[:, ~valid] = 0.0
-    last = np.where(valid.any(1), t - 1 - np.argmax(valid[:, ::-1], axis=1), 0)
-    last_pos = pos[:, np.arange(n), last] * valid.any(1)[None, :, None]
+    seen = np.asarray(valid.any(axis=1))
+    last = np.where(seen, t - 1 - np.argmax(valid[:, ::-1], axis=1), 0)
+    last_pos = pos[:, np.arange(n), last] * seen[None, :, None]
 
     # the 768 segments nearest the point `map_centre_offset` ahead of each centre agent
     ahead = origin[:, :2] + _rotate(np.asarray(c.map_centre_offset)[None], -heading)

@@ -176,8 +176,8 @@ def generate_scene(
         future[i] = xy[HISTORY_STEPS:]
     late = rng.random(n) < 0.1  # some agents appeared during the history
     late[0] = False
-    for i in np.flatnonzero(late):
-        tracks[i, : rng.integers(1, HISTORY_STEPS - 1)] = 0.0
+    for j in np.flatnonzero(late):
+        tracks[j, : rng.integers(1, HISTORY_STEPS - 1)] = 0.0
     centres = _centre_agents(tracks, c.centre_agents)
     return Scene(
         tracks=tracks,

@@ -42,12 +42,12 @@ def test_generator_is_deterministic_by_seed() -> None:
 def test_agent_count_default_and_limit() -> None:
     rng = np.random.default_rng(0)
     counts = np.array([agent_count(rng, SceneConfig()) for _ in range(4000)])
-    assert 1 <= counts.min() and counts.max() <= MAX_AGENTS == 128
+    assert counts.min() >= 1 and counts.max() <= MAX_AGENTS == 128
     assert 39 <= np.percentile(counts, 99) <= 44  # the authors' P99 payload: ~41 agents
     crowded = SceneConfig(agents_mean=400.0)
     assert agent_count(rng, crowded) == 128
     assert generate_scene(1, crowded).num_agents == 128
-    with pytest.raises(ValueError, match="1..128"):
+    with pytest.raises(ValueError, match=r"1\.\.128"):
         generate_scene(1, agents=129)
 
 
