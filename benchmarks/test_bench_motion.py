@@ -1,7 +1,8 @@
 """Motion data path on this CPU: MTR forward at 1 centre agent x 64 agents, the input builder,
 rasterizing a 128-agent scene for MotionCNN, and track (de)serialization per encoding.
 
-MTR runs on one torch thread (see `one_thread`). Run with `.venv/bin/pytest benchmarks/test_bench_motion.py --benchmark-only`.
+MTR runs on one torch thread (see `one_thread`). Run with
+`.venv/bin/pytest benchmarks/test_bench_motion.py --benchmark-only`.
 """
 
 from __future__ import annotations
