@@ -31,6 +31,7 @@ from curves.tables import (
 from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
 from curves.utility import AffineWeight, grid_point
 from profiler.storage import ProfileFormatError, atomic_output
+from shipping.cli import add_shipping_commands
 
 PROG = "turbo-curves"
 
@@ -458,6 +459,7 @@ SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_inspect,
     _add_allocate,
     _add_simulate,
+    add_shipping_commands,
 ]
 """Each adds its parsers to the subparsers object; append to add a subcommand."""
 
