@@ -191,7 +191,9 @@ def fetch(
         if info is None or info.custom != custom:
             raise FetchRefused(f"target {path} is not in the verified targets metadata")
         installed_now = installed(state)
-        if installed_now is not None and installed_now.get("custom") == custom:
+        if installed_now is not None and installed_now["custom"].get("bundle_id") == (
+            custom.get("bundle_id")
+        ):
             return Fetched("current", path, custom, time.perf_counter() - start)
         download = Path(updater.download_target(info, str(downloads / BUNDLE)))
     except (exceptions.RepositoryError, exceptions.DownloadError) as exc:
