@@ -125,7 +125,8 @@ def _signers(keydir: Path, root: Root, role: str) -> list[CryptoSigner]:
         path = _key_file(keydir, role, keyid)
         if path.is_file():
             key = root.keys[keyid]
-            assert isinstance(key, SSlibKey)
+            if not isinstance(key, SSlibKey):
+                raise ShippingInputError(f"{role} key {keyid} is not a key this toolkit signs with")
             signers.append(_read_key(path, key))
     if len(signers) < delegation.threshold:
         raise ShippingInputError(

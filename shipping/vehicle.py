@@ -162,25 +162,25 @@ def fetch(
         raise ShippingInputError(f"--repo {repo_url!r} is not an http(s) URL")
     try:
         trusted = Path(root).read_bytes()
-        Metadata[Root].from_bytes(trusted)
-    except (OSError, ValueError) as exc:
-        raise ShippingInputError(f"{root}: not a TUF root metadata file ({exc})") from None
+        anchor = Metadata[Root].from_bytes(trusted)
+        if not isinstance(anchor.signed, Root):
+            raise ValueError(f"a {anchor.signed.type} file")
+        anchor.signed.verify_delegate(Root.type, anchor.signed_bytes, anchor.signatures)
+    except (OSError, ValueError, exceptions.RepositoryError) as exc:
+        raise ShippingInputError(f"{root}: not a trusted TUF root ({exc})") from None
     state = Path(state_dir)
     metadata_dir, downloads = state / "tuf", state / "downloads"
     metadata_dir.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(downloads, ignore_errors=True)
     downloads.mkdir()
     base = repo_url.rstrip("/")
-    try:
-        updater = Updater(
-            str(metadata_dir),
-            f"{base}/metadata/",
-            str(downloads),
-            f"{base}/targets/",
-            bootstrap=trusted,
-        )
-    except exceptions.RepositoryError as exc:
-        raise ShippingInputError(f"{root}: not a trusted root ({exc})") from None
+    updater = Updater(
+        str(metadata_dir),
+        f"{base}/metadata/",
+        str(downloads),
+        f"{base}/targets/",
+        bootstrap=trusted,
+    )
     try:
         updater.refresh()
         newest = _newest(metadata_dir, vehicle_class)

@@ -464,6 +464,11 @@ def test_cli_init_publish_fetch_and_refusals(
     assert main([*fetch_args, "--vehicle-class", "../up"]) == 2
     assert main(["fetch", "--repo", "ftp://x", "--root", str(root), "--state", str(state),
                  "--vehicle-class", "car"]) == 2  # fmt: skip
+    not_root = tmp_path / "not-root.json"
+    not_root.write_bytes((repo / "metadata" / "timestamp.json").read_bytes())
+    assert main(["fetch", "--repo", served, "--root", str(not_root), "--state",
+                 str(tmp_path / "v2"), "--vehicle-class", "car"]) == 2  # fmt: skip
+    assert not (tmp_path / "v2").exists()
     assert main(["repo", "resign", str(repo), "--keys", str(keys), "--expires", "1h"]) == 0
     assert main(["repo", "rotate-root", str(repo), "--keys", str(keys)]) == 0
     assert main([*fetch_args, "--vehicle-class", "car"]) == 0
