@@ -276,8 +276,8 @@ def init(
     for metadata, role in ((root, "root"), (targets, "targets"), (snapshot, "snapshot")):
         _sign(metadata, signers[role])
     _sign(timestamp, signers["timestamp"])
-    keydir.mkdir(parents=True, exist_ok=True)
-    os.chmod(keydir, 0o700)
+    if not keydir.exists():
+        keydir.mkdir(mode=0o700, parents=True)  # an existing folder keeps its permissions
     for role, group in signers.items():
         for signer in group:
             _write_key(keydir, role, signer)

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from tuf.api import exceptions
 from tuf.api.metadata import Metadata, Root, Targets
@@ -46,7 +46,7 @@ class FetchRefused(Exception):
 class Fetched:
     """The outcome of a fetch that succeeded: `installed` a new bundle or it was `current`."""
 
-    status: str
+    status: Literal["installed", "current"]
     target: str
     custom: Mapping[str, Any]
     seconds: float

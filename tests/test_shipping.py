@@ -497,3 +497,23 @@ def test_cli_bad_input_writes_nothing(
     assert not (tmp_path / "r2").exists() and not (tmp_path / "k3").exists()
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == 6 and all(e.startswith("turbo-curves: error: ") for e in errors)
+
+
+def test_init_takes_given_keys_and_thresholds(tmp_path: Path) -> None:
+    given = CryptoSigner.generate_ed25519()
+    pem = tmp_path / "mine.pem"
+    pem.write_bytes(given.private_bytes)
+    root = repository.init(
+        tmp_path / "repo",
+        tmp_path / "keys",
+        thresholds={"snapshot": 2},
+        expires={"timestamp": repository.parse_period("1h")},
+        keys={"targets": [pem]},
+    )
+    signed = Metadata.from_file(str(root)).signed
+    assert signed.roles["targets"].keyids == [given.public_key.keyid]
+    assert (signed.roles["snapshot"].threshold, len(signed.roles["snapshot"].keyids)) == (2, 2)
+    assert (tmp_path / "keys" / f"targets.{given.public_key.keyid}.pem").is_file()
+    timestamp = Metadata.from_file(str(tmp_path / "repo" / "metadata" / "timestamp.json"))
+    left = timestamp.signed.expires - datetime.now(UTC)
+    assert timedelta(minutes=30) < left <= timedelta(hours=1)
