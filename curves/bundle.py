@@ -30,6 +30,10 @@ if TYPE_CHECKING:  # the compiler's records: only verification and simulations b
 
 _INHERITED_NOTE = re.compile(r"^from \S+ \(\w+\)(?:: )?")
 """The prefix curves.compile.resolve gives the note of an inherited accuracy."""
+INSTALLED_BUNDLE = "bundle.curves.zip"
+INSTALLED_LINKS = ("current", "previous")
+"""A vehicle's installed state: STATE/LINK/INSTALLED_BUNDLE, LINK a symlink swapped by rename
+(shipping.vehicle installs; Bundle.load_installed reads)."""
 MALFORMED = (AttributeError, IndexError, KeyError, TypeError, ValueError)
 """What reading malformed manifest values or tables raises (a list where an object belongs)."""
 
@@ -150,6 +154,20 @@ class Bundle:
     """Per grid RTT, the frontier's allocations, built once: what `allocate` looks up."""
     _grid: RttGrid
     """The grid in seconds, as the curves hold their RTT (rtt_ms / 1e3)."""
+
+    @classmethod
+    def load_installed(cls, state_dir: str | Path) -> Bundle:
+        """The bundle in use on the vehicle (installed by `turbo-curves fetch`): `current`, or
+        `previous` if `current` does not load (a damaged disk; installs never leave `current`
+        half-written). Raises BundleError when neither loads."""
+        state = Path(state_dir)
+        errors = []
+        for link in INSTALLED_LINKS:
+            try:
+                return cls.load(state / link / INSTALLED_BUNDLE)
+            except BundleError as exc:
+                errors.append(str(exc))
+        raise BundleError(f"{state}: no installed bundle loads ({errors[0]})")
 
     @classmethod
     def load(cls, path: str | Path) -> Bundle:

@@ -29,6 +29,7 @@ from curves.utility import AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
 from formats.errors import FormatError
 from formats.tables import import_turbo_csv, write_config_table
+from shipping.cli import add_shipping_commands
 
 PROG = "turbo-curves"
 
@@ -454,6 +455,7 @@ SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_inspect,
     _add_allocate,
     _add_simulate,
+    add_shipping_commands,
 ]
 """Each adds its parsers to the subparsers object; append to add a subcommand."""
 
