@@ -12,7 +12,7 @@ import argparse
 import csv
 import os
 import shutil
-import tomllib
+import sys
 from pathlib import Path
 
 from formats.atomic import atomic_output
@@ -25,6 +25,11 @@ from formats.tables import (
     write_accuracy_csv,
     write_config_table,
 )
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # the standard backport, a base dependency on 3.10
+    import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 CATALOG = ROOT / "models" / "default_catalog.toml"

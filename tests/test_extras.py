@@ -1,0 +1,65 @@
+"""The missing-extra check: one line naming the extra to install, found without importing."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from formats.extras import EXTRAS, MissingExtraError, missing, require
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:
+    import tomli as tomllib
+
+pytestmark = pytest.mark.vehicle
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _hide(monkeypatch: pytest.MonkeyPatch, *names: str) -> None:
+    """Make find_spec report `names` as not installed and everything else as installed."""
+
+    def find_spec(name: str, package: str | None = None) -> object | None:
+        return None if name in names else object()
+
+    monkeypatch.setattr(importlib.util, "find_spec", find_spec)
+
+
+def test_missing_module_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    _hide(monkeypatch, "pulp", "matplotlib")
+    with pytest.raises(MissingExtraError) as info:
+        require("compile", "turbo-curves build")
+    message = str(info.value)
+    assert message == (
+        "turbo-curves build needs the 'compile' extra (missing: pulp, matplotlib): "
+        "pip install 'turbo-toolkit[compile]'"
+    )
+    assert "\n" not in message
+    assert isinstance(info.value, ImportError)
+
+
+def test_installed_extra_passes(monkeypatch: pytest.MonkeyPatch) -> None:
+    _hide(monkeypatch)
+    require("eval", "turbo-eval")
+    assert missing("profile") == ()
+
+
+def test_unknown_extra_is_a_programming_error() -> None:
+    with pytest.raises(ValueError, match="unknown extra 'gpu'"):
+        missing("gpu")
+
+
+def test_extras_match_pyproject() -> None:
+    """Every extra the check knows is declared in pyproject.toml (and `all` covers them)."""
+    declared = _optional_dependencies()
+    assert set(EXTRAS) <= set(declared)
+    assert declared["all"] == [f"turbo-toolkit[{','.join(EXTRAS)}]"]
+
+
+def _optional_dependencies() -> dict[str, list[str]]:
+    text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
+    return dict(tomllib.loads(text)["project"]["optional-dependencies"])
