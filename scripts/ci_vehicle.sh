@@ -20,7 +20,11 @@ trap 'rm -rf "$work"' EXIT
 venv=$work/venv
 "$py" -m venv "$venv"
 pip=("$venv/bin/python" -m pip install -qq --disable-pip-version-check -c "$repo/constraints.txt")
-"${pip[@]}" "$repo"
+# Install from a copy of the tracked and new files: a build/ folder left in the repo by an
+# earlier non-editable install would otherwise put stale modules in the venv.
+mkdir "$work/src"
+git ls-files -z --cached --others --exclude-standard | tar -c --null -T - | tar -x -C "$work/src"
+"${pip[@]}" "$work/src"
 echo "ci_vehicle: $("$venv/bin/python" -V), base install: $(du -sh "$venv" | cut -f1) in the venv; largest:"
 du -sh "$venv"/lib/python3.10/site-packages/* | sort -rh | head -n 5 | sed "s|$venv/lib/python3.10/site-packages/||"
 
@@ -42,12 +46,16 @@ fi
 "${pip[@]}" pytest hypothesis
 cd "$repo"
 mapfile -t files < <(grep -lE 'pytest\.mark\.vehicle' tests/test_*.py)
+options=()
 if [ "$bundle" = no ]; then
-    mapfile -t files < <(grep -LE '^(from|import) curves' "${files[@]}")
+    # Only the vehicle tests that need neither curves nor the shared fixtures (conftest.py
+    # reads the reference tables through the same import chain).
+    mapfile -t files < <(grep -LE '^(from|import) (curves|formats\.(tables|bundle|profile))' "${files[@]}")
+    options=(--noconftest)
 fi
 if [ "${#files[@]}" -eq 0 ]; then
     echo "ci_vehicle: no vehicle tests to run" >&2
     exit 1
 fi
 # The venv's pytest (not `python -m`), so the repo root is not on sys.path.
-"$venv/bin/pytest" -q -p no:cacheprovider -m vehicle "${files[@]}"
+"$venv/bin/pytest" -q -p no:cacheprovider "${options[@]}" -m vehicle "${files[@]}"
