@@ -23,7 +23,7 @@ pip=("$venv/bin/python" -m pip install -qq --disable-pip-version-check -c "$repo
 # Install from a copy of the tracked and new files: a build/ folder left in the repo by an
 # earlier non-editable install would otherwise put stale modules in the venv.
 mkdir "$work/src"
-git ls-files -z --cached --others --exclude-standard | tar -c --null -T - | tar -x -C "$work/src"
+git ls-files -z --cached --others --exclude-standard | tar -c --null --ignore-failed-read -T - 2>/dev/null | tar -x -C "$work/src"
 "${pip[@]}" "$work/src"
 echo "ci_vehicle: $("$venv/bin/python" -V), base install: $(du -sh "$venv" | cut -f1) in the venv; largest:"
 du -sh "$venv"/lib/python3.10/site-packages/* | sort -rh | head -n 5 | sed "s|$venv/lib/python3.10/site-packages/||"
