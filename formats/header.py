@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import platform
 import sys
-from datetime import UTC, datetime
+from datetime import datetime, timezone
 from functools import cache
 from importlib import metadata
 from typing import Any
@@ -54,7 +54,7 @@ def header(kind: str, schema_version: str) -> dict[str, Any]:
     return {
         "schema_version": schema_version,
         "kind": kind,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "toolkit": {"name": TOOLKIT, "version": toolkit_version()},
         "machine": machine(),
     }

@@ -13,7 +13,7 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta, timezone
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
@@ -271,7 +271,7 @@ def test_freeze_an_expired_timestamp(installed_site: Site, bundles: list[Path]) 
     site.publish(bundles[1])
 
     def expired(signed: Any) -> None:
-        signed.expires = datetime.now(UTC).replace(microsecond=0) - timedelta(minutes=1)
+        signed.expires = datetime.now(timezone.utc).replace(microsecond=0) - timedelta(minutes=1)
 
     _resign(site.metadata("timestamp.json"), expired, _signer(site, "timestamp"))
     _assert_refused(site, bundles[0], "ExpiredMetadata")
@@ -516,5 +516,5 @@ def test_init_takes_given_keys_and_thresholds(tmp_path: Path) -> None:
     assert (signed.roles["snapshot"].threshold, len(signed.roles["snapshot"].keyids)) == (2, 2)
     assert (tmp_path / "keys" / f"targets.{given.public_key.keyid}.pem").is_file()
     timestamp = Metadata.from_file(str(tmp_path / "repo" / "metadata" / "timestamp.json"))
-    left = timestamp.signed.expires - datetime.now(UTC)
+    left = timestamp.signed.expires - datetime.now(timezone.utc)
     assert timedelta(minutes=30) < left <= timedelta(hours=1)
