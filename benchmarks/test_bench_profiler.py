@@ -40,11 +40,12 @@ def test_harness_overhead_per_sample(benchmark):
 
 def test_stage_sharing_ratio_default_catalog(benchmark):
     from models.catalog import load_catalog
+    from models.tasks import frame_size
     from profiler.frames import builtin_frames
     from profiler.plan import build_plan
 
     catalog = load_catalog()
-    frames = builtin_frames({s.name: (s.width, s.height) for s in catalog.services.values()}, 1)
+    frames = builtin_frames({s.name: frame_size(s.declared) for s in catalog.services.values()}, 1)
     plan = benchmark(build_plan, catalog, catalog.select(), frames, "all")
     executed, naive = plan.executions(samples=500, warmup=10)
     ratio = naive / executed

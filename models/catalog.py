@@ -3,6 +3,10 @@ that expands to every (service, configuration) pair the toolkit profiles and com
 
 Configuration IDs are stable: `{model}-vehicle` for on-vehicle models and
 `{model}-{placement}-{codec}` for cloud ones (e.g. `ed4-input-jpeg50`).
+
+The catalog is generic: a model entry's keys besides `architecture` are checked by its model
+family, a service's keys besides `task` and `slo_ms` by its task family (see models.registry).
+Reading a catalog imports no torch.
 """
 
 from __future__ import annotations
@@ -15,20 +19,27 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, TypeGuard
+from typing import Any
 
-from models.efficientdet import NORMALIZATIONS
-from models.registry import UnknownModelError, get_model_config
+from models.registry import (
+    UnknownModelError,
+    get_model_config,
+    is_int,
+    list_task_families,
+    model_family,
+    task_family,
+)
 
 SCHEMA_VERSION = 1
 PLACEMENTS = ("image", "input")  # original image, or the preprocessed model input
 CODEC_FORMATS = ("raw", "png", "jpeg")
 #: What each table may hold; any other key is an error (a typo would otherwise be ignored).
 TOP_LEVEL_KEYS = ("schema_version", "models", "codecs", "tasks", "services")
-MODEL_KEYS = ("architecture", "input_size", "normalization", "num_classes")
+#: Model and service entries add the keys their model or task family declares.
+MODEL_KEYS = ("architecture",)
 CODEC_KEYS = ("format", "quality", "level")
-TASK_KEYS = ("slo_ms", "vehicle", "cloud", "placements", "codecs")
-SERVICE_KEYS = ("task", "width", "height", "slo_ms")
+TASK_KEYS = ("family", "slo_ms", "vehicle", "cloud", "placements", "codecs")
+SERVICE_KEYS = ("task", "slo_ms")
 #: Table keys appear in configuration IDs (`{model}-{placement}-{codec}`): no `-`.
 KEY_PATTERN = re.compile(r"^[a-z0-9_]+$")
 
@@ -39,25 +50,15 @@ class CatalogError(ValueError):
 
 @dataclass(frozen=True)
 class ModelRef:
-    """A catalog model: a short key bound to a registered architecture."""
+    """A catalog model: a short key bound to a registered architecture, with the entry's
+    family keys as written (`options`) and as `create_model(architecture, **overrides)` takes
+    them (None values keep the architecture's own)."""
 
     key: str
     architecture: str
-    input_size: int | None = None  # override of the architecture's own
-    normalization: str | None = None
-    num_classes: int | None = None  # the detection head's classes; None: the weights' own
-
-    @property
-    def overrides(self) -> dict[str, Any]:
-        """What `create_model(architecture, **overrides)` takes to build this model (None
-        values keep the architecture's own). An explicit `num_classes` is fixed: loaded
-        weights must have exactly that many classes."""
-        return {
-            "input_size": self.input_size,
-            "normalization": self.normalization,
-            "num_classes": self.num_classes,
-            "fixed_num_classes": True if self.num_classes is not None else None,
-        }
+    family: str
+    options: Mapping[str, Any]
+    overrides: Mapping[str, Any]
 
 
 @dataclass(frozen=True)
@@ -84,14 +85,15 @@ class Configuration:
 
 @dataclass(frozen=True)
 class Service:
-    """A task on one sensor stream, with its SLO and candidate configurations."""
+    """A task on one sensor stream, with its SLO and candidate configurations; `family` is the
+    task's family and `declared` what the service declares for it (a camera's frame size)."""
 
     name: str
     task: str
-    width: int
-    height: int
+    family: str
     slo_ms: float
     configurations: tuple[Configuration, ...]
+    declared: Mapping[str, Any]
 
 
 @dataclass(frozen=True)
@@ -159,7 +161,8 @@ def _table(doc: Mapping[str, Any], key: str, allowed: tuple[str, ...]) -> Mappin
             )
         if not isinstance(entry, Mapping):
             raise CatalogError(f"{what} must be a table ([{key}.{name}])")
-        _known_keys(what, entry, allowed)
+        if allowed:
+            _known_keys(what, entry, allowed)
     return value
 
 
@@ -167,11 +170,6 @@ def _known_keys(what: str, entry: Mapping[str, Any], allowed: tuple[str, ...]) -
     for field in entry:
         if field not in allowed:
             raise CatalogError(f"{what}: unknown key {field!r} (known: {', '.join(allowed)})")
-
-
-def _is_int(value: Any) -> TypeGuard[int]:
-    """An integer, and not a boolean (TOML's `true` is not a count)."""
-    return type(value) is int
 
 
 def _slo(where: str, value: Any) -> float:
@@ -182,16 +180,18 @@ def _slo(where: str, value: Any) -> float:
 
 def _parse(doc: Mapping[str, Any], path: str, sha256: str) -> Catalog:
     version = doc.get("schema_version")
-    if not _is_int(version) or version != SCHEMA_VERSION:
+    if not is_int(version) or version != SCHEMA_VERSION:
         raise CatalogError(f"schema_version {version!r} is not {SCHEMA_VERSION}")
     _known_keys("top level", doc, TOP_LEVEL_KEYS)
-    models = {k: _model(k, v) for k, v in _table(doc, "models", MODEL_KEYS).items()}
+    # Model and service keys depend on their family: checked entry by entry below.
+    models = {k: _model(k, v) for k, v in _table(doc, "models", ()).items()}
     codecs = {k: _codec(k, v) for k, v in _table(doc, "codecs", CODEC_KEYS).items()}
     task_table = _table(doc, "tasks", TASK_KEYS)
     tasks = {k: _task_configurations(k, v, models, codecs) for k, v in task_table.items()}
     slos = {k: _slo(f"task {k!r}", v.get("slo_ms", 150)) for k, v in task_table.items()}
+    families = {k: _task_family(k, v) for k, v in task_table.items()}
     services = {
-        k: _service(k, v, tasks, slos) for k, v in _table(doc, "services", SERVICE_KEYS).items()
+        k: _service(k, v, tasks, slos, families) for k, v in _table(doc, "services", ()).items()
     }
     return Catalog(path=path, sha256=sha256, models=models, codecs=codecs, services=services)
 
@@ -200,27 +200,17 @@ def _model(key: str, entry: Mapping[str, Any]) -> ModelRef:
     arch = entry.get("architecture")
     if not isinstance(arch, str):
         raise CatalogError(f"model {key!r} needs an architecture")
-    ref = ModelRef(
-        key=key,
-        architecture=arch,
-        input_size=entry.get("input_size"),
-        normalization=entry.get("normalization"),
-        num_classes=entry.get("num_classes"),
-    )
     try:
-        get_model_config(arch)
+        family = model_family(get_model_config(arch).family)
     except UnknownModelError:
         raise CatalogError(f"model {key!r} names unknown architecture {arch!r}") from None
-    if ref.normalization is not None and ref.normalization not in NORMALIZATIONS:
-        raise CatalogError(
-            f"model {key!r}: normalization {ref.normalization!r} is not one of "
-            f"{', '.join(NORMALIZATIONS)}"
-        )
-    if ref.input_size is not None and (not _is_int(ref.input_size) or ref.input_size < 32):
-        raise CatalogError(f"model {key!r}: input_size must be an integer >= 32")
-    if ref.num_classes is not None and (not _is_int(ref.num_classes) or ref.num_classes < 1):
-        raise CatalogError(f"model {key!r}: num_classes must be a positive integer")
-    return ref
+    _known_keys(f"model {key!r}", entry, (*MODEL_KEYS, *family.keys))
+    options = {k: v for k, v in entry.items() if k != "architecture"}
+    try:
+        overrides = family.overrides(options)
+    except ValueError as exc:
+        raise CatalogError(f"model {key!r}: {exc}") from None
+    return ModelRef(key, arch, family.name, options, overrides)
 
 
 def _codec(key: str, entry: Mapping[str, Any]) -> Codec:
@@ -230,10 +220,10 @@ def _codec(key: str, entry: Mapping[str, Any]) -> Codec:
             f"codec {key!r}: unknown format {fmt!r} (known: {', '.join(CODEC_FORMATS)})"
         )
     codec = Codec(key=key, format=fmt, quality=entry.get("quality"), level=entry.get("level"))
-    if fmt == "jpeg" and not (_is_int(codec.quality) and 1 <= codec.quality <= 100):
+    if fmt == "jpeg" and not (is_int(codec.quality) and 1 <= codec.quality <= 100):
         raise CatalogError(f"codec {key!r}: JPEG quality {codec.quality!r} is outside 1-100")
     if codec.level is not None and not (
-        fmt == "png" and _is_int(codec.level) and 0 <= codec.level <= 9
+        fmt == "png" and is_int(codec.level) and 0 <= codec.level <= 9
     ):
         raise CatalogError(f"codec {key!r}: level {codec.level!r} needs format png and 0-9")
     return codec
@@ -278,19 +268,35 @@ def _task_configurations(
     return tuple(configs)
 
 
+def _task_family(task: str, entry: Mapping[str, Any]) -> str:
+    """The task's family: its `family` key, else its own name."""
+    family = entry.get("family", task)
+    if not isinstance(family, str) or task_family(family) is None:
+        raise CatalogError(
+            f"task {task!r}: unknown task family {family!r} "
+            f"(known: {', '.join(list_task_families())}; set family = ...)"
+        )
+    return family
+
+
 def _service(
     name: str,
     entry: Mapping[str, Any],
     tasks: Mapping[str, tuple[Configuration, ...]],
     slos: Mapping[str, float],
+    families: Mapping[str, str],
 ) -> Service:
     task = str(entry.get("task"))
     if task not in tasks:
         raise CatalogError(f"service {name!r}: unknown task {task!r}")
-    width, height = entry.get("width"), entry.get("height")
-    if not (_is_int(width) and _is_int(height) and width > 0 and height > 0):
-        raise CatalogError(f"service {name!r} needs positive integer width and height")
+    family = task_family(families[task])
+    assert family is not None  # checked with the task
+    _known_keys(f"service {name!r}", entry, (*SERVICE_KEYS, *family.keys))
+    try:
+        declared = family.declared(entry)
+    except ValueError as exc:
+        raise CatalogError(f"service {name!r}: {exc}") from None
     slo = _slo(f"service {name!r}", entry.get("slo_ms", slos[task]))
     if slo <= 0:
         raise CatalogError(f"service {name!r}: SLO must be positive")
-    return Service(name, task, width, height, slo, tasks[task])
+    return Service(name, task, family.name, slo, tasks[task], declared)

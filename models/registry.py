@@ -1,15 +1,19 @@
-"""One registry of model families and variants, as timm's `create_model` / `list_models`.
+"""One registry of model families, variants and task families, as timm's `create_model` /
+`list_models`.
 
 Each family module registers its variants as data (a config object plus the family's builder);
-everything else in the toolkit builds models by name through `create_model`.
+everything else in the toolkit builds models by name through `create_model`. A model family
+also says which keys a catalog's `[models.X]` entry may add (and how they become overrides), and
+a task family says what each of its `[services.X]` declares (frame sizes, scene limits): the
+catalog stays generic. Registering must stay light (no torch): builders import what they need.
 """
 
 from __future__ import annotations
 
 import fnmatch
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeGuard
 
 
 class ModelConfig(Protocol):
@@ -30,7 +34,30 @@ class ModelEntry:
     builder: Callable[..., Any]
 
 
+@dataclass(frozen=True)
+class ModelFamily:
+    """What the catalog asks of a model family: the keys a `[models.X]` entry may hold besides
+    `architecture`, and `overrides`, which checks them (ValueError with a one-line reason) and
+    returns what `create_model(architecture, **overrides)` takes."""
+
+    name: str
+    keys: tuple[str, ...]
+    overrides: Callable[[Mapping[str, Any]], dict[str, Any]]
+
+
+@dataclass(frozen=True)
+class TaskFamily:
+    """What every service of a task declares: `keys`, checked by `declared` (ValueError with a
+    one-line reason), which returns the declared values (a camera's frame size, say)."""
+
+    name: str
+    keys: tuple[str, ...]
+    declared: Callable[[Mapping[str, Any]], dict[str, Any]]
+
+
 _REGISTRY: dict[str, ModelEntry] = {}
+_FAMILIES: dict[str, ModelFamily] = {}
+_TASKS: dict[str, TaskFamily] = {}
 
 
 class UnknownModelError(KeyError):
@@ -40,11 +67,44 @@ class UnknownModelError(KeyError):
         return str(self.args[0])
 
 
+def is_int(value: Any) -> TypeGuard[int]:
+    """An integer, and not a boolean (TOML's `true` is not a count): for catalog checks."""
+    return type(value) is int
+
+
 def register_model(config: ModelConfig, builder: Callable[..., Any]) -> None:
     """Register one variant; a name may be registered once."""
     if config.name in _REGISTRY:
         raise ValueError(f"model {config.name!r} is already registered")
     _REGISTRY[config.name] = ModelEntry(config=config, builder=builder)
+
+
+def register_family(family: ModelFamily) -> None:
+    """Register a model family's catalog keys; without one a model entry holds only its
+    architecture."""
+    if family.name in _FAMILIES:
+        raise ValueError(f"model family {family.name!r} is already registered")
+    _FAMILIES[family.name] = family
+
+
+def register_task(task: TaskFamily) -> None:
+    """Register what the services of a task family declare."""
+    if task.name in _TASKS:
+        raise ValueError(f"task family {task.name!r} is already registered")
+    _TASKS[task.name] = task
+
+
+def model_family(name: str) -> ModelFamily:
+    """The family's catalog keys (none, for a family that registered no `ModelFamily`)."""
+    return _FAMILIES.get(name) or ModelFamily(name, (), lambda _: {})
+
+
+def task_family(name: str) -> TaskFamily | None:
+    return _TASKS.get(name)
+
+
+def list_task_families() -> list[str]:
+    return sorted(_TASKS)
 
 
 def list_models(pattern: str = "*") -> list[str]:

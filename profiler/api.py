@@ -15,12 +15,14 @@ from typing import Any
 import torch
 
 from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
-from models.checkpoints import CheckpointError, CheckpointInfo
-from models.efficientdet import load_checkpoint
+from models.efficientdet.checkpoints import CheckpointError, CheckpointInfo
+from models.efficientdet.detector import load_checkpoint
+from models.tasks import frame_size
+from pipelines.detection import model_config
 from profiler import storage
 from profiler.device import DeviceError, DeviceInfo, resolve_device
 from profiler.frames import FrameError, FrameSet, resolve_frames
-from profiler.plan import Plan, build_plan, configuration_record, model_config
+from profiler.plan import Plan, build_plan, configuration_record
 from profiler.runner import ProfileRun, ResumeError, RunSettings, run_plan
 from profiler.stats import P99_MIN_SAMPLES
 
@@ -111,7 +113,7 @@ class ProfileRequest:
         bad. Nothing is measured or written."""
         try:
             device = resolve_device(self.device)
-            services = {s.name: (s.width, s.height) for s, _ in self.pairs}
+            services = {s.name: frame_size(s.declared) for s, _ in self.pairs}
             frame_sets = resolve_frames(
                 self.frames,
                 services,

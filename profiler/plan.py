@@ -1,7 +1,9 @@
 """From (service, configuration) pairs to the distinct stages that must be measured.
 
-Every configuration is a chain of stages placed on a side; stages are keyed by what they
-compute, so a plan measures each once and shares it, and can say how much that saves.
+Every configuration's chain is its pipeline (`pipelines.pipeline`); steps are keyed by what
+they compute, so a plan measures each once and shares it, and can say how much that saves.
+A stage's untimed input for a frame source is the output of the shortest chain prefix that
+leads to it there (for inference: the preprocessed frame, whatever codec a chain uses).
 """
 
 from __future__ import annotations
@@ -10,38 +12,35 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from models.catalog import Catalog, Codec, Configuration, ModelRef, Service
-from models.checkpoints import CheckpointInfo
-from models.registry import get_model_config
+from models.catalog import Catalog, Configuration, Service
+from pipelines import Options, Pipeline, StageSpec, Step, pipeline
 from profiler.frames import FrameSet
-from profiler.preprocess import ResizePad
-from profiler.stages import StageSpec, codec_spec, infer_spec, preprocess_spec
 
 ROLES = ("vehicle", "cloud", "all")
 _OP_ORDER = {"preprocess": 0, "encode": 1, "decode": 2, "infer": 3}
 
-
-@dataclass(frozen=True)
-class StageJob:
-    """A spec plus what it takes to build the runnable stage."""
-
-    spec: StageSpec
-    source: str | None = None
-    resize: ResizePad | None = None
-    codec: Codec | None = None
-    model: ModelRef | None = None
-    weights: CheckpointInfo | None = None  # infer: the checkpoint read for it; None: random
+Inputs = tuple[tuple[str, tuple[Step, ...]], ...]
+"""Per frame source a stage (or payload) runs on: the steps that make its input from a frame."""
 
 
 @dataclass(frozen=True)
 class Chain:
-    """One (service, configuration): its stages in order with their sides, and its payload."""
+    """One (service, configuration): its pipeline on one frame source."""
 
     service: Service
     config: Configuration
     source: str
-    stages: tuple[tuple[str, str], ...]
-    payload: str | None
+    pipeline: Pipeline
+
+    @property
+    def stages(self) -> tuple[tuple[str, str], ...]:
+        """(stage id, side) of each step, in order."""
+        return tuple((s.spec.id, s.side) for s in self.pipeline.steps)
+
+    @property
+    def payload(self) -> str | None:
+        payload = self.pipeline.payload
+        return payload.spec.id if payload is not None else None
 
     def to_dict(self) -> dict[str, object]:
         return {
@@ -68,10 +67,13 @@ def configuration_record(service: Service, config: Configuration) -> dict[str, o
 @dataclass(frozen=True)
 class Plan:
     chains: tuple[Chain, ...]
-    jobs: Mapping[str, StageJob]  # every stage or payload any chain names
+    specs: Mapping[str, StageSpec]  # every stage or payload any chain names
+    steps: Mapping[str, Step]  # every stage any chain names
+    inputs: Mapping[str, Inputs]  # per stage or payload: what makes its input, per source
     measured: tuple[str, ...]  # stage ids to time in this role, in run order
     payloads: tuple[str, ...]
     role: str
+    weights: Mapping[str, Any]  # model key -> checkpoint read for it
 
     def executions(self, samples: int, warmup: int) -> tuple[int, int]:
         """(executed, naive) as planned: every measured stage running samples + warm-up."""
@@ -90,14 +92,10 @@ def _sides(role: str) -> tuple[str, ...]:
     return ("vehicle", "cloud") if role == "all" else (role,)
 
 
-def model_config(model: ModelRef) -> Any:
-    """The registered config of a catalog model, with the catalog's overrides."""
-    return get_model_config(model.architecture, **model.overrides)
-
-
-def resize_for(model: ModelRef, implementation: str) -> ResizePad:
-    cfg = model_config(model)
-    return ResizePad(cfg.input_size, cfg.fill_color, cfg.interpolation, implementation)
+def _shortest(prefixes: dict[str, tuple[Step, ...]], source: str, prefix: tuple[Step, ...]) -> None:
+    known = prefixes.get(source)
+    if known is None or len(prefix) < len(known):
+        prefixes[source] = prefix
 
 
 def build_plan(
@@ -107,67 +105,47 @@ def build_plan(
     role: str,
     *,
     implementation: str = "cv2",
-    weights: Mapping[str, CheckpointInfo] | None = None,
+    weights: Mapping[str, Any] | None = None,
 ) -> Plan:
     """The chains of `pairs` and the distinct stages the role must time; `weights` are the
     checkpoints read for model keys (the others get random weights)."""
     if role not in ROLES:
         raise ValueError(f"unknown role {role!r} (use {', '.join(ROLES)})")
-    weights = weights or {}
-    jobs: dict[str, StageJob] = {}
+    options = Options(implementation, dict(weights or {}))
+    specs: dict[str, StageSpec] = {}
+    steps: dict[str, Step] = {}
+    inputs: dict[str, dict[str, tuple[Step, ...]]] = {}
 
-    def add(job: StageJob) -> str:
-        known = jobs.setdefault(job.spec.id, job)
-        if known != job:
-            raise ValueError(f"two different stages share the id {job.spec.id}")
-        return job.spec.id
+    def add(spec: StageSpec) -> None:
+        if specs.setdefault(spec.id, spec) != spec:
+            raise ValueError(f"two different stages share the id {spec.id}")
 
     chains = []
     for service, config in pairs:
         source = frame_sets[service.name].name
-        model = catalog.models[config.model]
-        resize = resize_for(model, implementation)
-        size = resize.size
-        pre = add(StageJob(preprocess_spec(source, resize), source=source, resize=resize))
-        info = weights.get(model.key)
-        # The class count the model is built with: the catalog's, else the weights' own.
-        classes = info.num_classes if info is not None else model_config(model).num_classes
-        infer = add(
-            StageJob(
-                infer_spec(
-                    model.key,
-                    model.architecture,
-                    size,
-                    classes,
-                    info.sha256 if info is not None else "random",
-                ),
-                model=model,
-                resize=resize,
-                weights=info,
-            )
-        )
-        if config.side == "vehicle":
-            stages = ((pre, "vehicle"), (infer, "vehicle"))
-            chains.append(Chain(service, config, source, stages, None))
-            continue
-        codec = catalog.codecs[str(config.codec)]
-        target = resize if config.placement == "input" else None
-
-        def coded(
-            op: str, src: str = source, c: Codec = codec, t: ResizePad | None = target
-        ) -> str:
-            return add(StageJob(codec_spec(op, src, c, t), source=src, resize=t, codec=c))
-
-        payload = coded("payload")
-        head = ((pre, "vehicle"),) if target is not None else ()
-        transfer = () if codec.format == "raw" else ((coded("encode"), "vehicle"),)
-        receive = () if codec.format == "raw" else ((coded("decode"), "cloud"),)
-        tail = ((pre, "cloud"),) if target is None else ()
-        stages = (*head, *transfer, *receive, *tail, (infer, "cloud"))
-        chains.append(Chain(service, config, source, stages, payload))
+        pipe = pipeline(catalog, service, config, source, options)
+        chains.append(Chain(service, config, source, pipe))
+        for k, step in enumerate(pipe.steps):
+            add(step.spec)
+            steps.setdefault(step.spec.id, step)
+            _shortest(inputs.setdefault(step.spec.id, {}), source, pipe.steps[:k])
+        if pipe.payload is not None:
+            add(pipe.payload.spec)
+            prefix = pipe.steps[: pipe.payload.after]
+            _shortest(inputs.setdefault(pipe.payload.spec.id, {}), source, prefix)
 
     sides = _sides(role)
     timed = {s for ch in chains for s, side in ch.stages if side in sides}
-    measured = tuple(sorted(timed, key=lambda s: (_OP_ORDER[jobs[s].spec.op], s)))
+    measured = tuple(sorted(timed, key=lambda s: (_OP_ORDER.get(specs[s].op, 9), s)))
     payloads = tuple(sorted({ch.payload for ch in chains if ch.payload is not None}))
-    return Plan(tuple(chains), jobs, measured, payloads, role)
+    used = {ch.config.model for ch in chains}
+    return Plan(
+        chains=tuple(chains),
+        specs=specs,
+        steps=steps,
+        inputs={sid: tuple(per.items()) for sid, per in inputs.items()},
+        measured=measured,
+        payloads=payloads,
+        role=role,
+        weights={k: v for k, v in options.weights.items() if k in used},
+    )

@@ -25,15 +25,14 @@ import torch
 from tqdm import tqdm
 
 from models.catalog import Catalog
-from models.checkpoints import CheckpointError
-from models.registry import create_model
+from models.efficientdet.detector import INPUT_DTYPE, INPUT_MEMORY_FORMAT
+from pipelines import Op, StageSpec, size_bits
 from profiler import storage
 from profiler.device import DeviceInfo, environment
 from profiler.frames import FrameSet, frames_digest
 from profiler.harness import TIMER, Measurement, Stage, measure
-from profiler.inference import INPUT_DTYPE, INPUT_MEMORY_FORMAT, InferStage
-from profiler.plan import Plan, StageJob
-from profiler.stages import DecodeStage, EncodeStage, PreprocessStage, Workspace
+from profiler.plan import Plan
+from profiler.stages import StepStage, Workspace
 from profiler.stats import NOISY_IQR_RATIO, P99_MIN_SAMPLES, PERCENTILE_METHOD, summarize
 
 P99_UPPER_CONFIDENCE = 0.95
@@ -68,37 +67,18 @@ FrameLabels = list[tuple[str, int]]
 """Per frame number a stage cycles over: (frame source, index of the frame in that source)."""
 
 
-def _frame_labels(job: StageJob, ws: Workspace) -> FrameLabels:
-    """Inference runs on the preprocessed frames of every source, laid end to end."""
-    if job.spec.op == "infer":
-        return [(s, i) for s, fs in ws.sources.items() for i in range(fs.n_frames)]
-    assert job.source is not None
-    return [(job.source, i) for i in range(ws.sources[job.source].n_frames)]
-
-
-def _build(job: StageJob, ws: Workspace, device: DeviceInfo) -> tuple[Stage, FrameLabels]:
-    """The runnable stage and the frames it cycles over (its frame numbers index them)."""
-    op = job.spec.op
-    labels = _frame_labels(job, ws)
-    if op == "infer":
-        assert job.model is not None and job.resize is not None
-        detector = create_model(
-            job.model.architecture,
-            checkpoint=job.weights.path if job.weights is not None else None,
-            **job.model.overrides,
-        )
-        loaded = detector.checkpoint
-        if job.weights is not None and (loaded is None or loaded.sha256 != job.weights.sha256):
-            raise CheckpointError(f"checkpoint {job.weights.path} changed while the run went on")
-        inputs = [(s, job.resize, i) for s, i in labels]
-        return InferStage(ws, detector, torch.device(device.torch_device), inputs), labels
-    assert job.source is not None
-    if op == "preprocess":
-        assert job.resize is not None
-        return PreprocessStage(ws, job.source, job.resize), labels
-    assert job.codec is not None
-    cls = EncodeStage if op == "encode" else DecodeStage
-    return cls(ws, job.source, job.codec, job.resize), labels
+def _build(
+    sid: str, plan: Plan, ws: Workspace, device: DeviceInfo
+) -> tuple[Stage, FrameLabels, Op]:
+    """The runnable stage of a step, the frames it cycles over (its frame numbers index them;
+    a step on several sources, as inference, runs on their frames laid end to end) and its op."""
+    op = plan.steps[sid].make(device.torch_device)
+    inputs = [
+        (source, i, prefix)
+        for source, prefix in plan.inputs[sid]
+        for i in range(ws.sources[source].n_frames)
+    ]
+    return StepStage(ws, op.run, inputs), [(s, i) for s, i, _ in inputs], op
 
 
 def _fingerprint(plan: Plan, settings: RunSettings, device: DeviceInfo, frames_sha: str) -> str:
@@ -106,16 +86,12 @@ def _fingerprint(plan: Plan, settings: RunSettings, device: DeviceInfo, frames_s
     parameters include each inference stage's weights (their SHA-256) and class count."""
     blob = json.dumps(
         {
-            "measured": [plan.jobs[s].spec.params_json + s for s in plan.measured],
+            "measured": [plan.specs[s].params_json + s for s in plan.measured],
             "samples": settings.samples,
             "warmup": settings.warmup,
             "device": device.to_dict(),
             "frames": frames_sha,
-            "checkpoints": {
-                job.model.key: job.weights.sha256
-                for job in plan.jobs.values()
-                if job.model is not None and job.weights is not None
-            },
+            "checkpoints": {key: info.sha256 for key, info in plan.weights.items()},
             "threads": torch.get_num_threads(),
             "opencv_threads": cv2.getNumThreads(),
         },
@@ -204,14 +180,14 @@ def _progress(total: int, enabled: bool) -> Iterator[tqdm]:
         bar.close()
 
 
-def _stage_row(job: StageJob, m: Measurement, device: str) -> dict[str, Any]:
+def _stage_row(spec: StageSpec, m: Measurement, device: str) -> dict[str, Any]:
     assert m.n > 0, m.stage_id  # a stage with no samples (cut in its warm-up) has no row
     s = summarize(m.times_ns, unit="ns", confidence=P99_UPPER_CONFIDENCE).to("ms")
     row: dict[str, Any] = {
         "stage_id": m.stage_id,
-        "op": job.spec.op,
-        "source": job.spec.source,
-        "params": job.spec.params_json,
+        "op": spec.op,
+        "source": spec.source,
+        "params": spec.params_json,
         "device": device,
         "requested": m.requested,
         "warmup": m.warmup,
@@ -223,16 +199,18 @@ def _stage_row(job: StageJob, m: Measurement, device: str) -> dict[str, Any]:
     return row
 
 
-def _payload(job: StageJob, ws: Workspace) -> tuple[dict[str, Any], list[int]]:
-    assert job.source is not None and job.codec is not None
-    n = ws.sources[job.source].n_frames
-    bits = [ws.payload_bits(job.source, job.codec, job.resize, i) for i in range(n)]
+def _payload(pid: str, plan: Plan, ws: Workspace) -> tuple[dict[str, Any], list[int]]:
+    """Bits that cross the network per frame: the vehicle steps' output."""
+    ((source, prefix),) = plan.inputs[pid]
+    n = ws.sources[source].n_frames
+    bits = [size_bits(ws.output(source, i, prefix)) for i in range(n)]
     s = summarize(bits)
+    spec = plan.specs[pid]
     row: dict[str, Any] = {
-        "stage_id": job.spec.id,
-        "op": "payload",
-        "source": job.source,
-        "params": job.spec.params_json,
+        "stage_id": pid,
+        "op": spec.op,
+        "source": source,
+        "params": spec.params_json,
         "requested": n,
         "n": n,
         "warmup": 0,
@@ -248,12 +226,13 @@ def _payload(job: StageJob, ws: Workspace) -> tuple[dict[str, Any], list[int]]:
 def _preprocess_meta(
     plan: Plan, sources: Mapping[str, FrameSet], implementation: str
 ) -> dict[str, Any]:
-    """The implementation and, per preprocess stage, the library filter it applies."""
+    """The implementation and, per stage that describes itself (preprocessing: the library
+    filter it applies), what it says for its source's frames."""
     filters = {}
-    for sid, job in plan.jobs.items():
-        if job.spec.op == "preprocess" and job.resize is not None and job.source is not None:
-            h, w = sources[job.source].frames[0].shape[:2]
-            filters[sid] = job.resize.library_interpolation(h, w)
+    for sid, step in plan.steps.items():
+        if step.describe is not None and step.spec.source is not None:
+            h, w = sources[step.spec.source].frames[0].shape[:2]
+            filters[sid] = step.describe(h, w)
     return {"implementation": implementation, "filters": filters}
 
 
@@ -265,19 +244,6 @@ class _RunState:
     weights: dict[str, dict[str, Any]] = field(default_factory=dict)  # loaded checkpoints
     stopped: str | None = None
     partial: _Done | None = None  # the stage a budget cut short in its timed runs
-
-
-def _weights_meta(stage: Stage) -> dict[str, Any] | None:
-    if not isinstance(stage, InferStage) or stage.detector.checkpoint is None:
-        return None
-    info = stage.detector.checkpoint
-    return {
-        "path": info.path,
-        "sha256": info.sha256,
-        "format": info.format,
-        "num_classes": info.num_classes,
-        "normalization": stage.detector.config.normalization,
-    }
 
 
 def _measure_all(
@@ -301,11 +267,10 @@ def _measure_all(
                 state.stopped = "budget"
                 return
             bar.set_description(sid)
-            job = plan.jobs[sid]
-            stage, labels = _build(job, ws, device)
-            weights = _weights_meta(stage)
-            if weights is not None and job.model is not None:
-                state.weights[job.model.key] = weights
+            stage, labels, op = _build(sid, plan, ws, device)
+            if op.weights is not None:
+                key, record = op.weights
+                state.weights[key] = dict(record)
             m = measure(
                 sid,
                 stage,
@@ -316,7 +281,7 @@ def _measure_all(
                 deadline_ns=deadline,
                 progress=bar.update,
             )
-            del stage
+            del stage, op
             if device.is_cuda:
                 torch.cuda.empty_cache()
             if not m.complete:
@@ -334,12 +299,12 @@ def _payloads(plan: Plan, ws: Workspace) -> tuple[list[dict[str, Any]], pa.Table
     rows = []
     cols: dict[str, list[Any]] = {name: [] for name in storage.SAMPLE_SCHEMA.names}
     for pid in plan.payloads:
-        row, bits = _payload(plan.jobs[pid], ws)
+        row, bits = _payload(pid, plan, ws)
         rows.append(row)
         n = len(bits)
         cols["stage_id"] += [pid] * n
         cols["index"] += list(range(n))
-        cols["source"] += [plan.jobs[pid].source] * n
+        cols["source"] += [row["source"]] * n
         cols["frame"] += list(range(n))
         cols["time_ns"] += [None] * n
         cols["bits"] += bits
@@ -427,12 +392,12 @@ def run_plan(
     cut = {state.partial.m.stage_id: state.partial} if state.partial is not None else {}
     measured = [d for s in plan.measured if (d := state.done.get(s) or cut.get(s)) is not None]
     payload_rows, payload_samples = _payloads(plan, ws)
-    # Only inference runs on the accelerator; image work runs on the host's CPU.
+    # Only model steps run on the accelerator; image work runs on the host's CPU.
     rows = [
         _stage_row(
-            plan.jobs[d.m.stage_id],
+            plan.specs[d.m.stage_id],
             d.m,
-            device.torch_device if plan.jobs[d.m.stage_id].spec.op == "infer" else "cpu",
+            device.torch_device if plan.steps[d.m.stage_id].accelerated else "cpu",
         )
         for d in measured
     ]

@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 
 from models.catalog import load_catalog
+from models.tasks import frame_size
 from profiler.frames import builtin_frames
 from profiler.storage import atomic_output
 
@@ -23,7 +24,7 @@ def main() -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("--frames-per-set", type=int, default=4)
     args = parser.parse_args()
-    services = {s.name: (s.width, s.height) for s in load_catalog().services.values()}
+    services = {s.name: frame_size(s.declared) for s in load_catalog().services.values()}
     sets = builtin_frames(services, args.frames_per_set)
     for frame_set in {id(fs): fs for fs in sets.values()}.values():
         for i, frame in enumerate(frame_set.frames):

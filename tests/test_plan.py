@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from models.catalog import load_catalog
-from models.checkpoints import CheckpointInfo
+from models.tasks import frame_size
+from models.efficientdet.checkpoints import CheckpointInfo
 from profiler.frames import builtin_frames
 from profiler.plan import build_plan
 
@@ -20,7 +21,7 @@ TINY = Path(__file__).parent / "data" / "tiny_catalog.toml"
 def default_plan_inputs():
     catalog = load_catalog()
     pairs = catalog.select()
-    frames = builtin_frames({s.name: (s.width, s.height) for s in catalog.services.values()}, 1)
+    frames = builtin_frames({s.name: frame_size(s.declared) for s in catalog.services.values()}, 1)
     return catalog, pairs, frames
 
 
@@ -104,7 +105,7 @@ def test_tiny_catalog_input_sizes_follow_overrides():
 def test_infer_params_name_the_class_count_and_the_weights_by_content(default_plan_inputs):
     catalog, pairs, frames = default_plan_inputs
     plan = build_plan(catalog, pairs, frames, "cloud")
-    params = json.loads(plan.jobs["infer/ed4"].spec.params_json)
+    params = json.loads(plan.specs["infer/ed4"].params_json)
     assert params == {
         "architecture": "tf_efficientdet_d4",
         "input_size": 1024,
@@ -113,19 +114,18 @@ def test_infer_params_name_the_class_count_and_the_weights_by_content(default_pl
     }
     info = CheckpointInfo("/any/where/ed4.ckpt", "ab" * 32, "lightning", 5, None, "mean-as-std")
     plan = build_plan(catalog, pairs, frames, "cloud", weights={"ed4": info})
-    assert json.loads(plan.jobs["infer/ed4"].spec.params_json)["weights"] == "ab" * 32
-    assert plan.jobs["infer/ed4"].weights == info
-    assert plan.jobs["infer/ed2"].weights is None
+    assert json.loads(plan.specs["infer/ed4"].params_json)["weights"] == "ab" * 32
+    assert plan.weights == {"ed4": info}
 
 
 def test_without_a_catalog_class_count_the_weights_decide():
     catalog = load_catalog(TINY)
     frames = builtin_frames({"front": (320, 240), "side": (320, 160)}, 1)
     plan = build_plan(catalog, catalog.select(), frames, "all")
-    assert json.loads(plan.jobs["infer/c0"].spec.params_json)["num_classes"] == 90
+    assert json.loads(plan.specs["infer/c0"].params_json)["num_classes"] == 90
     info = CheckpointInfo("c0.pth", "cd" * 32, "effdet-state-dict", 7, None, None)
     plan = build_plan(catalog, catalog.select(), frames, "all", weights={"c0": info})
-    assert json.loads(plan.jobs["infer/c0"].spec.params_json)["num_classes"] == 7
+    assert json.loads(plan.specs["infer/c0"].params_json)["num_classes"] == 7
 
 
 def test_executions_of_what_was_measured():

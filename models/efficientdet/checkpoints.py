@@ -1,4 +1,4 @@
-"""Reading detector checkpoints: effdet `.pth` state dicts and the TURBO authors' Lightning
+"""Reading EfficientDet checkpoints: effdet `.pth` state dicts and the TURBO authors' Lightning
 `.ckpt` files, never unpickling arbitrary objects (`weights_only=True`)."""
 
 from __future__ import annotations
@@ -7,9 +7,10 @@ import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
+if TYPE_CHECKING:
+    import torch
 
 #: The authors' Lightning module holds `self.model = DetBenchTrain(EfficientDet(config))`.
 LIGHTNING_NET_PREFIX = "model.model."
@@ -59,6 +60,8 @@ def _strip(state: dict[str, Any], prefix: str) -> dict[str, Any]:
 
 def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo]:
     """The EfficientDet state dict inside `path` and what kind of file it was."""
+    import torch  # here, so that CheckpointInfo and CheckpointError stay light
+
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:

@@ -1,69 +1,67 @@
-"""EfficientDet detectors (effdet), registered by their effdet names.
-
-A variant's shape comes from effdet's own config; what the profiler needs to reproduce the
-evaluation transform (input size, mean/std, fill colour, interpolation) is data here, and a
-checkpoint can change it (class count, the normalisation it was trained with).
-"""
+"""Building EfficientDets (effdet's network and predict bench) and `predict`, the one way a
+uint8 image batch becomes detections; inference stages only adapt it (device copy, sync)."""
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+
+import numpy as np
+import numpy.typing as npt
 
 warnings.filterwarnings("ignore", "`torch.jit.script` is deprecated", FutureWarning)
 import effdet  # noqa: E402  (after the filter: effdet scripts functions at import)
 import torch  # noqa: E402
-from effdet.config.model_config import efficientdet_model_param_dict  # noqa: E402
 
-from models.checkpoints import CheckpointError, CheckpointInfo, read_checkpoint  # noqa: E402
-from models.registry import register_model  # noqa: E402
+from models.efficientdet import DetectorConfig, check_normalization  # noqa: E402
+from models.efficientdet.checkpoints import (  # noqa: E402
+    CheckpointError,
+    CheckpointInfo,
+    read_checkpoint,
+)
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-#: How a checkpoint expects its uint8 input to be normalised. The TURBO authors' training code
-#: divided by the mean where the standard deviation belongs; their checkpoints expect that.
-NORMALIZATIONS = ("imagenet", "mean-as-std")
-
-
-@dataclass(frozen=True)
-class DetectorConfig:
-    """An EfficientDet variant as the profiler sees it."""
-
-    name: str
-    input_size: int
-    num_classes: int = 90  # effdet's COCO head
-    #: False: loaded weights bring their own class count; True: `num_classes` was chosen (a
-    #: catalog's `num_classes`) and loaded weights must have exactly that many classes.
-    fixed_num_classes: bool = False
-    mean: tuple[float, float, float] = IMAGENET_MEAN
-    std: tuple[float, float, float] = IMAGENET_STD
-    interpolation: str = "bilinear"
-    #: None: what the checkpoint says, else "imagenet". Resolved when the model is built.
-    normalization: str | None = None
-    family: str = "efficientdet"
-
-    @property
-    def fill_color(self) -> tuple[int, int, int]:
-        """effdet's `fill_color='mean'`: the mean colour in uint8."""
-        r, g, b = (round(255 * m) for m in self.mean)
-        return (r, g, b)
-
-    @property
-    def norm_std(self) -> tuple[float, float, float]:
-        """The divisor actually applied, per `normalization`."""
-        return self.mean if self.normalization == "mean-as-std" else self.std
+#: What the network is handed: float32 NCHW in torch's default (contiguous) memory format.
+#: A permuted HWC array keeps HWC strides, i.e. channels_last, which changes which kernels
+#: cuDNN picks; the copy to NCHW is made on the device, on the uint8 tensor, before
+#: normalisation.
+INPUT_DTYPE = torch.float32
+INPUT_MEMORY_FORMAT = "contiguous (NCHW)"
 
 
 @dataclass
 class Detector:
-    """A built detector: effdet's predict bench (network + anchors, decoding and NMS)."""
+    """A built detector: effdet's predict bench (network + anchors, decoding and NMS) and the
+    normalisation it expects, as uint8-scale tensors on the bench's device."""
 
     bench: torch.nn.Module
     config: DetectorConfig
     checkpoint: CheckpointInfo | None
+    mean: torch.Tensor = field(init=False)
+    std: torch.Tensor = field(init=False)
+
+    def __post_init__(self) -> None:
+        shape = (1, 3, 1, 1)
+        self.mean = torch.tensor([255 * m for m in self.config.mean]).view(shape)
+        self.std = torch.tensor([255 * s for s in self.config.norm_std]).view(shape)
+
+    def to(self, device: torch.device) -> Detector:
+        """Move the bench and the normalisation to `device` (in place)."""
+        self.bench.to(device).eval()
+        self.mean, self.std = self.mean.to(device), self.std.to(device)
+        return self
+
+
+def predict(detector: Detector, images: npt.NDArray[np.uint8] | torch.Tensor) -> torch.Tensor:
+    """Detections of uint8 RGB images (HWC, or NHWC for a batch) already on the detector's
+    device: (N, 100, 6) rows of [x1, y1, x2, y2, score, class] in model-input pixels."""
+    with torch.inference_mode():
+        t = torch.as_tensor(images)
+        t = t.unsqueeze(0) if t.ndim == 3 else t
+        t = t.permute(0, 3, 1, 2).contiguous()
+        t = t.to(INPUT_DTYPE).sub_(detector.mean).div_(detector.std)
+        out: torch.Tensor = detector.bench(t)
+        return out
 
 
 def _net(config: DetectorConfig) -> torch.nn.Module:
@@ -75,11 +73,10 @@ def _net(config: DetectorConfig) -> torch.nn.Module:
 
 def _resolve_normalization(config: DetectorConfig, info: CheckpointInfo | None) -> DetectorConfig:
     normalization = config.normalization or (info and info.normalization) or "imagenet"
-    if normalization not in NORMALIZATIONS:
-        raise CheckpointError(
-            f"model {config.name}: normalization {normalization!r} is not one of "
-            f"{', '.join(NORMALIZATIONS)}"
-        )
+    try:
+        check_normalization(normalization)
+    except ValueError as exc:
+        raise CheckpointError(f"model {config.name}: {exc}") from None
     return replace(config, normalization=normalization)
 
 
@@ -130,12 +127,3 @@ def build_detector(config: DetectorConfig, *, checkpoint: str | None = None) -> 
         net, config, info = load_checkpoint(config, checkpoint)
     bench = effdet.DetBenchPredict(net).eval()
     return Detector(bench=bench, config=config, checkpoint=info)
-
-
-def _register_all() -> None:
-    for name, params in efficientdet_model_param_dict.items():
-        size: Any = params.get("image_size", (512, 512))
-        register_model(DetectorConfig(name=name, input_size=int(size[0])), build_detector)
-
-
-_register_all()
