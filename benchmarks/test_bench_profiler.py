@@ -58,8 +58,8 @@ def test_preprocess_cv2_against_pil(benchmark):
     """Why cv2 is the default: the same transform (tests check faithfulness), several x faster."""
     import time
 
+    from pipelines.preprocess import ResizePad
     from profiler.frames import builtin_frames
-    from profiler.preprocess import ResizePad
 
     frame = builtin_frames({"front": (1920, 1280)}, 1)["front"].frames[0]
     cv2_fn = ResizePad(1024, (124, 116, 104), implementation="cv2").function()

@@ -57,7 +57,7 @@ def preprocess_spec(source: str, resize: ResizePad) -> StageSpec:
 def codec_spec(op: str, source: str, codec: Codec, resize: ResizePad | None) -> StageSpec:
     """An encode, decode or payload spec of the image (resize None) or of a model input."""
     target = _target(resize.size if resize is not None else None)
-    params = (
+    params: tuple[tuple[str, Any], ...] = (
         ("format", codec.format),
         ("level", codec.level),
         ("quality", codec.quality),

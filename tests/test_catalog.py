@@ -48,7 +48,8 @@ def test_default_services(default: Catalog) -> None:
     for name, (width, height) in SERVICES.items():
         service = default.services[name]
         assert service.name == name
-        assert (service.width, service.height) == (width, height)
+        assert service.declared == {"width": width, "height": height}
+        assert service.family == "detection"
         assert service.task == "detection"
         assert service.slo_ms == 150.0
 
@@ -100,13 +101,13 @@ def test_default_models_and_codecs(default: Catalog) -> None:
         "ed7x": "tf_efficientdet_d7x",
     }
     sizes = {
-        k: registry.get_model_config(m.architecture, input_size=m.input_size).input_size
+        k: registry.get_model_config(m.architecture, **m.overrides).input_size
         for k, m in default.models.items()
     }
     assert sizes == {"ed1": 640, "ed2": 768, "ed4": 1024, "ed6": 1280, "ed7x": 1536}
-    assert all(m.input_size is None and m.normalization is None for m in default.models.values())
+    assert all(m.options == {"num_classes": 5} for m in default.models.values())
     # The TURBO authors' models detect 5 classes (shared/reference/README.md), not COCO's 90.
-    assert {m.num_classes for m in default.models.values()} == {5}
+    assert {m.family for m in default.models.values()} == {"efficientdet"}
     assert default.codecs["raw"] == Codec("raw", "raw")
     # PNG keeps cv2's defaults: no level.
     assert default.codecs["png"] == Codec("png", "png", quality=None, level=None)
@@ -244,14 +245,14 @@ def test_small_catalog(tmp_path: Path) -> None:
         "ed2-input-png",
         "ed2-input-jpeg90",
     ]
-    assert cat.models["ed2"].input_size == 256
-    assert cat.models["ed1"].input_size is None
+    assert cat.models["ed2"].options == {"input_size": 256}
+    assert cat.models["ed1"].overrides["input_size"] is None
     assert cat.path == str(tmp_path / "catalog.toml")
     assert cat.sha256 == hashlib.sha256(BASE.encode()).hexdigest()
 
 
 def test_string_path_is_accepted(tmp_path: Path) -> None:
-    assert load_catalog(str(write(tmp_path, BASE))).services["front"].width == 1920
+    assert load_catalog(str(write(tmp_path, BASE))).services["front"].declared["width"] == 1920
 
 
 def test_service_slo_overrides_task(tmp_path: Path) -> None:
@@ -268,8 +269,8 @@ def test_vehicle_only_task(tmp_path: Path) -> None:
 def test_num_classes(tmp_path: Path) -> None:
     text = edited("input_size = 256\n", "input_size = 256\nnum_classes = 5\n")
     cat = load_catalog(write(tmp_path, text))
-    assert cat.models["ed2"].num_classes == 5
-    assert cat.models["ed1"].num_classes is None
+    assert cat.models["ed2"].options == {"input_size": 256, "num_classes": 5}
+    assert cat.models["ed1"].options == {}
     assert cat.models["ed2"].overrides == {
         "input_size": 256,
         "normalization": None,
@@ -287,7 +288,7 @@ def test_png_level_and_normalization(tmp_path: Path) -> None:
     text = edited("input_size = 256\n", 'input_size = 256\nnormalization = "imagenet"\n', text)
     cat = load_catalog(write(tmp_path, text))
     assert cat.codecs["png"].level == 9
-    assert cat.models["ed2"].normalization == "imagenet"
+    assert cat.models["ed2"].options["normalization"] == "imagenet"
 
 
 def test_digest_follows_content(tmp_path: Path) -> None:
@@ -306,6 +307,10 @@ def test_motion_ids_fit_the_scheme(tmp_path: Path, monkeypatch: pytest.MonkeyPat
     """Once motion families are registered (and `tracks` is a placement), the same scheme
     gives `motioncnn-vehicle` and `mtr-tracks-raw`."""
     monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
+    registry.register_task(
+        registry.TaskFamily("motion", ("max_agents",), lambda e: {"max_agents": e["max_agents"]})
+    )
     for name in ("motioncnn_xception71", "mtr_waymo"):
         registry.register_model(_MotionConfig(name), lambda config, checkpoint=None: config)
     monkeypatch.setattr(catalog_module, "PLACEMENTS", (*catalog_module.PLACEMENTS, "tracks"))
@@ -327,13 +332,15 @@ codecs = ["raw"]
 
 [services.motion]
 task = "motion"
-width = 224
-height = 224
+max_agents = 128
 """
     )
     cat = load_catalog(write(tmp_path, text))
     ids = [c.id for c in cat.services["motion"].configurations]
     assert ids == ["motioncnn-vehicle", "mtr-tracks-raw"]
+    # a motion service declares what its task family asks for, not a frame size
+    assert cat.services["motion"].declared == {"max_agents": 128}
+    assert cat.models["mtr"].options == {}
     assert len(cat.services["front"].configurations) == 7
 
 

@@ -11,14 +11,15 @@ import pytest
 import torch
 
 from models import create_model, get_model_config, load_catalog
-from models.checkpoints import (
+from models.efficientdet import IMAGENET_MEAN, IMAGENET_STD
+from models.efficientdet.checkpoints import (
     LIGHTNING_BENCH_PREFIX,
     LIGHTNING_NET_PREFIX,
     CheckpointError,
     CheckpointInfo,
     read_checkpoint,
 )
-from models.efficientdet import IMAGENET_MEAN, IMAGENET_STD, Detector, load_checkpoint
+from models.efficientdet.detector import Detector, load_checkpoint
 
 D0 = "tf_efficientdet_d0"
 SIZE = 128

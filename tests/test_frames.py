@@ -11,7 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from models.catalog import Codec
+from pipelines import size_bits
 from profiler.frames import (
     WAYMO_CAMERA,
     WAYMO_IMAGE,
@@ -25,7 +25,6 @@ from profiler.frames import (
     load_waymo_parquet,
     resolve_frames,
 )
-from profiler.stages import Workspace
 
 WAYMO_SERVICES = {
     "front": (1920, 1280),
@@ -71,9 +70,7 @@ def _solid(height: int, width: int, rgb: tuple[int, int, int]) -> np.ndarray:
 
 def _raw_bits(fs: FrameSet) -> tuple[int, ...]:
     """Per-frame bits of the uncompressed frame on the wire, as the profiler computes them."""
-    ws = Workspace({fs.name: fs})
-    raw = Codec("raw", "raw")
-    return tuple(ws.payload_bits(fs.name, raw, None, i) for i in range(fs.n_frames))
+    return tuple(size_bits(frame) for frame in fs.frames)
 
 
 # --- built-in set --------------------------------------------------------------------------

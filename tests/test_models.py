@@ -10,13 +10,8 @@ import pytest
 import torch
 
 from models import create_model, get_model_config, list_models, register_model, registry
-from models.efficientdet import (
-    IMAGENET_MEAN,
-    IMAGENET_STD,
-    NORMALIZATIONS,
-    Detector,
-    DetectorConfig,
-)
+from models.efficientdet import IMAGENET_MEAN, IMAGENET_STD, NORMALIZATIONS, DetectorConfig
+from models.efficientdet.detector import Detector
 from models.registry import UnknownModelError
 
 D_VARIANTS = [f"tf_efficientdet_d{i}" for i in range(8)] + ["tf_efficientdet_d7x"]
@@ -200,3 +195,15 @@ def test_random_weights_differ_between_builds(d0: Detector) -> None:
 def test_unknown_normalization() -> None:
     with pytest.raises(ValueError, match="normalization 'zscore'"):
         create_model("tf_efficientdet_d0", input_size=128, normalization="zscore")
+
+
+def test_the_variant_table_is_effdets() -> None:
+    """The family registers without importing effdet: its table must match effdet's own."""
+    from effdet.config.model_config import efficientdet_model_param_dict
+
+    from models.efficientdet.variants import INPUT_SIZES
+
+    assert {
+        name: int(params.get("image_size", (512, 512))[0])
+        for name, params in efficientdet_model_param_dict.items()
+    } == INPUT_SIZES

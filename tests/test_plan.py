@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from models.catalog import load_catalog
-from models.tasks import frame_size
 from models.efficientdet.checkpoints import CheckpointInfo
+from models.tasks import frame_size
 from profiler.frames import builtin_frames
 from profiler.plan import build_plan
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from effdet.data.transforms import ResizePad as EffdetResizePad
 
+from pipelines.preprocess import ResizePad
 from profiler.frames import builtin_frames
-from profiler.preprocess import ResizePad
 
 FILL = (124, 116, 104)
 

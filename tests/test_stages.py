@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
 from models import create_model
-from models.catalog import Codec, ModelRef
+from models.catalog import load_catalog
+from models.efficientdet.detector import Detector, predict
+from pipelines import make_ops, pipeline
 from profiler.frames import builtin_frames
-from profiler.inference import InferStage
-from profiler.plan import resize_for
-from profiler.stages import DecodeStage, EncodeStage, Workspace, decode, encode
+from profiler.stages import StepStage, Workspace
 
 SIZE = 128
+TINY = Path(__file__).parent / "data" / "tiny_catalog.toml"
 
 
 class RecordingBench(torch.nn.Module):
@@ -29,42 +32,37 @@ class RecordingBench(torch.nn.Module):
         return out
 
 
-def _workspace() -> tuple[Workspace, str]:
-    frames = builtin_frames({"front": (96, 64)}, 2)["front"]
-    return Workspace({frames.name: frames}), frames.name
-
-
-def test_inference_input_is_contiguous_nchw_float32() -> None:
-    ws, source = _workspace()
-    detector = create_model("tf_efficientdet_d0", input_size=SIZE, num_classes=5)
+def test_predict_hands_the_network_contiguous_nchw_float32() -> None:
+    detector: Detector = create_model("tf_efficientdet_d0", input_size=SIZE, num_classes=5)
     recorder = RecordingBench(detector.bench)
     detector.bench = recorder
-    resize = resize_for(ModelRef("d0", "tf_efficientdet_d0", input_size=SIZE), "cv2")
-    stage = InferStage(
-        ws, detector, torch.device("cpu"), [(source, resize, 0), (source, resize, 1)]
-    )
-    for frame in (0, 1):
-        out = stage.run(stage.prepare(frame))
-        assert out.shape == (1, 100, 6)
+    image = np.random.default_rng(0).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
+    for batch in (image, image[None]):
+        assert predict(detector, torch.from_numpy(batch)).shape == (1, 100, 6)
     for x in recorder.inputs:
         assert x.shape == (1, 3, SIZE, SIZE) and x.dtype == torch.float32
         assert x.is_contiguous()  # NCHW strides, not the HWC (channels_last) of a permute
         assert x.stride() == (3 * SIZE * SIZE, SIZE * SIZE, SIZE, 1)
-    # normalised on the device: the top-left pixel of frame 0 through ImageNet mean and std
-    pixel = torch.from_numpy(ws.target(source, resize, 0)[0, 0].astype(np.float32))
+    # normalised on the device: the top-left pixel through ImageNet mean and std
+    pixel = torch.from_numpy(image[0, 0].astype(np.float32))
     mean = torch.tensor([255 * m for m in detector.config.mean])
     std = torch.tensor([255 * s for s in detector.config.norm_std])
     torch.testing.assert_close(recorder.inputs[0][0, :, 0, 0], (pixel - mean) / std)
 
 
-def test_encode_stage_returns_cv2s_buffer_without_copying_it() -> None:
-    ws, source = _workspace()
-    for codec in (Codec("png", "png"), Codec("jpeg90", "jpeg", quality=90)):
-        stage = EncodeStage(ws, source, codec, None)
+def test_encode_stage_returns_cv2s_buffer_and_decode_is_handed_it() -> None:
+    catalog = load_catalog(TINY)
+    service = catalog.services["front"]
+    frames = builtin_frames({"front": (320, 240)}, 2)["front"]
+    ws = Workspace({frames.name: frames})
+    for config_id in ("c0-image-png", "c0-image-jpeg90"):
+        config = next(c for c in service.configurations if c.id == config_id)
+        encode_step, decode_step, *_ = pipeline(catalog, service, config, frames.name).steps
+        ops = make_ops([encode_step, decode_step])
+        stage = StepStage(ws, ops[encode_step.spec.id].run, [(frames.name, 0, ())])
         buf = stage.run(stage.prepare(0))
         assert isinstance(buf, np.ndarray) and buf.dtype == np.uint8 and buf.ndim == 1
-        assert buf.tobytes() == encode(ws.frame(source, 0), codec)  # what decoding is given
-        decoded = DecodeStage(ws, source, codec, None)
-        payload = decoded.prepare(0)
-        assert isinstance(payload, bytes) and payload == buf.tobytes()
-        assert decode(payload).shape == ws.frame(source, 0).shape
+        payload = ws.output(frames.name, 0, [encode_step])  # what decoding is given
+        assert np.array_equal(payload, buf)
+        decoded = ops[decode_step.spec.id].run(payload)
+        assert decoded.shape == frames.frames[0].shape
