@@ -199,12 +199,7 @@ def test_catalog_normalization_reaches_the_model(tmp_path: Path, files: dict[str
         encoding="utf-8",
     )
     ref = load_catalog(catalog).models["v0"]
-    detector = create_model(
-        ref.architecture,
-        input_size=ref.input_size,
-        normalization=ref.normalization,
-        checkpoint=str(files["ckpt"]),
-    )
+    detector = create_model(ref.architecture, checkpoint=str(files["ckpt"]), **ref.overrides)
     assert detector.config.normalization == "imagenet"
 
 

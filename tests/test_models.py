@@ -8,6 +8,7 @@ from typing import Any
 import effdet
 import pytest
 import torch
+from effdet.config.model_config import efficientdet_model_param_dict
 
 from models import create_model, get_model_config, list_models, register_model, registry
 from models.efficientdet import IMAGENET_MEAN, IMAGENET_STD, NORMALIZATIONS, DetectorConfig
@@ -15,17 +16,6 @@ from models.efficientdet.detector import Detector
 from models.registry import UnknownModelError
 
 D_VARIANTS = [f"tf_efficientdet_d{i}" for i in range(8)] + ["tf_efficientdet_d7x"]
-INPUT_SIZES = {
-    "tf_efficientdet_d0": 512,
-    "tf_efficientdet_d1": 640,
-    "tf_efficientdet_d2": 768,
-    "tf_efficientdet_d3": 896,
-    "tf_efficientdet_d4": 1024,
-    "tf_efficientdet_d5": 1280,
-    "tf_efficientdet_d6": 1280,
-    "tf_efficientdet_d7": 1536,
-    "tf_efficientdet_d7x": 1536,
-}
 
 
 @pytest.fixture()
@@ -52,7 +42,7 @@ def test_list_models_glob() -> None:
 @pytest.mark.parametrize("name", D_VARIANTS)
 def test_input_sizes_come_from_effdet(name: str) -> None:
     config = get_model_config(name)
-    assert config.input_size == INPUT_SIZES[name]
+    assert config.input_size == efficientdet_model_param_dict[name]["image_size"][0]
     assert (config.input_size, config.input_size) == tuple(
         effdet.get_efficientdet_config(name).image_size
     )
@@ -199,8 +189,6 @@ def test_unknown_normalization() -> None:
 
 def test_the_variant_table_is_effdets() -> None:
     """The family registers without importing effdet: its table must match effdet's own."""
-    from effdet.config.model_config import efficientdet_model_param_dict
-
     from models.efficientdet.variants import INPUT_SIZES
 
     assert {
