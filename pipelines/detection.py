@@ -176,7 +176,8 @@ def detection_pipeline(
     tail = (pre("cloud"),) if target is None else ()
     infer = Step(spec, "cloud", _inference(model, info), accelerated=True)
     steps = (*head, *coded, *tail, infer)
-    payload = Payload(codec_spec("payload", source, codec, target), len(head) + len(coded) // 2)
+    sent = sum(1 for step in steps if step.side == "vehicle")  # what the vehicle steps output
+    payload = Payload(codec_spec("payload", source, codec, target), sent)
     return Pipeline(steps, payload, restore)
 
 

@@ -150,3 +150,38 @@ def test_reading_a_catalog_imports_no_torch():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT, env=env
     )
     assert out.stdout.strip() == "False"
+
+
+def test_a_task_family_adds_steps_not_branches(tmp_path, monkeypatch):
+    """A new family registers what its services declare and its step builder; the plan, the
+    workspace and the runner time its steps and size its payload unchanged."""
+    from models import registry
+    from pipelines import Options, Payload, core
+    from profiler.runner import RunSettings, run_plan
+
+    monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
+    monkeypatch.setattr(core, "_BUILDERS", dict(core._BUILDERS))
+    registry.register_task(registry.TaskFamily("toy", ("width", "height"), dict))
+
+    def toy(catalog: Catalog, service: Service, config: Any, source: str, _: Options) -> Pipeline:
+        def step(op: str, side: str, fn: Any) -> Step:
+            return Step(StageSpec(f"{op}@{source}", op, source), side, lambda _d: Op(fn))
+
+        serialize = step("serialize", "vehicle", lambda x: x.tobytes())
+        count = step("count", "cloud", len)
+        payload = Payload(StageSpec(f"payload/bytes@{source}", "payload", source), 1)
+        return Pipeline((serialize, count), payload, lambda n, _shape: n)
+
+    core.register_task("toy", toy)
+    text = TINY.read_text().replace("[tasks.detection]", '[tasks.detection]\nfamily = "toy"')
+    path = tmp_path / "toy.toml"
+    path.write_text(text)
+    catalog = load_catalog(path)
+    frames = builtin_frames({"front": (32, 24)}, 2)
+    plan = build_plan(catalog, catalog.select(["front"], "v0-vehicle"), frames, "all")
+    src = frames["front"].name
+    assert plan.measured == (f"count@{src}", f"serialize@{src}")
+    run = run_plan(plan, catalog, frames, resolve_device("cpu"), RunSettings(3, 0), progress=False)
+    rows = {r["stage_id"]: r for r in run.stages.to_pylist()}
+    assert rows[f"serialize@{src}"]["n"] == 3
+    assert rows[f"payload/bytes@{src}"]["bits_max"] == 32 * 24 * 3 * 8
