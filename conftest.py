@@ -63,9 +63,12 @@ def reference_bundle(reference_bundle_path: Path) -> Bundle:
 
 @pytest.fixture()
 def isolated_registry(monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[str, Any]]:
-    """A copy of the model registry, so test registrations do not leak."""
+    """A copy of the model, model-family and task-family registries, so test registrations do
+    not leak; yields the model registry's copy."""
     from models import registry
 
     copy = dict(registry._REGISTRY)
     monkeypatch.setattr(registry, "_REGISTRY", copy)
+    monkeypatch.setattr(registry, "_FAMILIES", dict(registry._FAMILIES))
+    monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
     yield copy

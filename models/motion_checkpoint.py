@@ -3,13 +3,13 @@ key by key and shape by shape against the built network before anything is measu
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from models.checkpoints import CheckpointError, _reason
+from formats.digest import file_sha256
+from models.efficientdet.checkpoints import CheckpointError, _reason
 
 
 class MotionCheckpointError(CheckpointError):
@@ -48,6 +48,5 @@ def load_checked_state_dict(net: torch.nn.Module, path: str | Path, model: str) 
             f"{len(wrong)} of another shape (e.g. {wrong[:1]})"
         )
     net.load_state_dict(state)
-    with path.open("rb") as f:
-        sha256 = hashlib.file_digest(f, "sha256").hexdigest()
+    sha256 = file_sha256(path)
     return MotionCheckpoint(path=str(path), sha256=sha256)

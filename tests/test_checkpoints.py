@@ -11,14 +11,15 @@ import pytest
 import torch
 
 from models import create_model, get_model_config, load_catalog
-from models.checkpoints import (
+from models.efficientdet import IMAGENET_MEAN, IMAGENET_STD
+from models.efficientdet.checkpoints import (
     LIGHTNING_BENCH_PREFIX,
     LIGHTNING_NET_PREFIX,
     CheckpointError,
     CheckpointInfo,
     read_checkpoint,
 )
-from models.efficientdet import IMAGENET_MEAN, IMAGENET_STD, Detector, load_checkpoint
+from models.efficientdet.detector import Detector, load_checkpoint
 
 D0 = "tf_efficientdet_d0"
 SIZE = 128
@@ -198,12 +199,7 @@ def test_catalog_normalization_reaches_the_model(tmp_path: Path, files: dict[str
         encoding="utf-8",
     )
     ref = load_catalog(catalog).models["v0"]
-    detector = create_model(
-        ref.architecture,
-        input_size=ref.input_size,
-        normalization=ref.normalization,
-        checkpoint=str(files["ckpt"]),
-    )
+    detector = create_model(ref.architecture, checkpoint=str(files["ckpt"]), **ref.overrides)
     assert detector.config.normalization == "imagenet"
 
 

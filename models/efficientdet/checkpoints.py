@@ -1,15 +1,17 @@
-"""Reading detector checkpoints: effdet `.pth` state dicts and the TURBO authors' Lightning
+"""Reading EfficientDet checkpoints: effdet `.pth` state dicts and the TURBO authors' Lightning
 `.ckpt` files, never unpickling arbitrary objects (`weights_only=True`)."""
 
 from __future__ import annotations
 
-import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
+from formats.digest import file_sha256
+
+if TYPE_CHECKING:
+    import torch
 
 #: The authors' Lightning module holds `self.model = DetBenchTrain(EfficientDet(config))`.
 LIGHTNING_NET_PREFIX = "model.model."
@@ -59,6 +61,8 @@ def _strip(state: dict[str, Any], prefix: str) -> dict[str, Any]:
 
 def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo]:
     """The EfficientDet state dict inside `path` and what kind of file it was."""
+    import torch  # here, so that CheckpointInfo and CheckpointError stay light
+
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
@@ -87,8 +91,7 @@ def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo
     num_classes = int(
         hparams.get("num_classes") or state[_CLASS_BIAS_KEY].numel() // ANCHORS_PER_LOCATION
     )
-    with path.open("rb") as f:
-        sha256 = hashlib.file_digest(f, "sha256").hexdigest()
+    sha256 = file_sha256(path)
     info = CheckpointInfo(
         path=str(path),
         sha256=sha256,
