@@ -1,0 +1,1 @@
+"""`turbo-eval`: measured accuracy of each configuration's data path on labelled frames."""

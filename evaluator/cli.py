@@ -1,0 +1,200 @@
+"""`turbo-eval`: measured accuracy per configuration, shard merge, and dynamic utility.
+A thin layer over `evaluator.api` and `evaluator.dynamic`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from evaluator.errors import EvalInputError
+
+PROG = "turbo-eval"
+COMMANDS = ("run", "merge", "dynamic")
+
+
+def perframe_path(accuracy: str) -> str:
+    """`x.parquet` -> `x.frames.parquet`, beside it."""
+    p = Path(accuracy)
+    return str(p.with_name(f"{p.name.removesuffix('.parquet')}.frames.parquet"))
+
+
+def _pairs(values: Sequence[str], flag: str) -> dict[str, str]:
+    out = {}
+    for value in values:
+        key, sep, path = value.partition("=")
+        if not sep or not key or not path:
+            raise EvalInputError(f"{flag} {value!r}: expected CONFIG=FILE")
+        if key in out:
+            raise EvalInputError(f"{flag} {key} given twice")
+        out[key] = path
+    return out
+
+
+def _run(args: argparse.Namespace) -> int:
+    from evaluator.api import evaluate, run_shard
+    from evaluator.datasets import Shard, list_services
+    from evaluator.plan import plan_request
+
+    known = list_services(args.dataset)
+    services = args.services.split(",") if args.services else list(known)
+    if unknown := [s for s in services if s not in known]:
+        raise EvalInputError(f"the dataset has no frames of {', '.join(unknown)}")
+    request = plan_request(
+        args.dataset,
+        services,
+        images=args.images,
+        factory=args.factory,
+        catalog_path=args.catalog,
+        configs_glob=args.configs,
+        detections=_pairs(args.detections, "--detections"),
+        max_frames=args.max_frames,
+    )
+    if args.shard:
+        shard = Shard.parse(args.shard)
+        path = run_shard(request, shard, args.out)
+        print(json.dumps({"shard": str(path)}))
+        return 0
+    result = evaluate(
+        request,
+        args.out,
+        args.per_frame or perframe_path(args.out),
+        shards=args.shards,
+        backend=args.backend,
+        work=args.work,
+        keep_work=args.keep_work,
+    )
+    _warn_skipped(result)
+    print(json.dumps(result, sort_keys=True))
+    return 0
+
+
+def _warn_skipped(result: dict[str, Any]) -> None:
+    skipped = result["skipped_boxes"]
+    if skipped["count"]:
+        reasons = ", ".join(f"{n} {why}" for why, n in sorted(skipped["reasons"].items()))
+        print(
+            f"{PROG}: warning: skipped {skipped['count']} of {skipped['of_boxes']} boxes "
+            f"({reasons}); recorded in the output metadata",
+            file=sys.stderr,
+        )
+
+
+def _merge(args: argparse.Namespace) -> int:
+    from evaluator.api import merge
+
+    result = merge(args.shards, args.out, args.per_frame or perframe_path(args.out))
+    _warn_skipped(result)
+    print(json.dumps(result, sort_keys=True))
+    return 0
+
+
+def _dynamic(args: argparse.Namespace) -> int:
+    from curves import Bundle
+    from curves.bundle import BundleError
+    from evaluator import dynamic
+    from evaluator.results import read_perframe
+
+    table, _ = read_perframe(args.per_frame)
+    try:
+        bundle = Bundle.load(args.bundle)
+    except BundleError as exc:
+        raise EvalInputError(str(exc)) from None
+    m = dynamic.moments(table)
+    dynamic.check_against_bundle(m, bundle)
+    allocate = dynamic.bundle_allocator(bundle, args.rtt)
+    budget = args.bandwidth * 1e6
+    results = [
+        dynamic.summarize(p, dynamic.improvements(m, p, allocate, budget))
+        for p in dynamic.policies(args.windows)
+    ]
+    if args.output:
+        from evaluator.plot import plot_policies
+
+        plot_policies(results, args.output, args.bandwidth, args.rtt)
+    print(
+        json.dumps(
+            {
+                "bandwidth_mbps": args.bandwidth,
+                "rtt_ms": args.rtt,
+                "unit": "%pt accuracy over on-vehicle only, per moment",
+                "policies": [r.__dict__ for r in results],
+            },
+            sort_keys=True,
+        )
+    )
+    return 0
+
+
+def _windows(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: comma-separated integers") from None
+    if any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError("window sizes must be at least 1")
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="score configurations on a labelled dataset (the default)")
+    run.add_argument("--dataset", required=True, help="COCO annotations JSON or Waymo v2 folder")
+    run.add_argument("--images", help="folder the COCO file_names are relative to")
+    run.add_argument("--factory", metavar="MODULE:FUNCTION", help="detector factory to run")
+    run.add_argument("--catalog", help="configuration catalog (TOML); default: the TURBO space")
+    run.add_argument("--configs", default="*", help="configuration-id glob")
+    run.add_argument("--services", help="comma-separated services (default: the dataset's)")
+    run.add_argument(
+        "--detections",
+        action="append",
+        default=[],
+        metavar="CONFIG=FILE",
+        help="COCO results JSON that replaces running CONFIG (repeat)",
+    )
+    run.add_argument("--max-frames", type=int, help="at most this many frames per service")
+    run.add_argument("--shard", metavar="I/N", help="evaluate shard I of N into the folder -o")
+    run.add_argument("--shards", type=int, default=1, help="split the run into N shards")
+    run.add_argument("--backend", default="local", choices=["local", "ray"])
+    run.add_argument("--work", help="shard folder (default: OUT.work); reused to resume")
+    run.add_argument("--keep-work", action="store_true", help="keep the shard folder")
+    run.add_argument("--per-frame", help="per-frame table (default: OUT stem + .frames.parquet)")
+    run.add_argument("-o", "--out", required=True, help="accuracy table (.parquet) or shard folder")
+    run.set_defaults(func=_run)
+    merge = sub.add_parser("merge", help="merge the shard folders of one run")
+    merge.add_argument("shards", nargs="+")
+    merge.add_argument("--per-frame")
+    merge.add_argument("-o", "--out", required=True)
+    merge.set_defaults(func=_merge)
+    dyn = sub.add_parser("dynamic", help="dynamic-utility policies (paper section 5.1.1)")
+    dyn.add_argument("per_frame", metavar="PERFRAME.parquet")
+    dyn.add_argument("--bundle", required=True)
+    dyn.add_argument("--bandwidth", type=float, required=True, metavar="MBPS")
+    dyn.add_argument("--rtt", type=float, required=True, metavar="MS")
+    dyn.add_argument("--windows", type=_windows, default=(10, 20, 30, 50), metavar="N,N,...")
+    dyn.add_argument("-o", "--output", help="plot (PNG/PDF/SVG) as the paper's Figure 10")
+    dyn.set_defaults(func=_dynamic)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    if args_in and args_in[0] not in (*COMMANDS, "-h", "--help"):
+        args_in = ["run", *args_in]  # `turbo-eval --dataset ...` is `turbo-eval run ...`
+    args = build_parser().parse_args(args_in)
+    try:
+        return int(args.func(args))
+    except EvalInputError as exc:
+        print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
