@@ -168,7 +168,7 @@ def _run_ray(request: Request, shards: Sequence[Shard], work: Path) -> list[Path
         task = ray.remote(run_shard)
         pending = [task.remote(request, s, str(work)) for s in shards]
         paths = []
-        with tqdm(total=len(pending), desc="shards", unit="shard", file=sys.stderr) as bar:
+        with tqdm(total=len(pending), desc="shards", unit="shard", disable=None) as bar:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 paths += ray.get(done)
@@ -201,7 +201,9 @@ def evaluate(
         if backend == "ray":
             paths = _run_ray(request, parts, folder)
         else:
-            with tqdm(desc="frames", unit="frame", file=sys.stderr, disable=not progress) as bar:
+            with tqdm(
+                desc="frames", unit="frame", file=sys.stderr, disable=None if progress else True
+            ) as bar:
                 paths = [run_shard(request, s, folder, bar) for s in parts]
         merged = merge_shards([read_shard(p) for p in sorted(paths)])
         write_outputs(merged, accuracy_path, perframe_path)
