@@ -1,0 +1,187 @@
+"""Dynamic-utility policies (paper section 5.1.1) on a hand-made per-frame table.
+
+One service, an on-vehicle model (0.2 everywhere) and two cloud configurations, two scenes
+of four moments. Global means: a 0.30, b 0.55. Scene s0: a and b both 0.5 (a, the cheaper,
+wins ties); scene s1: b. With bandwidth for both, each policy picks as worked out below.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from curves.bundle import write_bundle
+from curves.compile import Settings, compile_rows
+from curves.tables import AccuracyRow, ConfigRow
+from evaluator import dynamic
+from evaluator.cli import main
+from evaluator.results import PERFRAME_KIND, PERFRAME_SCHEMA
+from evaluator.storage import write_parquet
+
+ACC = {
+    "veh": [0.2] * 8,
+    "a": [0.9, 0.9, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1],
+    "b": [0.5] * 4 + [0.6] * 4,
+}
+EXPECTED = {  # %pt over on-vehicle-only, per moment
+    "global": [30, 30, 30, 30, 40, 40, 40, 40],  # b everywhere
+    "scenario": [70, 70, -10, -10, 40, 40, 40, 40],  # a in s0, b in s1
+    "window2": [70, 70, 30, 30, 40, 40, 40, 40],  # s0: a (from t0), then b (from t2)
+    "window4": [70, 70, -10, -10, 40, 40, 40, 40],  # one window per scene, from its first moment
+    "oracle": [70, 70, 30, 30, 40, 40, 40, 40],
+}
+
+
+def _table(acc: Mapping[str, list[float]] = ACC) -> pa.Table:
+    rows = [
+        {
+            "service": "front",
+            "config": config,
+            "image_id": t + 1,
+            "segment": f"s{t // 4}",
+            "timestamp": t,
+            "label": str(t),
+            "width": 8,
+            "height": 8,
+            "accuracy": value,
+            "n_truth": 1,
+            "n_detections": 1,
+            "evaluated_as": config,
+        }
+        for config, values in acc.items()
+        for t, value in enumerate(values)
+    ]
+    return pa.Table.from_pylist(rows, schema=PERFRAME_SCHEMA)
+
+
+def _pick(estimates: Mapping[tuple[str, str], float], budget_bps: float) -> Mapping[str, str]:
+    """Enough bandwidth for both cloud configurations: the best estimate, a on ties."""
+    if budget_bps == 0:
+        return {"front": "veh"}
+    return {"front": "a" if estimates["front", "a"] >= estimates["front", "b"] else "b"}
+
+
+@pytest.mark.parametrize("policy", sorted(EXPECTED))
+def test_policies_known_answers(policy: str) -> None:
+    gains = dynamic.improvements(dynamic.moments(_table()), policy, _pick, 1e9)
+    assert gains.tolist() == pytest.approx(EXPECTED[policy])
+
+
+def test_policy_order_and_oracle_is_window_one() -> None:
+    assert dynamic.policies() == (
+        "global",
+        "scenario",
+        "window50",
+        "window30",
+        "window20",
+        "window10",
+        "oracle",
+    )
+    m = dynamic.moments(_table())
+    assert dynamic.policy_estimates(m, "oracle")[1].tolist() == (
+        dynamic.policy_estimates(m, "window1")[1].tolist()
+    )
+
+
+def test_frame_without_truth_falls_back_to_global_and_is_not_scored() -> None:
+    acc = {k: list(v) for k, v in ACC.items()}
+    for values in acc.values():
+        values[0] = float("nan")  # moment 0 has no ground truth
+    gains = dynamic.improvements(dynamic.moments(_table(acc)), "window2", _pick, 1e9)
+    assert np.isnan(gains[0])
+    # Window s0/0 estimates from moment 0: NaN -> global (a 0.2, b 4.1/7), so b at moment 1.
+    assert gains[1] == pytest.approx(30.0)
+    summary = dynamic.summarize("window2", gains)
+    assert summary.moments == 7 and summary.percentiles["p50"] == pytest.approx(40.0)
+
+
+def _bundle(path: Path) -> Path:
+    rows = [
+        ConfigRow(
+            task="detection",
+            config="veh",
+            model="m1",
+            side="vehicle",
+            size_bits=0.0,
+            t_exec_ms=50.0,
+            statistic="p99",
+            source="test",
+        ),
+        ConfigRow(
+            task="detection",
+            config="a",
+            model="m2",
+            side="cloud",
+            size_bits=1e6,
+            t_exec_ms=50.0,
+            statistic="p99",
+            placement="input",
+            codec="jpeg90",
+            source="test",
+        ),
+        ConfigRow(
+            task="detection",
+            config="b",
+            model="m2",
+            side="cloud",
+            size_bits=5e6,
+            t_exec_ms=50.0,
+            statistic="p99",
+            placement="input",
+            codec="jpeg50",
+            source="test",
+        ),
+    ]
+    acc = [AccuracyRow("front", c, v, "assumed") for c, v in (("veh", 0.2), ("a", 0.3), ("b", 0.5))]
+    write_bundle(path, compile_rows(rows, acc, Settings()), [])
+    return path
+
+
+def test_cli_allocates_with_the_bundle_and_plots(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    perframe = tmp_path / "acc.frames.parquet"
+    write_parquet(perframe, _table(), PERFRAME_KIND, {})
+    bundle = _bundle(tmp_path / "b.curves.zip")
+    fig = tmp_path / "fig10.png"
+    args = ["dynamic", str(perframe), "--bundle", str(bundle), "--rtt", "20", "--windows", "2,4"]
+    assert main([*args, "--bandwidth", "100", "-o", str(fig)]) == 0
+    report = {p["policy"]: p for p in json.loads(capsys.readouterr().out)["policies"]}
+    assert list(report) == ["global", "scenario", "window4", "window2", "oracle"]
+    for policy, result in report.items():
+        assert result["mean"] == pytest.approx(np.mean(EXPECTED[policy]))
+    assert fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # 20 Mbps buys a (12.5 Mbps at 20 ms RTT) but not b (62.5): the oracle runs a where it
+    # beats the on-vehicle model (moments 0 and 1) and stays on the vehicle elsewhere.
+    assert main([*args, "--bandwidth", "20"]) == 0
+    report = {p["policy"]: p for p in json.loads(capsys.readouterr().out)["policies"]}
+    assert report["oracle"]["mean"] == pytest.approx(np.mean([70, 70, 0, 0, 0, 0, 0, 0]))
+
+
+def test_cli_refuses_a_table_without_the_bundle_configurations(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    perframe = tmp_path / "p.parquet"
+    write_parquet(perframe, _table({"veh": ACC["veh"], "a": ACC["a"]}), PERFRAME_KIND, {})
+    bundle = _bundle(tmp_path / "b.curves.zip")
+    code = main(
+        [
+            "dynamic",
+            str(perframe),
+            "--bundle",
+            str(bundle),
+            "--rtt",
+            "20",
+            "--bandwidth",
+            "100",
+            "-o",
+            str(tmp_path / "f.png"),
+        ]
+    )
+    assert code == 2 and not (tmp_path / "f.png").exists()
+    assert "no rows for front/b" in capsys.readouterr().err
