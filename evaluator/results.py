@@ -93,12 +93,10 @@ def perframe_rows(
     for (service, config), dets in evaluated.items():
         results = scorer.results(dets, f"{service}/{config}")
         counts = dict(zip(*np.unique(dets[:, 0].astype(np.int64), return_counts=True), strict=True))
+        frames = frames_of.get(service, [])
+        aps = scorer.frame_aps(results, [f.image_id for f in frames if n_truth.get(f.image_id)])
         scored[service, config] = [
-            (
-                scorer.frame_ap(results, f.image_id) if n_truth.get(f.image_id) else math.nan,
-                int(counts.get(f.image_id, 0)),
-            )
-            for f in frames_of.get(service, [])
+            (aps.get(f.image_id, math.nan), int(counts.get(f.image_id, 0))) for f in frames
         ]
     rows = []
     for service, config, source in configs:

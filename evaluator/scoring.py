@@ -7,6 +7,7 @@ image pixels: the COCO results format, column-wise.
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import math
 from collections.abc import Iterator, Mapping, Sequence
@@ -112,9 +113,39 @@ class Scorer:
         """mAP over the given frames together (NaN without any ground-truth box)."""
         return self._ap(results, image_ids)
 
-    def frame_ap(self, results: COCO, image_id: int) -> float:
-        """mAP of one frame alone (`FRAME_METRIC`)."""
-        return self._ap(results, [image_id])
+    def frame_aps(self, results: COCO, image_ids: Sequence[int]) -> dict[int, float]:
+        """mAP of each frame alone (`FRAME_METRIC`), from one `evaluate` over all of them.
+
+        COCOeval's per-image matches (`evalImgs`, ordered category, area range, image) do
+        not depend on the other images, so each frame's are cut out and `accumulate`d on
+        their own: the same numbers as a COCOeval run on that frame alone, without redoing
+        the set-up per frame (a test checks them against such runs).
+        """
+        if not image_ids:
+            return {}
+        full = COCOeval(self.truth, results, iouType="bbox")
+        full.params.imgIds = list(image_ids)
+        with _quiet():
+            full.evaluate()
+        ids = list(full.params.imgIds)  # evaluate sorts them
+        n_img, n_area = len(ids), len(full.params.areaRng)
+        out = {}
+        for i, image_id in enumerate(ids):
+            one = copy.copy(full)
+            one.params = copy.copy(full._paramsEval)
+            one.params.imgIds = [image_id]
+            one._paramsEval = copy.copy(one.params)
+            one.evalImgs = [
+                full.evalImgs[(k * n_area + a) * n_img + i]
+                for k in range(len(full.params.catIds))
+                for a in range(n_area)
+            ]
+            with _quiet():
+                one.accumulate()
+                one.summarize()
+            ap = float(one.stats[0])
+            out[int(image_id)] = math.nan if ap < 0 else ap
+        return out
 
 
 def from_boxes(

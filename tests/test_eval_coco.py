@@ -122,8 +122,9 @@ def test_detections_with_unknown_image_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     ann = write_coco(tmp_path / "coco", simple_boxes())
-    dets = truth_results(ann) + [
-        {"image_id": 99, "category_id": 1, "bbox": [0, 0, 1, 1], "score": 1}
+    dets = [
+        *truth_results(ann),
+        {"image_id": 99, "category_id": 1, "bbox": [0, 0, 1, 1], "score": 1},
     ]
     det_file = results_json(tmp_path / "dets.json", dets)
     code = main(
