@@ -116,35 +116,34 @@ class Scorer:
     def frame_aps(self, results: COCO, image_ids: Sequence[int]) -> dict[int, float]:
         """mAP of each frame alone (`FRAME_METRIC`), from one `evaluate` over all of them.
 
-        COCOeval's per-image matches (`evalImgs`, ordered category, area range, image) do
-        not depend on the other images, so each frame's are cut out and `accumulate`d on
-        their own: the same numbers as a COCOeval run on that frame alone, without redoing
-        the set-up per frame (a test checks them against such runs).
+        stats[0] reads only area "all" at 100 detections, and COCOeval computes each (image,
+        category, area range) match independently, so the per-frame run evaluates just that
+        range and limit, cuts each frame's matches (`evalImgs`, ordered category, area range,
+        image) out, `accumulate`s them alone and averages the precision entries that exist,
+        as `summarize` does for stats[0]: the numbers of a default COCOeval on that frame
+        alone (a test checks them against such runs), at a fraction of the cost.
         """
         if not image_ids:
             return {}
         full = COCOeval(self.truth, results, iouType="bbox")
         full.params.imgIds = list(image_ids)
+        full.params.areaRng, full.params.areaRngLbl = [[0, 1e10]], ["all"]
+        full.params.maxDets = [100]
         with _quiet():
             full.evaluate()
         ids = list(full.params.imgIds)  # evaluate sorts them
-        n_img, n_area = len(ids), len(full.params.areaRng)
         out = {}
         for i, image_id in enumerate(ids):
             one = copy.copy(full)
             one.params = copy.copy(full._paramsEval)
             one.params.imgIds = [image_id]
             one._paramsEval = copy.copy(one.params)
-            one.evalImgs = [
-                full.evalImgs[(k * n_area + a) * n_img + i]
-                for k in range(len(full.params.catIds))
-                for a in range(n_area)
-            ]
+            one.evalImgs = [full.evalImgs[k * len(ids) + i] for k in range(len(full.params.catIds))]
             with _quiet():
                 one.accumulate()
-                one.summarize()
-            ap = float(one.stats[0])
-            out[int(image_id)] = math.nan if ap < 0 else ap
+            precision = one.eval["precision"]
+            valid = precision[precision > -1]
+            out[int(image_id)] = float(valid.mean()) if valid.size else math.nan
         return out
 
 
