@@ -16,6 +16,8 @@ from eval_fakes import CALLS, results_json, simple_boxes, truth_results, write_c
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
+from curves import Bundle
+from curves.cli import main as curves_main
 from curves.compile import Settings, compile_rows
 from curves.tables import read_accuracy_table, read_config_table
 from evaluator.cli import main
@@ -116,6 +118,13 @@ def test_factory_run_shares_lossless_pixels_and_feeds_the_compiler(tmp_path: Pat
     sources = {c.row.config: c.accuracy_source for c in compiled.resolution.configurations}
     assert sources["ed1-vehicle"] == "measured" and sources["ed2-image-raw"] == "measured"
     assert sources["ed2-image-png"] == "inherited"
+    table = str(REFERENCE / "turbo-authors-configs.parquet")
+    bundle = tmp_path / "b.curves.zip"
+    assert (
+        curves_main(["build", "--config-table", table, "--accuracy", str(out), "-o", str(bundle)])
+        == 0
+    )
+    assert "measured" in Bundle.load(bundle).accuracy_provenance()
 
 
 def test_detections_with_unknown_image_refused(
