@@ -112,29 +112,20 @@ def _bundle(path: Path) -> Path:
             statistic="p99",
             source="test",
         ),
-        ConfigRow(
-            task="detection",
-            config="a",
-            model="m2",
-            side="cloud",
-            size_bits=1e6,
-            t_exec_ms=50.0,
-            statistic="p99",
-            placement="input",
-            codec="jpeg90",
-            source="test",
-        ),
-        ConfigRow(
-            task="detection",
-            config="b",
-            model="m2",
-            side="cloud",
-            size_bits=5e6,
-            t_exec_ms=50.0,
-            statistic="p99",
-            placement="input",
-            codec="jpeg50",
-            source="test",
+        *(
+            ConfigRow(
+                task="detection",
+                config=config,
+                model="m2",
+                side="cloud",
+                size_bits=bits,
+                t_exec_ms=50.0,
+                statistic="p99",
+                placement="input",
+                codec=codec,
+                source="test",
+            )
+            for config, bits, codec in (("a", 1e6, "jpeg90"), ("b", 5e6, "jpeg50"))
         ),
     ]
     acc = [AccuracyRow("front", c, v, "assumed") for c, v in (("veh", 0.2), ("a", 0.3), ("b", 0.5))]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -43,25 +44,18 @@ def test_merge_of_shards_equals_a_single_run(tmp_path: Path) -> None:
 
 def test_interrupted_run_resumes_from_finished_shards(tmp_path: Path) -> None:
     _, args = _dataset(tmp_path)
-    out = tmp_path / "acc.parquet"
-    work = tmp_path / "work"
-    assert main([*args, "--shards", "2", "--work", str(work), "--keep-work", "-o", str(out)]) == 0
+    out, work = tmp_path / "acc.parquet", tmp_path / "work"
+    run = [*args, "--shards", "2", "--work", str(work), "-o", str(out)]
+    assert main([*run, "--keep-work"]) == 0
     first = _tables(out)
-    kept = work / "shard-00000-of-00002"
+    kept, lost = work / "shard-00000-of-00002", work / "shard-00001-of-00002"
     stamp = (kept / "frames.parquet").stat().st_mtime_ns
-    for f in (work / "shard-00001-of-00002").iterdir():  # as if killed before shard 1 finished
-        f.unlink()
-    (work / "shard-00001-of-00002").rmdir()
+    shutil.rmtree(lost)  # as if killed before shard 1 finished
     out.unlink()
-    assert main([*args, "--shards", "2", "--work", str(work), "-o", str(out)]) == 0
-    assert _tables(out) == first
-    assert not work.exists()  # removed once merged
-    # A finished shard is reused, not recomputed (a second resume from the same folder):
-    assert main([*args, "--shards", "2", "--work", str(work), "--keep-work", "-o", str(out)]) == 0
-    assert stamp != (kept / "frames.parquet").stat().st_mtime_ns  # fresh run after removal
-    stamp = (kept / "frames.parquet").stat().st_mtime_ns
-    assert main([*args, "--shards", "2", "--work", str(work), "--keep-work", "-o", str(out)]) == 0
-    assert stamp == (kept / "frames.parquet").stat().st_mtime_ns
+    assert main([*run, "--keep-work"]) == 0
+    assert (kept / "frames.parquet").stat().st_mtime_ns == stamp  # reused, not recomputed
+    assert lost.is_dir() and _tables(out) == first
+    assert main(run) == 0 and not work.exists()  # removed once merged
 
 
 @pytest.mark.ray
