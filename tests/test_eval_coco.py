@@ -150,3 +150,14 @@ def test_numpy_free_of_nan_rows(tmp_path: Path) -> None:
     rows, frames = _run(tmp_path, ann, truth_results(ann, 40.0))
     assert rows[0].accuracy == 0.0
     assert np.array([f["accuracy"] for f in frames]).tolist() == [0.0] * 4
+
+
+def test_per_frame_ap_with_a_category_absent_from_the_frame(tmp_path: Path) -> None:
+    """A false positive of a category the frame lacks: per-frame AP as COCOeval on the frame."""
+    boxes = simple_boxes(3) | {4: [(1, [5.0, 5.0, 20.0, 12.0])]}
+    ann = write_coco(tmp_path / "coco", boxes)
+    extra = {"image_id": 4, "category_id": 2, "bbox": [30.0, 20.0, 10.0, 16.0], "score": 0.99}
+    dets = [*truth_results(ann, 2.0), extra]
+    _, frames = _run(tmp_path, ann, dets)
+    for f in frames:
+        assert f["accuracy"] == pytest.approx(_oracle(ann, dets, [f["image_id"]]), abs=1e-12)
