@@ -28,6 +28,7 @@ from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, p
 from curves.utility import AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
 from formats.errors import FormatError
+from formats.extras import MissingExtraError, require
 from formats.tables import import_turbo_csv, write_config_table
 from shipping.cli import add_shipping_commands
 
@@ -468,6 +469,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+COMMAND_EXTRAS = {"build": "compile", "plot": "compile", "simulate": "compile"}
+"""What each command needs beyond the vehicle runtime (the base install): the fleet's build
+machines install the `compile` extra; `allocate` needs it only for an ILP solver."""
+
+
+def required_extra(args: argparse.Namespace) -> str | None:
+    """The optional extra the parsed command needs, if any."""
+    if args.command == "allocate" and args.solver != "frontier":
+        return "compile"
+    return COMMAND_EXTRAS.get(args.command)
+
+
 def _one_line(exc: Exception) -> str:
     return " ".join(str(exc).split())
 
@@ -476,7 +489,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     func: Command = args.func
     try:
+        extra = required_extra(args)
+        if extra is not None:
+            require(extra, f"{PROG} {args.command}")
         return func(args)
+    except MissingExtraError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     except (CurvesInputError, FormatError, SolverError) as exc:
         print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
         return 2

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from evaluator.errors import EvalInputError
+from formats.extras import MissingExtraError, require
 
 PROG = "turbo-eval"
 COMMANDS = ("run", "merge", "dynamic")
@@ -187,7 +188,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         args_in = ["run", *args_in]  # `turbo-eval --dataset ...` is `turbo-eval run ...`
     args = build_parser().parse_args(args_in)
     try:
+        if args.command in ("run", "merge"):  # scoring: pycocotools (and Ray for --backend ray)
+            require("eval", f"{PROG} {args.command}")
         return int(args.func(args))
+    except MissingExtraError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
     except EvalInputError as exc:
         print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

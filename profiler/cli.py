@@ -9,14 +9,7 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
-from profiler.api import (
-    ProfileRequest,
-    UsageError,
-    format_summary,
-    list_configurations,
-    profile,
-    summary,
-)
+from formats.extras import MissingExtraError, require
 
 EXIT_USAGE = 2
 
@@ -95,6 +88,20 @@ def _os_error(exc: OSError) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    try:
+        require("profile", "turbo-profile")
+    except MissingExtraError as exc:
+        _fail(str(exc))
+    # After the check: the API imports torch, OpenCV and the model families.
+    from profiler.api import (
+        ProfileRequest,
+        UsageError,
+        format_summary,
+        list_configurations,
+        profile,
+        summary,
+    )
+
     try:
         request = ProfileRequest.from_args(
             device=args.device,

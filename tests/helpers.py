@@ -16,6 +16,7 @@ from curves.allocate import Allocation, choices
 from curves.cli import main
 from curves.frontier import check_curves
 from curves.utility import ServiceCurve, budget_limit, utility_threshold
+from formats.extras import missing
 from formats.tables import AccuracyRow, ConfigRow
 
 ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
@@ -78,3 +79,10 @@ def allocate_bruteforce(curves: Sequence[ServiceCurve], budget_bps: float) -> Al
         best_seen = max(best_seen, -combo[1])
     services = choices(curves, answer[2])
     return Allocation(budget_bps, curves[0].rtt_s, "bruteforce", -answer[1], services)
+
+
+needs_compile = pytest.mark.skipif(
+    bool(missing("compile")), reason="needs the compile extra (the ILP solvers)"
+)
+"""For `vehicle` tests that also compare against the ILPs: the vehicle-only CI job (base
+install) skips them; the full suite has every extra and runs them."""

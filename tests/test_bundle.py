@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from bundle_files import rewrite
-from helpers import ANY_READING, ReferenceTables, allocate_bruteforce
+from helpers import ANY_READING, ReferenceTables, allocate_bruteforce, needs_compile
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -32,6 +32,8 @@ from curves.utility import grid_point
 from formats.bundle import InputFile, bundle_id, read_archive
 from formats.errors import FormatError
 from formats.tables import AccuracyRow, ConfigRow
+
+pytestmark = pytest.mark.vehicle
 
 GRID = rtt_grid(0, 160, 10)
 
@@ -105,6 +107,7 @@ def test_verify_accepts_the_written_bundle(bundle: Bundle) -> None:
     bundle.verify()
 
 
+@needs_compile
 def test_allocate(bundle: Bundle) -> None:
     result = bundle.allocate(bandwidth_mbps=150, rtt_ms=20)
     assert result.fallback is None and result.note is None
@@ -305,6 +308,7 @@ def check_solvers_agree(bundle: Bundle, bandwidth_mbps: float, rtt_ms: float) ->
     return results[0].utility
 
 
+@needs_compile
 @settings(max_examples=30, deadline=None)
 @given(
     bandwidth=st.floats(0, 3000, allow_nan=False),
@@ -355,6 +359,7 @@ _CONFIG = st.tuples(
 )
 
 
+@needs_compile
 @settings(max_examples=25, deadline=None)
 @given(
     services=st.lists(st.lists(_CONFIG, max_size=4), min_size=1, max_size=3),

@@ -63,3 +63,40 @@ def test_extras_match_pyproject() -> None:
 def _optional_dependencies() -> dict[str, list[str]]:
     text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
     return dict(tomllib.loads(text)["project"]["optional-dependencies"])
+
+
+def test_a_command_without_its_extra_says_which_to_install(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """`turbo-curves build` and ILP allocations need `compile`, `turbo-profile` needs
+    `profile`: one line, exit 2, nothing written."""
+    from curves.cli import main as curves
+    from profiler.cli import main as profile
+
+    _hide(monkeypatch, "pulp", "torch")
+    out = tmp_path / "b.curves.zip"
+    assert (
+        curves(["build", "--accuracy", "a.csv", "--config-table", "t.parquet", "-o", str(out)]) == 2
+    )
+    assert capsys.readouterr().err == (
+        "turbo-curves: error: turbo-curves build needs the 'compile' extra (missing: pulp): "
+        "pip install 'turbo-toolkit[compile]'\n"
+    )
+    with pytest.raises(SystemExit) as info:
+        profile(["--out", str(tmp_path / "p.parquet")])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs the 'profile' extra (missing: torch)" in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_frontier_allocation_needs_no_extra(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], reference_bundle_path: Path
+) -> None:
+    from curves.cli import main as curves
+
+    _hide(monkeypatch, *EXTRAS["compile"])
+    argv = ["allocate", str(reference_bundle_path), "--bandwidth", "150", "--rtt", "20"]
+    assert curves(argv) == 0
+    assert curves([*argv, "--solver", "pulp"]) == 2
+    assert "needs the 'compile' extra" in capsys.readouterr().err

@@ -34,6 +34,8 @@ from formats.bundle import bundle_id
 from shipping import repository, vehicle
 from shipping.vehicle import FetchRefused, fetch, installed
 
+pytestmark = pytest.mark.vehicle
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
