@@ -14,13 +14,13 @@ from __future__ import annotations
 import fnmatch
 import hashlib
 import re
-import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from formats import toml
 from formats.tables import CODEC_FORMATS
 from models.registry import (
     UnknownModelError,
@@ -30,11 +30,6 @@ from models.registry import (
     model_family,
     task_family,
 )
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # the standard backport, a base dependency on 3.10
-    import tomli as tomllib
 
 SCHEMA_VERSION = 1
 PLACEMENTS = ("image", "input")  # original image, or the preprocessed model input
@@ -145,8 +140,8 @@ def load_catalog(path: str | Path | None = None) -> Catalog:
     except OSError as exc:
         raise CatalogError(f"catalog {file}: cannot read ({exc.strerror})") from None
     try:
-        doc = tomllib.loads(data.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        doc = toml.loads(data.decode("utf-8"))
+    except (toml.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise CatalogError(f"catalog {file}: not valid TOML ({exc})") from None
     try:
         return _parse(doc, str(file), hashlib.sha256(data).hexdigest())

@@ -15,7 +15,6 @@ import argparse
 import datetime as dt
 import json
 import re
-import sys
 import urllib.request
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -34,10 +33,7 @@ from packaging.utils import (
 )
 from packaging.version import Version
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # the standard backport, a base dependency on 3.10
-    import tomli as tomllib
+from formats import toml
 
 ROOT = Path(__file__).resolve().parents[1]
 PYTHONS = ("3.10", "3.11", "3.12")
@@ -217,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--python", nargs="+", default=list(PYTHONS), metavar="X.Y")
     args = parser.parse_args(argv)
-    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))
+    pyproject = toml.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))
     constraints = (ROOT / "constraints.txt").read_text(encoding="utf-8")
     roles = read_roles(pyproject)
     pins = {python: read_pins(constraints, python) for python in args.python}

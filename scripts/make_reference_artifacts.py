@@ -12,9 +12,9 @@ import argparse
 import csv
 import os
 import shutil
-import sys
 from pathlib import Path
 
+from formats import toml
 from formats.atomic import atomic_output
 from formats.digest import file_sha256
 from formats.tables import (
@@ -25,11 +25,6 @@ from formats.tables import (
     write_accuracy_csv,
     write_config_table,
 )
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # the standard backport, a base dependency on 3.10
-    import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 CATALOG = ROOT / "models" / "default_catalog.toml"
@@ -60,7 +55,7 @@ MOTION_CONFIGS = {"MotionCNN": "motioncnn-vehicle", "MotionTransformer": "mtr-tr
 
 def detection_models() -> tuple[list[str], list[str], list[str], dict[str, str]]:
     """Camera services, vehicle and cloud models, and each model's architecture: the catalog."""
-    catalog = tomllib.loads(CATALOG.read_text(encoding="utf-8"))
+    catalog = toml.loads(CATALOG.read_text(encoding="utf-8"))
     task = catalog["tasks"]["detection"]
     cameras = [s for s, e in catalog["services"].items() if e["task"] == "detection"]
     arch = {k: v["architecture"] for k, v in catalog["models"].items()}

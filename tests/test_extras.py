@@ -3,17 +3,12 @@
 from __future__ import annotations
 
 import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 
+from formats import toml
 from formats.extras import EXTRAS, MissingExtraError, missing, require
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:
-    import tomli as tomllib
 
 pytestmark = pytest.mark.vehicle
 
@@ -62,7 +57,7 @@ def test_extras_match_pyproject() -> None:
 
 def _optional_dependencies() -> dict[str, list[str]]:
     text = (ROOT / "pyproject.toml").read_text(encoding="utf-8")
-    return dict(tomllib.loads(text)["project"]["optional-dependencies"])
+    return dict(toml.loads(text)["project"]["optional-dependencies"])
 
 
 def test_a_command_without_its_extra_says_which_to_install(
