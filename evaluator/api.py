@@ -44,13 +44,18 @@ class Progress(Protocol):
 
 def _detectors(request: Request, dataset: Dataset) -> dict[tuple[str, str], Detector]:
     """One detector per evaluated (service, configuration) that runs a model, class count
-    checked before any frame is run."""
+    checked before any frame is run: the `--factory`'s, or by default the pipelines fold."""
     run = [c for c in request.configs if c.evaluated and c.saved is None]
     if not run:
         return {}
-    assert request.factory is not None  # plan_request puts no model configuration without it
-    factory = load_factory(request.factory)
     catalog = load_catalog(request.catalog)
+    if request.factory is None:
+        from evaluator.fold import fold_factory, read_checkpoints
+
+        weights = read_checkpoints(catalog, request.checkpoints)
+        factory = fold_factory(catalog, weights, len(dataset.categories), request.device)
+    else:
+        factory = load_factory(request.factory)
     out = {}
     names = [x.name for x in dataset.categories]
     for c in run:

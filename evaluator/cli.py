@@ -22,12 +22,12 @@ def perframe_path(accuracy: str) -> str:
     return str(p.with_name(f"{p.name.removesuffix('.parquet')}.frames.parquet"))
 
 
-def _pairs(values: Sequence[str], flag: str) -> dict[str, str]:
+def _pairs(values: Sequence[str], flag: str, form: str = "CONFIG=FILE") -> dict[str, str]:
     out = {}
     for value in values:
         key, sep, path = value.partition("=")
         if not sep or not key or not path:
-            raise EvalInputError(f"{flag} {value!r}: expected CONFIG=FILE")
+            raise EvalInputError(f"{flag} {value!r}: expected {form}")
         if key in out:
             raise EvalInputError(f"{flag} {key} given twice")
         out[key] = path
@@ -37,7 +37,7 @@ def _pairs(values: Sequence[str], flag: str) -> dict[str, str]:
 def _run(args: argparse.Namespace) -> int:
     from evaluator.api import evaluate, run_shard
     from evaluator.datasets import Shard, list_services
-    from evaluator.plan import plan_request
+    from evaluator.plan import plan_request, random_weight_models
 
     known = list_services(args.dataset)
     services = args.services.split(",") if args.services else list(known)
@@ -52,7 +52,15 @@ def _run(args: argparse.Namespace) -> int:
         configs_glob=args.configs,
         detections=_pairs(args.detections, "--detections"),
         max_frames=args.max_frames,
+        checkpoints=_pairs(args.checkpoint, "--checkpoint", "MODEL=PATH"),
+        device=args.device,
     )
+    if random := random_weight_models(request):
+        print(
+            f"{PROG}: WARNING: models {', '.join(random)} run with RANDOM WEIGHTS (no "
+            "--checkpoint): their mAP is meaningless (recorded in the output metadata)",
+            file=sys.stderr,
+        )
     if args.shard:
         shard = Shard.parse(args.shard)
         path = run_shard(request, shard, args.out)
@@ -145,7 +153,19 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="score configurations on a labelled dataset (the default)")
     run.add_argument("--dataset", required=True, help="COCO annotations JSON or Waymo v2 folder")
     run.add_argument("--images", help="folder the COCO file_names are relative to")
-    run.add_argument("--factory", metavar="MODULE:FUNCTION", help="detector factory to run")
+    run.add_argument(
+        "--factory",
+        metavar="MODULE:FUNCTION",
+        help="custom detector factory (default: each configuration's pipeline, folded)",
+    )
+    run.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="MODEL=PATH",
+        help="weights of a catalog model (effdet .pth or Lightning .ckpt; default: random)",
+    )
+    run.add_argument("--device", default="cpu", help="torch device of the models (default cpu)")
     run.add_argument("--catalog", help="configuration catalog (TOML); default: the TURBO space")
     run.add_argument("--configs", default="*", help="configuration-id glob")
     run.add_argument("--services", help="comma-separated services (default: the dataset's)")

@@ -67,8 +67,12 @@ class Request:
     configs: tuple[EvalConfig, ...]
     images: str | None = None
     factory: str | None = None
-    """`module:function` returning a `DetectorFactory`'s detectors (importable by workers)."""
+    """`module:function` returning a `DetectorFactory`'s detectors (importable by workers);
+    None: the pipelines fold (evaluator.fold) with `checkpoints` on `device`."""
     catalog: str | None = None
+    checkpoints: Mapping[str, str] = field(default_factory=dict)
+    """Model key -> weights file for the pipelines fold (the others get random weights)."""
+    device: str = "cpu"
     max_frames: int | None = None
     inputs: Mapping[str, str] = field(default_factory=dict)
     """Digests of the saved detection files and of the catalog."""
@@ -76,6 +80,7 @@ class Request:
     def fingerprint(self) -> str:
         doc = asdict(self)
         doc["inputs"] = dict(sorted(self.inputs.items()))
+        doc["checkpoints"] = dict(sorted(self.checkpoints.items()))
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
     def inherits(self) -> dict[str, str]:
@@ -132,23 +137,35 @@ def plan_request(
     configs_glob: str = "*",
     detections: Mapping[str, str] | None = None,
     max_frames: int | None = None,
+    checkpoints: Mapping[str, str] | None = None,
+    device: str = "cpu",
 ) -> Request:
-    """The configurations to score on `services`: the catalog's (run through `factory`) and
-    those with saved detections (`detections`: config -> results JSON)."""
+    """The configurations to score on `services`: the catalog's and those with saved
+    detections (`detections`: config -> results JSON). The catalog's run through `factory`,
+    or by default through the pipelines fold with `checkpoints` (model key -> file); given
+    only saved detections (no factory, no checkpoint), no model runs."""
     saved = dict(detections or {})
-    if factory is None and not saved:
-        raise EvalInputError("nothing to evaluate: give --factory or --detections CONFIG=FILE")
+    weights = dict(checkpoints or {})
     inputs = {f"detections:{c}": file_sha256(p) for c, p in saved.items() if _exists(p)}
     if missing := [p for p in saved.values() if not _exists(p)]:
         raise EvalInputError(f"{missing[0]}: no such detections file")
+    if factory is not None and weights:
+        raise EvalInputError("--checkpoint is for the default pipelines fold, not --factory")
+    if bad := [f"{k}={p}" for k, p in weights.items() if not _exists(p)]:
+        raise EvalInputError(f"--checkpoint {bad[0]}: no such file")
+    inputs |= {f"checkpoint:{k}": file_sha256(p) for k, p in weights.items()}
     configs: list[EvalConfig] = []
-    if factory is not None:
+    if factory is not None or weights or not saved:
         try:
             catalog = load_catalog(catalog_path)
             pairs = catalog.select(services, configs_glob)
         except CatalogError as exc:
             raise EvalInputError(str(exc)) from None
         inputs["catalog"] = catalog.sha256
+        if unknown := sorted(set(weights) - set(catalog.models)):
+            raise EvalInputError(
+                f"--checkpoint {unknown[0]}: no model {unknown[0]!r} in the catalog"
+            )
         for service in services:
             run = [c for s, c in pairs if s.name == service and c.id not in saved]
             configs += _share(catalog, service, run)
@@ -164,6 +181,8 @@ def plan_request(
         images=images,
         factory=factory,
         catalog=catalog_path,
+        checkpoints=weights,
+        device=device,
         max_frames=max_frames,
         inputs=inputs,
     )
@@ -173,12 +192,31 @@ def _exists(path: str) -> bool:
     return Path(path).is_file()
 
 
+def random_weight_models(request: Request) -> list[str]:
+    """Model keys the default pipelines fold runs with random weights (no `--checkpoint`):
+    their mAP is meaningless."""
+    if request.factory is not None:
+        return []
+    catalog = load_catalog(request.catalog)
+    run = {(c.service, c.config) for c in request.configs if c.evaluated and c.saved is None}
+    models = {
+        config.model
+        for name in {s for s, _ in run}
+        for config in catalog.services[name].configurations
+        if (name, config.id) in run
+    }
+    return sorted(models - set(request.checkpoints))
+
+
 def describe(request: Request) -> dict[str, Any]:
     """The request as output metadata records it."""
     return {
+        "random_weights": random_weight_models(request),
         "dataset": request.dataset,
-        "factory": request.factory,
+        "factory": request.factory or "pipelines fold (evaluator.fold)",
         "catalog": request.catalog,
+        "checkpoints": dict(request.checkpoints),
+        "device": request.device,
         "max_frames": request.max_frames,
         "inputs": dict(request.inputs),
         "fingerprint": request.fingerprint(),
