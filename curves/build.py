@@ -24,8 +24,10 @@ from formats.bundle import (
     write_archive,
 )
 from formats.digest import file_sha256
+from formats.metadata import read_metadata
 from formats.profile import read_profile
 from formats.tables import CONFIG_SCHEMA, ConfigRow, read_accuracy_table, read_config_table
+from formats.windows import read_window_table
 
 
 @dataclass(frozen=True)
@@ -181,15 +183,73 @@ def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> d
     }
 
 
-def write_bundle(path: str | Path, compilation: Compilation, inputs: Sequence[InputFile]) -> None:
-    """Write the compiled curves as a bundle archive, atomically (formats.bundle)."""
-    tables = (
-        _configurations_table(compilation.resolution.configurations),
-        *_curve_tables(compilation),
+def measured_on(accuracy: str | Path) -> dict[str, Any] | None:
+    """What a measured accuracy table's `turbo` metadata (`turbo-eval`'s) says about the data
+    and metric: copied into the manifest's `accuracy_provenance`; None for a table without it
+    (CSV, or Parquet written elsewhere)."""
+    if Path(accuracy).suffix.lower() != ".parquet":
+        return None
+    meta = read_metadata(accuracy, required=False)
+    data = meta.get("dataset")
+    if not isinstance(data, dict):
+        return None
+    keys = ("kind", "digest", "frames", "boxes", "random_weights")
+    return {
+        "source": meta.get("source"),
+        "dataset": {k: data[k] for k in keys if k in data},
+        "metric": meta.get("metric"),
+        "library": meta.get("library"),
+    }
+
+
+def bundle_windows(
+    path: str | Path, compilation: Compilation
+) -> tuple[pa.Table, dict[str, Any], list[str]]:
+    """A window-accuracy table (`turbo-eval windows`) as the bundle's `windows.parquet`: its
+    rows of the bundle's configurations (the others are reported and left out), the
+    manifest's `windows` entry, and warnings."""
+    table, meta = read_window_table(path)
+    known = {(c.service, c.row.config) for c in compilation.resolution.configurations}
+    pairs = list(zip(table["service"].to_pylist(), table["config"].to_pylist(), strict=True))
+    keep = [pair in known for pair in pairs]
+    left = sorted({f"{s}/{c}" for s, c in pairs if (s, c) not in known})
+    warnings = []
+    if left:
+        warnings.append(
+            f"{path}: left out window accuracies of {len(left)} configurations the bundle "
+            f"does not have ({', '.join(left[:3])}{', ...' if len(left) > 3 else ''})"
+        )
+    kept = table.filter(pa.array(keep, pa.bool_()))
+    count = int(np.max(table["window"].to_numpy())) + 1 if table.num_rows else 0
+    entry = {"size": meta.get("window_size"), "count": count, "policy": meta.get("policy")}
+    return kept, entry, warnings
+
+
+def write_bundle(
+    path: str | Path,
+    compilation: Compilation,
+    inputs: Sequence[InputFile],
+    accuracy_provenance: dict[str, Any] | None = None,
+    windows: tuple[pa.Table, dict[str, Any]] | None = None,
+) -> None:
+    """Write the compiled curves as a bundle archive, atomically (formats.bundle), with the
+    accuracy table's provenance and the per-window accuracies when given (since 1.2.0)."""
+    tables = dict(
+        zip(
+            MEMBERS,
+            (
+                _configurations_table(compilation.resolution.configurations),
+                *_curve_tables(compilation),
+            ),
+            strict=True,
+        )
     )
-    write_archive(
-        path, dict(zip(MEMBERS, tables, strict=True)), _manifest_fields(compilation, inputs)
-    )
+    fields = _manifest_fields(compilation, inputs)
+    if accuracy_provenance is not None:
+        fields["accuracy_provenance"] = accuracy_provenance
+    if windows is not None:
+        tables["windows.parquet"], fields["windows"] = windows
+    write_archive(path, tables, fields)
 
 
 def build(
@@ -200,8 +260,10 @@ def build(
     vehicle_profile: str | Path | None = None,
     cloud_profile: str | Path | None = None,
     settings: Settings | None = None,
+    window_accuracy: str | Path | None = None,
 ) -> BuildResult:
-    """Compile and atomically write a bundle; nothing is written if any input is bad."""
+    """Compile and atomically write a bundle; nothing is written if any input is bad.
+    `window_accuracy` (a window-accuracy table) adds per-window accuracies."""
     settings = settings or Settings()
     rows, inputs, warnings = gather_rows(config_tables, vehicle_profile, cloud_profile, settings)
     accuracies = read_accuracy_table(accuracy)
@@ -212,5 +274,12 @@ def build(
         compilation.resolution, warnings=(*warnings, *compilation.resolution.warnings)
     )
     compilation = replace(compilation, resolution=resolution)
-    write_bundle(output, compilation, inputs)
+    windows = None
+    if window_accuracy is not None:
+        table, entry, left_out = bundle_windows(window_accuracy, compilation)
+        inputs.append(_input("window-accuracy", window_accuracy))
+        windows = (table, entry)
+        resolution = replace(resolution, warnings=(*resolution.warnings, *left_out))
+        compilation = replace(compilation, resolution=resolution)
+    write_bundle(output, compilation, inputs, measured_on(accuracy), windows)
     return BuildResult(compilation, resolution.warnings)

@@ -11,12 +11,13 @@ import itertools
 import re
 from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from curves.allocate import Allocation, FrontierPoints, allocate, as_float
 from curves.errors import BundleError, CurvesInputError
@@ -24,6 +25,7 @@ from curves.frontier import ApplicationFrontier
 from curves.utility import RttGrid, ServiceCurve, UtilityStep, between_grid_points
 from formats.bundle import read_archive
 from formats.errors import FormatError
+from formats.windows import check_windows
 
 if TYPE_CHECKING:  # the compiler's records: only verification and simulations build them
     from curves.compile import Resolution, Settings
@@ -134,6 +136,30 @@ def _rebuild_frontiers(
     return tuple(frontiers)
 
 
+def _windows(file: Path, table: pa.Table | None) -> pa.Table | None:
+    """The optional windows member, checked (formats.windows)."""
+    if table is None:
+        return None
+    try:
+        return check_windows(f"{file}: windows.parquet", table)
+    except FormatError as exc:
+        raise BundleError(str(exc)) from None
+
+
+def _measured_on(provenance: object) -> str:
+    """The manifest's `accuracy_provenance` (a measured accuracy table's data), in words."""
+    if not isinstance(provenance, dict) or not isinstance(provenance.get("dataset"), dict):
+        return ""
+    data = provenance["dataset"]
+    text = (
+        f" Measured on {data.get('kind', '?')} {str(data.get('digest', '?'))[:12]}: "
+        f"{data.get('frames', '?')} frames, {data.get('boxes', '?')} boxes."
+    )
+    if data.get("random_weights"):
+        text += f" Random weights ({', '.join(map(str, data['random_weights']))}): meaningless."
+    return text
+
+
 @dataclass(frozen=True, eq=False)
 class Bundle:
     """A loaded, digest-checked bundle: its tables, and curves and frontiers per grid RTT."""
@@ -154,6 +180,12 @@ class Bundle:
     """Per grid RTT, the frontier's allocations, built once: what `allocate` looks up."""
     _grid: RttGrid
     """The grid in seconds, as the curves hold their RTT (rtt_ms / 1e3)."""
+    window_table: pa.Table | None = None
+    """The optional per-window accuracies (formats.windows; `allocate(..., window=i)`)."""
+    _window_curves: dict[tuple[int, int], tuple[ServiceCurve, ...]] = field(
+        default_factory=dict, repr=False
+    )
+    """Per (window, grid RTT index), the window's recomputed curves (curves.windows)."""
 
     @classmethod
     def load_installed(cls, state_dir: str | Path) -> Bundle:
@@ -214,6 +246,7 @@ class Bundle:
             frontiers,
             tuple(points),
             RttGrid([r / 1e3 for r in grid]),
+            _windows(file, tables.get("windows.parquet")),
         )
 
     @property
@@ -244,8 +277,43 @@ class Bundle:
         """The application frontier at the grid RTT at or above `rtt_ms`."""
         return self._frontiers[self._index(rtt_ms)]
 
+    @property
+    def window_count(self) -> int:
+        """How many windows have their own accuracies (0: the bundle has none)."""
+        table = self.window_table
+        return (
+            0 if table is None or not table.num_rows else int(pc.max(table["window"]).as_py()) + 1
+        )
+
+    def window_curves(self, window: int, rtt_ms: float) -> tuple[ServiceCurve, ...]:
+        """The service curves of `window` at the grid RTT at or above `rtt_ms`: recomputed
+        from the stored configurations with the window's accuracies (curves.windows: its
+        cost), once per (window, grid RTT). CurvesInputError for a window not in the bundle."""
+        return self._windowed(window, self._index(rtt_ms))
+
+    def _windowed(self, window: int, at: int) -> tuple[ServiceCurve, ...]:
+        if not (isinstance(window, int) and 0 <= window < self.window_count):
+            raise CurvesInputError(
+                f"window {window!r} is not in the bundle (it has {self.window_count} windows)"
+            )
+        if (window, at) not in self._window_curves:
+            from curves.windows import curves_with_accuracies
+            from formats.windows import window_accuracies
+
+            assert self.window_table is not None
+            accuracy = window_accuracies(self.window_table, window)
+            _, resolution = self.resolution()
+            self._window_curves[window, at] = curves_with_accuracies(
+                resolution, accuracy, self.rtt_grid_ms[at] / 1e3
+            )
+        return self._window_curves[window, at]
+
     def allocate(
-        self, bandwidth_mbps: float, rtt_ms: float, solver: str = "frontier"
+        self,
+        bandwidth_mbps: float,
+        rtt_ms: float,
+        solver: str = "frontier",
+        window: int | None = None,
     ) -> Allocation:
         """The best allocation for measured readings; never raises on bad readings.
 
@@ -253,6 +321,8 @@ class Bundle:
         between grid points uses the next point above (noted); above the grid, or a reading
         that is NaN, negative, infinite or not a number, gives the on-vehicle allocation with
         `fallback` set. Only a failing ILP solver ("pulp", "highs") raises (SolverError).
+        With `window`, the curves are that window's (`window_curves`; a window the bundle
+        does not have raises CurvesInputError: it is not a reading).
         """
         bandwidth, rtt = as_float(bandwidth_mbps), as_float(rtt_ms)
         budget_bps = None if bandwidth is None else bandwidth * 1e6
@@ -267,6 +337,8 @@ class Bundle:
         if i < n and not on_grid:
             used = self.rtt_grid_ms[at]
             note = between_grid_points(rtt, used)  # type: ignore[arg-type]
+        if window is not None:
+            return allocate(self._windowed(window, at), budget_bps, rtt_s, solver, note=note)
         return allocate(
             self._curves[at], budget_bps, rtt_s, solver, note=note, points=self._points[at]
         )
@@ -294,7 +366,7 @@ class Bundle:
         if notes:
             note, n = notes.most_common(1)[0]
             text += f" {n} say: {note}"
-        return text
+        return text + _measured_on(self.manifest.get("accuracy_provenance"))
 
     def verify(self) -> None:
         """Recompute every curve and frontier with the compiler and compare with what is

@@ -95,6 +95,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         vehicle_profile=args.vehicle_profile,
         cloud_profile=args.cloud_profile,
         settings=settings,
+        window_accuracy=args.window_accuracy,
     )
     _print_warnings(result.warnings)
     compilation = result.compilation
@@ -151,6 +152,7 @@ def cmd_show(args: argparse.Namespace) -> int:
         print(json.dumps(shown, allow_nan=False))
         return 0
     print(f"bundle {shown['bundle_id']}")
+    print(bundle.accuracy_provenance())
     print(f"RTT {shown['rtt_ms']:g} ms")
     for curve in bundle.curves(rtt):
         print(f"\n{curve.service}")
@@ -206,6 +208,12 @@ def _add_build(sub: Any) -> None:
         required=True,
         metavar="FILE",
         help="accuracy table (CSV or Parquet)",
+    )
+    p.add_argument(
+        "--window-accuracy",
+        type=Path,
+        metavar="FILE",
+        help="per-window accuracies (`turbo-eval windows`): Bundle.allocate(..., window=i)",
     )
     p.add_argument(
         "--slo",

@@ -13,7 +13,7 @@ from typing import Any
 from evaluator.errors import EvalInputError
 
 PROG = "turbo-eval"
-COMMANDS = ("run", "merge", "dynamic")
+COMMANDS = ("run", "merge", "dynamic", "windows")
 
 
 def perframe_path(accuracy: str) -> str:
@@ -137,6 +137,30 @@ def _dynamic(args: argparse.Namespace) -> int:
     return 0
 
 
+def _window_table(args: argparse.Namespace) -> int:
+    from evaluator import dynamic
+    from evaluator.results import read_perframe
+    from evaluator.storage import write_window_table
+
+    table, meta = read_perframe(args.per_frame)
+    windows = dynamic.window_table(dynamic.moments(table), args.window)
+    data = meta.get("dataset", {})
+    write_window_table(
+        args.out,
+        windows,
+        {
+            "policy": f"window{args.window}",
+            "window_size": args.window,
+            "per_frame": str(args.per_frame),
+            "dataset": {k: data.get(k) for k in ("kind", "digest", "frames", "boxes")},
+            "frame_metric": meta.get("frame_metric"),
+        },
+    )
+    count = len(set(windows.column("window").to_pylist()))
+    print(json.dumps({"windows": count, "rows": windows.num_rows, "out": str(args.out)}))
+    return 0
+
+
 def _windows(text: str) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in text.split(","))
@@ -145,6 +169,13 @@ def _windows(text: str) -> tuple[int, ...]:
     if any(v < 1 for v in values):
         raise argparse.ArgumentTypeError("window sizes must be at least 1")
     return values
+
+
+def _size(text: str) -> int:
+    values = _windows(text)
+    if len(values) != 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: one window size")
+    return values[0]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -198,6 +229,13 @@ def build_parser() -> argparse.ArgumentParser:
     dyn.add_argument("--windows", type=_windows, default=(10, 20, 30, 50), metavar="N,N,...")
     dyn.add_argument("-o", "--output", help="plot (PNG/PDF/SVG) as the paper's Figure 10")
     dyn.set_defaults(func=_dynamic)
+    win = sub.add_parser(
+        "windows", help="per-window accuracies for `turbo-curves build --window-accuracy`"
+    )
+    win.add_argument("per_frame", metavar="PERFRAME.parquet")
+    win.add_argument("--window", type=_size, required=True, metavar="N", help="moments per window")
+    win.add_argument("-o", "--out", required=True, help="window-accuracy table (.parquet)")
+    win.set_defaults(func=_window_table)
     return p
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import contextlib
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -137,6 +137,30 @@ def policy_estimates(
     return keys, _fill(m.accuracy[starts], glob)
 
 
+def window_table(m: Moments, size: int) -> pa.Table:
+    """The N-windowed policy's estimates as a window-accuracy table (formats.windows): per
+    window (numbered in moment order) its segment, its first moment's index within the
+    segment, and each (service, configuration)'s accuracy on that moment (global static
+    where the moment has no ground truth), for `turbo-curves build --window-accuracy`."""
+    from evaluator.storage import WINDOWS_SCHEMA
+
+    keys, est = policy_estimates(m, f"window{size}")
+    first = np.unique(keys, return_index=True)[1]
+    rows = [
+        {
+            "window": w,
+            "segment": m.segments[int(m.segment[t])],
+            "start": int(m.position[t]),
+            "service": service,
+            "config": config,
+            "accuracy": float(value),
+        }
+        for w, t in enumerate(first.tolist())
+        for (service, config), value in zip(m.keys, est[w], strict=True)
+    ]
+    return pa.Table.from_pylist(rows, schema=WINDOWS_SCHEMA)
+
+
 def _nanmean(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     with _no_mean_warning():
         return np.nanmean(a, axis=0)
@@ -190,8 +214,7 @@ def bundle_allocator(bundle: object, rtt_ms: float) -> Allocator:
     the policy's: curves at the grid RTT at or above `rtt_ms`, then the frontier allocator."""
     from curves import Bundle
     from curves.allocate import allocate
-    from curves.compile import Resolution, service_candidates
-    from curves.utility import service_curve
+    from curves.windows import curves_with_accuracies
 
     assert isinstance(bundle, Bundle)
     i = bundle.grid_index(rtt_ms)
@@ -201,15 +224,7 @@ def bundle_allocator(bundle: object, rtt_ms: float) -> Allocator:
     _, resolution = bundle.resolution()
 
     def run(accuracy: Mapping[Key, float], budget_bps: float) -> Mapping[str, str]:
-        configs = tuple(
-            replace(c, accuracy=float(accuracy.get((c.service, c.row.config), c.accuracy)))
-            for c in resolution.configurations
-        )
-        res = Resolution(resolution.services, configs, resolution.excluded, resolution.warnings)
-        curves = [
-            service_curve(s.name, service_candidates(res, s), grid_rtt_s, s.slo_ms / 1e3)
-            for s in res.services
-        ]
+        curves = curves_with_accuracies(resolution, accuracy, grid_rtt_s)
         alloc = allocate(curves, budget_bps, rtt_ms / 1e3)
         return {c.service: c.config for c in alloc.services}
 

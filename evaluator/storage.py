@@ -29,6 +29,7 @@ from formats.tables import (
     read_accuracy_table,
 )
 from formats.tables import SCHEMA_VERSION as TABLES_SCHEMA_VERSION
+from formats.windows import WINDOWS_SCHEMA, write_window_table
 
 SCHEMA_VERSION = "1.0.0"
 """The evaluator's own files (per-frame accuracy, shards); accuracy tables carry the tables'."""
@@ -36,6 +37,7 @@ SCHEMA_VERSION = "1.0.0"
 __all__ = [
     "ACCURACY_SCHEMA",
     "ACCURACY_TABLE_KIND",
+    "WINDOWS_SCHEMA",
     "AccuracyRow",
     "atomic_dir",
     "atomic_output",
@@ -44,6 +46,7 @@ __all__ = [
     "file_sha256",
     "read_meta",
     "write_parquet",
+    "write_window_table",
 ]
 
 

@@ -27,9 +27,12 @@ from formats.errors import FormatError
 from formats.header import header
 from formats.metadata import check_schema_version, minor_version
 from formats.tables import CONFIG_SCHEMA
+from formats.windows import WINDOWS_SCHEMA
 
-SCHEMA_VERSION = "1.1.0"
-"""1.1.0 added the header's `machine` field to the manifest; readers of 1.x read every 1.y."""
+SCHEMA_VERSION = "1.2.0"
+"""1.1.0 added the header's `machine` field to the manifest; 1.2.0 the optional `windows.parquet`
+member and the `windows` and `accuracy_provenance` manifest keys. Readers of 1.x read every
+1.y."""
 KIND = "bundle"
 FORMAT = "turbo-curves-bundle"
 MANIFEST = "manifest.json"
@@ -81,6 +84,8 @@ MEMBERS: Mapping[str, pa.Schema] = {
     "dropped.parquet": DROPPED_SCHEMA,
     "frontier.parquet": FRONTIER_SCHEMA,
 }
+OPTIONAL_MEMBERS: Mapping[str, pa.Schema] = {"windows.parquet": WINDOWS_SCHEMA}
+"""Members a bundle may have (since 1.2.0): per-window accuracies (formats.windows)."""
 
 
 @dataclass(frozen=True)
@@ -113,10 +118,11 @@ def _parquet_bytes(table: pa.Table) -> bytes:
 def write_archive(
     path: str | Path, tables: Mapping[str, pa.Table], fields: Mapping[str, Any]
 ) -> None:
-    """Write atomically each table of MEMBERS, then the manifest (the header, `fields`, and
-    every member's digest, size and row count): a reader sees the old file or the whole new
-    one, never a part."""
-    blobs = {name: _parquet_bytes(tables[name]) for name in MEMBERS}
+    """Write atomically each table of MEMBERS (and of OPTIONAL_MEMBERS given), then the
+    manifest (the header, `fields`, and every member's digest, size and row count): a reader
+    sees the old file or the whole new one, never a part."""
+    names = [*MEMBERS, *(n for n in OPTIONAL_MEMBERS if n in tables)]
+    blobs = {name: _parquet_bytes(tables[name]) for name in names}
     digests = {
         name: {"sha256": bytes_sha256(blob), "bytes": len(blob), "rows": tables[name].num_rows}
         for name, blob in blobs.items()
@@ -211,14 +217,14 @@ def _parse_manifest(path: Path, blob: bytes) -> dict[str, Any]:
 def _check_member_names(
     path: Path, manifest: Mapping[str, Any], recorded: set[str], present: set[str]
 ) -> None:
-    """The four members, each recorded in the manifest. Members this reader does not know are
-    allowed only in a bundle of a newer minor version (a 1.x reader reads any 1.y): their
-    sizes and digests are checked, their contents ignored."""
+    """The four members (and any optional ones), each recorded in the manifest. Members this
+    reader does not know are allowed only in a bundle of a newer minor version (a 1.x reader
+    reads any 1.y): their sizes and digests are checked, their contents ignored."""
     if recorded != present or not set(MEMBERS) <= present:
         raise FormatError(
             f"{path}: members {sorted(present)} do not match the manifest's {sorted(recorded)}"
         )
-    unknown = sorted(present - set(MEMBERS))
+    unknown = sorted(present - set(MEMBERS) - set(OPTIONAL_MEMBERS))
     found, ours = minor_version(manifest.get("schema_version")), minor_version(SCHEMA_VERSION)
     if unknown and not (found is not None and ours is not None and found > ours):
         raise FormatError(
@@ -292,6 +298,7 @@ def read_archive(path: str | Path, max_bytes: int = MAX_BUNDLE_BYTES) -> BundleA
             raise FormatError(f"{file}: {name} does not match its SHA-256 in the manifest")
     tables = {
         name: _table(file, name, blobs[name], schema, recorded[name].get("rows"))
-        for name, schema in MEMBERS.items()
+        for name, schema in {**MEMBERS, **OPTIONAL_MEMBERS}.items()
+        if name in blobs
     }
     return BundleArchive(manifest, tables, bytes_sha256(manifest_blob))

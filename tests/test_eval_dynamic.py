@@ -13,15 +13,29 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
+from curves import Bundle
 from curves.build import write_bundle
+from curves.cli import main as curves_main
 from curves.compile import Settings, compile_rows
+from curves.errors import CurvesInputError
+from curves.windows import curves_with_accuracies
 from evaluator import dynamic
 from evaluator.cli import main
 from evaluator.results import PERFRAME_KIND, PERFRAME_SCHEMA
 from evaluator.storage import write_parquet
-from formats.tables import AccuracyRow, ConfigRow
+from formats.header import header
+from formats.metadata import with_metadata
+from formats.tables import (
+    AccuracyRow,
+    ConfigRow,
+    ConfigTable,
+    write_accuracy_csv,
+    write_config_table,
+)
+from formats.windows import WINDOWS_SCHEMA
 
 ACC = {
     "veh": [0.2] * 8,
@@ -100,8 +114,8 @@ def test_frame_without_truth_falls_back_to_global_and_is_not_scored() -> None:
     assert summary.moments == 7 and summary.percentiles["p50"] == pytest.approx(40.0)
 
 
-def _bundle(path: Path) -> Path:
-    rows = [
+def _rows() -> list[ConfigRow]:
+    return [
         ConfigRow(
             task="detection",
             config="veh",
@@ -128,8 +142,15 @@ def _bundle(path: Path) -> Path:
             for config, bits, codec in (("a", 1e6, "jpeg90"), ("b", 5e6, "jpeg50"))
         ),
     ]
-    acc = [AccuracyRow("front", c, v, "assumed") for c, v in (("veh", 0.2), ("a", 0.3), ("b", 0.5))]
-    write_bundle(path, compile_rows(rows, acc, Settings()), [])
+
+
+ACCURACIES = [
+    AccuracyRow("front", c, v, "assumed") for c, v in (("veh", 0.2), ("a", 0.3), ("b", 0.5))
+]
+
+
+def _bundle(path: Path) -> Path:
+    write_bundle(path, compile_rows(_rows(), ACCURACIES, Settings()), [])
     return path
 
 
@@ -176,3 +197,82 @@ def test_cli_refuses_a_table_without_the_bundle_configurations(
     )
     assert code == 2 and not (tmp_path / "f.png").exists()
     assert "no rows for front/b" in capsys.readouterr().err
+
+
+def _windowed_bundle(tmp_path: Path, acc: Mapping[str, list[float]] = ACC) -> tuple[Path, Path]:
+    """`turbo-eval windows` (4 moments per window: one per scene) into `turbo-curves build`."""
+    perframe = tmp_path / "acc.frames.parquet"
+    write_parquet(perframe, _table(acc), PERFRAME_KIND, {"dataset": {"kind": "coco"}})
+    windows = tmp_path / "windows.parquet"
+    assert main(["windows", str(perframe), "--window", "4", "-o", str(windows)]) == 0
+    table = tmp_path / "configs.parquet"
+    write_config_table(table, ConfigTable(tuple(_rows()), {}))
+    accuracy = tmp_path / "acc.csv"
+    write_accuracy_csv(accuracy, ACCURACIES)
+    bundle = tmp_path / "w.curves.zip"
+    args = ["build", "--config-table", str(table), "--accuracy", str(accuracy)]
+    assert curves_main([*args, "--window-accuracy", str(windows), "-o", str(bundle)]) == 0
+    return windows, bundle
+
+
+def test_windowed_accuracies_reach_the_bundle_and_the_allocator(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    windows, path = _windowed_bundle(tmp_path)
+    rows = pq.read_table(windows).to_pylist()
+    # Window k's accuracies are those of its first moment: s0 from t0, s1 from t4.
+    assert {(r["window"], r["segment"], r["start"], r["config"], r["accuracy"]) for r in rows} == {
+        (0, "s0", 0, "veh", 0.2),
+        (0, "s0", 0, "a", 0.9),
+        (0, "s0", 0, "b", 0.5),
+        (1, "s1", 0, "veh", 0.2),
+        (1, "s1", 0, "a", 0.1),
+        (1, "s1", 0, "b", 0.6),
+    }
+    bundle = Bundle.load(path)
+    bundle.verify()
+    assert bundle.manifest["schema_version"] == "1.2.0"
+    assert bundle.manifest["windows"] == {"size": 4, "count": 2, "policy": "window4"}
+    assert "window-accuracy" in {i["role"] for i in bundle.manifest["inputs"]}
+    assert bundle.window_count == 2
+    chosen = {
+        window: bundle.allocate(100, 20, window=window).services[0].config
+        for window in (None, 0, 1)
+    }
+    assert chosen == {None: "b", 0: "a", 1: "b"}  # base: b 0.5 > a 0.3; window 0: a 0.9
+    assert bundle.allocate(100, 20, window=0).services[0].accuracy == 0.9
+    assert bundle.window_curves(0, 20) is bundle.window_curves(0, 20)  # computed once
+    with pytest.raises(CurvesInputError, match="window 2 is not in the bundle"):
+        bundle.allocate(100, 20, window=2)
+    assert Bundle.load(_bundle(tmp_path / "plain.curves.zip")).window_count == 0
+
+
+def test_window_curves_without_overrides_are_the_stored_curves(reference_bundle: Bundle) -> None:
+    _, resolution = reference_bundle.resolution()
+    for rtt in reference_bundle.rtt_grid_ms[:3]:
+        assert curves_with_accuracies(resolution, {}, rtt / 1e3) == reference_bundle.curves(rtt)
+
+
+def test_window_rows_of_unknown_configurations_are_left_out_with_a_warning(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _, path = _windowed_bundle(tmp_path, {**ACC, "c": [0.4] * 8})
+    assert "left out window accuracies of 1 configurations" in capsys.readouterr().err
+    table = Bundle.load(path).window_table
+    assert table is not None and "c" not in table.column("config").to_pylist()
+
+
+def test_bad_window_table_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.parquet"
+    rows = [{"window": 0, "segment": "s", "start": 0, "service": "front", "config": "a"}]
+    table = pa.Table.from_pylist([{**rows[0], "accuracy": 1.5}], schema=WINDOWS_SCHEMA)
+    pq.write_table(with_metadata(table, header("window-accuracy", "1.0.0")), bad)
+    config_table = tmp_path / "configs.parquet"
+    write_config_table(config_table, ConfigTable(tuple(_rows()), {}))
+    accuracy = tmp_path / "acc.csv"
+    write_accuracy_csv(accuracy, ACCURACIES)
+    out = tmp_path / "b.curves.zip"
+    args = ["build", "--config-table", str(config_table), "--accuracy", str(accuracy)]
+    assert curves_main([*args, "--window-accuracy", str(bad), "-o", str(out)]) == 2
+    assert "accuracies must be numbers in [0, 1]" in capsys.readouterr().err
+    assert not out.exists()
