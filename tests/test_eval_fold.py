@@ -19,12 +19,15 @@ import torch
 from eval_fakes import simple_boxes, write_coco
 
 import models.efficientdet.detector as detector_module
+from curves import Bundle
+from curves.cli import main as curves_main
 from evaluator.cli import main
 from evaluator.fold import fold_factory
 from formats.tables import read_accuracy_table
 from models import create_model, load_catalog
 
 TINY = Path(__file__).resolve().parent / "data" / "tiny_catalog.toml"
+REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 D0 = "tf_efficientdet_d0"
 
 
@@ -186,3 +189,41 @@ def test_lightning_checkpoint_loads_with_the_authors_normalisation(
     meta = _meta(out)["dataset"]
     assert meta["random_weights"] == [] and meta["checkpoints"] == {"v0": str(weights)}
     assert "checkpoint:v0" in meta["inputs"]
+
+
+def test_show_and_plot_say_what_the_accuracies_were_measured_on(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The build copies a measured table's data (kind, digest, frames) into the manifest;
+    `show` prints it and `plot` puts it under the title (`accuracy_provenance`)."""
+    ann = write_coco(tmp_path / "coco", simple_boxes())
+    out = tmp_path / "acc.parquet"
+    args = ["--dataset", str(ann), "--factory", "eval_fakes:factory", "--configs", "ed[12]-*"]
+    assert main([*args, "-o", str(out)]) == 0
+    digest = _meta(out)["dataset"]["digest"]
+    bundle = tmp_path / "b.curves.zip"
+    table = str(REFERENCE / "turbo-authors-configs.parquet")
+    build = ["build", "--config-table", table, "--accuracy", str(out), "-o", str(bundle)]
+    assert curves_main(build) == 0
+    provenance = Bundle.load(bundle).manifest["accuracy_provenance"]
+    assert provenance["source"] == "measured"
+    assert provenance["dataset"] == {
+        "kind": "coco",
+        "digest": digest,
+        "frames": 4,
+        "boxes": 8,
+        "random_weights": [],
+    }
+    capsys.readouterr()
+    assert curves_main(["show", str(bundle), "--rtt", "20"]) == 0
+    shown = capsys.readouterr().out
+    assert f"Measured on coco {digest[:12]}: 4 frames, 8 boxes." in shown
+    assert "measured" in shown.splitlines()[1]
+    assert f"coco {digest[:12]}" in Bundle.load(bundle).accuracy_provenance()
+
+
+def test_a_bundle_from_a_csv_accuracy_table_claims_no_measurement(
+    reference_bundle: Bundle,
+) -> None:
+    assert "accuracy_provenance" not in reference_bundle.manifest
+    assert "Measured on" not in reference_bundle.accuracy_provenance()
