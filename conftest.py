@@ -72,3 +72,15 @@ def isolated_registry(monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[str, Any
     monkeypatch.setattr(registry, "_FAMILIES", dict(registry._FAMILIES))
     monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
     yield copy
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """torch on one thread for the test: on a shared 2-core machine two threads spin against
+    other work (an EfficientDet-D0 pass took 0.7 s instead of 0.05 s under load)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

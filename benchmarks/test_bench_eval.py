@@ -31,7 +31,7 @@ from tests.eval_fakes import FakeDetector, write_coco
 N_FRAMES = 40
 CONFIGS = "ed[12]-*"  # ed1-vehicle + 12 ed2 configurations: 11 evaluated, 2 PNG inherit
 TINY = Path(__file__).resolve().parents[1] / "tests" / "data" / "tiny_catalog.toml"
-FOLD_FRAMES = 4
+FOLD_FRAMES = 8
 
 
 def factory(service, config):  # type: ignore[no-untyped-def]
@@ -119,7 +119,7 @@ def test_frames_per_second_per_configuration(
 
 
 def test_frames_per_second_with_the_fold_on_a_tiny_efficientdet(
-    benchmark: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    benchmark: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, one_torch_thread: None
 ) -> None:
     dataset = _coco(tmp_path, FOLD_FRAMES)
     request = plan_request(str(dataset), ["front"], catalog_path=str(TINY))

@@ -7,6 +7,7 @@ with the compiler, which the vehicle does not need to import.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import re
 from collections import Counter
@@ -182,10 +183,11 @@ class Bundle:
     """The grid in seconds, as the curves hold their RTT (rtt_ms / 1e3)."""
     window_table: pa.Table | None = None
     """The optional per-window accuracies (formats.windows; `allocate(..., window=i)`)."""
-    _window_curves: dict[tuple[int, int], tuple[ServiceCurve, ...]] = field(
+    _window_curves: dict[tuple[int, int], tuple[tuple[ServiceCurve, ...], FrontierPoints]] = field(
         default_factory=dict, repr=False
     )
-    """Per (window, grid RTT index), the window's recomputed curves (curves.windows)."""
+    """Per (window, grid RTT index), the window's recomputed curves and their frontier points
+    (curves.windows)."""
 
     @classmethod
     def load_installed(cls, state_dir: str | Path) -> Bundle:
@@ -289,23 +291,28 @@ class Bundle:
         """The service curves of `window` at the grid RTT at or above `rtt_ms`: recomputed
         from the stored configurations with the window's accuracies (curves.windows: its
         cost), once per (window, grid RTT). CurvesInputError for a window not in the bundle."""
-        return self._windowed(window, self._index(rtt_ms))
+        return self._windowed(window, self._index(rtt_ms))[0]
 
-    def _windowed(self, window: int, at: int) -> tuple[ServiceCurve, ...]:
+    @functools.cached_property
+    def _stored(self) -> Resolution:
+        """The stored configurations as the compiler's records, read once (for windows)."""
+        return self.resolution()[1]
+
+    def _windowed(self, window: int, at: int) -> tuple[tuple[ServiceCurve, ...], FrontierPoints]:
         if not (isinstance(window, int) and 0 <= window < self.window_count):
             raise CurvesInputError(
                 f"window {window!r} is not in the bundle (it has {self.window_count} windows)"
             )
         if (window, at) not in self._window_curves:
+            from curves.frontier import application_frontier
             from curves.windows import curves_with_accuracies
             from formats.windows import window_accuracies
 
             assert self.window_table is not None
             accuracy = window_accuracies(self.window_table, window)
-            _, resolution = self.resolution()
-            self._window_curves[window, at] = curves_with_accuracies(
-                resolution, accuracy, self.rtt_grid_ms[at] / 1e3
-            )
+            curves = curves_with_accuracies(self._stored, accuracy, self.rtt_grid_ms[at] / 1e3)
+            points = FrontierPoints(application_frontier(curves), curves)
+            self._window_curves[window, at] = (curves, points)
         return self._window_curves[window, at]
 
     def allocate(
@@ -338,7 +345,8 @@ class Bundle:
             used = self.rtt_grid_ms[at]
             note = between_grid_points(rtt, used)  # type: ignore[arg-type]
         if window is not None:
-            return allocate(self._windowed(window, at), budget_bps, rtt_s, solver, note=note)
+            curves, points = self._windowed(window, at)
+            return allocate(curves, budget_bps, rtt_s, solver, note=note, points=points)
         return allocate(
             self._curves[at], budget_bps, rtt_s, solver, note=note, points=self._points[at]
         )

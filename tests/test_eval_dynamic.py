@@ -205,14 +205,19 @@ def _windowed_bundle(tmp_path: Path, acc: Mapping[str, list[float]] = ACC) -> tu
     write_parquet(perframe, _table(acc), PERFRAME_KIND, {"dataset": {"kind": "coco"}})
     windows = tmp_path / "windows.parquet"
     assert main(["windows", str(perframe), "--window", "4", "-o", str(windows)]) == 0
+    bundle = tmp_path / "w.curves.zip"
+    args = _build_args(tmp_path)
+    assert curves_main([*args, "--window-accuracy", str(windows), "-o", str(bundle)]) == 0
+    return windows, bundle
+
+
+def _build_args(tmp_path: Path) -> list[str]:
+    """`turbo-curves build` of the configurations and static accuracies above."""
     table = tmp_path / "configs.parquet"
     write_config_table(table, ConfigTable(tuple(_rows()), {}))
     accuracy = tmp_path / "acc.csv"
     write_accuracy_csv(accuracy, ACCURACIES)
-    bundle = tmp_path / "w.curves.zip"
-    args = ["build", "--config-table", str(table), "--accuracy", str(accuracy)]
-    assert curves_main([*args, "--window-accuracy", str(windows), "-o", str(bundle)]) == 0
-    return windows, bundle
+    return ["build", "--config-table", str(table), "--accuracy", str(accuracy)]
 
 
 def test_windowed_accuracies_reach_the_bundle_and_the_allocator(
@@ -267,12 +272,8 @@ def test_bad_window_table_is_refused(tmp_path: Path, capsys: pytest.CaptureFixtu
     rows = [{"window": 0, "segment": "s", "start": 0, "service": "front", "config": "a"}]
     table = pa.Table.from_pylist([{**rows[0], "accuracy": 1.5}], schema=WINDOWS_SCHEMA)
     pq.write_table(with_metadata(table, header("window-accuracy", "1.0.0")), bad)
-    config_table = tmp_path / "configs.parquet"
-    write_config_table(config_table, ConfigTable(tuple(_rows()), {}))
-    accuracy = tmp_path / "acc.csv"
-    write_accuracy_csv(accuracy, ACCURACIES)
     out = tmp_path / "b.curves.zip"
-    args = ["build", "--config-table", str(config_table), "--accuracy", str(accuracy)]
+    args = _build_args(tmp_path)
     assert curves_main([*args, "--window-accuracy", str(bad), "-o", str(out)]) == 2
     assert "accuracies must be numbers in [0, 1]" in capsys.readouterr().err
     assert not out.exists()

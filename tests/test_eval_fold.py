@@ -54,7 +54,9 @@ def _meta(path: Path) -> dict[str, Any]:
     return meta
 
 
-def test_end_to_end_with_random_weights(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_end_to_end_with_random_weights(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], one_torch_thread: None
+) -> None:
     """The whole run on the default fold. Random weights: its mAP is meaningless, so only
     that it is a score, that every configuration got one and that the run says so."""
     out = tmp_path / "acc.parquet"
