@@ -75,6 +75,20 @@ def sized_catalog(
     return replace(catalog, models=models)
 
 
+def check_device(device: str) -> None:
+    """EvalInputError unless `device` names a torch device this machine has."""
+    import torch
+
+    try:
+        found = torch.device(device)
+    except RuntimeError as exc:
+        raise EvalInputError(f"--device {device!r}: {exc}") from None
+    if found.type == "cuda" and not torch.cuda.is_available():
+        raise EvalInputError(f"--device {device!r}: torch sees no CUDA device here")
+    if found.type not in ("cpu", "cuda"):
+        raise EvalInputError(f"--device {device!r}: use cpu or cuda[:N]")
+
+
 class FoldDetector:
     """One (service, configuration) as a `evaluator.plan.Detector`: its pipeline folded over
     a frame. Ops are shared between detectors (one model per model key and device), and built
@@ -85,7 +99,10 @@ class FoldDetector:
 
     def __call__(self, frame: Frame, /) -> npt.NDArray[np.float64]:
         missing = [s for s in self.pipe.steps if s.spec.id not in self.ops]
-        self.ops.update(make_ops(missing, self.device))
+        try:
+            self.ops.update(make_ops(missing, self.device))
+        except CheckpointError as exc:  # e.g. the file changed since it was read
+            raise EvalInputError(str(exc)) from None
         out = np.asarray(fold(self.pipe, frame, self.ops), np.float64).reshape(-1, 6)
         out = out[out[:, 4] > 0]  # effdet pads to 100 rows with zeros
         out[:, 5] -= 1  # effdet class c (from 1) -> the dataset's category c-1 (module doc)
@@ -99,7 +116,9 @@ def fold_factory(
     device: str = "cpu",
     implementation: str = "cv2",
 ) -> DetectorFactory:
-    """The default factory: configuration pipelines folded over frames (module doc)."""
+    """The default factory: configuration pipelines folded over frames (module doc).
+    EvalInputError for a torch device this machine does not have."""
+    check_device(device)
     sized = sized_catalog(catalog, weights, categories)
     options = Options(implementation, weights)
     ops: dict[str, Op] = {}
@@ -111,4 +130,4 @@ def fold_factory(
     return factory
 
 
-__all__ = ["FoldDetector", "fold_factory", "read_checkpoints", "sized_catalog"]
+__all__ = ["FoldDetector", "check_device", "fold_factory", "read_checkpoints", "sized_catalog"]

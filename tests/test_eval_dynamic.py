@@ -7,6 +7,7 @@ wins ties); scene s1: b. With bandwidth for both, each policy picks as worked ou
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Mapping
 from pathlib import Path
@@ -15,12 +16,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from bundle_files import rewrite
 
 from curves import Bundle
 from curves.build import write_bundle
 from curves.cli import main as curves_main
 from curves.compile import Settings, compile_rows
-from curves.errors import CurvesInputError
+from curves.errors import BundleError, CurvesInputError
 from curves.windows import curves_with_accuracies
 from evaluator import dynamic
 from evaluator.cli import main
@@ -277,3 +279,23 @@ def test_bad_window_table_is_refused(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert curves_main([*args, "--window-accuracy", str(bad), "-o", str(out)]) == 2
     assert "accuracies must be numbers in [0, 1]" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_bundle_with_a_bad_windows_member_does_not_load(tmp_path: Path) -> None:
+    """A windows member edited with its digest updated: the member's own checks refuse it."""
+    _, path = _windowed_bundle(tmp_path)
+
+    def change(members: dict[str, bytes]) -> None:
+        table = pq.read_table(pa.BufferReader(members["windows.parquet"]))
+        table = table.set_column(5, "accuracy", pa.array([2.0] * table.num_rows))
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink)
+        blob = sink.getvalue().to_pybytes()
+        members["windows.parquet"] = blob
+        manifest = json.loads(members["manifest.json"])
+        entry = manifest["members"]["windows.parquet"]
+        entry.update(sha256=hashlib.sha256(blob).hexdigest(), bytes=len(blob))
+        members["manifest.json"] = json.dumps(manifest).encode()
+
+    with pytest.raises(BundleError, match=r"windows.parquet: accuracies must be numbers"):
+        Bundle.load(rewrite(path, tmp_path / "bad.curves.zip", change))

@@ -171,6 +171,18 @@ def test_checkpoint_unknown_model_or_with_a_factory_is_refused(
     assert "not --factory" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("device", "message"), [("tpu7", "--device 'tpu7'"), ("meta", "use cpu or cuda")]
+)
+def test_unusable_device_is_refused_before_any_frame(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], device: str, message: str
+) -> None:
+    out = tmp_path / "acc.parquet"
+    args = ["--dataset", str(_dataset(tmp_path)), "--catalog", str(TINY), "-o", str(out)]
+    assert main([*args, "--device", device]) == 2
+    assert message in capsys.readouterr().err and not out.exists()
+
+
 def test_lightning_checkpoint_loads_with_the_authors_normalisation(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], seen: list[tuple[Any, np.ndarray]]
 ) -> None:
