@@ -14,7 +14,7 @@ from evaluator.errors import EvalInputError
 from formats.extras import MissingExtraError, require
 
 PROG = "turbo-eval"
-COMMANDS = ("run", "merge", "dynamic")
+COMMANDS = ("run", "merge", "dynamic", "windows")
 
 
 def perframe_path(accuracy: str) -> str:
@@ -23,12 +23,12 @@ def perframe_path(accuracy: str) -> str:
     return str(p.with_name(f"{p.name.removesuffix('.parquet')}.frames.parquet"))
 
 
-def _pairs(values: Sequence[str], flag: str) -> dict[str, str]:
+def _pairs(values: Sequence[str], flag: str, form: str = "CONFIG=FILE") -> dict[str, str]:
     out = {}
     for value in values:
         key, sep, path = value.partition("=")
         if not sep or not key or not path:
-            raise EvalInputError(f"{flag} {value!r}: expected CONFIG=FILE")
+            raise EvalInputError(f"{flag} {value!r}: expected {form}")
         if key in out:
             raise EvalInputError(f"{flag} {key} given twice")
         out[key] = path
@@ -38,7 +38,7 @@ def _pairs(values: Sequence[str], flag: str) -> dict[str, str]:
 def _run(args: argparse.Namespace) -> int:
     from evaluator.api import evaluate, run_shard
     from evaluator.datasets import Shard, list_services
-    from evaluator.plan import plan_request
+    from evaluator.plan import plan_request, random_weight_models
 
     known = list_services(args.dataset)
     services = args.services.split(",") if args.services else list(known)
@@ -53,7 +53,15 @@ def _run(args: argparse.Namespace) -> int:
         configs_glob=args.configs,
         detections=_pairs(args.detections, "--detections"),
         max_frames=args.max_frames,
+        checkpoints=_pairs(args.checkpoint, "--checkpoint", "MODEL=PATH"),
+        device=args.device,
     )
+    if random := random_weight_models(request):
+        print(
+            f"{PROG}: WARNING: models {', '.join(random)} run with RANDOM WEIGHTS (no "
+            "--checkpoint): their mAP is meaningless (recorded in the output metadata)",
+            file=sys.stderr,
+        )
     if args.shard:
         shard = Shard.parse(args.shard)
         path = run_shard(request, shard, args.out)
@@ -130,6 +138,30 @@ def _dynamic(args: argparse.Namespace) -> int:
     return 0
 
 
+def _window_table(args: argparse.Namespace) -> int:
+    from evaluator import dynamic
+    from evaluator.results import read_perframe
+    from evaluator.storage import write_window_table
+
+    table, meta = read_perframe(args.per_frame)
+    windows = dynamic.window_table(dynamic.moments(table), args.window)
+    data = meta.get("dataset", {})
+    write_window_table(
+        args.out,
+        windows,
+        {
+            "policy": f"window{args.window}",
+            "window_size": args.window,
+            "per_frame": str(args.per_frame),
+            "dataset": {k: data.get(k) for k in ("kind", "digest", "frames", "boxes")},
+            "frame_metric": meta.get("frame_metric"),
+        },
+    )
+    count = len(set(windows.column("window").to_pylist()))
+    print(json.dumps({"windows": count, "rows": windows.num_rows, "out": str(args.out)}))
+    return 0
+
+
 def _windows(text: str) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in text.split(","))
@@ -140,13 +172,32 @@ def _windows(text: str) -> tuple[int, ...]:
     return values
 
 
+def _size(text: str) -> int:
+    values = _windows(text)
+    if len(values) != 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: one window size")
+    return values[0]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="score configurations on a labelled dataset (the default)")
     run.add_argument("--dataset", required=True, help="COCO annotations JSON or Waymo v2 folder")
     run.add_argument("--images", help="folder the COCO file_names are relative to")
-    run.add_argument("--factory", metavar="MODULE:FUNCTION", help="detector factory to run")
+    run.add_argument(
+        "--factory",
+        metavar="MODULE:FUNCTION",
+        help="custom detector factory (default: each configuration's pipeline, folded)",
+    )
+    run.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="MODEL=PATH",
+        help="weights of a catalog model (effdet .pth or Lightning .ckpt; default: random)",
+    )
+    run.add_argument("--device", default="cpu", help="torch device of the models (default cpu)")
     run.add_argument("--catalog", help="configuration catalog (TOML); default: the TURBO space")
     run.add_argument("--configs", default="*", help="configuration-id glob")
     run.add_argument("--services", help="comma-separated services (default: the dataset's)")
@@ -179,6 +230,13 @@ def build_parser() -> argparse.ArgumentParser:
     dyn.add_argument("--windows", type=_windows, default=(10, 20, 30, 50), metavar="N,N,...")
     dyn.add_argument("-o", "--output", help="plot (PNG/PDF/SVG) as the paper's Figure 10")
     dyn.set_defaults(func=_dynamic)
+    win = sub.add_parser(
+        "windows", help="per-window accuracies for `turbo-curves build --window-accuracy`"
+    )
+    win.add_argument("per_frame", metavar="PERFRAME.parquet")
+    win.add_argument("--window", type=_size, required=True, metavar="N", help="moments per window")
+    win.add_argument("-o", "--out", required=True, help="window-accuracy table (.parquet)")
+    win.set_defaults(func=_window_table)
     return p
 
 

@@ -1,0 +1,36 @@
+"""A window's curves (paper section 5.1.1, the N-windowed policy): the bundle's stored
+configurations with the window's accuracies (formats.windows; configurations without one keep
+the bundle's), recompiled at one grid RTT.
+
+Cost: the base curves are a frontier lookup (about 2.5 us for the reference bundle on the
+2-core development VM); a window recomputes every service's staircase at that grid RTT from the
+stored configurations (a sort and a running maximum over each service's configurations) and
+then its application frontier and frontier points: about 6 ms for the reference bundle (6
+services, 247 configurations), once per (window, grid RTT), after which `Bundle` serves the
+window from its cache at lookup speed (about 10 us). The compiler's records load here, on the
+first window allocation, never with `from curves import Bundle`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import replace
+
+from curves.compile import Resolution, service_candidates
+from curves.utility import ServiceCurve, service_curve
+
+
+def curves_with_accuracies(
+    resolution: Resolution, accuracy: Mapping[tuple[str, str], float], rtt_s: float
+) -> tuple[ServiceCurve, ...]:
+    """The service curves at `rtt_s` (a grid RTT) of `resolution`'s configurations, each
+    (service, config)'s accuracy replaced by `accuracy`'s where it has one (service order)."""
+    configs = tuple(
+        replace(c, accuracy=float(accuracy.get((c.service, c.row.config), c.accuracy)))
+        for c in resolution.configurations
+    )
+    changed = replace(resolution, configurations=configs)
+    return tuple(
+        service_curve(s.name, service_candidates(changed, s), rtt_s, s.slo_ms / 1e3)
+        for s in changed.services
+    )
