@@ -246,8 +246,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args_in = ["run", *args_in]  # `turbo-eval --dataset ...` is `turbo-eval run ...`
     args = build_parser().parse_args(args_in)
     try:
-        if args.command in ("run", "merge"):  # scoring: pycocotools (and Ray for --backend ray)
-            require("eval", f"{PROG} {args.command}")
+        for extra in COMMAND_EXTRAS.get(args.command, ()):
+            require(extra, f"{PROG} {args.command}")
         return int(args.func(args))
     except MissingExtraError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
