@@ -15,6 +15,9 @@ from formats.extras import MissingExtraError, require
 
 PROG = "turbo-eval"
 COMMANDS = ("run", "merge", "dynamic", "windows")
+COMMAND_EXTRAS = {"run": ("eval", "profile"), "merge": ("eval",)}
+"""Scoring needs pycocotools (and Ray for --backend ray); running reads images and folds the
+configurations' pipelines (torch, OpenCV)."""
 
 
 def perframe_path(accuracy: str) -> str:
