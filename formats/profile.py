@@ -3,7 +3,10 @@
 
 from __future__ import annotations
 
+import glob
+import json
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +16,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from formats.atomic import atomic_output
-from formats.digest import file_sha256
+from formats.columns import check_types
+from formats.digest import bytes_sha256, file_sha256
 from formats.errors import FormatError
 from formats.header import header
 from formats.metadata import read_metadata, with_metadata
@@ -22,6 +26,7 @@ SCHEMA_VERSION = "1.2.0"
 """1.1.0 added the samples file's `source` column; 1.2.0 the header's `machine` field.
 Readers of 1.x accept every 1.y: the stage table did not change."""
 PROFILE_KIND = "profile"
+SIDES = ("vehicle", "cloud")
 SAMPLES_KIND = "profile-samples"
 
 STAGE_SCHEMA = pa.schema(
@@ -63,9 +68,21 @@ def _sibling(profile_path: str | Path, kind: str) -> Path:
     return p.with_name(f"{p.name.removesuffix('.parquet')}.{kind}.parquet")
 
 
+def sidecar_files(profile_path: str | Path) -> list[Path]:
+    """Every samples sidecar beside `x.parquet` (`x.samples.GENERATION.parquet`, or the
+    `x.samples.parquet` of profiles before generations), current or left over by a run
+    killed between writing a new one and its profile."""
+    p = Path(profile_path)
+    stem = p.name.removesuffix(".parquet")
+    name = re.compile(rf"{re.escape(stem)}\.samples(\.[0-9a-f]{{16}})?\.parquet")
+    return sorted(
+        f for f in p.parent.glob(f"{glob.escape(stem)}.samples*.parquet") if name.fullmatch(f.name)
+    )
+
+
 def samples_path(profile_path: str | Path) -> Path:
-    """The sidecar of `x.parquet` is `x.samples.parquet`."""
-    return _sibling(profile_path, "samples")
+    """The samples sidecar the profile at `profile_path` records; FormatError if unreadable."""
+    return Path(profile_path).with_name(_samples_record(profile_path, _read_meta(profile_path))[0])
 
 
 def checkpoint_path(profile_path: str | Path) -> Path:
@@ -73,18 +90,33 @@ def checkpoint_path(profile_path: str | Path) -> Path:
     return _sibling(profile_path, "checkpoint")
 
 
+def profile_outputs(profile_path: str | Path) -> tuple[Path, ...]:
+    """The files a run writing `profile_path` may create (the sidecar's generation aside):
+    what must not be an input."""
+    return (Path(profile_path), _sibling(profile_path, "samples"), checkpoint_path(profile_path))
+
+
 def write_profile(
     path: str | Path, stages: pa.Table, samples: pa.Table, meta: Mapping[str, Any]
 ) -> None:
-    """Write the sidecar, then the profile that records the sidecar's digest."""
-    sidecar = samples_path(path)
+    """Write the pair so that a reader sees the old pair or the new one, never a mix: the
+    sidecar under a new name (its digest's start), then the profile that records its name
+    and digest, then the old sidecars are removed."""
+    samples_meta = {**header(SAMPLES_KIND, SCHEMA_VERSION), **meta}
+    buffer = pa.BufferOutputStream()
+    pq.write_table(with_metadata(samples.cast(SAMPLE_SCHEMA), samples_meta), buffer)
+    data = buffer.getvalue().to_pybytes()
+    digest = bytes_sha256(data)
+    sidecar = _sibling(path, f"samples.{digest[:16]}")
     with atomic_output(sidecar) as tmp:
-        samples_meta = {**header(SAMPLES_KIND, SCHEMA_VERSION), **meta}
-        pq.write_table(with_metadata(samples.cast(SAMPLE_SCHEMA), samples_meta), tmp)
-    meta = {**meta, "samples": {"file": sidecar.name, "sha256": file_sha256(sidecar)}}
+        tmp.write_bytes(data)
+    meta = {**meta, "samples": {"file": sidecar.name, "sha256": digest}}
     with atomic_output(path) as tmp:
         profile_meta = {**meta, **header(PROFILE_KIND, SCHEMA_VERSION)}
         pq.write_table(with_metadata(stages.cast(STAGE_SCHEMA), profile_meta), tmp)
+    for old in sidecar_files(path):
+        if old != sidecar:
+            old.unlink(missing_ok=True)
 
 
 @dataclass(frozen=True)
@@ -101,31 +133,97 @@ class Profile:
 
     def samples(self) -> pa.Table:
         """The raw samples, after checking the sidecar's digest."""
-        sidecar = Path(self.path).with_name(self.meta["samples"]["file"])
+        name, digest = _samples_record(self.path, self.meta)
+        sidecar = Path(self.path).with_name(name)
         if not sidecar.is_file():
             raise FormatError(f"{self.path}: samples file {sidecar} is missing")
-        if file_sha256(sidecar) != self.meta["samples"]["sha256"]:
+        if file_sha256(sidecar) != digest:
             raise FormatError(f"{sidecar}: digest does not match its profile")
         read_metadata(sidecar, SAMPLES_KIND, SCHEMA_VERSION)
-        return pq.read_table(sidecar)
+        try:
+            table = pq.read_table(sidecar)
+        except (OSError, pa.ArrowException) as exc:
+            raise FormatError(f"{sidecar}: not a readable Parquet file ({exc})") from None
+        check_types(sidecar, table, SAMPLE_SCHEMA)
+        return table
+
+
+def _read_meta(path: str | Path) -> dict[str, Any]:
+    if not Path(path).is_file():
+        raise FormatError(f"{path}: no such profile file")
+    return read_metadata(path, PROFILE_KIND, SCHEMA_VERSION)
+
+
+def _samples_record(path: str | Path, meta: Mapping[str, Any]) -> tuple[str, str]:
+    """The sidecar's file name (beside the profile, no folder) and digest."""
+    record = meta.get("samples")
+    name = record.get("file") if isinstance(record, dict) else None
+    digest = record.get("sha256") if isinstance(record, dict) else None
+    if not (isinstance(name, str) and name and Path(name).name == name):
+        raise FormatError(f"{path}: 'samples' does not name a sidecar file beside it")
+    if not isinstance(digest, str):
+        raise FormatError(f"{path}: 'samples' has no sha256")
+    return name, digest
+
+
+_CONFIGURATION_TEXT = ("service", "config", "task", "model", "side")
+_CONFIGURATION_OPTIONAL = ("placement", "codec", "payload")
+
+
+def _check_configurations(path: str | Path, meta: Mapping[str, Any]) -> None:
+    """`configurations` must be a list of records as the profiler writes them."""
+    entries = meta.get("configurations", [])
+    if not isinstance(entries, list):
+        raise FormatError(f"{path}: 'configurations' is a {type(entries).__name__}, not a list")
+    for i, entry in enumerate(entries):
+        where = f"{path}: configuration {i}"
+        if not isinstance(entry, dict):
+            raise FormatError(f"{where} is a {type(entry).__name__}, not an object")
+        for key in _CONFIGURATION_TEXT:
+            if not isinstance(entry.get(key), str):
+                raise FormatError(f"{where}: {key} is {entry.get(key)!r}, not a string")
+        for key in _CONFIGURATION_OPTIONAL:
+            if not isinstance(entry.get(key), (str, type(None))):
+                raise FormatError(f"{where}: {key} is {entry.get(key)!r}, not a string")
+        stages = entry.get("stages")
+        if not isinstance(stages, list) or not all(
+            isinstance(s, dict) and isinstance(s.get("stage_id"), str) and s.get("side") in SIDES
+            for s in stages
+        ):
+            raise FormatError(f"{where}: stages is not a list of {{stage_id, side}} records")
 
 
 def read_profile(path: str | Path) -> Profile:
-    """Read and validate a profile: kind, schema major, columns, finite non-negative values."""
-    if not Path(path).is_file():
-        raise FormatError(f"{path}: no such profile file")
-    meta = read_metadata(path, PROFILE_KIND, SCHEMA_VERSION)
-    table = pq.read_table(path)
+    """Read and validate a profile: kind, schema major, metadata shapes, column types,
+    finite non-negative values."""
+    meta = _read_meta(path)
+    _samples_record(path, meta)
+    _check_configurations(path, meta)
+    if not isinstance(meta.get("role", ""), str):
+        raise FormatError(f"{path}: role is {meta['role']!r}, not a string")
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException) as exc:
+        raise FormatError(f"{path}: not a readable Parquet file ({exc})") from None
     missing = [c for c in STAGE_SCHEMA.names if c not in table.column_names]
     if missing:
         raise FormatError(f"{path}: missing columns {', '.join(missing)}")
+    check_types(path, table, STAGE_SCHEMA)
     rows = {r["stage_id"]: r for r in table.to_pylist()}
     if len(rows) != table.num_rows:
         raise FormatError(f"{path}: duplicate stage_id rows")
     for sid, row in rows.items():
+        if sid is None or row["op"] is None:
+            raise FormatError(f"{path}: a stage row without stage_id or op")
         columns = BITS_COLUMNS if row["op"] == "payload" else TIME_COLUMNS
         for col in columns:
             value = row[col]
             if value is None or not math.isfinite(value) or value < 0:
                 raise FormatError(f"{path}: stage {sid}: {col} is {value!r}")
+        try:
+            params = json.loads(row["params"] or "{}")
+        except ValueError:
+            params = None
+        if not isinstance(params, dict):
+            raise FormatError(f"{path}: stage {sid}: params is not a JSON object")
     return Profile(path=str(path), meta=meta, stages=rows)

@@ -23,6 +23,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from formats.atomic import atomic_output
+from formats.columns import check_types
 from formats.digest import file_sha256
 from formats.errors import FormatError
 from formats.header import header
@@ -210,31 +211,6 @@ def _check_columns(path: Path, present: Iterable[str], required: Iterable[str]) 
         raise FormatError(f"{path}: missing columns {', '.join(missing)}")
 
 
-def _kind_of(data_type: pa.DataType) -> str:
-    """string, number, bool or other: what a column may hold, whatever its width."""
-    if pa.types.is_dictionary(data_type):
-        data_type = data_type.value_type
-    if pa.types.is_string(data_type) or pa.types.is_large_string(data_type):
-        return "string"
-    if pa.types.is_boolean(data_type):
-        return "bool"
-    if pa.types.is_integer(data_type) or pa.types.is_floating(data_type):
-        return "number"
-    return "other"
-
-
-def _check_types(path: Path, arrow: pa.Table, schema: pa.Schema) -> None:
-    """Refuse a column whose values are of another kind than the schema's (e.g. accuracies
-    stored as strings); a column of nulls only is fine."""
-    for field_ in schema:
-        if field_.name not in arrow.column_names:
-            continue
-        found = arrow.schema.field(field_.name).type
-        want = _kind_of(field_.type)
-        if not pa.types.is_null(found) and _kind_of(found) != want:
-            raise FormatError(f"{path}: column {field_.name} holds {found}, not {want}s")
-
-
 def read_config_table(path: str | Path) -> ConfigTable:
     """Read and validate a configuration table: kind, schema major, columns, values."""
     file = Path(path)
@@ -245,7 +221,7 @@ def read_config_table(path: str | Path) -> ConfigTable:
     except (OSError, pa.ArrowException) as exc:
         raise FormatError(f"{file}: not a readable Parquet file ({exc})") from None
     _check_columns(file, arrow.column_names, _REQUIRED_CONFIG)
-    _check_types(file, arrow, CONFIG_SCHEMA)
+    check_types(file, arrow, CONFIG_SCHEMA)
     known = {f.name for f in fields(ConfigRow)}
     try:
         rows = tuple(
@@ -419,7 +395,7 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
             arrow = pq.read_table(file)
         except (OSError, pa.ArrowException) as exc:
             raise FormatError(f"{file}: not a readable Parquet file ({exc})") from None
-        _check_types(file, arrow, ACCURACY_SCHEMA)
+        check_types(file, arrow, ACCURACY_SCHEMA)
     else:
         types = {c: pa.string() for c in ("service", "config", "source", "note")}
         arrow = _read_csv(file, {**types, "accuracy": pa.float64()})

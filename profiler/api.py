@@ -5,6 +5,7 @@ Everything a request can get wrong is checked before anything is measured or wri
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -14,7 +15,9 @@ from typing import Any
 
 import torch
 
-from formats.profile import checkpoint_path, samples_path, write_profile
+from formats.errors import FormatError
+from formats.outputs import output_lock, refuse_overwriting_inputs
+from formats.profile import checkpoint_path, profile_outputs, sidecar_files, write_profile
 from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
 from models.efficientdet.checkpoints import CheckpointError, CheckpointInfo
 from models.efficientdet.detector import load_checkpoint
@@ -95,6 +98,13 @@ class ProfileRequest:
             weights[key] = path
         target = Path(out) if out else Path(f"profile-{device.replace(':', '')}-{role}.parquet")
         _check_out(target)
+        given = [catalog, *weights.values()]
+        for item in frames or ():
+            given += [item, item.partition("=")[2] or None]
+        try:
+            refuse_overwriting_inputs([*profile_outputs(target), *sidecar_files(target)], given)
+        except FormatError as exc:
+            raise UsageError(f"--out {exc}") from None
         return cls(
             device=device,
             role=role,
@@ -148,7 +158,7 @@ def _check_out(target: Path) -> None:
     """The profile, its sidecars and their folder must be writable; UsageError if not."""
     if not target.name.endswith(".parquet"):
         raise UsageError(f"--out {target}: a profile file name ends in .parquet")
-    for path in (target, samples_path(target), checkpoint_path(target)):
+    for path in profile_outputs(target):
         if path.is_dir():
             raise UsageError(f"--out {target}: {path} is a directory")
     folder = target.parent
@@ -186,6 +196,17 @@ def profile(
     `log` receives one-line notes and warnings (the CLI prints them on stderr). Torch's
     thread count is set to `request.threads` for the run and restored afterwards. OSError
     when writing the checkpoint or the profile propagates."""
+    with contextlib.ExitStack() as held:
+        try:
+            held.enter_context(output_lock(request.out))  # the profile, sidecar and checkpoint
+        except FormatError as exc:  # another run holds them
+            raise UsageError(str(exc)) from None
+        return _profile_locked(request, resume, progress, log)
+
+
+def _profile_locked(
+    request: ProfileRequest, resume: bool, progress: bool, log: Callable[[str], None]
+) -> ProfileResult:
     ckpt = checkpoint_path(request.out)
     if ckpt.exists() and not resume:
         raise UsageError(

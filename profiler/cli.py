@@ -9,6 +9,7 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
+from formats.profile import checkpoint_path
 from profiler.api import (
     ProfileRequest,
     UsageError,
@@ -19,10 +20,18 @@ from profiler.api import (
 )
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the one-line error the toolkit promises (no usage dump)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"turbo-profile: error: {message}\n")
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="turbo-profile",
         description="Measure preprocessing, PNG/JPEG encode/decode and inference of every "
         "configuration on this device, sharing stages, and write a Parquet profile.",
@@ -93,8 +102,22 @@ def _os_error(exc: OSError) -> str:
     return f"{exc.filename}: {what}" if exc.filename else what
 
 
+def _interrupted(request: ProfileRequest | None) -> int:
+    """Ctrl-C: one line saying what was kept and how to go on."""
+    ckpt = None if request is None else checkpoint_path(request.out)
+    if ckpt is not None and ckpt.is_file():
+        _log(
+            f"interrupted: the stages measured so far are kept in {ckpt}; "
+            "run the same command with --resume to continue"
+        )
+    else:
+        _log("interrupted: nothing was written")
+    return EXIT_INTERRUPTED
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    request = None
     try:
         request = ProfileRequest.from_args(
             device=args.device,
@@ -127,6 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         _fail(str(exc))
     except OSError as exc:  # writing the checkpoint or the profile (disk full, permissions)
         _fail(_os_error(exc))
+    except KeyboardInterrupt:
+        return _interrupted(request)
     report = summary(result)
     print(json.dumps(report, indent=2) if args.json else format_summary(report))
     return 0

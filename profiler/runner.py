@@ -24,6 +24,8 @@ import torch
 from tqdm import tqdm
 
 from formats.atomic import atomic_output
+from formats.columns import check_types
+from formats.errors import FormatError
 from formats.metadata import read_metadata, with_metadata
 from formats.profile import SAMPLE_SCHEMA, STAGE_SCHEMA
 from models.catalog import Catalog
@@ -136,28 +138,57 @@ def _measurements_table(done: list[_Done]) -> pa.Table:
     return pa.table(cols, schema=SAMPLE_SCHEMA)
 
 
-def _read_checkpoint(path: Path, fingerprint: str) -> _RunState:
-    meta = read_metadata(path, required=False)
+def _read_checkpoint(path: Path, fingerprint: str, plan: Plan, settings: RunSettings) -> _RunState:
+    """The finished stages of a checkpoint of this run; ResumeError unless it is readable, was
+    made by a run with these settings, and holds for each stage it names (a measured stage of
+    the plan) exactly the planned number of samples, with non-negative times."""
+    start_over = "delete it to start over"
+    try:
+        meta = read_metadata(path, required=False)
+        table = pq.read_table(path)
+        check_types(path, table, SAMPLE_SCHEMA)
+    except FormatError as exc:
+        raise ResumeError(f"checkpoint {exc}; {start_over}") from None
+    except (OSError, pa.ArrowException) as exc:
+        raise ResumeError(f"checkpoint {path} is not readable ({exc}); {start_over}") from None
     if meta.get("fingerprint") != fingerprint:
         raise ResumeError(
             f"checkpoint {path} was made by a run with other settings; "
             "rerun without --resume to start over"
         )
-    table = pq.read_table(path).to_pandas()
-    done = {
-        str(sid): _Done(
+    missing = [c for c in ("stage_id", "source", "frame", "time_ns") if c not in table.column_names]
+    weights = meta.get("weights", {})
+    if missing or not isinstance(weights, dict):
+        raise ResumeError(f"checkpoint {path} is not a checkpoint of this toolkit; {start_over}")
+    done = {}
+    for sid, g in table.to_pandas().groupby("stage_id", sort=False):
+        problem = _checkpoint_problem(str(sid), g, plan, settings)
+        if problem is not None:
+            raise ResumeError(f"checkpoint {path} {problem}; {start_over}")
+        done[str(sid)] = _Done(
             Measurement(
                 str(sid),
                 g["time_ns"].to_numpy(np.int64),
                 g["frame"].to_numpy(np.int64),
-                int(meta["warmup"]),
-                int(meta["samples"]),
+                settings.warmup,
+                settings.samples,
             ),
             g["source"].to_numpy(object),
         )
-        for sid, g in table.groupby("stage_id", sort=False)
-    }
-    return _RunState(done=done, weights=meta.get("weights", {}))
+    return _RunState(done=done, weights=weights)
+
+
+def _checkpoint_problem(sid: str, g: Any, plan: Plan, settings: RunSettings) -> str | None:
+    """What is wrong with one stage's samples in a checkpoint (a pandas group), if anything."""
+    if sid not in plan.measured:
+        return f"names stage {sid!r}, which this run does not measure"
+    if len(g) != settings.samples:
+        return f"holds {len(g)} samples of {sid}, not {settings.samples}"
+    if g["time_ns"].isna().any() or (g["time_ns"] < 0).any():
+        return f"has missing or negative times of {sid}"
+    if g["frame"].isna().any() or (g["frame"] < 0).any() or g["source"].isna().any():
+        return f"has samples of {sid} without their frame"
+    return None
 
 
 def _write_checkpoint(path: Path, state: _RunState, fingerprint: str, s: RunSettings) -> None:
@@ -379,7 +410,7 @@ def run_plan(
     state = _RunState()
     if resume and checkpoint is not None:
         if checkpoint.is_file():
-            state = _read_checkpoint(checkpoint, fingerprint)
+            state = _read_checkpoint(checkpoint, fingerprint, plan, settings)
             log(f"resuming: {len(state.done)} of {len(plan.measured)} stages already measured")
         else:
             log(f"no checkpoint at {checkpoint}: starting fresh")

@@ -15,7 +15,13 @@ import pytest
 from formats.atomic import atomic_output
 from formats.digest import file_sha256
 from formats.errors import FormatError
-from formats.profile import SCHEMA_VERSION, checkpoint_path, read_profile, samples_path
+from formats.profile import (
+    SCHEMA_VERSION,
+    checkpoint_path,
+    read_profile,
+    samples_path,
+    sidecar_files,
+)
 from profiler.cli import main
 
 TINY = str(Path(__file__).parent / "data" / "tiny_catalog.toml")
@@ -290,7 +296,7 @@ def _expect_usage_error(argv: list[str], capsys, needle: str, out: Path) -> None
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("turbo-profile: error:"), err
     assert needle in err[0]
-    assert not out.exists() and not samples_path(out).exists()
+    assert not out.exists() and not sidecar_files(out)
     assert not checkpoint_path(out).exists()
 
 

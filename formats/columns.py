@@ -1,0 +1,35 @@
+"""Column kinds: a reader refuses a column of another kind than its schema's (numbers stored
+as strings), whatever the width of the type the writer chose."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow as pa
+
+from formats.errors import FormatError
+
+
+def kind_of(data_type: pa.DataType) -> str:
+    """string, number, bool or other: what a column may hold, whatever its width."""
+    if pa.types.is_dictionary(data_type):
+        data_type = data_type.value_type
+    if pa.types.is_string(data_type) or pa.types.is_large_string(data_type):
+        return "string"
+    if pa.types.is_boolean(data_type):
+        return "bool"
+    if pa.types.is_integer(data_type) or pa.types.is_floating(data_type):
+        return "number"
+    return "other"
+
+
+def check_types(path: str | Path, arrow: pa.Table, schema: pa.Schema) -> None:
+    """Refuse a column whose values are of another kind than the schema's (e.g. accuracies
+    stored as strings); a column of nulls only is fine."""
+    for field_ in schema:
+        if field_.name not in arrow.column_names:
+            continue
+        found = arrow.schema.field(field_.name).type
+        want = kind_of(field_.type)
+        if not pa.types.is_null(found) and kind_of(found) != want:
+            raise FormatError(f"{path}: column {field_.name} holds {found}, not {want}s")

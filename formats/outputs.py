@@ -1,0 +1,73 @@
+"""Rules every command applies to its outputs before writing: an output is never one of its
+inputs (by path or by file identity, so symlinks and hard links count), and one writer at a
+time holds an output (an advisory lock beside it)."""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+from formats.errors import FormatError
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether two paths name one file: the same resolved path, or the same device and inode."""
+    if Path(a).resolve() == Path(b).resolve():
+        return True
+    try:
+        sa, sb = os.stat(a), os.stat(b)
+    except OSError:  # one does not exist (yet): only the resolved paths could tell
+        return False
+    return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
+
+
+def refuse_overwriting_inputs(
+    outputs: Iterable[str | Path], inputs: Iterable[str | Path | None]
+) -> None:
+    """FormatError if any output (sidecars included) is the same file as any input."""
+    given = [Path(i) for i in inputs if i is not None]
+    for out in outputs:
+        for source in given:
+            if same_file(out, source):
+                raise FormatError(
+                    f"{out}: this output is the input {source}; refusing to overwrite it"
+                )
+
+
+def lock_path(path: str | Path) -> Path:
+    """The advisory lock of `x` is `.x.lock`, beside it."""
+    p = Path(path)
+    return p.with_name(f".{p.name}.lock")
+
+
+@contextlib.contextmanager
+def output_lock(path: str | Path) -> Iterator[Path]:
+    """Hold the advisory lock of output `path` for the block; FormatError, at once, if another
+    process holds it. The lock file is removed on release (while still locked; a waiter that
+    opened the removed file notices and retries on the new one)."""
+    lock = lock_path(path)
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise FormatError(
+                f"{path}: another process is writing it (lock {lock}); wait for it to finish"
+            ) from None
+        try:
+            if os.fstat(fd).st_ino == os.stat(lock).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)  # the holder before us removed this file: lock the new one
+    try:
+        yield lock
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            lock.unlink()
+        os.close(fd)
