@@ -11,7 +11,10 @@ from __future__ import annotations
 import functools
 import hashlib
 import importlib.resources
+import os
 import random
+import sys
+import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -221,6 +224,53 @@ def builtin_frames(
 # --- image folders ------------------------------------------------------------------------
 
 
+JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"
+
+
+LIBJPEG_WARNINGS = ("Corrupt JPEG data", "Premature end of JPEG file")
+"""What libjpeg prints (on stderr, and decodes on regardless) for a broken or short stream."""
+
+
+def _decode_reporting(data: bytes) -> tuple[cv2.typing.MatLike | None, str]:
+    """cv2's decode and what its C libraries printed on stderr meanwhile (libjpeg's warnings
+    reach no Python API)."""
+    with tempfile.TemporaryFile() as captured:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(captured.fileno(), 2)
+        try:
+            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        return bgr, captured.read().decode(errors="replace")
+
+
+def decode_image(data: bytes, origin: str, label: str | None = None) -> Frame:
+    """An encoded image (PNG, JPEG, BMP, WebP) as an RGB frame; FrameError naming `origin`
+    (and the frame's `label` inside it) unless it decodes completely: a JPEG without its
+    end-of-image marker, or one libjpeg warns about, would be measured half grey."""
+    of = "" if label is None else f" of {label}"
+    jpeg = data.startswith(JPEG_START)
+    if jpeg and not data.rstrip(b"\0").endswith(JPEG_END):
+        raise FrameError(f"truncated JPEG{of} (no end-of-image marker): {origin}")
+    bgr, printed = (
+        _decode_reporting(data)
+        if jpeg
+        else (cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), "")
+    )
+    if bgr is None:
+        what = "read or decode image" if label is None else f"decode JPEG{of}"
+        raise FrameError(f"cannot {what}: {origin}")
+    warning = next(
+        (line for line in printed.splitlines() if line.startswith(LIBJPEG_WARNINGS)), None
+    )
+    if warning is not None:
+        raise FrameError(f"corrupt JPEG{of} (libjpeg: {warning.strip()}): {origin}")
+    return _to_rgb(bgr)
+
+
 def _check_max_frames(max_frames: int | None, origin: str) -> None:
     if max_frames is not None and max_frames < 1:
         raise FrameError(f"max_frames must be at least 1, got {max_frames}: {origin}")
@@ -244,10 +294,11 @@ def load_directory(path: str | Path, name: str, *, max_frames: int | None = None
         )
     frames = []
     for image in images[:max_frames]:
-        bgr = cv2.imread(str(image), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise FrameError(f"cannot read or decode image: {image}")
-        frames.append(_to_rgb(bgr))
+        try:
+            data = image.read_bytes()
+        except OSError as exc:
+            raise FrameError(f"cannot read or decode image ({exc.strerror}): {image}") from None
+        frames.append(decode_image(data, str(image)))
     return FrameSet(
         name=name,
         origin=str(folder),
@@ -303,10 +354,7 @@ def load_waymo_parquet(path: str | Path, max_frames: int | None = None) -> dict[
         frames, files = [], []
         for row in rows:
             label = f"{segments[row]}/{timestamps[row]}/{service}"
-            bgr = cv2.imdecode(np.frombuffer(images[row], np.uint8), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise FrameError(f"cannot decode JPEG of {label}: {origin}")
-            frames.append(_to_rgb(bgr))
+            frames.append(decode_image(images[row], origin, label))
             files.append(label)
         result[service] = FrameSet(service, origin, tuple(frames), tuple(files))
     return {service: result[service] for service in WAYMO_CAMERAS.values() if service in result}

@@ -228,7 +228,7 @@ def test_load_directory_errors(tmp_path: Path) -> None:
     corrupt.mkdir()
     _write(corrupt / "a.png", _solid(4, 4, (1, 2, 3)))
     (corrupt / "b.jpg").write_bytes(b"\xff\xd8 definitely not a jpeg")
-    with pytest.raises(FrameError, match=f"cannot read or decode image{_at(corrupt / 'b.jpg')}"):
+    with pytest.raises(FrameError, match=f"truncated JPEG .*{_at(corrupt / 'b.jpg')}"):
         load_directory(corrupt, "x")
 
 
@@ -409,3 +409,22 @@ def test_frames_must_have_their_service_size(tmp_path: Path) -> None:
     assert "\n" not in str(err.value)
     sets = resolve_frames([f"front={shared}", f"side_left={side}"], SMALL, max_frames=2)
     assert (sets["side_left"].width, sets["side_left"].height) == (64, 32)
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.98])
+def test_a_truncated_jpeg_is_refused_not_measured(tmp_path: Path, keep: float) -> None:
+    """libjpeg decodes a short stream with a warning into partly grey pixels: refused."""
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    noise = np.random.default_rng(0).integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    ok, encoded = cv2.imencode(".jpg", noise)
+    assert ok
+    data = encoded.tobytes()
+    (folder / "a.jpg").write_bytes(data[: int(len(data) * keep)])
+    with pytest.raises(FrameError, match=f"truncated JPEG .*{_at(folder / 'a.jpg')}"):
+        load_directory(folder, "x")
+    (folder / "a.jpg").write_bytes(data[: int(len(data) * keep)] + b"\xff\xd9")  # EOI, data short
+    with pytest.raises(
+        FrameError, match=f"corrupt JPEG \\(libjpeg: Corrupt JPEG data.*{_at(folder / 'a.jpg')}"
+    ):
+        load_directory(folder, "x")
