@@ -165,20 +165,23 @@ def as_float(value: object) -> float | None:
     """A network reading as a float, or None when it is not a number.
 
     One rule for the Python API (`allocate`, `Bundle.allocate`): real numbers (int, float,
-    numpy scalars and 0-d arrays, Decimal, Fraction) convert; bool, strings, bytes, arrays of
-    other shapes, and anything whose conversion raises TypeError, ValueError or
-    ArithmeticError (e.g. Decimal('sNaN'), an int too large for a float) are not numbers.
-    Strings are never parsed: the CLI parses its own (curves.units). Never raises for those.
+    numpy scalars and 0-d arrays of numbers, Decimal, Fraction) convert; bool, strings, bytes,
+    numpy arrays of other shapes or of strings and booleans (np.array('150'), np.array(True)),
+    and anything whose conversion raises (Decimal('sNaN'), an int too large for a float, an
+    object whose __float__ fails) are not numbers. Strings are never parsed: the CLI parses
+    its own (curves.units). Never raises.
     """
     if isinstance(value, float):
         return value
     if isinstance(value, (bool, np.bool_, str, bytes, bytearray)):
         return None
-    if isinstance(value, np.ndarray) and value.ndim != 0:
+    if isinstance(value, (np.ndarray, np.generic)) and (
+        value.ndim != 0 or value.dtype.kind not in "iuf"
+    ):
         return None
     try:
         return float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError, ArithmeticError):
+    except Exception:  # a reading is untrusted: whatever its __float__ raises, it is no number
         return None
 
 

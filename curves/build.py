@@ -24,7 +24,8 @@ from formats.bundle import (
     write_archive,
 )
 from formats.digest import file_sha256
-from formats.profile import read_profile
+from formats.outputs import output_lock, refuse_overwriting_inputs
+from formats.profile import read_profile, sidecar_files
 from formats.tables import CONFIG_SCHEMA, ConfigRow, read_accuracy_table, read_config_table
 
 
@@ -201,8 +202,28 @@ def build(
     cloud_profile: str | Path | None = None,
     settings: Settings | None = None,
 ) -> BuildResult:
-    """Compile and atomically write a bundle; nothing is written if any input is bad."""
+    """Compile and atomically write a bundle; nothing is written if any input is bad, the
+    output is one of the inputs, or another build holds the output's lock (FormatError)."""
     settings = settings or Settings()
+    profiles = [p for p in (vehicle_profile, cloud_profile) if p is not None]
+    refuse_overwriting_inputs(
+        [output],
+        [accuracy, *config_tables, *profiles, *(s for p in profiles for s in sidecar_files(p))],
+    )
+    with output_lock(output):
+        return _build_locked(
+            output, accuracy, config_tables, vehicle_profile, cloud_profile, settings
+        )
+
+
+def _build_locked(
+    output: str | Path,
+    accuracy: str | Path,
+    config_tables: Sequence[str | Path],
+    vehicle_profile: str | Path | None,
+    cloud_profile: str | Path | None,
+    settings: Settings,
+) -> BuildResult:
     rows, inputs, warnings = gather_rows(config_tables, vehicle_profile, cloud_profile, settings)
     accuracies = read_accuracy_table(accuracy)
     inputs.append(_input("accuracy-table", accuracy))

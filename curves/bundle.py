@@ -8,7 +8,9 @@ with the compiler, which the vehicle does not need to import.
 from __future__ import annotations
 
 import itertools
+import math
 import re
+import sys
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -256,6 +258,10 @@ class Bundle:
         """
         bandwidth, rtt = as_float(bandwidth_mbps), as_float(rtt_ms)
         budget_bps = None if bandwidth is None else bandwidth * 1e6
+        if budget_bps is not None and math.isinf(budget_bps) and math.isfinite(bandwidth):  # type: ignore[arg-type]
+            # 1e308 Mbps overflows in bit/s: a finite reading stays finite (allocated as any
+            # huge budget is), not taken for an infinite one
+            budget_bps = math.copysign(sys.float_info.max, budget_bps)
         rtt_s = None if rtt is None else rtt / 1e3
         n = len(self.rtt_grid_ms)
         if rtt_s is not None and rtt_s >= 0.0:  # False for NaN

@@ -15,7 +15,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 from curves.allocate import SOLVERS
 from curves.build import build
@@ -27,18 +27,13 @@ from curves.profiles import STATISTICS
 from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
 from curves.utility import AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
+from formats.cli import EXIT_INTERRUPTED, OneLineParser
 from formats.errors import FormatError
+from formats.outputs import output_lock, refuse_overwriting_inputs
 from formats.tables import import_turbo_csv, write_config_table
 from shipping.cli import add_shipping_commands
 
 PROG = "turbo-curves"
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with the one-line error the toolkit promises (no usage dump)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{PROG}: error: {message}\n")
 
 
 def _key_value(text: str, what: str) -> tuple[str, str]:
@@ -108,8 +103,10 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 
 def cmd_import_turbo_csv(args: argparse.Namespace) -> int:
+    refuse_overwriting_inputs([args.output], [args.file])
     table = import_turbo_csv(args.file)
-    write_config_table(args.output, table)
+    with output_lock(args.output):
+        write_config_table(args.output, table)
     print(f"wrote {args.output}: {len(table.rows)} configurations")
     return 0
 
@@ -166,6 +163,8 @@ def cmd_show(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     if not args.json:
         raise CurvesInputError("export needs --json (the only export format)")
+    if args.output is not None:
+        refuse_overwriting_inputs([args.output], [args.bundle])
     text = json.dumps(_verified(args.bundle).export(), allow_nan=False)
     if args.output is None:
         print(text)
@@ -177,6 +176,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     figure_format(args.output)
+    refuse_overwriting_inputs([args.output], [args.bundle])
     rtt = parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms")
     bundle = _verified(args.bundle)
     _note_grid(bundle, rtt)
@@ -353,6 +353,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise CurvesInputError("--b1-config and --b2-config apply to the baseline comparison")
     if args.output is not None:
         figure_format(args.output)
+        refuse_overwriting_inputs([args.output], [args.bundle])
     bundle = _verified(args.bundle)
     services = sim.bundle_services(bundle)
     bandwidths_bps, rtts_s = [b * 1e6 for b in bandwidths], [r / 1e3 for r in rtts]
@@ -461,8 +462,8 @@ SUBCOMMANDS: list[Callable[[Any], None]] = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description="TURBO utility-curve bundles")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = OneLineParser(prog=PROG, description="TURBO utility-curve bundles")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     for add in SUBCOMMANDS:
         add(sub)
     return parser
@@ -480,6 +481,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CurvesInputError, FormatError, SolverError) as exc:
         print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # every output is written atomically at the end: none is
+        print(f"{PROG}: interrupted: nothing was written", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # e.g. piped into head: stop quietly, as cat does
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1

@@ -160,12 +160,20 @@ def resolve(
     unknown_weights = sorted(set(settings.weights) - set(by_service))
     if unknown_weights:
         raise CurvesInputError(f"--weight names unknown service {', '.join(unknown_weights)}")
+    unknown_slo = sorted(set(settings.slo_ms) - set(DEFAULT_SLO_MS) - {r.task for r in rows})
+    if unknown_slo:
+        raise CurvesInputError(f"--slo names unknown task {', '.join(unknown_slo)}")
     specs: list[ServiceSpec] = []
     configurations: list[ServiceConfig] = []
     excluded: list[Excluded] = []
     warnings: list[str] = []
     used: set[tuple[str, str]] = set()
     slow: list[str] = []
+    unrated = sorted({r.service for r in rows if r.service is not None} - set(by_service))
+    if unrated:
+        warnings.append(
+            f"services measured but not in the accuracy table, left out: {', '.join(unrated)}"
+        )
     for service, given in by_service.items():
         service_rows = _service_rows(service, rows, set(given))
         if not service_rows:

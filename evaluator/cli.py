@@ -11,6 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from evaluator.errors import EvalInputError
+from formats.cli import EXIT_INTERRUPTED, OneLineParser
+from formats.errors import FormatError
+from formats.outputs import refuse_overwriting_inputs
 
 PROG = "turbo-eval"
 COMMANDS = ("run", "merge", "dynamic")
@@ -53,6 +56,11 @@ def _run(args: argparse.Namespace) -> int:
         detections=_pairs(args.detections, "--detections"),
         max_frames=args.max_frames,
     )
+    per_frame = args.per_frame or perframe_path(args.out)
+    refuse_overwriting_inputs(
+        [args.out, per_frame],
+        [args.dataset, args.catalog, *_pairs(args.detections, "--detections").values()],
+    )
     if args.shard:
         shard = Shard.parse(args.shard)
         path = run_shard(request, shard, args.out)
@@ -61,7 +69,7 @@ def _run(args: argparse.Namespace) -> int:
     result = evaluate(
         request,
         args.out,
-        args.per_frame or perframe_path(args.out),
+        per_frame,
         shards=args.shards,
         backend=args.backend,
         work=args.work,
@@ -86,7 +94,9 @@ def _warn_skipped(result: dict[str, Any]) -> None:
 def _merge(args: argparse.Namespace) -> int:
     from evaluator.api import merge
 
-    result = merge(args.shards, args.out, args.per_frame or perframe_path(args.out))
+    per_frame = args.per_frame or perframe_path(args.out)
+    refuse_overwriting_inputs([args.out, per_frame], args.shards)
+    result = merge(args.shards, args.out, per_frame)
     _warn_skipped(result)
     print(json.dumps(result, sort_keys=True))
     return 0
@@ -98,6 +108,8 @@ def _dynamic(args: argparse.Namespace) -> int:
     from evaluator import dynamic
     from evaluator.results import read_perframe
 
+    if args.output:
+        refuse_overwriting_inputs([args.output], [args.per_frame, args.bundle])
     table, _ = read_perframe(args.per_frame)
     try:
         bundle = Bundle.load(args.bundle)
@@ -140,8 +152,8 @@ def _windows(text: str) -> tuple[int, ...]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
+    p = OneLineParser(prog=PROG, description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     run = sub.add_parser("run", help="score configurations on a labelled dataset (the default)")
     run.add_argument("--dataset", required=True, help="COCO annotations JSON or Waymo v2 folder")
     run.add_argument("--images", help="folder the COCO file_names are relative to")
@@ -191,9 +203,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except EvalInputError as exc:
         print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    except FormatError as exc:  # an output that is an input
+        print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
     except OSError as exc:
         print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # outputs are written atomically at the end; shards resume
+        print(
+            f"{PROG}: interrupted: nothing was written but finished shards of the work folder, "
+            "which the same command reuses",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

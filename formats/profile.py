@@ -166,8 +166,8 @@ def _samples_record(path: str | Path, meta: Mapping[str, Any]) -> tuple[str, str
     return name, digest
 
 
-_CONFIGURATION_TEXT = ("service", "config", "task", "model", "side")
-_CONFIGURATION_OPTIONAL = ("placement", "codec", "payload")
+_CONFIGURATION_TEXT = ("service", "config", "model", "side")
+_CONFIGURATION_OPTIONAL = ("task", "placement", "codec", "payload")  # task: curves says
 
 
 def _check_configurations(path: str | Path, meta: Mapping[str, Any]) -> None:

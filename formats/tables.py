@@ -381,16 +381,36 @@ class AccuracyRow:
             )
 
 
+ACCURACY_RANGE_KEY = "accuracy_range"
+"""`turbo` metadata of an accuracy table: [low, high] of its metric, when not [0, 1]."""
+
+
+def accuracy_range(path: str | Path, meta: Mapping[str, Any]) -> tuple[float, float]:
+    """The range an accuracy table's values must lie in: a fraction unless it declares one."""
+    declared = meta.get(ACCURACY_RANGE_KEY, [0.0, 1.0])
+    if not (
+        isinstance(declared, list)
+        and len(declared) == 2
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in declared)
+        and all(math.isfinite(v) for v in declared)
+        and 0.0 <= declared[0] < declared[1]
+    ):
+        raise FormatError(f"{path}: {ACCURACY_RANGE_KEY} {declared!r} is not [low, high]")
+    return float(declared[0]), float(declared[1])
+
+
 def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
     """Read a CSV or Parquet accuracy table: columns service, config, accuracy, source[, note].
 
-    Rows must be unique per (service, config) and name a source the reader accepts
-    (measured, published, assumed): `inherited` is the compiler's to record, not an input.
+    Rows must be unique per (service, config), name a source the reader accepts
+    (measured, published, assumed: `inherited` is the compiler's to record, not an input) and
+    hold an accuracy in [0, 1], or in the range a Parquet table's metadata declares.
     """
     file = Path(path)
     _require_file(file)
+    meta: dict[str, Any] = {}
     if file.suffix.lower() == ".parquet":
-        read_metadata(file, ACCURACY_TABLE_KIND, SCHEMA_VERSION, required=False)
+        meta = read_metadata(file, ACCURACY_TABLE_KIND, SCHEMA_VERSION, required=False)
         try:
             arrow = pq.read_table(file)
         except (OSError, pa.ArrowException) as exc:
@@ -400,6 +420,7 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
         types = {c: pa.string() for c in ("service", "config", "source", "note")}
         arrow = _read_csv(file, {**types, "accuracy": pa.float64()})
     _check_columns(file, arrow.column_names, ACCURACY_COLUMNS)
+    low, high = accuracy_range(file, meta)
     rows = []
     for line, record in enumerate(arrow.to_pylist(), start=2):
         try:
@@ -416,6 +437,12 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
                     note=record.get("note") or "",
                 )
             )
+            if not low <= rows[-1].accuracy <= high:
+                raise FormatError(
+                    f"accuracy {rows[-1].accuracy:g} is outside the metric's range [{low:g}, "
+                    f"{high:g}] (a fraction unless the table's metadata declares "
+                    f"'{ACCURACY_RANGE_KEY}')"
+                )
         except FormatError as exc:
             raise FormatError(f"{file}: row {line}: {exc}") from None
     counts = Counter((r.service, r.config) for r in rows)

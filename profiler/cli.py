@@ -9,6 +9,7 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
+from formats.cli import EXIT_INTERRUPTED, EXIT_USAGE, OneLineParser
 from formats.profile import checkpoint_path
 from profiler.api import (
     ProfileRequest,
@@ -19,19 +20,9 @@ from profiler.api import (
     summary,
 )
 
-EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with the one-line error the toolkit promises (no usage dump)."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"turbo-profile: error: {message}\n")
-
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = OneLineParser(
         prog="turbo-profile",
         description="Measure preprocessing, PNG/JPEG encode/decode and inference of every "
         "configuration on this device, sharing stages, and write a Parquet profile.",

@@ -56,7 +56,9 @@ def _reason(exc: BaseException) -> str:
 
 
 def _strip(state: dict[str, Any], prefix: str) -> dict[str, Any]:
-    return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+    return {
+        k[len(prefix) :]: v for k, v in state.items() if isinstance(k, str) and k.startswith(prefix)
+    }
 
 
 def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo]:
@@ -72,8 +74,19 @@ def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo
     if not isinstance(raw, dict):
         raise CheckpointError(f"checkpoint {path} holds no state dict")
     hparams = raw.get("hyper_parameters") or {}
+    if not isinstance(hparams, dict):
+        raise CheckpointError(
+            f"checkpoint {path}: hyper_parameters is a {type(hparams).__name__}, not a dict"
+        )
+    for key in ("state_dict", "model"):
+        if key in raw and not isinstance(raw[key], dict):
+            raise CheckpointError(
+                f"checkpoint {path}: {key} is a {type(raw[key]).__name__}, not a state dict"
+            )
     state: dict[str, Any]
-    if "state_dict" in raw and any(k.startswith(LIGHTNING_NET_PREFIX) for k in raw["state_dict"]):
+    if "state_dict" in raw and any(
+        isinstance(k, str) and k.startswith(LIGHTNING_NET_PREFIX) for k in raw["state_dict"]
+    ):
         fmt = "lightning"
         state = _strip(raw["state_dict"], LIGHTNING_NET_PREFIX)
         # Trained with the mean as divisor (see shared reference notes); selectable downstream.
@@ -81,9 +94,22 @@ def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo
     else:
         fmt = "effdet-state-dict"
         state = raw.get("state_dict") or raw.get("model") or raw
-        if any(k.startswith("module.") for k in state):
+        if any(isinstance(k, str) and k.startswith("module.") for k in state):
             state = _strip(state, "module.")
         normalization = None
+    bad = next(
+        (k for k, v in state.items() if not (isinstance(k, str) and isinstance(v, torch.Tensor))),
+        None,
+    )
+    if bad is not None:
+        raise CheckpointError(
+            f"checkpoint {path}: state dict entry {bad!r} is a {type(state[bad]).__name__}, "
+            "not a tensor"
+        )
+    for key, kind in (("num_classes", int), ("base_model", str), ("normalization", str)):
+        value = hparams.get(key)
+        if value is not None and (not isinstance(value, kind) or isinstance(value, bool)):
+            raise CheckpointError(f"checkpoint {path}: hyper_parameters {key} is {value!r}")
     if _CLASS_BIAS_KEY not in state:
         raise CheckpointError(
             f"checkpoint {path} has no EfficientDet class head ({_CLASS_BIAS_KEY})"
