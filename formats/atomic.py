@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import glob
 import os
 import re
 import tempfile
@@ -21,17 +20,15 @@ BEFORE_RENAME: list[Callable[[Path, Path], None]] = []
 hook (they kill the writer there); empty in normal use."""
 
 
-def _temporaries(target: Path) -> re.Pattern[str]:
-    """`mkstemp(prefix=".NAME.", suffix=".tmp")` names: eight characters between them."""
-    return re.compile(rf"\.{re.escape(target.name)}\.[a-z0-9_]{{8}}\.tmp")
+def remove_stale_temporaries(target: str | Path, names: str | None = None) -> list[Path]:
+    """Remove the temporaries of `target` that no live writer holds (a killed run's).
 
-
-def remove_stale_temporaries(target: str | Path) -> list[Path]:
-    """Remove the temporaries of `target` that no live writer holds (a killed run's)."""
+    `names`, a regular expression of file names, widens that to every output of one family
+    beside `target` (outputs named by generation, as a profile's samples sidecars)."""
     target = Path(target)
-    pattern = _temporaries(target)
+    pattern = re.compile(rf"\.(?:{names or re.escape(target.name)})\.[a-z0-9_]{{8}}\.tmp")
     removed = []
-    for path in target.parent.glob(f".{glob.escape(target.name)}.*.tmp"):
+    for path in target.parent.glob(".*.tmp"):
         if not pattern.fullmatch(path.name):
             continue
         try:

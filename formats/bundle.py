@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+import zlib
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -138,9 +139,17 @@ def write_archive(
 
 
 def _entries(path: Path, archive: zipfile.ZipFile, max_bytes: int) -> dict[str, zipfile.ZipInfo]:
-    """The archive's entries by name, refusing duplicates and an oversized total, read from
-    the central directory only."""
+    """The archive's entries by name, refusing duplicates, encrypted entries, compressions
+    other than stored and deflated, and an oversized total, read from the central directory
+    only."""
     infos = archive.infolist()
+    odd = [
+        i.filename
+        for i in infos
+        if i.flag_bits & 0x1 or i.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED)
+    ]
+    if odd:  # zipfile would raise RuntimeError / NotImplementedError on reading them
+        raise FormatError(f"{path}: entries encrypted or of an unknown compression: {odd[0]}")
     doubled = sorted(name for name, n in Counter(i.filename for i in infos).items() if n > 1)
     if doubled:
         raise FormatError(f"{path}: duplicate entry names {', '.join(doubled)}")
@@ -170,6 +179,10 @@ def _manifest_bytes(path: Path, archive: zipfile.ZipFile, entries: Mapping[str, 
     return _read_entry(path, archive, info, MAX_MANIFEST_BYTES)
 
 
+ZIP_ERRORS = (OSError, EOFError, zlib.error, zipfile.BadZipFile, zipfile.LargeZipFile)
+"""What zipfile raises for a damaged archive (a short or corrupt deflate stream included)."""
+
+
 def _open(path: Path, max_bytes: int) -> zipfile.ZipFile:
     if not path.is_file():
         raise FormatError(f"{path}: no such bundle file")
@@ -178,7 +191,7 @@ def _open(path: Path, max_bytes: int) -> zipfile.ZipFile:
         raise FormatError(f"{path}: {size} bytes, over the bundle size cap of {max_bytes}")
     try:
         return zipfile.ZipFile(path)
-    except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
+    except ZIP_ERRORS as exc:
         raise FormatError(f"{path}: not a bundle archive ({exc})") from None
 
 
@@ -189,7 +202,7 @@ def bundle_id(path: str | Path, max_bytes: int = MAX_BUNDLE_BYTES) -> str:
     try:
         with _open(file, max_bytes) as archive:
             return bytes_sha256(_manifest_bytes(file, archive, _entries(file, archive, max_bytes)))
-    except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
+    except ZIP_ERRORS as exc:
         raise FormatError(f"{file}: not a bundle archive ({exc})") from None
 
 
@@ -254,6 +267,7 @@ def _table(path: Path, name: str, blob: bytes, schema: pa.Schema, rows: object) 
     strings = [f.name for f in schema if f.type == pa.string()]
     try:
         table = pq.read_table(pa.BufferReader(blob), read_dictionary=strings)
+        table.validate(full=True)  # strings that are not UTF-8 pass Parquet's own checks
     except (OSError, pa.ArrowException) as exc:
         raise FormatError(f"{path}: {name} is not a readable Parquet table ({exc})") from None
     missing = [c for c in schema.names if c not in table.column_names]
@@ -285,7 +299,7 @@ def read_archive(path: str | Path, max_bytes: int = MAX_BUNDLE_BYTES) -> BundleA
             _check_member_names(file, manifest, set(recorded), set(present))
             sizes = {n: _recorded_size(file, n, recorded[n], i) for n, i in present.items()}
             blobs = {n: _read_entry(file, archive, i, sizes[n]) for n, i in present.items()}
-    except (OSError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
+    except ZIP_ERRORS as exc:
         raise FormatError(f"{file}: not a bundle archive ({exc})") from None
     for name in sorted(recorded):
         if bytes_sha256(blobs[name]) != recorded[name].get("sha256"):

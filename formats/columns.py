@@ -1,11 +1,12 @@
-"""Column kinds: a reader refuses a column of another kind than its schema's (numbers stored
-as strings), whatever the width of the type the writer chose."""
+"""Reading Parquet tables fully checked, and column kinds: a reader refuses a column of
+another kind than its schema's (numbers stored as strings), whatever the type's width."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from formats.errors import FormatError
 
@@ -33,3 +34,14 @@ def check_types(path: str | Path, arrow: pa.Table, schema: pa.Schema) -> None:
         want = kind_of(field_.type)
         if not pa.types.is_null(found) and kind_of(found) != want:
             raise FormatError(f"{path}: column {field_.name} holds {found}, not {want}s")
+
+
+def read_table(path: str | Path) -> pa.Table:
+    """A Parquet file's table, fully validated (strings that are not UTF-8, offsets out of
+    range: a flipped bit Parquet's checks let through); FormatError naming the file if not."""
+    try:
+        table = pq.read_table(path)
+        table.validate(full=True)
+    except (OSError, pa.ArrowException) as exc:
+        raise FormatError(f"{path}: not a readable Parquet file ({exc})") from None
+    return table

@@ -15,8 +15,8 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from formats.atomic import atomic_output
-from formats.columns import check_types
+from formats.atomic import atomic_output, remove_stale_temporaries
+from formats.columns import check_types, read_table
 from formats.digest import bytes_sha256, file_sha256
 from formats.errors import FormatError
 from formats.header import header
@@ -68,13 +68,19 @@ def _sibling(profile_path: str | Path, kind: str) -> Path:
     return p.with_name(f"{p.name.removesuffix('.parquet')}.{kind}.parquet")
 
 
+def _sidecar_names(profile_path: Path) -> str:
+    """A regular expression of the sidecar names of `x.parquet`."""
+    stem = re.escape(profile_path.name.removesuffix(".parquet"))
+    return rf"{stem}\.samples(?:\.[0-9a-f]{{16}})?\.parquet"
+
+
 def sidecar_files(profile_path: str | Path) -> list[Path]:
     """Every samples sidecar beside `x.parquet` (`x.samples.GENERATION.parquet`, or the
     `x.samples.parquet` of profiles before generations), current or left over by a run
     killed between writing a new one and its profile."""
     p = Path(profile_path)
     stem = p.name.removesuffix(".parquet")
-    name = re.compile(rf"{re.escape(stem)}\.samples(\.[0-9a-f]{{16}})?\.parquet")
+    name = re.compile(_sidecar_names(p))
     return sorted(
         f for f in p.parent.glob(f"{glob.escape(stem)}.samples*.parquet") if name.fullmatch(f.name)
     )
@@ -117,6 +123,7 @@ def write_profile(
     for old in sidecar_files(path):
         if old != sidecar:
             old.unlink(missing_ok=True)
+    remove_stale_temporaries(sidecar, _sidecar_names(Path(path)))
 
 
 @dataclass(frozen=True)
@@ -140,10 +147,7 @@ class Profile:
         if file_sha256(sidecar) != digest:
             raise FormatError(f"{sidecar}: digest does not match its profile")
         read_metadata(sidecar, SAMPLES_KIND, SCHEMA_VERSION)
-        try:
-            table = pq.read_table(sidecar)
-        except (OSError, pa.ArrowException) as exc:
-            raise FormatError(f"{sidecar}: not a readable Parquet file ({exc})") from None
+        table = read_table(sidecar)
         check_types(sidecar, table, SAMPLE_SCHEMA)
         return table
 
@@ -201,10 +205,7 @@ def read_profile(path: str | Path) -> Profile:
     _check_configurations(path, meta)
     if not isinstance(meta.get("role", ""), str):
         raise FormatError(f"{path}: role is {meta['role']!r}, not a string")
-    try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as exc:
-        raise FormatError(f"{path}: not a readable Parquet file ({exc})") from None
+    table = read_table(path)
     missing = [c for c in STAGE_SCHEMA.names if c not in table.column_names]
     if missing:
         raise FormatError(f"{path}: missing columns {', '.join(missing)}")

@@ -23,7 +23,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from formats.atomic import atomic_output
-from formats.columns import check_types
+from formats.columns import check_types, read_table
 from formats.digest import file_sha256
 from formats.errors import FormatError
 from formats.header import header
@@ -216,10 +216,7 @@ def read_config_table(path: str | Path) -> ConfigTable:
     file = Path(path)
     _require_file(file)
     meta = read_metadata(file, CONFIG_TABLE_KIND, SCHEMA_VERSION)
-    try:
-        arrow = pq.read_table(file)
-    except (OSError, pa.ArrowException) as exc:
-        raise FormatError(f"{file}: not a readable Parquet file ({exc})") from None
+    arrow = read_table(file)
     _check_columns(file, arrow.column_names, _REQUIRED_CONFIG)
     check_types(file, arrow, CONFIG_SCHEMA)
     known = {f.name for f in fields(ConfigRow)}
@@ -305,8 +302,11 @@ def _authors_config(
 
 
 def _read_csv(path: Path, types: Mapping[str, pa.DataType]) -> pa.Table:
+    """The CSV as a table, its text checked to be UTF-8 (the CSV reader does not)."""
     try:
-        return pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types=types))
+        table = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types=types))
+        table.validate(full=True)
+        return table
     except (OSError, pa.ArrowException) as exc:
         raise FormatError(f"{path}: not a readable CSV table ({exc})") from None
 
@@ -411,10 +411,7 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
     meta: dict[str, Any] = {}
     if file.suffix.lower() == ".parquet":
         meta = read_metadata(file, ACCURACY_TABLE_KIND, SCHEMA_VERSION, required=False)
-        try:
-            arrow = pq.read_table(file)
-        except (OSError, pa.ArrowException) as exc:
-            raise FormatError(f"{file}: not a readable Parquet file ({exc})") from None
+        arrow = read_table(file)
         check_types(file, arrow, ACCURACY_SCHEMA)
     else:
         types = {c: pa.string() for c in ("service", "config", "source", "note")}

@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from formats.atomic import atomic_output
-from formats.columns import check_types
+from formats.columns import check_types, read_table
 from formats.errors import FormatError
 from formats.metadata import read_metadata, with_metadata
 from formats.profile import SAMPLE_SCHEMA, STAGE_SCHEMA
@@ -145,12 +145,10 @@ def _read_checkpoint(path: Path, fingerprint: str, plan: Plan, settings: RunSett
     start_over = "delete it to start over"
     try:
         meta = read_metadata(path, required=False)
-        table = pq.read_table(path)
+        table = read_table(path)
         check_types(path, table, SAMPLE_SCHEMA)
     except FormatError as exc:
         raise ResumeError(f"checkpoint {exc}; {start_over}") from None
-    except (OSError, pa.ArrowException) as exc:
-        raise ResumeError(f"checkpoint {path} is not readable ({exc}); {start_over}") from None
     if meta.get("fingerprint") != fingerprint:
         raise ResumeError(
             f"checkpoint {path} was made by a run with other settings; "
