@@ -29,6 +29,9 @@ _INHERITED_FROM = re.compile(r"^from (?P<service>[^/\s]+)/(?P<config>\S+) \((?P<
 
 
 def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec, ...]]:
+    for s in manifest["services"]:
+        if not (isinstance(s["name"], str) and isinstance(s["task"], str)):
+            raise TypeError(f"service name and task must be strings: {s['name']!r}, {s['task']!r}")
     specs = tuple(
         ServiceSpec(s["name"], s["task"], float(s["slo_ms"]), AffineWeight(**s["weight"]))
         for s in manifest["services"]

@@ -42,6 +42,6 @@ def read_table(path: str | Path) -> pa.Table:
     try:
         table = pq.read_table(path)
         table.validate(full=True)
-    except (OSError, pa.ArrowException) as exc:
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:  # names not UTF-8 too
         raise FormatError(f"{path}: not a readable Parquet file ({exc})") from None
     return table

@@ -37,7 +37,7 @@ def read_metadata(
     """
     try:
         raw = pq.read_schema(path).metadata or {}
-    except (OSError, pa.ArrowException) as exc:
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:  # names not UTF-8 too
         raise FormatError(f"{path}: not a readable Parquet file ({exc})") from None
     if METADATA_KEY not in raw:
         if required:

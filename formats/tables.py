@@ -307,7 +307,7 @@ def _read_csv(path: Path, types: Mapping[str, pa.DataType]) -> pa.Table:
         table = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types=types))
         table.validate(full=True)
         return table
-    except (OSError, pa.ArrowException) as exc:
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:  # a header not UTF-8
         raise FormatError(f"{path}: not a readable CSV table ({exc})") from None
 
 

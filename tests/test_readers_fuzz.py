@@ -30,7 +30,7 @@ from formats.tables import read_accuracy_table, read_config_table
 REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
 PROJECT_ERRORS = (FormatError, BundleError)
 FUZZ = settings(
-    max_examples=40,
+    max_examples=60,
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
