@@ -48,3 +48,8 @@ def run_main(main, argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else 2
     return code, capsys.readouterr().err
+
+
+def interrupt(*args: object, **kwargs: object) -> None:
+    """Stands in for a command's work: the user pressed Ctrl-C."""
+    raise KeyboardInterrupt

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from hostile import assert_refused, digests, run_main
+from hostile import assert_refused, digests, interrupt, run_main
 from test_compile import CLOUD_ROWS, CONFIGURATIONS, VEHICLE_ROWS, write_synthetic
 
 import curves.cli
@@ -34,15 +34,18 @@ def reference_bundle_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+def _flags(folder: Path, *pairs: tuple[str, str]) -> list[str]:
+    """FLAG FILE pairs, each file in `folder`."""
+    return [item for flag, name in pairs for item in (flag, str(folder / name))]
+
+
 def _tables(folder: Path) -> list[str]:
-    return [
-        "--config-table",
-        str(folder / "turbo-authors-configs.parquet"),
-        "--config-table",
-        str(folder / "motion-configs.parquet"),
-        "--accuracy",
-        str(folder / "reference-accuracy.csv"),
-    ]
+    return _flags(
+        folder,
+        ("--config-table", "turbo-authors-configs.parquet"),
+        ("--config-table", "motion-configs.parquet"),
+        ("--accuracy", "reference-accuracy.csv"),
+    )
 
 
 @pytest.fixture
@@ -63,16 +66,8 @@ def work(tmp_path: Path, reference_bundle_file: Path) -> Path:
 
 
 def _profiles(w: Path) -> list[str]:
-    return [
-        "--vehicle-profile",
-        str(w / "vehicle.parquet"),
-        "--cloud-profile",
-        str(w / "cloud.parquet"),
-        "--accuracy",
-        str(w / "acc.csv"),
-        "--rtt",
-        "0:100:50",
-    ]
+    pairs = (("--vehicle-profile", "vehicle.parquet"), ("--cloud-profile", "cloud.parquet"))
+    return [*_flags(w, *pairs, ("--accuracy", "acc.csv")), "--rtt", "0:100:50"]
 
 
 def _link(w: Path, kind: str, target: str) -> Path:
@@ -233,10 +228,7 @@ def test_a_second_writer_is_refused(work: Path, capsys: pytest.CaptureFixture[st
 def test_ctrl_c_exits_130_and_writes_nothing(
     work: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    def interrupted(*args: object, **kwargs: object) -> None:
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(curves.cli, "build", interrupted)
+    monkeypatch.setattr(curves.cli, "build", interrupt)
     before = digests(work)
     code, err = run_main(main, ["build", *_tables(work), "-o", str(work / "o.zip")], capsys)
     assert_refused(

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 from eval_fakes import results_json, simple_boxes, truth_results, write_coco
-from hostile import assert_refused, digests, run_main
+from hostile import assert_refused, digests, interrupt, run_main
 
 import evaluator.api
 from evaluator.cli import main
@@ -85,10 +85,7 @@ def test_refused(case: str, work: Path, capsys: pytest.CaptureFixture[str]) -> N
 def test_ctrl_c_exits_130_and_writes_nothing(
     work: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    def interrupted(*args: object, **kwargs: object) -> None:
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(evaluator.api, "evaluate", interrupted)
+    monkeypatch.setattr(evaluator.api, "evaluate", interrupt)
     before = digests(work)
     code, err = run_main(main, _run(work, "-o", str(work / "acc.parquet")), capsys)
     assert_refused(

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from hostile import assert_refused, digests, run_main
+from hostile import assert_refused, digests, interrupt, run_main
 
 import profiler.cli
 from formats.metadata import read_metadata, with_metadata
@@ -243,10 +243,7 @@ def test_ctrl_c_says_what_was_kept(
     if kept:
         checkpoint_path(out).write_bytes(b"a checkpoint")
 
-    def interrupted(*args: object, **kwargs: object) -> None:
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(profiler.cli, "profile", interrupted)
+    monkeypatch.setattr(profiler.cli, "profile", interrupt)
     before = digests(tmp_path)
     code, err = run_main(main, [*_args(frames, out), "--resume"], capsys)
     needle = "run the same command with --resume" if kept else "nothing was written"
