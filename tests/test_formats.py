@@ -49,3 +49,79 @@ def test_metadata_round_trip_and_checks(tmp_path: Path) -> None:
     assert read_metadata(path, required=False) == {}
     with pytest.raises(FormatError, match=f"{path}: no 'turbo' metadata"):
         read_metadata(path, "thing")
+
+
+# --- outputs: never an input, one writer, atomic with the real name -----------------------
+
+
+def test_an_output_is_refused_when_it_is_an_input(tmp_path: Path) -> None:
+    import os
+
+    from formats.outputs import refuse_overwriting_inputs, same_file
+
+    source = tmp_path / "in.csv"
+    source.write_text("x\n")
+    os.symlink(source, tmp_path / "sym.csv")
+    os.link(source, tmp_path / "hard.csv")
+    for alias in ("in.csv", "sym.csv", "hard.csv", "sub/../in.csv"):
+        assert same_file(tmp_path / alias, source)
+        with pytest.raises(FormatError, match="this output is the input"):
+            refuse_overwriting_inputs([tmp_path / alias], [None, source])
+    assert not same_file(tmp_path / "new.csv", source)
+    refuse_overwriting_inputs([tmp_path / "new.csv"], [source, None])
+
+
+def test_a_second_writer_is_refused_and_the_lock_goes(tmp_path: Path) -> None:
+    from formats.outputs import lock_path, output_lock
+
+    out = tmp_path / "b.zip"
+    with output_lock(out):
+        assert lock_path(out).exists()
+        code = (
+            "import sys; from formats.outputs import output_lock\n"
+            "try:\n    output_lock(sys.argv[1]).__enter__()\n"
+            "except ValueError as e:\n    print(e)"
+        )
+        other = subprocess.run(
+            [sys.executable, "-c", code, str(out)], capture_output=True, text=True, check=True
+        )
+        assert "another process is writing it" in other.stdout
+    assert not lock_path(out).exists()
+    with output_lock(out):  # free again
+        pass
+
+
+def test_atomic_output_names_the_output_in_a_full_disk_error(tmp_path: Path) -> None:
+    import errno
+
+    from formats.atomic import atomic_output
+
+    out = tmp_path / "p.parquet"
+    with pytest.raises(OSError) as raised, atomic_output(out) as tmp:
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp))
+    assert raised.value.filename == str(out) and raised.value.errno == errno.ENOSPC
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_stale_temporaries_of_dead_writers_go_live_ones_stay(tmp_path: Path) -> None:
+    import fcntl
+    import os
+
+    from formats.atomic import atomic_output
+
+    out = tmp_path / "t.parquet"
+    dead = tmp_path / ".t.parquet.abcd1234.tmp"  # a killed run's
+    dead.write_bytes(b"half")
+    live = tmp_path / ".t.parquet.live5678.tmp"  # a writer still at work holds its lock
+    live.write_bytes(b"busy")
+    other = tmp_path / ".other.parquet.abcd1234.tmp"  # not ours to remove
+    other.write_bytes(b"x")
+    fd = os.open(live, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        with atomic_output(out) as tmp:
+            tmp.write_bytes(b"new")
+    finally:
+        os.close(fd)
+    assert out.read_bytes() == b"new"
+    assert not dead.exists() and live.exists() and other.exists()
