@@ -114,12 +114,18 @@ def write_profile(
     data = buffer.getvalue().to_pybytes()
     digest = bytes_sha256(data)
     sidecar = _sibling(path, f"samples.{digest[:16]}")
+    existed = sidecar.exists()  # the same samples as the current profile's
     with atomic_output(sidecar) as tmp:
         tmp.write_bytes(data)
     meta = {**meta, "samples": {"file": sidecar.name, "sha256": digest}}
-    with atomic_output(path) as tmp:
-        profile_meta = {**meta, **header(PROFILE_KIND, SCHEMA_VERSION)}
-        pq.write_table(with_metadata(stages.cast(STAGE_SCHEMA), profile_meta), tmp)
+    try:
+        with atomic_output(path) as tmp:
+            profile_meta = {**meta, **header(PROFILE_KIND, SCHEMA_VERSION)}
+            pq.write_table(with_metadata(stages.cast(STAGE_SCHEMA), profile_meta), tmp)
+    except BaseException:  # a full disk: no new sidecar is left without its profile
+        if not existed:
+            sidecar.unlink(missing_ok=True)
+        raise
     for old in sidecar_files(path):
         if old != sidecar:
             old.unlink(missing_ok=True)

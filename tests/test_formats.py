@@ -125,3 +125,34 @@ def test_stale_temporaries_of_dead_writers_go_live_ones_stay(tmp_path: Path) -> 
         os.close(fd)
     assert out.read_bytes() == b"new"
     assert not dead.exists() and live.exists() and other.exists()
+
+
+def test_a_full_disk_at_the_profile_leaves_the_old_pair(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+
+    from formats import atomic
+    from formats.profile import (
+        SAMPLE_SCHEMA,
+        STAGE_SCHEMA,
+        read_profile,
+        sidecar_files,
+        write_profile,
+    )
+
+    out = tmp_path / "p.parquet"
+    samples = SAMPLE_SCHEMA.empty_table()
+    write_profile(out, STAGE_SCHEMA.empty_table(), samples, {"role": "all", "run": 1})
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+
+    def disk_full(tmp: Path, target: Path) -> None:
+        if target == out:
+            raise OSError(errno.ENOSPC, "No space left on device", str(tmp))
+
+    monkeypatch.setattr(atomic, "BEFORE_RENAME", [disk_full])
+    with pytest.raises(OSError) as raised:
+        write_profile(out, STAGE_SCHEMA.empty_table(), samples, {"role": "all", "run": 2})
+    assert raised.value.filename == str(out)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    assert read_profile(out).meta["run"] == 1 and len(sidecar_files(out)) == 1
