@@ -258,10 +258,14 @@ class Bundle:
         """
         bandwidth, rtt = as_float(bandwidth_mbps), as_float(rtt_ms)
         budget_bps = None if bandwidth is None else bandwidth * 1e6
-        if budget_bps is not None and math.isinf(budget_bps) and math.isfinite(bandwidth):  # type: ignore[arg-type]
+        if (
+            bandwidth is not None
+            and math.isfinite(bandwidth)
+            and not math.isfinite(bandwidth * 1e6)
+        ):
             # 1e308 Mbps overflows in bit/s: a finite reading stays finite (allocated as any
             # huge budget is), not taken for an infinite one
-            budget_bps = math.copysign(sys.float_info.max, budget_bps)
+            budget_bps = math.copysign(sys.float_info.max, bandwidth)
         rtt_s = None if rtt is None else rtt / 1e3
         n = len(self.rtt_grid_ms)
         if rtt_s is not None and rtt_s >= 0.0:  # False for NaN

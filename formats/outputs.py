@@ -47,8 +47,10 @@ def lock_path(path: str | Path) -> Path:
 def output_lock(path: str | Path) -> Iterator[Path]:
     """Hold the advisory lock of output `path` for the block; FormatError, at once, if another
     process holds it. The lock file is removed on release (while still locked; a waiter that
-    opened the removed file notices and retries on the new one)."""
+    opened the removed file notices and retries on the new one), and so are the folders it
+    had to create when nothing was written into them."""
     lock = lock_path(path)
+    created = [f for f in (lock.parent, *lock.parent.parents) if not f.exists()]
     lock.parent.mkdir(parents=True, exist_ok=True)
     while True:
         fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
@@ -71,3 +73,6 @@ def output_lock(path: str | Path) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             lock.unlink()
         os.close(fd)
+        for folder in created:  # a writer that wrote nothing leaves no folder either
+            with contextlib.suppress(OSError):  # not empty: something was written
+                folder.rmdir()

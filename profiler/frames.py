@@ -225,8 +225,6 @@ def builtin_frames(
 
 
 JPEG_START, JPEG_END = b"\xff\xd8", b"\xff\xd9"
-
-
 LIBJPEG_WARNINGS = ("Corrupt JPEG data", "Premature end of JPEG file")
 """What libjpeg prints (on stderr, and decodes on regardless) for a broken or short stream."""
 
@@ -244,7 +242,11 @@ def _decode_reporting(data: bytes) -> tuple[cv2.typing.MatLike | None, str]:
             os.dup2(saved, 2)
             os.close(saved)
         captured.seek(0)
-        return bgr, captured.read().decode(errors="replace")
+        printed = captured.read().decode(errors="replace")
+    others = [line for line in printed.splitlines() if not line.startswith(LIBJPEG_WARNINGS)]
+    if others:  # not ours to swallow
+        print("\n".join(others), file=sys.stderr)
+    return bgr, printed
 
 
 def decode_image(data: bytes, origin: str, label: str | None = None) -> Frame:
@@ -255,11 +257,10 @@ def decode_image(data: bytes, origin: str, label: str | None = None) -> Frame:
     jpeg = data.startswith(JPEG_START)
     if jpeg and not data.rstrip(b"\0").endswith(JPEG_END):
         raise FrameError(f"truncated JPEG{of} (no end-of-image marker): {origin}")
-    bgr, printed = (
-        _decode_reporting(data)
-        if jpeg
-        else (cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), "")
-    )
+    if jpeg:
+        bgr, printed = _decode_reporting(data)
+    else:
+        bgr, printed = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), ""
     if bgr is None:
         what = "read or decode image" if label is None else f"decode JPEG{of}"
         raise FrameError(f"cannot {what}: {origin}")
