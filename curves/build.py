@@ -25,7 +25,8 @@ from formats.bundle import (
 )
 from formats.digest import file_sha256
 from formats.metadata import read_metadata
-from formats.profile import read_profile
+from formats.outputs import output_lock, refuse_overwriting_inputs
+from formats.profile import read_profile, sidecar_files
 from formats.tables import CONFIG_SCHEMA, ConfigRow, read_accuracy_table, read_config_table
 from formats.windows import read_window_table
 
@@ -262,24 +263,39 @@ def build(
     settings: Settings | None = None,
     window_accuracy: str | Path | None = None,
 ) -> BuildResult:
-    """Compile and atomically write a bundle; nothing is written if any input is bad.
+    """Compile and atomically write a bundle; nothing is written if any input is bad, the
+    output is one of the inputs, or another build holds the output's lock (FormatError).
     `window_accuracy` (a window-accuracy table) adds per-window accuracies."""
     settings = settings or Settings()
-    rows, inputs, warnings = gather_rows(config_tables, vehicle_profile, cloud_profile, settings)
-    accuracies = read_accuracy_table(accuracy)
-    inputs.append(_input("accuracy-table", accuracy))
-    compilation = compile_rows(rows, accuracies, settings)
-    # The manifest records everything the build warned about, the profiles' too.
-    resolution = replace(
-        compilation.resolution, warnings=(*warnings, *compilation.resolution.warnings)
+    profiles = [p for p in (vehicle_profile, cloud_profile) if p is not None]
+    refuse_overwriting_inputs(
+        [output],
+        [
+            accuracy,
+            *config_tables,
+            *profiles,
+            *(s for p in profiles for s in sidecar_files(p)),
+            *([window_accuracy] if window_accuracy is not None else []),
+        ],
     )
-    compilation = replace(compilation, resolution=resolution)
-    windows = None
-    if window_accuracy is not None:
-        table, entry, left_out = bundle_windows(window_accuracy, compilation)
-        inputs.append(_input("window-accuracy", window_accuracy))
-        windows = (table, entry)
-        resolution = replace(resolution, warnings=(*resolution.warnings, *left_out))
+    with output_lock(output):
+        rows, inputs, warnings = gather_rows(
+            config_tables, vehicle_profile, cloud_profile, settings
+        )
+        accuracies = read_accuracy_table(accuracy)
+        inputs.append(_input("accuracy-table", accuracy))
+        compilation = compile_rows(rows, accuracies, settings)
+        # The manifest records everything the build warned about, the profiles' too.
+        resolution = replace(
+            compilation.resolution, warnings=(*warnings, *compilation.resolution.warnings)
+        )
         compilation = replace(compilation, resolution=resolution)
-    write_bundle(output, compilation, inputs, measured_on(accuracy), windows)
-    return BuildResult(compilation, resolution.warnings)
+        windows = None
+        if window_accuracy is not None:
+            table, entry, left_out = bundle_windows(window_accuracy, compilation)
+            inputs.append(_input("window-accuracy", window_accuracy))
+            windows = (table, entry)
+            resolution = replace(resolution, warnings=(*resolution.warnings, *left_out))
+            compilation = replace(compilation, resolution=resolution)
+        write_bundle(output, compilation, inputs, measured_on(accuracy), windows)
+        return BuildResult(compilation, resolution.warnings)

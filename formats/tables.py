@@ -23,6 +23,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from formats.atomic import atomic_output
+from formats.columns import check_types, read_table
 from formats.digest import file_sha256
 from formats.errors import FormatError
 from formats.header import header
@@ -210,42 +211,14 @@ def _check_columns(path: Path, present: Iterable[str], required: Iterable[str]) 
         raise FormatError(f"{path}: missing columns {', '.join(missing)}")
 
 
-def _kind_of(data_type: pa.DataType) -> str:
-    """string, number, bool or other: what a column may hold, whatever its width."""
-    if pa.types.is_dictionary(data_type):
-        data_type = data_type.value_type
-    if pa.types.is_string(data_type) or pa.types.is_large_string(data_type):
-        return "string"
-    if pa.types.is_boolean(data_type):
-        return "bool"
-    if pa.types.is_integer(data_type) or pa.types.is_floating(data_type):
-        return "number"
-    return "other"
-
-
-def _check_types(path: Path, arrow: pa.Table, schema: pa.Schema) -> None:
-    """Refuse a column whose values are of another kind than the schema's (e.g. accuracies
-    stored as strings); a column of nulls only is fine."""
-    for field_ in schema:
-        if field_.name not in arrow.column_names:
-            continue
-        found = arrow.schema.field(field_.name).type
-        want = _kind_of(field_.type)
-        if not pa.types.is_null(found) and _kind_of(found) != want:
-            raise FormatError(f"{path}: column {field_.name} holds {found}, not {want}s")
-
-
 def read_config_table(path: str | Path) -> ConfigTable:
     """Read and validate a configuration table: kind, schema major, columns, values."""
     file = Path(path)
     _require_file(file)
     meta = read_metadata(file, CONFIG_TABLE_KIND, SCHEMA_VERSION)
-    try:
-        arrow = pq.read_table(file)
-    except (OSError, pa.ArrowException) as exc:
-        raise FormatError(f"{file}: not a readable Parquet file ({exc})") from None
+    arrow = read_table(file)
     _check_columns(file, arrow.column_names, _REQUIRED_CONFIG)
-    _check_types(file, arrow, CONFIG_SCHEMA)
+    check_types(file, arrow, CONFIG_SCHEMA)
     known = {f.name for f in fields(ConfigRow)}
     try:
         rows = tuple(
@@ -329,9 +302,12 @@ def _authors_config(
 
 
 def _read_csv(path: Path, types: Mapping[str, pa.DataType]) -> pa.Table:
+    """The CSV as a table, its text checked to be UTF-8 (the CSV reader does not)."""
     try:
-        return pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types=types))
-    except (OSError, pa.ArrowException) as exc:
+        table = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types=types))
+        table.validate(full=True)
+        return table
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:  # a header not UTF-8
         raise FormatError(f"{path}: not a readable CSV table ({exc})") from None
 
 
@@ -405,25 +381,43 @@ class AccuracyRow:
             )
 
 
+ACCURACY_RANGE_KEY = "accuracy_range"
+"""`turbo` metadata of an accuracy table: [low, high] of its metric, when not [0, 1]."""
+
+
+def accuracy_range(path: str | Path, meta: Mapping[str, Any]) -> tuple[float, float]:
+    """The range an accuracy table's values must lie in: a fraction unless it declares one."""
+    declared = meta.get(ACCURACY_RANGE_KEY, [0.0, 1.0])
+    if not (
+        isinstance(declared, list)
+        and len(declared) == 2
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in declared)
+        and all(math.isfinite(v) for v in declared)
+        and 0.0 <= declared[0] < declared[1]
+    ):
+        raise FormatError(f"{path}: {ACCURACY_RANGE_KEY} {declared!r} is not [low, high]")
+    return float(declared[0]), float(declared[1])
+
+
 def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
     """Read a CSV or Parquet accuracy table: columns service, config, accuracy, source[, note].
 
-    Rows must be unique per (service, config) and name a source the reader accepts
-    (measured, published, assumed): `inherited` is the compiler's to record, not an input.
+    Rows must be unique per (service, config), name a source the reader accepts
+    (measured, published, assumed: `inherited` is the compiler's to record, not an input) and
+    hold an accuracy in [0, 1], or in the range a Parquet table's metadata declares.
     """
     file = Path(path)
     _require_file(file)
+    meta: dict[str, Any] = {}
     if file.suffix.lower() == ".parquet":
-        read_metadata(file, ACCURACY_TABLE_KIND, SCHEMA_VERSION, required=False)
-        try:
-            arrow = pq.read_table(file)
-        except (OSError, pa.ArrowException) as exc:
-            raise FormatError(f"{file}: not a readable Parquet file ({exc})") from None
-        _check_types(file, arrow, ACCURACY_SCHEMA)
+        meta = read_metadata(file, ACCURACY_TABLE_KIND, SCHEMA_VERSION, required=False)
+        arrow = read_table(file)
+        check_types(file, arrow, ACCURACY_SCHEMA)
     else:
         types = {c: pa.string() for c in ("service", "config", "source", "note")}
         arrow = _read_csv(file, {**types, "accuracy": pa.float64()})
     _check_columns(file, arrow.column_names, ACCURACY_COLUMNS)
+    low, high = accuracy_range(file, meta)
     rows = []
     for line, record in enumerate(arrow.to_pylist(), start=2):
         try:
@@ -440,6 +434,12 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
                     note=record.get("note") or "",
                 )
             )
+            if not low <= rows[-1].accuracy <= high:
+                raise FormatError(
+                    f"accuracy {rows[-1].accuracy:g} is outside the metric's range [{low:g}, "
+                    f"{high:g}] (a fraction unless the table's metadata declares "
+                    f"'{ACCURACY_RANGE_KEY}')"
+                )
         except FormatError as exc:
             raise FormatError(f"{file}: row {line}: {exc}") from None
     counts = Counter((r.service, r.config) for r in rows)

@@ -7,15 +7,18 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
+from formats.cli import EXIT_INTERRUPTED, EXIT_USAGE, OneLineParser
 from formats.extras import MissingExtraError, require
+from formats.profile import checkpoint_path
 
-EXIT_USAGE = 2
+if TYPE_CHECKING:  # imported in main, after the check for the profile extra
+    from profiler.api import ProfileRequest
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="turbo-profile",
         description="Measure preprocessing, PNG/JPEG encode/decode and inference of every "
         "configuration on this device, sharing stages, and write a Parquet profile.",
@@ -86,8 +89,22 @@ def _os_error(exc: OSError) -> str:
     return f"{exc.filename}: {what}" if exc.filename else what
 
 
+def _interrupted(request: ProfileRequest | None) -> int:
+    """Ctrl-C: one line saying what was kept and how to go on."""
+    ckpt = None if request is None else checkpoint_path(request.out)
+    if ckpt is not None and ckpt.is_file():
+        _log(
+            f"interrupted: the stages measured so far are kept in {ckpt}; "
+            "run the same command with --resume to continue"
+        )
+    else:
+        _log("interrupted: nothing was written")
+    return EXIT_INTERRUPTED
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    request = None
     try:
         require("profile", "turbo-profile")
     except MissingExtraError as exc:
@@ -134,6 +151,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         _fail(str(exc))
     except OSError as exc:  # writing the checkpoint or the profile (disk full, permissions)
         _fail(_os_error(exc))
+    except KeyboardInterrupt:
+        return _interrupted(request)
     report = summary(result)
     print(json.dumps(report, indent=2) if args.json else format_summary(report))
     return 0
