@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 from hostile import assert_refused, digests, interrupt, run_main
 
-import profiler.cli
+import profiler.api
 from formats.metadata import read_metadata, with_metadata
 from formats.outputs import output_lock
 from formats.profile import checkpoint_path, read_profile, samples_path, sidecar_files
@@ -243,7 +243,7 @@ def test_ctrl_c_says_what_was_kept(
     if kept:
         checkpoint_path(out).write_bytes(b"a checkpoint")
 
-    monkeypatch.setattr(profiler.cli, "profile", interrupt)
+    monkeypatch.setattr(profiler.api, "profile", interrupt)
     before = digests(tmp_path)
     code, err = run_main(main, [*_args(frames, out), "--resume"], capsys)
     needle = "run the same command with --resume" if kept else "nothing was written"
