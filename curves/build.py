@@ -161,6 +161,11 @@ def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> d
     settings, resolution = compilation.settings, compilation.resolution
     return {
         "statistic": settings.statistic,
+        "late_fallback": settings.late_fallback,
+        "late_on_vehicle": [
+            {"service": f.service, "config": f.config, "t_exec_ms": f.t_exec_ms, "slo_ms": f.slo_ms}
+            for f in resolution.late
+        ],
         "slo_ms": dict(settings.slo_ms),
         "rtt_ms": list(settings.rtt_ms),
         "services": [

@@ -303,11 +303,25 @@ class Bundle:
 
         verify(self)
 
+    def late_floor_sentences(self) -> list[str]:
+        """In plain words, each service whose on-vehicle model misses its SLO on the machine it
+        was profiled on, and what that model earns (`show`, `plot` and `build` say it)."""
+        from curves.compile import LateFloor
+
+        rule = str(self.manifest.get("late_fallback", "keep"))
+        try:
+            floors = [LateFloor(**entry) for entry in self.manifest.get("late_on_vehicle", [])]
+        except MALFORMED as exc:
+            raise BundleError(f"{self.path}: unreadable late_on_vehicle ({exc})") from None
+        return [floor.sentence(rule) for floor in floors]
+
     def show(self, rtt_ms: float) -> dict[str, Any]:
         """The service staircases at a grid RTT, in the JSON shape of `turbo-curves show`."""
         i = self._index(rtt_ms)
+        late = self.late_floor_sentences()
         return {
             "bundle_id": self.bundle_id,
+            **({"late_on_vehicle": late} if late else {}),
             "rtt_ms": self.rtt_grid_ms[i],
             "services": [
                 {

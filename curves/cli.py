@@ -24,8 +24,9 @@ from curves.compile import DEFAULT_SLO_MS, Settings
 from curves.errors import BundleError, CurvesInputError, SolverError
 from curves.plot import XSCALES, figure_format, plot_heatmap, plot_policies, plot_service_curves
 from curves.profiles import STATISTICS
+from curves.simulate import SPLITS
 from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
-from curves.utility import AffineWeight, between_grid_points, grid_point
+from curves.utility import LATE_FALLBACKS, AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
 from formats.errors import FormatError
 from formats.tables import import_turbo_csv, write_config_table
@@ -83,10 +84,13 @@ def _print_warnings(warnings: Sequence[str]) -> None:
 def cmd_build(args: argparse.Namespace) -> int:
     settings = Settings(
         slo_ms=parse_slo(args.slo),
-        rtt_ms=parse_range(args.rtt, parse_duration_ms, "--rtt", "ms"),
+        rtt_ms=None
+        if args.rtt is None
+        else parse_range(args.rtt, parse_duration_ms, "--rtt", "ms"),
         weights=parse_weights(args.weight),
         statistic=args.statistic,
         strict=args.strict,
+        late_fallback=args.late_fallback,
     )
     result = build(
         args.output,
@@ -99,6 +103,8 @@ def cmd_build(args: argparse.Namespace) -> int:
     _print_warnings(result.warnings)
     compilation = result.compilation
     resolution = compilation.resolution
+    for late in resolution.late:
+        print(f"{PROG}: note: {late.sentence(settings.late_fallback)}", file=sys.stderr)
     print(
         f"wrote {args.output}: {len(resolution.services)} services, "
         f"{len(resolution.configurations)} configurations ({len(resolution.excluded)} left "
@@ -151,6 +157,8 @@ def cmd_show(args: argparse.Namespace) -> int:
         print(json.dumps(shown, allow_nan=False))
         return 0
     print(f"bundle {shown['bundle_id']}")
+    for sentence in bundle.late_floor_sentences():
+        print(sentence)
     print(f"RTT {shown['rtt_ms']:g} ms")
     for curve in bundle.curves(rtt):
         print(f"\n{curve.service}")
@@ -216,9 +224,9 @@ def _add_build(sub: Any) -> None:
     )
     p.add_argument(
         "--rtt",
-        default="0:200:1",
         metavar="START:STOP:STEP",
-        help="RTT grid in ms, stop inclusive (default 0:200:1)",
+        help="RTT grid in ms, stop inclusive (default 0 to the largest SLO in 1 ms steps, "
+        "0:250:1 with the default SLOs)",
     )
     p.add_argument(
         "--weight",
@@ -232,6 +240,13 @@ def _add_build(sub: Any) -> None:
         "--strict",
         action="store_true",
         help="refuse configurations without an accuracy or with missing stages",
+    )
+    p.add_argument(
+        "--late-fallback",
+        choices=LATE_FALLBACKS,
+        default="zero",
+        help="what an on-vehicle model slower than its SLO earns: zero (the paper's rule, "
+        "default) or keep (its accuracy, as before; recorded in the bundle)",
     )
     p.add_argument("-o", "--output", type=Path, required=True, metavar="BUNDLE")
     p.set_defaults(func=cmd_build)
@@ -351,14 +366,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     rtts = parse_range(rtt_text, parse_duration_ms, "--rtt", "ms")
     if (args.heatmap or args.factors) and (args.b1_config or args.b2_config):
         raise CurvesInputError("--b1-config and --b2-config apply to the baseline comparison")
+    if args.heatmap and args.split != "equal":
+        raise CurvesInputError("--split applies to the policies that share bandwidth (B1, B2, D1)")
     if args.output is not None:
         figure_format(args.output)
     bundle = _verified(args.bundle)
     services = sim.bundle_services(bundle)
     bandwidths_bps, rtts_s = [b * 1e6 for b in bandwidths], [r / 1e3 for r in rtts]
-    grid_s = None if args.exact_rtt else bundle.rtt_grid_s
+    grid_ms = None if args.exact_rtt else bundle.rtt_grid_ms
     if args.heatmap:
-        rows = sim.heatmap(services, bandwidths_bps, rtts_s, grid_s)
+        rows = sim.heatmap(services, bandwidths_bps, rtts_s, grid_ms)
     else:
         policies = (
             sim.factor_policies(sim.bundle_compressed(bundle))
@@ -368,7 +385,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                 _cloud_config_option(args.b2_config, "ed4-input-jpeg90", "--b2-config", services),
             )
         )
-        rows = sim.simulate(services, policies, bandwidths_bps, rtts_s, grid_s)
+        rows = sim.simulate(services, policies, bandwidths_bps, rtts_s, grid_ms, args.split)
     mapping = sim.rtt_mapping(rows)
     if mapping is not None:
         print(f"{PROG}: note: {mapping}", file=sys.stderr)
@@ -436,6 +453,13 @@ def _add_simulate(sub: Any) -> None:
             help=f"{name.upper()}'s cloud configuration (default {default}; a service with one "
             "cloud configuration uses it); repeatable",
         )
+    p.add_argument(
+        "--split",
+        choices=SPLITS,
+        default="equal",
+        help="how B1, B2 and D1 share the bandwidth: equal (B/n each, the paper's, default) or "
+        "maxmin (max-min fair, as TCP: a service needing less leaves the rest to the others)",
+    )
     p.add_argument(
         "--exact-rtt",
         action="store_true",

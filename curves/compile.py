@@ -16,13 +16,20 @@ import numpy as np
 from curves.errors import CurvesInputError
 from curves.frontier import ApplicationFrontier, application_frontier
 from curves.units import inclusive_range
-from curves.utility import AffineWeight, Candidate, ServiceCurve, service_curves, vehicle_floor
+from curves.utility import (
+    LATE_FALLBACKS,
+    AffineWeight,
+    Candidate,
+    ServiceCurve,
+    service_curves,
+    vehicle_floor,
+)
 from formats.tables import INHERITED, AccuracyRow, ConfigRow
 
 DEFAULT_SLO_MS: Mapping[str, float] = {"detection": 150.0, "motion": 250.0}
 """Paper section 4.3."""
-DEFAULT_RTT_GRID_MS = (0.0, 200.0, 1.0)
-"""start, stop (inclusive), step of the default RTT grid."""
+DEFAULT_RTT_STEP_MS = 1.0
+"""Step of the default RTT grid, which runs from 0 to the largest SLO (`default_rtt_grid`)."""
 
 
 def rtt_grid(start_ms: float, stop_ms: float, step_ms: float) -> tuple[float, ...]:
@@ -33,20 +40,36 @@ def rtt_grid(start_ms: float, stop_ms: float, step_ms: float) -> tuple[float, ..
     )
 
 
+def default_rtt_grid(slo_ms: Mapping[str, float]) -> tuple[float, ...]:
+    """0, 1, ... ms up to the largest SLO, which ends the grid even off the step: past an
+    SLO nothing of that task is feasible, and below it a cloud configuration may still be."""
+    top = max(slo_ms.values(), default=max(DEFAULT_SLO_MS.values()))
+    grid = rtt_grid(0.0, top, DEFAULT_RTT_STEP_MS)
+    return grid if grid[-1] == top else (*grid, top)
+
+
 @dataclass(frozen=True)
 class Settings:
-    """What a build is asked for: SLO per task (ms), RTT grid (ms), f_s per service."""
+    """What a build is asked for: SLO per task (ms), RTT grid (ms; None: `default_rtt_grid`),
+    f_s per service, what a late on-vehicle floor earns (`curves.utility.LATE_FALLBACKS`)."""
 
     slo_ms: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_SLO_MS))
-    rtt_ms: tuple[float, ...] = field(default_factory=lambda: rtt_grid(*DEFAULT_RTT_GRID_MS))
+    rtt_ms: tuple[float, ...] = None  # type: ignore[assignment]  # None: the default grid
     weights: Mapping[str, AffineWeight] = field(default_factory=dict)
     statistic: str = "p99"
     strict: bool = False
+    late_fallback: str = "zero"
 
     def __post_init__(self) -> None:
         for task, slo in self.slo_ms.items():
             if not (math.isfinite(slo) and slo > 0.0):
                 raise CurvesInputError(f"SLO of {task} must be positive, got {slo:g} ms")
+        if self.late_fallback not in LATE_FALLBACKS:
+            raise CurvesInputError(
+                f"late fallback {self.late_fallback!r} is not one of {', '.join(LATE_FALLBACKS)}"
+            )
+        if self.rtt_ms is None:
+            object.__setattr__(self, "rtt_ms", default_rtt_grid(self.slo_ms))
         grid = np.asarray(self.rtt_ms, dtype=np.float64)
         if grid.size == 0:
             raise CurvesInputError("RTT grid is empty")
@@ -62,6 +85,34 @@ class ServiceSpec:
     task: str
     slo_ms: float
     weight: AffineWeight
+
+
+def late_utility(settings: Settings, spec: ServiceSpec) -> float | None:
+    """What the service's on-vehicle floor earns when it misses the SLO: f_s(0) by the paper's
+    rule, None ("keep") to count it as on time (`curves.utility.service_curves`)."""
+    return spec.weight(0.0) if settings.late_fallback == "zero" else None
+
+
+@dataclass(frozen=True)
+class LateFloor:
+    """A service whose on-vehicle model misses its SLO on the machine it was profiled on."""
+
+    service: str
+    config: str
+    t_exec_ms: float
+    slo_ms: float
+
+    def sentence(self, late_fallback: str) -> str:
+        """The plain-words statement `build`, `show` and `plot` print."""
+        worth = (
+            "so it earns nothing and only cloud configurations that answer in time add accuracy"
+            if late_fallback == "zero"
+            else "yet counts as on time (--late-fallback keep)"
+        )
+        return (
+            f"{self.service}: the on-vehicle model {self.config} takes {self.t_exec_ms:g} ms, "
+            f"missing its {self.slo_ms:g} ms SLO on the machine it was profiled on, {worth}"
+        )
 
 
 @dataclass(frozen=True)
@@ -90,6 +141,8 @@ class Resolution:
     configurations: tuple[ServiceConfig, ...]
     excluded: tuple[Excluded, ...]
     warnings: tuple[str, ...]
+    late: tuple[LateFloor, ...] = ()
+    """Services whose on-vehicle floor misses the SLO (`curves.utility.vehicle_floor`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,7 +218,7 @@ def resolve(
     excluded: list[Excluded] = []
     warnings: list[str] = []
     used: set[tuple[str, str]] = set()
-    slow: list[str] = []
+    late: list[LateFloor] = []
     for service, given in by_service.items():
         service_rows = _service_rows(service, rows, set(given))
         if not service_rows:
@@ -214,22 +267,34 @@ def resolve(
                 f"service {service}: no on-vehicle configuration with an accuracy (the floor)"
             )
         slo = settings.slo_ms[tasks[0]]
-        floor = vehicle_floor([_candidate(c, specs[-1]) for c in on_vehicle], slo / 1e3)
+        floor = vehicle_floor([_candidate(c, specs[-1]) for c in on_vehicle], slo)
         if floor.slow_floor:
             kept = {c.config for c in floor.usable}
-            slow.extend(
-                f"{service}/{c.row.config} ({c.row.t_exec_ms:g} ms > {tasks[0]} SLO {slo:g} ms)"
+            late.extend(
+                LateFloor(service, c.row.config, c.row.t_exec_ms, slo)
                 for c in on_vehicle
                 if c.row.config in kept
             )
     if not specs:
         raise CurvesInputError("no service has both configuration and accuracy rows")
-    if slow:
-        text = f"on-vehicle configurations slower than their SLO: {', '.join(slow)}"
+    if late:
+        slow = ", ".join(
+            f"{f.service}/{f.config} ({f.t_exec_ms:g} ms > "
+            f"{next(s.task for s in specs if s.name == f.service)} SLO {f.slo_ms:g} ms)"
+            for f in late
+        )
+        text = f"on-vehicle configurations slower than their SLO: {slow}"
         if settings.strict:
             raise CurvesInputError(text)
         # Kept: the on-vehicle model always runs (paper section 3.1), late or not.
-        warnings.append(f"{text}; kept as the floor, since the on-vehicle model always runs")
+        worth = (
+            "it earns 0 (late results are worth nothing)"
+            if settings.late_fallback == "zero"
+            else "--late-fallback keep counts it as on time"
+        )
+        warnings.append(
+            f"{text}; kept as the floor, since the on-vehicle model always runs, and {worth}"
+        )
     if excluded:
         names = ", ".join(f"{e.service}/{e.config} ({e.reason})" for e in excluded)
         if settings.strict:
@@ -240,14 +305,16 @@ def resolve(
     )
     if unmatched:
         warnings.append(f"accuracy rows that match no configuration: {', '.join(unmatched)}")
-    return Resolution(tuple(specs), tuple(configurations), tuple(excluded), tuple(warnings))
+    return Resolution(
+        tuple(specs), tuple(configurations), tuple(excluded), tuple(warnings), tuple(late)
+    )
 
 
 def _candidate(c: ServiceConfig, spec: ServiceSpec) -> Candidate:
     return Candidate(
         config=c.row.config,
         size_bits=c.row.size_bits,
-        t_exec_s=c.row.t_exec_ms / 1e3,
+        t_exec_ms=c.row.t_exec_ms,
         accuracy=c.accuracy,
         utility=spec.weight(c.accuracy),
         on_vehicle=c.row.side == "vehicle",
@@ -261,9 +328,14 @@ def service_candidates(resolution: Resolution, spec: ServiceSpec) -> tuple[Candi
 
 def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:
     """Service staircases per RTT (vectorised over the grid), then the frontier per RTT."""
-    rtts_s = np.asarray(settings.rtt_ms) / 1e3
     per_service = [
-        service_curves(spec.name, service_candidates(resolution, spec), rtts_s, spec.slo_ms / 1e3)
+        service_curves(
+            spec.name,
+            service_candidates(resolution, spec),
+            settings.rtt_ms,
+            spec.slo_ms,
+            late_utility(settings, spec),
+        )
         for spec in resolution.services
     ]
     curves = tuple(zip(*per_service, strict=True))

@@ -90,7 +90,10 @@ def plot_service_curves(
     axes.set_xlabel("bandwidth allocated to the service [Mbps]")
     axes.set_ylabel("service utility $f_s(U_s)$")
     set_title_with_provenance(
-        axes, f"Service utility curves at RTT {used:g} ms", bundle.accuracy_provenance()
+        axes,
+        f"Service utility curves at RTT {used:g} ms",
+        bundle.accuracy_provenance(),
+        bundle.late_floor_sentences(),
     )
     axes.grid(alpha=0.3)
     axes.legend(fontsize="small")

@@ -1,7 +1,7 @@
 """The paper's simulation figures (section 5.1): mean accuracy of allocation policies.
 
 A policy is a set of configurations a service may use (its on-vehicle ones always) and a way
-to share the bandwidth: equally, as TCP fair share would, or optimally (the application
+to share the bandwidth: equally, max-min fair as TCP's fair share would (`SPLITS`), or optimally (the application
 frontier). Baselines B0-B2, TURBO and the factor analysis D1-D3 are all such policies.
 
 Given a bundle's RTT grid, a simulation does what the vehicle does (`Bundle.allocate`): an
@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from curves.compile import service_candidates
+from curves.compile import late_utility, service_candidates
 from curves.frontier import application_frontier
 from curves.utility import Candidate, ServiceCurve, between_grid_points, grid_point, service_curve
 
@@ -30,16 +30,19 @@ if TYPE_CHECKING:  # the vehicle imports curves.bundle; only simulations need th
 
 @dataclass(frozen=True)
 class Service:
-    """A service to simulate: its SLO and every candidate configuration.
+    """A service to simulate: its SLO (ms) and every candidate configuration.
 
     `models` gives each candidate's model key, in candidate order; empty means the model is
     the configuration id's prefix (`{model}-...`, the catalog's id convention).
+    `late_utility` is what its on-vehicle floor earns when it misses the SLO (f_s(0); None
+    keeps its accuracy, `curves.utility.service_curves`).
     """
 
     name: str
-    t_slo_s: float
+    t_slo_ms: float
     candidates: tuple[Candidate, ...]
     models: tuple[str, ...] = ()
+    late_utility: float | None = 0.0
 
     def __post_init__(self) -> None:
         if self.models and len(self.models) != len(self.candidates):
@@ -65,13 +68,14 @@ def bundle_services(bundle: Bundle) -> tuple[Service, ...]:
     f_s from the manifest (utility = f_s(accuracy)), i.e. what the bundle's curves were
     compiled from: at a grid RTT, `service_curve` of these gives the bundle's own curves.
     """
-    _, resolution = bundle.resolution()
+    settings, resolution = bundle.resolution()
     return tuple(
         Service(
             spec.name,
-            spec.slo_ms / 1e3,
+            spec.slo_ms,
             service_candidates(resolution, spec),
             tuple(c.row.model for c in resolution.configurations if c.service == spec.name),
+            late_utility(settings, spec),
         )
         for spec in resolution.services
     )
@@ -209,25 +213,66 @@ def factor_policies(compressed: Callable[[str], bool] = is_compressed) -> tuple[
     )
 
 
-def _curves(services: Sequence[Service], policy: Policy, rtt_s: float) -> list[ServiceCurve]:
+def _curves(services: Sequence[Service], policy: Policy, rtt_ms: float) -> list[ServiceCurve]:
     return [
         service_curve(
             service.name,
             [c for c in service.candidates if c.on_vehicle or policy.admits(service, c)],
-            rtt_s,
-            service.t_slo_s,
+            rtt_ms,
+            service.t_slo_ms,
+            service.late_utility,
         )
         for service in services
     ]
 
 
+SPLITS = ("equal", "maxmin")
+"""How a non-optimal policy (B1, B2, D1) shares the bandwidth: "equal" (B / n each, the
+paper's baselines) or "maxmin" (max-min fair, as TCP's fair share: `maxmin_shares`)."""
+
+
+def maxmin_shares(budget_bps: float, needs_bps: Sequence[float]) -> list[float]:
+    """Max-min fair shares of a budget over services' needs (water-filling): a service that
+    needs less than an equal share of what is left gets its need, and the rest is shared
+    among the others the same way. A service's need is its top step's bandwidth: more buys
+    it nothing. Shares never exceed needs; the budget is all used unless every need is met."""
+    shares = [0.0] * len(needs_bps)
+    left, waiting = budget_bps, sorted(range(len(needs_bps)), key=needs_bps.__getitem__)
+    while waiting:
+        level = left / len(waiting)
+        k = waiting[0]
+        if needs_bps[k] > level:
+            for j in waiting:
+                shares[j] = level
+            break
+        shares[k] = needs_bps[k]
+        left -= needs_bps[k]
+        waiting.pop(0)
+    return shares
+
+
+def _shares(curves: Sequence[ServiceCurve], budget_bps: float, split: str) -> list[float]:
+    if split == "maxmin":
+        return maxmin_shares(budget_bps, [curve.steps[-1].bandwidth_bps for curve in curves])
+    return [budget_bps / len(curves)] * len(curves)
+
+
 def _mean_accuracy(
-    curves: Sequence[ServiceCurve], optimal: bool, bandwidths_bps: Iterable[float]
+    curves: Sequence[ServiceCurve],
+    optimal: bool,
+    bandwidths_bps: Iterable[float],
+    split: str = "equal",
 ) -> list[float]:
     if not optimal:
-        n = len(curves)
         return [
-            float(np.mean([curve.step_at(b / n).accuracy for curve in curves]))
+            float(
+                np.mean(
+                    [
+                        curve.step_at(share).accuracy
+                        for curve, share in zip(curves, _shares(curves, b, split), strict=True)
+                    ]
+                )
+            )
             for b in bandwidths_bps
         ]
     frontier = application_frontier(curves)
@@ -243,32 +288,34 @@ def _mean_accuracy(
 
 @dataclass(frozen=True)
 class _RttUse:
-    """Which curves a simulated RTT uses: those at `curves_rtt_s`, or on-vehicle only."""
+    """Which curves a simulated RTT uses: those at `curves_rtt_ms`, or on-vehicle only."""
 
-    curves_rtt_s: float
+    curves_rtt_ms: float
     on_vehicle: bool = False
     note: str | None = None
     fallback: str | None = None
     grid_rtt_s: float | None = None
 
 
-def _rtt_use(rtt_s: float, grid_s: Sequence[float] | None) -> _RttUse:
-    """The vehicle's rule (`curves.utility.grid_point`, as `Bundle.allocate` applies it)."""
+def _rtt_use(rtt_s: float, grid_ms: Sequence[float] | None) -> _RttUse:
+    """The vehicle's rule (`curves.utility.grid_point`, as `Bundle.allocate` applies it);
+    the curves are computed at the grid's own milliseconds, as the bundle's were."""
     if not (math.isfinite(rtt_s) and rtt_s >= 0.0):
         raise ValueError(f"RTT must be finite and >= 0 s, got {rtt_s}")
-    if grid_s is None:
-        return _RttUse(rtt_s)
+    if grid_ms is None:
+        return _RttUse(rtt_s * 1e3)
+    grid_s = [g / 1e3 for g in grid_ms]
     i, on_grid = grid_point(grid_s, rtt_s)
     if i == len(grid_s):
         fallback = (
-            f"RTT {rtt_s * 1e3:g} ms exceeds the bundle's grid (up to {grid_s[-1] * 1e3:g} ms): "
+            f"RTT {rtt_s * 1e3:g} ms exceeds the bundle's grid (up to {grid_ms[-1]:g} ms): "
             "on-vehicle configurations"
         )
-        return _RttUse(grid_s[-1], on_vehicle=True, fallback=fallback)
+        return _RttUse(grid_ms[-1], on_vehicle=True, fallback=fallback)
     if on_grid:
-        return _RttUse(grid_s[i])
-    note = between_grid_points(rtt_s * 1e3, grid_s[i] * 1e3)
-    return _RttUse(grid_s[i], note=note, grid_rtt_s=grid_s[i])
+        return _RttUse(grid_ms[i])
+    note = between_grid_points(rtt_s * 1e3, grid_ms[i])
+    return _RttUse(grid_ms[i], note=note, grid_rtt_s=grid_s[i])
 
 
 def simulate(
@@ -276,29 +323,34 @@ def simulate(
     policies: Sequence[Policy],
     bandwidths_bps: npt.ArrayLike,
     rtts_s: npt.ArrayLike,
-    grid_s: Sequence[float] | None = None,
+    grid_ms: Sequence[float] | None = None,
+    split: str = "equal",
 ) -> tuple[SimulationRow, ...]:
     """Each policy's mean accuracy (not f_s-weighted utility) at every (bandwidth, RTT).
 
-    With `grid_s` (a bundle's RTT grid in seconds, e.g. `Bundle.rtt_grid_s`) each RTT uses the
+    Non-optimal policies share the bandwidth by `split` (`SPLITS`: equal, or max-min fair).
+    With `grid_ms` (a bundle's RTT grid in ms, `Bundle.rtt_grid_ms`) each RTT uses the
     curves of the grid point at or above it and, above the grid, the on-vehicle
     configurations, as the vehicle would; the rows carry a note or fallback saying so.
     Without it, the curves are computed at the exact RTT. TURBO-style policies maximise the
     sum of utilities, which is mean accuracy only when every f_s is the identity (as in the
-    paper's evaluation). Raises ValueError for a negative or non-finite RTT.
+    paper's evaluation). Raises ValueError for a negative or non-finite RTT or an unknown
+    split.
     """
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}: use one of {', '.join(SPLITS)}")
     bandwidths = np.asarray(bandwidths_bps, dtype=np.float64).reshape(-1).tolist()
     rtts = np.asarray(rtts_s, dtype=np.float64).reshape(-1).tolist()
-    uses = [_rtt_use(rtt, grid_s) for rtt in rtts]
+    uses = [_rtt_use(rtt, grid_ms) for rtt in rtts]
     rows: list[SimulationRow] = []
     for policy in policies:
         for rtt, use in zip(rtts, uses, strict=True):
-            curves = _curves(services, policy, use.curves_rtt_s)
+            curves = _curves(services, policy, use.curves_rtt_ms)
             if use.on_vehicle:
                 floor = float(np.mean([curve.steps[0].accuracy for curve in curves]))
                 accuracy = [floor] * len(bandwidths)
             else:
-                accuracy = _mean_accuracy(curves, policy.optimal, bandwidths)
+                accuracy = _mean_accuracy(curves, policy.optimal, bandwidths, split)
             rows.extend(
                 SimulationRow(policy.name, b, rtt, a, use.note, use.fallback, use.grid_rtt_s)
                 for b, a in zip(bandwidths, accuracy, strict=True)
@@ -330,12 +382,12 @@ def heatmap(
     services: Sequence[Service],
     bandwidths_bps: npt.ArrayLike,
     rtts_s: npt.ArrayLike,
-    grid_s: Sequence[float] | None = None,
+    grid_ms: Sequence[float] | None = None,
 ) -> tuple[SimulationRow, ...]:
     """Figure 1's data: B0 and TURBO rows over the bandwidth x RTT grid (see gain_over_b0);
-    `grid_s` as in `simulate`."""
+    `grid_ms` as in `simulate`."""
     b0, *_, turbo = baseline_policies()
-    return simulate(services, (b0, turbo), bandwidths_bps, rtts_s, grid_s)
+    return simulate(services, (b0, turbo), bandwidths_bps, rtts_s, grid_ms)
 
 
 def gain_over_b0(

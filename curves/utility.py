@@ -1,8 +1,11 @@
 """Model- and service-level utility (paper sections 3.1-3.3).
 
-Units are SI throughout: bits, bits/s and seconds. A remote configuration's utility is a
-unit step at its critical bandwidth b_c; a service's utility curve U_s(b) is the upper
-staircase of its configurations' steps, floored by the on-vehicle model at b = 0.
+Bandwidths are bits/s and sizes bits; times are milliseconds, the units of the inputs, so the
+slack t_SLO - t_exec - t_RTT of inputs that add up is exactly 0 (in seconds 150 - 130 - 20 ms
+left 8.7e-18 s). Curves keep their RTT in seconds (`ServiceCurve.rtt_s` = rtt_ms / 1e3). A
+remote configuration's utility is a unit step at its critical bandwidth b_c; a service's utility
+curve U_s(b) is the upper staircase of its configurations' steps, floored by the on-vehicle model
+at b = 0, which earns nothing when it misses the SLO (paper eq. model-utility).
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_left, bisect_right
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from itertools import pairwise
 from typing import overload
@@ -36,8 +39,14 @@ u > best + UTILITY_TOL * max(1, |best|) (`utility_threshold`).
 Sums of the same step utilities added in another order differ in the last bits (4.4e-16 at a
 utility of 3), so without it the frontier keeps points whose gain is rounding noise and grants
 bandwidth that buys nothing. It is far below any accuracy difference a model can show (1e-12
-of a mAP point). The frontier, `Bundle.verify` and the ILPs' tie-breaking use it, so every
-solver returns the cheapest of the optima that differ by less.
+of a mAP point).
+
+THE TOLERANCE RULE, shared by the frontier, the ILPs and `Bundle.verify`: an answer u for a
+budget is optimal when no choice within the budget beats it, i.e. none has utility
+> `utility_threshold(u, epsilon)`; of the answers that are optimal, the cheapest is returned.
+The frontier applies it against the last point it kept (so a chain of gains each below the
+tolerance still adds up to a point once the sum exceeds it), the ILPs prove it with one more
+solve; `epsilon` is an approximate frontier's absolute allowance (0 for exact).
 """
 
 RTT_RTOL = RTOL
@@ -57,16 +66,20 @@ def budget_limit(budget: float) -> float:
 
 
 @overload
-def utility_threshold(best: float) -> float: ...
+def utility_threshold(best: float, epsilon: float = 0.0) -> float: ...
 @overload
-def utility_threshold(best: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
 def utility_threshold(
-    best: float | npt.NDArray[np.float64],
+    best: npt.NDArray[np.float64], epsilon: float = 0.0
+) -> npt.NDArray[np.float64]: ...
+def utility_threshold(
+    best: float | npt.NDArray[np.float64], epsilon: float = 0.0
 ) -> float | npt.NDArray[np.float64]:
-    """The utility a choice must exceed to beat `best` (see UTILITY_TOL); non-decreasing."""
+    """The utility a choice must exceed to beat `best`: by more than the rounding tolerance
+    (UTILITY_TOL) and by more than `epsilon` (an approximate frontier's absolute allowance,
+    >= 0). Non-decreasing in `best`: the one tolerance rule (see UTILITY_TOL)."""
     if isinstance(best, np.ndarray):
-        return best + UTILITY_TOL * np.maximum(1.0, np.abs(best))
-    return best + UTILITY_TOL * max(1.0, abs(best))
+        return best + np.maximum(epsilon, UTILITY_TOL * np.maximum(1.0, np.abs(best)))
+    return best + max(epsilon, UTILITY_TOL * max(1.0, abs(best)))
 
 
 def rtt_fits(rtt_s: float, curves_rtt_s: float) -> bool:
@@ -125,38 +138,60 @@ class RttGrid:
         return i, rtt_fits(self.grid_s[i], rtt_s)
 
 
+def _two_sum(
+    a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(s, e) with s = fl(a + b) and s + e = a + b exactly (Knuth's TwoSum)."""
+    s = a + b
+    virtual = s - a
+    return s, (a - (s - virtual)) + (b - virtual)
+
+
+def slack(
+    t_slo_ms: npt.ArrayLike, t_exec_ms: npt.ArrayLike, t_rtt_ms: npt.ArrayLike
+) -> npt.NDArray[np.float64]:
+    """t_SLO - t_exec - t_RTT in ms, with the rounding of both subtractions carried along
+    (TwoSum), so its sign is the exact sign of the inputs' slack: 0 exactly when they add up
+    (150 - 64 - 86 ms), negative when t_exec is a hair above that (150 - 64.00000000000001
+    - 86 rounds to 0 in plain floats)."""
+    first, e1 = _two_sum(
+        np.asarray(t_slo_ms, dtype=np.float64), -np.asarray(t_exec_ms, dtype=np.float64)
+    )
+    second, e2 = _two_sum(first, -np.asarray(t_rtt_ms, dtype=np.float64))
+    with np.errstate(invalid="ignore"):  # inf - inf: NaN, not positive: infeasible
+        return np.asarray(second + (e1 + e2))
+
+
 @overload
 def critical_bandwidth(
-    size_bits: float, t_slo_s: float, t_exec_s: float, t_rtt_s: float
+    size_bits: float, t_slo_ms: float, t_exec_ms: float, t_rtt_ms: float
 ) -> float: ...
 @overload
 def critical_bandwidth(
     size_bits: npt.ArrayLike,
-    t_slo_s: npt.ArrayLike,
-    t_exec_s: npt.ArrayLike,
-    t_rtt_s: npt.ArrayLike,
+    t_slo_ms: npt.ArrayLike,
+    t_exec_ms: npt.ArrayLike,
+    t_rtt_ms: npt.ArrayLike,
 ) -> float | npt.NDArray[np.float64]: ...
 def critical_bandwidth(
     size_bits: npt.ArrayLike,
-    t_slo_s: npt.ArrayLike,
-    t_exec_s: npt.ArrayLike,
-    t_rtt_s: npt.ArrayLike,
+    t_slo_ms: npt.ArrayLike,
+    t_exec_ms: npt.ArrayLike,
+    t_rtt_ms: npt.ArrayLike,
 ) -> float | npt.NDArray[np.float64]:
-    """b_c = S / (t_SLO - t_exec - t_RTT), eq. (bandwidth-step), in bits/s.
+    """b_c = S / (t_SLO - t_exec - t_RTT), eq. (bandwidth-step), in bits/s from times in ms.
 
+    The slack is computed in milliseconds, the inputs' units, so times that add up to the SLO
+    give a slack of exactly 0 (infeasible), not a rounding residue with a finite b_c of 1e23.
     Broadcasts over numpy arrays (e.g. one configuration over an RTT grid); plain numbers give
-    a float. Where the slack t_SLO - t_exec - t_RTT is not positive (or NaN) no bandwidth meets
-    the SLO and the result is +inf; a zero-size payload with positive slack needs 0.
+    a float. Where the slack is <= 0 (or NaN) no bandwidth meets the SLO and the result is
+    +inf; a zero-size payload with positive slack needs 0.
     """
     size = np.asarray(size_bits, dtype=np.float64)
-    slack = (
-        np.asarray(t_slo_s, dtype=np.float64)
-        - np.asarray(t_exec_s, dtype=np.float64)
-        - np.asarray(t_rtt_s, dtype=np.float64)
-    )
-    positive = slack > 0.0
+    slack_ms = slack(t_slo_ms, t_exec_ms, t_rtt_ms)
+    positive = slack_ms > 0.0
     with np.errstate(over="ignore"):  # a tiny positive slack needs more than any bandwidth
-        bandwidth = np.where(positive, size / np.where(positive, slack, 1.0), np.inf)
+        bandwidth = np.where(positive, size * 1e3 / np.where(positive, slack_ms, 1.0), np.inf)
     return float(bandwidth) if bandwidth.ndim == 0 else bandwidth
 
 
@@ -184,17 +219,17 @@ class AffineWeight:
 
 @dataclass(frozen=True)
 class Candidate:
-    """One configuration a service can run: its P99 payload, execution time and accuracy.
+    """One configuration a service can run: its P99 payload, execution time (ms) and accuracy.
 
     `utility` is f_s(accuracy). On-vehicle candidates need no bandwidth at any RTT: the car
     runs them locally (section 3.1). They are steps only if they meet the SLO, except that a
     service none of whose on-vehicle candidates does keeps the fastest as its floor
-    (`vehicle_floor`).
+    (`vehicle_floor`), which earns what a late result earns (`service_curves`).
     """
 
     config: str
     size_bits: float
-    t_exec_s: float
+    t_exec_ms: float
     accuracy: float
     utility: float
     on_vehicle: bool
@@ -202,8 +237,8 @@ class Candidate:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.size_bits) and self.size_bits >= 0.0):
             raise ValueError(f"{self.config}: size must be finite and >= 0 bits")
-        if not (math.isfinite(self.t_exec_s) and self.t_exec_s >= 0.0):
-            raise ValueError(f"{self.config}: execution time must be finite and >= 0 s")
+        if not (math.isfinite(self.t_exec_ms) and self.t_exec_ms >= 0.0):
+            raise ValueError(f"{self.config}: execution time must be finite and >= 0 ms")
         if not (math.isfinite(self.accuracy) and math.isfinite(self.utility)):
             raise ValueError(f"{self.config}: accuracy and utility must be finite")
         if not self.on_vehicle and self.size_bits == 0.0:
@@ -276,48 +311,66 @@ class VehicleFloor:
     """True when no on-vehicle candidate meets the SLO and `usable` is the fastest."""
 
 
-def vehicle_floor(candidates: Sequence[Candidate], t_slo_s: float) -> VehicleFloor:
+def vehicle_floor(candidates: Sequence[Candidate], t_slo_ms: float) -> VehicleFloor:
     """The rule for on-vehicle candidates: those with t_exec <= t_SLO are usable at b = 0 and
     the others miss the SLO (dropped, `MISSES_SLO_ON_VEHICLE`); if none meets the SLO the
     fastest (every one tied for fastest) is kept as the floor, since the car always runs its
     on-vehicle model. The compiler's slow-floor warning uses the same rule."""
     on_vehicle = [c for c in candidates if c.on_vehicle]
-    meets = [c for c in on_vehicle if c.t_exec_s <= t_slo_s]
+    meets = [c for c in on_vehicle if c.t_exec_ms <= t_slo_ms]
     if meets or not on_vehicle:
         usable = meets
     else:
-        fastest = min(c.t_exec_s for c in on_vehicle)
-        usable = [c for c in on_vehicle if c.t_exec_s == fastest]
+        fastest = min(c.t_exec_ms for c in on_vehicle)
+        usable = [c for c in on_vehicle if c.t_exec_ms == fastest]
     missing = [c for c in on_vehicle if c not in usable]
     return VehicleFloor(tuple(usable), tuple(missing), bool(on_vehicle) and not meets)
 
 
+LATE_FALLBACKS = ("zero", "keep")
+"""What an on-vehicle floor that misses its SLO earns: "zero" (the paper's eq. model-utility,
+the default: a late result is worth f_s(0)) or "keep" (its accuracy, as if on time: the
+toolkit's behaviour before issue 13, only on request and recorded in the bundle)."""
+
+
 def service_curves(
-    service: str, candidates: Sequence[Candidate], rtts_s: npt.ArrayLike, t_slo_s: float
+    service: str,
+    candidates: Sequence[Candidate],
+    rtts_ms: npt.ArrayLike,
+    t_slo_ms: float,
+    late_utility: float | None = 0.0,
 ) -> tuple[ServiceCurve, ...]:
-    """U_s at every RTT of a grid, vectorised over RTTs and configurations.
+    """U_s at every RTT of a grid (ms), vectorised over RTTs and configurations.
 
     Per RTT: candidates sorted by b_c (ties: higher utility first, then config id), keeping
     those that raise the running best utility. On-vehicle candidates follow `vehicle_floor`:
-    b = 0 when usable, dropped as missing the SLO otherwise. Raises ValueError without an
-    on-vehicle candidate, with duplicate config ids, or with a non-positive SLO.
+    b = 0 when usable, dropped as missing the SLO otherwise. A floor slower than the SLO earns
+    `late_utility` (f_s(0)) with accuracy 0, as a late result does; None keeps its accuracy
+    (`LATE_FALLBACKS` "keep"). Raises ValueError without an on-vehicle candidate, with
+    duplicate config ids, or with a non-positive SLO.
     """
-    if not t_slo_s > 0.0:
-        raise ValueError(f"{service}: SLO must be positive, got {t_slo_s} s")
+    if not t_slo_ms > 0.0:
+        raise ValueError(f"{service}: SLO must be positive, got {t_slo_ms} ms")
     configs = [c.config for c in candidates]
     if len(set(configs)) != len(configs):
         raise ValueError(f"{service}: duplicate configuration ids")
     on_vehicle = np.array([c.on_vehicle for c in candidates], dtype=bool)
     if not on_vehicle.any():
         raise ValueError(f"{service}: no on-vehicle configuration to fall back on")
-    usable_ids = {id(c) for c in vehicle_floor(candidates, t_slo_s).usable}
+    floor = vehicle_floor(candidates, t_slo_ms)
+    usable_ids = {id(c) for c in floor.usable}
     usable = np.array([id(c) in usable_ids for c in candidates], dtype=bool)
+    if floor.slow_floor and late_utility is not None:  # the late floor earns f_s(0)
+        candidates = [
+            replace(c, accuracy=0.0, utility=late_utility) if u else c
+            for c, u in zip(candidates, usable.tolist(), strict=True)
+        ]
     size = np.array([c.size_bits for c in candidates])
-    t_exec = np.array([c.t_exec_s for c in candidates])
+    t_exec = np.array([c.t_exec_ms for c in candidates])
     utility = np.array([c.utility for c in candidates])
-    rtts = np.asarray(rtts_s, dtype=np.float64).reshape(-1)
+    rtts_ms = np.asarray(rtts_ms, dtype=np.float64).reshape(-1)
 
-    bandwidth = np.asarray(critical_bandwidth(size, t_slo_s, t_exec, rtts[:, None]))
+    bandwidth = np.asarray(critical_bandwidth(size, t_slo_ms, t_exec, rtts_ms[:, None]))
     bandwidth[:, usable] = 0.0
     bandwidth[:, on_vehicle & ~usable] = np.inf
     shape = bandwidth.shape
@@ -329,7 +382,7 @@ def service_curves(
     feasible = np.isfinite(sorted_bandwidth)
     sorted_utility = np.where(feasible, utility[order], -np.inf)
     best_before = np.maximum.accumulate(
-        np.concatenate([np.full((len(rtts), 1), -np.inf), sorted_utility[:, :-1]], axis=1), axis=1
+        np.concatenate([np.full((len(rtts_ms), 1), -np.inf), sorted_utility[:, :-1]], axis=1), axis=1
     )
     keep = sorted_utility > best_before
     # Position of the last kept step at or before each position: who dominates a dropped one.
@@ -341,8 +394,8 @@ def service_curves(
         for v, u in zip(on_vehicle.tolist(), usable.tolist(), strict=True)
     ]
     curves = []
-    for rtt, row_order, row_bandwidth, row_keep, row_feasible, row_dominator in zip(
-        rtts.tolist(),
+    for rtt_ms, row_order, row_bandwidth, row_keep, row_feasible, row_dominator in zip(
+        rtts_ms.tolist(),
         order.tolist(),
         sorted_bandwidth.tolist(),
         keep.tolist(),
@@ -360,12 +413,16 @@ def service_curves(
                 steps.append(UtilityStep(c.config, b, c.utility, c.accuracy))
             else:
                 dropped.append((c.config, dominated_by[row_order[d]] if ok else unusable[i]))
-        curves.append(ServiceCurve(service, rtt, tuple(steps), tuple(dropped)))
+        curves.append(ServiceCurve(service, rtt_ms / 1e3, tuple(steps), tuple(dropped)))
     return tuple(curves)
 
 
 def service_curve(
-    service: str, candidates: Sequence[Candidate], rtt_s: float, t_slo_s: float
+    service: str,
+    candidates: Sequence[Candidate],
+    rtt_ms: float,
+    t_slo_ms: float,
+    late_utility: float | None = 0.0,
 ) -> ServiceCurve:
-    """U_s at one RTT (see service_curves)."""
-    return service_curves(service, candidates, [rtt_s], t_slo_s)[0]
+    """U_s at one RTT in ms (see service_curves)."""
+    return service_curves(service, candidates, [rtt_ms], t_slo_ms, late_utility)[0]

@@ -38,6 +38,8 @@ def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec,
         rtt_ms=tuple(float(r) for r in manifest["rtt_ms"]),
         weights={s.name: s.weight for s in specs},
         statistic=str(manifest["statistic"]),
+        # Bundles before schema 1.2.0 have no late_fallback: they kept late floors' accuracy.
+        late_fallback=str(manifest.get("late_fallback", "keep")),
     )
     return settings, specs
 

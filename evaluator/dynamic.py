@@ -190,15 +190,15 @@ def bundle_allocator(bundle: object, rtt_ms: float) -> Allocator:
     the policy's: curves at the grid RTT at or above `rtt_ms`, then the frontier allocator."""
     from curves import Bundle
     from curves.allocate import allocate
-    from curves.compile import Resolution, service_candidates
+    from curves.compile import Resolution, late_utility, service_candidates
     from curves.utility import service_curve
 
     assert isinstance(bundle, Bundle)
     i = bundle.grid_index(rtt_ms)
     if not (rtt_ms >= 0.0 and i < len(bundle.rtt_grid_ms)):
         raise EvalInputError(f"RTT {rtt_ms:g} ms is outside the bundle's grid")
-    grid_rtt_s = bundle.rtt_grid_ms[i] / 1e3
-    _, resolution = bundle.resolution()
+    grid_rtt_ms = bundle.rtt_grid_ms[i]
+    settings, resolution = bundle.resolution()
 
     def run(accuracy: Mapping[Key, float], budget_bps: float) -> Mapping[str, str]:
         configs = tuple(
@@ -207,7 +207,13 @@ def bundle_allocator(bundle: object, rtt_ms: float) -> Allocator:
         )
         res = Resolution(resolution.services, configs, resolution.excluded, resolution.warnings)
         curves = [
-            service_curve(s.name, service_candidates(res, s), grid_rtt_s, s.slo_ms / 1e3)
+            service_curve(
+                s.name,
+                service_candidates(res, s),
+                grid_rtt_ms,
+                s.slo_ms,
+                late_utility(settings, s),
+            )
             for s in res.services
         ]
         alloc = allocate(curves, budget_bps, rtt_ms / 1e3)

@@ -355,10 +355,13 @@ def test_on_vehicle_configurations_follow_the_slo(authors: tuple[ConfigRow, ...]
     slow = compile_rows([*authors, ed3], table, tight)
     assert [w for w in slow.resolution.warnings if "slower than their SLO" in w] == [
         "on-vehicle configurations slower than their SLO: front/ed1-vehicle (135.6 ms > "
-        "detection SLO 100 ms); kept as the floor, since the on-vehicle model always runs"
+        "detection SLO 100 ms); kept as the floor, since the on-vehicle model always runs, "
+        "and it earns 0 (late results are worth nothing)"
     ]
+    assert [(f.service, f.config) for f in slow.resolution.late] == [("front", "ed1-vehicle")]
     for (curve,) in slow.curves:
         assert curve.steps[0].config == "ed1-vehicle"
+        assert (curve.steps[0].utility, curve.steps[0].accuracy) == (0.0, 0.0)
         assert dict(curve.dropped)["ed3-vehicle"] == "misses the SLO on the vehicle"
     with pytest.raises(CurvesInputError, match=r"front/ed1-vehicle \(135.6 ms"):
         resolve([*authors, ed3], table, dataclasses.replace(tight, strict=True))
@@ -451,9 +454,30 @@ def test_a_slow_on_vehicle_configuration_stays_the_floor_with_a_warning(
     bundle = Bundle.load(out)
     assert [w for w in bundle.manifest["warnings"] if "front/ed1-vehicle (132 ms" in w] == [
         "on-vehicle configurations slower than their SLO: front/ed1-vehicle (132 ms > detection "
-        "SLO 100 ms); kept as the floor, since the on-vehicle model always runs"
+        "SLO 100 ms); kept as the floor, since the on-vehicle model always runs, and it earns 0 "
+        "(late results are worth nothing)"
+    ]
+    sentence = (
+        "front: the on-vehicle model ed1-vehicle takes 132 ms, missing its 100 ms SLO on the "
+        "machine it was profiled on, so it earns nothing and only cloud configurations that "
+        "answer in time add accuracy"
+    )
+    assert f"turbo-curves: note: {sentence}" in capsys.readouterr().err
+    assert bundle.manifest["late_fallback"] == "zero"
+    assert bundle.manifest["late_on_vehicle"] == [
+        {"service": "front", "config": "ed1-vehicle", "t_exec_ms": 132.0, "slo_ms": 100.0}
     ]
     assert all(curve.steps[0].config == "ed1-vehicle" for curve in bundle.curves(0))
+    assert all(curve.steps[0].utility == 0.0 for curve in bundle.curves(0))
+    bundle.verify()
+    assert main(["show", str(out), "--rtt", "0"]) == 0
+    assert sentence in capsys.readouterr().out
+    assert main([*argv, "--late-fallback", "keep", "-o", str(out)]) == 0
+    kept = Bundle.load(out)
+    kept.verify()
+    assert kept.manifest["late_fallback"] == "keep"
+    assert all(curve.steps[0].utility > 0.0 for curve in kept.curves(0))
+    assert "yet counts as on time (--late-fallback keep)" in kept.late_floor_sentences()[0]
 
 
 def test_a_configuration_given_by_a_profile_and_a_service_row_is_refused(
@@ -509,3 +533,16 @@ def test_equal_jpeg_penalties_leave_only_ed6_image_jpeg_steps(
         "ed6-image-jpeg75": [30.0, 31.0, 32.0, 33.0, 34.0],
         "ed6-image-jpeg95": [35.0, 36.0, 37.0, 38.0, 39.0],
     }
+
+
+def test_the_default_rtt_grid_ends_at_the_largest_slo() -> None:
+    """Between 200 and ~204 ms a motion cloud configuration still meets its 250 ms SLO: the
+    default grid covers every SLO; an explicit grid is kept as given."""
+    from curves.compile import default_rtt_grid
+
+    assert Settings().rtt_ms == tuple(float(i) for i in range(251))
+    assert default_rtt_grid({"detection": 150.5})[-2:] == (150.0, 150.5)
+    assert Settings(rtt_ms=(0.0, 20.0)).rtt_ms == (0.0, 20.0)
+    assert Settings(slo_ms={"detection": 100.0}).rtt_ms[-1] == 100.0
+    with pytest.raises(CurvesInputError, match="late fallback"):
+        Settings(late_fallback="sometimes")

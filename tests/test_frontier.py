@@ -89,17 +89,17 @@ def test_frontier_equals_enumeration(curves: list[ServiceCurve]) -> None:
 def test_paper_like_frontier() -> None:
     # Front camera: ED1 on the vehicle, ED4 with JPEG q90 input, ED4 raw input; motion: MTR.
     front = [
-        Candidate("ed1-vehicle", 0.0, 0.1356, 0.401, 0.401, True),
-        Candidate("ed4-input-jpeg90", 1.63e6, 0.0705, 0.487, 0.487, False),
-        Candidate("ed4-input-raw", 25.17e6, 0.055, 0.492, 0.492, False),
+        Candidate("ed1-vehicle", 0.0, 135.6, 0.401, 0.401, True),
+        Candidate("ed4-input-jpeg90", 1.63e6, 70.5, 0.487, 0.487, False),
+        Candidate("ed4-input-raw", 25.17e6, 55.0, 0.492, 0.492, False),
     ]
     motion = [
-        Candidate("motioncnn-vehicle", 0.0, 0.24177, 0.2213, 0.2213, True),
-        Candidate("mtr-cloud", 0.1462e6, 0.04586, 0.3995, 0.3995, False),
+        Candidate("motioncnn-vehicle", 0.0, 241.77, 0.2213, 0.2213, True),
+        Candidate("mtr-cloud", 0.1462e6, 45.86, 0.3995, 0.3995, False),
     ]
     curves = [
-        service_curve("front", front, RTT, 0.150),
-        service_curve("motion", motion, RTT, 0.250),
+        service_curve("front", front, RTT * 1e3, 150.0),
+        service_curve("motion", motion, RTT * 1e3, 250.0),
     ]
     frontier = application_frontier(curves)
     mtr = 0.1462e6 / (0.250 - 0.04586 - RTT)

@@ -33,7 +33,7 @@ RTT = 0.020
 
 def cand(config: str, size_mb: float, t_exec_ms: float, accuracy: float) -> Candidate:
     """A candidate in the authors' units (megabits, ms) with the identity f_s."""
-    return Candidate(config, size_mb * 1e6, t_exec_ms / 1e3, accuracy, accuracy, size_mb == 0)
+    return Candidate(config, size_mb * 1e6, t_exec_ms, accuracy, accuracy, size_mb == 0)
 
 
 # Sizes and runtimes from shared/reference/turbo-authors-experiment-model-info.csv; accuracies
@@ -50,9 +50,9 @@ DETECTION = (
 )
 MOTION = (cand("motioncnn-vehicle", 0.0, 241.77, 0.2213), cand("mtr-cloud", 0.1462, 45.86, 0.3995))
 SERVICES = (
-    Service("front", 0.150, DETECTION),
-    Service("side_left", 0.150, DETECTION),
-    Service("motion", 0.250, MOTION),
+    Service("front", 150.0, DETECTION),
+    Service("side_left", 150.0, DETECTION),
+    Service("motion", 250.0, MOTION),
 )
 B0_ACCURACY = (0.401 + 0.401 + 0.2213) / 3
 BANDWIDTHS = np.arange(0.0, 3000e6, 5e6)
@@ -155,18 +155,18 @@ def test_single_cloud_config() -> None:
 def test_the_only_cloud_configuration_stands_in_only_for_another_model() -> None:
     """Found in review: a camera offering only ed4-input-jpeg90 silently got it for B1's
     ed4-image-raw. Only a service without the model (motion) falls back."""
-    rear = Service("rear", 0.150, (DETECTION[0], DETECTION[7]))
+    rear = Service("rear", 150.0, (DETECTION[0], DETECTION[7]))
     with pytest.raises(ValueError, match="rear offers no cloud configuration 'ed4-image-raw'"):
         single_cloud_config(rear, "ed4-image-raw")
     assert single_cloud_config(rear, "ed2-image-raw") == "ed4-input-jpeg90"  # no ED2 there
     assert single_cloud_config(rear, {"front": "ed4-image-raw"}) == "ed4-input-jpeg90"
     # The models can be given (a bundle's rows), not read off the configuration ids.
-    named = Service("rear", 0.150, (DETECTION[0], DETECTION[7]), ("ed1", "ed2"))
+    named = Service("rear", 150.0, (DETECTION[0], DETECTION[7]), ("ed1", "ed2"))
     with pytest.raises(ValueError, match="runs model ed2"):
         single_cloud_config(named, "ed2-image-raw")
     assert single_cloud_config(named, "ed4-image-raw") == "ed4-input-jpeg90"
     with pytest.raises(ValueError, match="one model per candidate"):
-        Service("rear", 0.150, (DETECTION[0],), ("ed1", "ed2"))
+        Service("rear", 150.0, (DETECTION[0],), ("ed1", "ed2"))
 
 
 def test_is_compressed() -> None:
@@ -218,9 +218,9 @@ def bundle(tmp_path_factory: pytest.TempPathFactory, reference_tables: Reference
 def test_bundle_services_give_the_bundles_curves(bundle: Bundle) -> None:
     services = bundle_services(bundle)
     assert [s.name for s in services] == list(bundle.services)
-    assert [s.t_slo_s for s in services] == [0.150] * 5 + [0.250]
+    assert [s.t_slo_ms for s in services] == [150.0] * 5 + [250.0]
     for rtt_ms in bundle.rtt_grid_ms:
-        got = [service_curve(s.name, s.candidates, rtt_ms / 1e3, s.t_slo_s) for s in services]
+        got = [service_curve(s.name, s.candidates, rtt_ms, s.t_slo_ms, s.late_utility) for s in services]
         assert tuple(got) == bundle.curves(rtt_ms)
 
 
@@ -247,7 +247,7 @@ def test_turbo_and_d3_do_what_the_vehicle_does(bundle: Bundle, rtt_ms: float) ->
         policies,
         [b * 1e6 for b in bandwidths],
         [rtt_ms / 1e3],
-        bundle.rtt_grid_s,
+        bundle.rtt_grid_ms,
     )
     assert [r.policy for r in rows] == ["TURBO"] * 5 + ["D3"] * 5
     for row, bandwidth in zip(rows, bandwidths * 2, strict=True):
@@ -264,7 +264,7 @@ def test_simulation_uses_the_grid_rule(bundle: Bundle) -> None:
     falls back to on-vehicle, and 30 ms curves where the vehicle uses 40 ms)."""
     services = bundle_services(bundle)
     bandwidths = [0.0, 150e6, 1e9, 3e9]
-    grid = bundle.rtt_grid_s
+    grid = bundle.rtt_grid_ms
     mapped = simulate(services, baseline_policies(), bandwidths, [0.03, 0.101], grid)
     at_40 = simulate(services, baseline_policies(), bandwidths, [0.04], grid)
     exact = simulate(services, baseline_policies(), bandwidths, [0.03, 0.101])
@@ -308,3 +308,27 @@ def test_figures_carry_the_bundles_provenance(bundle: Bundle, tmp_path: Path) ->
     assert "stand-in" in svg and "total uplink bandwidth (Mbps)" in svg
     plot_heatmap(heatmap(services, [0.0, 1e9], [0.0, 0.02]), tmp_path / "h.png", "x")
     assert (tmp_path / "h.png").read_bytes().startswith(b"\x89PNG")
+
+
+def test_maxmin_shares_water_fill_over_needs() -> None:
+    from curves.simulate import maxmin_shares
+
+    assert maxmin_shares(90.0, [10.0, 100.0, 100.0]) == [10.0, 40.0, 40.0]
+    assert maxmin_shares(300.0, [10.0, 100.0, 50.0]) == [10.0, 100.0, 50.0]  # all needs met
+    assert maxmin_shares(30.0, [50.0, 50.0, 50.0]) == [10.0, 10.0, 10.0]  # equal when all need more
+    assert maxmin_shares(0.0, [0.0, 5.0]) == [0.0, 0.0]
+
+
+def test_a_maxmin_split_gives_what_motion_leaves_to_the_cameras() -> None:
+    """B1 with an equal split gives motion a third of the budget though MTR needs ~0.8 Mbps;
+    max-min fair gives the rest to the cameras, so B1 reaches ED4 raw on two cameras sooner."""
+    b1 = baseline_policies()[1:2]
+    need = b_c(58.98, 45.1, 150.0)  # ed4-image-raw per camera
+    mtr = b_c(0.1462, 45.86, 250.0)
+    budget = [2 * need + mtr * 1.01]
+    equal = simulate(SERVICES, b1, budget, [RTT])[0].mean_accuracy
+    fair = simulate(SERVICES, b1, budget, [RTT], split="maxmin")[0].mean_accuracy
+    assert equal == pytest.approx((0.401 * 2 + 0.3995) / 3)
+    assert fair == pytest.approx((0.492 * 2 + 0.3995) / 3)
+    with pytest.raises(ValueError, match="split"):
+        simulate(SERVICES, b1, budget, [RTT], split="tcp")

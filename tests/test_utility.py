@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from fractions import Fraction
 from itertools import pairwise
 
 import numpy as np
@@ -23,16 +24,17 @@ from curves.utility import (
     rtt_fits,
     service_curve,
     service_curves,
+    slack,
     vehicle_floor,
 )
 
-SLO = 0.150
-RTT = 0.020
+SLO = 150.0
+RTT = 20.0
 
 
 def cand(config: str, size_mb: float, t_exec_ms: float, accuracy: float) -> Candidate:
     """A candidate in the authors' units (megabits, ms) with the identity f_s."""
-    return Candidate(config, size_mb * 1e6, t_exec_ms / 1e3, accuracy, accuracy, size_mb == 0)
+    return Candidate(config, size_mb * 1e6, t_exec_ms, accuracy, accuracy, size_mb == 0)
 
 
 # Rows of the authors' table (shared/reference/turbo-authors-experiment-model-info.csv) with
@@ -55,13 +57,13 @@ DETECTION = (
 
 def test_critical_bandwidth_matches_hand_computation() -> None:
     # 58.98 Mb / (150 - 20 - 45.1) ms = 694.7 Mbps
-    assert critical_bandwidth(58.98e6, SLO, 0.0451, RTT) == pytest.approx(694.6996e6, rel=1e-6)
-    assert isinstance(critical_bandwidth(58.98e6, SLO, 0.0451, RTT), float)
+    assert critical_bandwidth(58.98e6, SLO, 45.1, RTT) == pytest.approx(694.6996e6, rel=1e-6)
+    assert isinstance(critical_bandwidth(58.98e6, SLO, 45.1, RTT), float)
 
 
 def test_critical_bandwidth_broadcasts_over_an_rtt_grid() -> None:
-    rtts = np.array([0.0, 0.020, 0.1049, SLO - 0.0451, 0.2, math.nan])
-    b = critical_bandwidth(58.98e6, SLO, 0.0451, rtts)
+    rtts = np.array([0.0, 20.0, 104.9, SLO - 45.1, 200.0, math.nan])
+    b = critical_bandwidth(58.98e6, SLO, 45.1, rtts)
     assert isinstance(b, np.ndarray)
     assert b.shape == rtts.shape
     assert b[0] == pytest.approx(58.98e6 / 0.1049)
@@ -71,8 +73,8 @@ def test_critical_bandwidth_broadcasts_over_an_rtt_grid() -> None:
 
 
 def test_zero_payload_needs_no_bandwidth_only_with_slack() -> None:
-    assert critical_bandwidth(0.0, SLO, 0.1356, RTT) == math.inf  # 135.6 + 20 > 150 ms
-    assert critical_bandwidth(0.0, SLO, 0.1, RTT) == 0.0
+    assert critical_bandwidth(0.0, SLO, 135.6, RTT) == math.inf  # 135.6 + 20 > 150 ms
+    assert critical_bandwidth(0.0, SLO, 100.0, RTT) == 0.0
 
 
 def test_service_curve_is_the_upper_staircase() -> None:
@@ -93,18 +95,18 @@ def test_service_curve_is_the_upper_staircase() -> None:
 
 
 def test_on_vehicle_is_available_past_the_slo() -> None:
-    curve = service_curve("front", DETECTION, 0.200, SLO)
+    curve = service_curve("front", DETECTION, 200.0, SLO)
     assert [s.config for s in curve.steps] == ["ed1-vehicle"]
     assert {reason for _, reason in curve.dropped} == {"infeasible at this RTT"}
     assert curve.utility_at(1e12) == ED1.utility
 
 
 def test_ties_in_bandwidth_keep_higher_utility_then_config_id() -> None:
-    a = Candidate("b-cloud", 1e6, 0.01, 0.5, 0.5, False)
-    better = Candidate("c-cloud", 1e6, 0.01, 0.6, 0.6, False)
-    twin = Candidate("a-cloud", 1e6, 0.01, 0.6, 0.6, False)
-    local = Candidate("z-vehicle", 0.0, 0.1, 0.4, 0.4, True)
-    worse_local = Candidate("y-vehicle", 0.0, 0.1, 0.3, 0.3, True)
+    a = Candidate("b-cloud", 1e6, 10.0, 0.5, 0.5, False)
+    better = Candidate("c-cloud", 1e6, 10.0, 0.6, 0.6, False)
+    twin = Candidate("a-cloud", 1e6, 10.0, 0.6, 0.6, False)
+    local = Candidate("z-vehicle", 0.0, 100.0, 0.4, 0.4, True)
+    worse_local = Candidate("y-vehicle", 0.0, 100.0, 0.3, 0.3, True)
     for order in ([a, better, twin, local, worse_local], [worse_local, twin, local, better, a]):
         curve = service_curve("s", order, RTT, SLO)
         assert [s.config for s in curve.steps] == ["z-vehicle", "a-cloud"]
@@ -129,7 +131,7 @@ def test_utility_at_is_the_step_function_with_tolerance() -> None:
 
 
 def test_vectorised_curves_equal_one_at_a_time() -> None:
-    rtts = np.arange(0.0, 0.2, 0.007)
+    rtts = np.arange(0.0, 200.0, 7.0)
     assert service_curves("front", DETECTION, rtts, SLO) == tuple(
         service_curve("front", DETECTION, float(rtt), SLO) for rtt in rtts
     )
@@ -194,17 +196,17 @@ def staircase_inputs(draw: st.DrawFn) -> tuple[list[Candidate], float, float]:
     boundaries: t_exec = t_SLO (an on-vehicle model just meets it), t_exec = t_SLO - t_RTT (no
     slack: infeasible), or a hair below it (slack so small b_c overflows). Accuracy and
     utility are drawn independently (f_s need not be the identity); utilities often tie."""
-    t_slo = draw(st.floats(0.01, 0.3))
-    rtt = draw(st.one_of(st.floats(0.0, 0.3), st.just(0.0), st.just(t_slo)))
+    t_slo = draw(st.floats(10.0, 300.0))
+    rtt = draw(st.one_of(st.floats(0.0, 300.0), st.just(0.0), st.just(t_slo)))
     boundary = [t_slo, max(t_slo - rtt, 0.0), max(math.nextafter(t_slo - rtt, 0.0), 0.0)]
-    t_exec = st.one_of(st.floats(0.0, 0.3), st.sampled_from(boundary))
+    t_exec = st.one_of(st.floats(0.0, 300.0), st.sampled_from(boundary))
     candidates = draw(
         st.lists(
             st.builds(
                 Candidate,
                 config=st.text("abcdefgh", min_size=1, max_size=3),
                 size_bits=st.one_of(st.floats(1.0, 1e8), st.just(1.0)),
-                t_exec_s=t_exec,
+                t_exec_ms=t_exec,
                 accuracy=st.integers(0, 1000).map(lambda k: k / 1000),
                 utility=st.integers(0, 20).map(lambda k: k / 20),
                 on_vehicle=st.booleans(),
@@ -219,11 +221,11 @@ def staircase_inputs(draw: st.DrawFn) -> tuple[list[Candidate], float, float]:
 
 def formula_bandwidth(c: Candidate, rtt: float, t_slo: float) -> float:
     """b_c of eq. (bandwidth-step) written out here, not through critical_bandwidth."""
-    slack = t_slo - c.t_exec_s - rtt
-    if not slack > 0.0:
+    slack = Fraction(t_slo) - Fraction(c.t_exec_ms) - Fraction(rtt)  # exact, in ms
+    if not slack > 0:
         return math.inf
     try:
-        return c.size_bits / slack
+        return float(Fraction(c.size_bits) * 1000 / slack)
     except OverflowError:  # pragma: no cover - float division returns inf, never raises
         return math.inf
 
@@ -245,13 +247,18 @@ def test_staircase_is_the_max_over_models(inputs: tuple[list[Candidate], float, 
         c.config for c in candidates
     )
     on_vehicle = [c for c in candidates if c.on_vehicle]
-    meets = [c for c in on_vehicle if c.t_exec_s <= t_slo]
-    fastest = min(c.t_exec_s for c in on_vehicle)
-    floor = meets or [c for c in on_vehicle if c.t_exec_s == fastest]
-    assert steps[0].utility == max(c.utility for c in floor)
+    meets = [c for c in on_vehicle if c.t_exec_ms <= t_slo]
+    fastest = min(c.t_exec_ms for c in on_vehicle)
+    floor = meets or [c for c in on_vehicle if c.t_exec_ms == fastest]
+    late = not meets  # the paper's rule: a late floor earns f_s(0) = 0 here, accuracy 0
+    floor_utility = 0.0 if late else max(c.utility for c in floor)
+    assert steps[0].utility == floor_utility
     for step in steps:
         c = by_config[step.config]
-        assert (step.accuracy, step.utility) == (c.accuracy, c.utility)
+        if late and c in floor:
+            assert (step.accuracy, step.utility) == (0.0, 0.0)
+        else:
+            assert (step.accuracy, step.utility) == (c.accuracy, c.utility)
     for config, reason in curve.dropped:
         c = by_config[config]
         if c.on_vehicle and c not in floor:
@@ -269,7 +276,7 @@ def test_staircase_is_the_max_over_models(inputs: tuple[list[Candidate], float, 
             and formula_bandwidth(c, rtt, t_slo) < math.inf
             and formula_bandwidth(c, rtt, t_slo) <= b * (1 + RTOL)
         )
-        return max([c.utility for c in floor] + list(cloud))
+        return max([floor_utility, *cloud])
 
     for step in steps[1:]:
         b_c = formula_bandwidth(by_config[step.config], rtt, t_slo)
@@ -289,7 +296,7 @@ def test_staircase_is_the_max_over_models(inputs: tuple[list[Candidate], float, 
 def test_on_vehicle_candidates_must_meet_the_slo() -> None:
     """A more accurate on-vehicle model that misses the SLO is no step; the one that meets it
     is the floor."""
-    slow = Candidate("ed3-vehicle", 0.0, 0.180, 0.45, 0.45, True)
+    slow = Candidate("ed3-vehicle", 0.0, 180.0, 0.45, 0.45, True)
     curve = service_curve("front", (*DETECTION, slow), RTT, SLO)
     assert curve.steps[0].config == "ed1-vehicle"
     assert dict(curve.dropped)["ed3-vehicle"] == "misses the SLO on the vehicle"
@@ -298,12 +305,12 @@ def test_on_vehicle_candidates_must_meet_the_slo() -> None:
 
 
 def test_without_an_on_vehicle_model_within_the_slo_the_fastest_is_the_floor() -> None:
-    slower = Candidate("ed3-vehicle", 0.0, 0.300, 0.45, 0.45, True)
-    fast = Candidate("ed1-vehicle", 0.0, 0.200, 0.40, 0.40, True)
-    twin = Candidate("ed0-vehicle", 0.0, 0.200, 0.35, 0.35, True)  # tied for fastest
+    slower = Candidate("ed3-vehicle", 0.0, 300.0, 0.45, 0.45, True)
+    fast = Candidate("ed1-vehicle", 0.0, 200.0, 0.40, 0.40, True)
+    twin = Candidate("ed0-vehicle", 0.0, 200.0, 0.35, 0.35, True)  # tied for fastest
     floor = vehicle_floor((slower, fast, twin, ED4_INPUT_JPEG90), SLO)
     assert floor.slow_floor and floor.usable == (fast, twin) and floor.missing_slo == (slower,)
-    curve = service_curve("front", (slower, fast, twin, ED4_INPUT_JPEG90), RTT, SLO)
+    curve = service_curve("front", (slower, fast, twin, ED4_INPUT_JPEG90), RTT, SLO, None)
     assert [s.config for s in curve.steps] == ["ed1-vehicle", "ed4-input-jpeg90"]
     assert dict(curve.dropped) == {
         "ed3-vehicle": "misses the SLO on the vehicle",
@@ -316,7 +323,7 @@ def test_critical_bandwidth_of_a_tiny_slack_is_infinite_without_a_warning() -> N
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert critical_bandwidth(1e8, 5e-324, 0.0, 0.0) == math.inf
-        b = critical_bandwidth(1e8, np.array([5e-324, 0.1]), 0.0, 0.0)
+        b = critical_bandwidth(1e8, np.array([5e-324, 100.0]), 0.0, 0.0)
     assert isinstance(b, np.ndarray) and b[0] == math.inf and b[1] == pytest.approx(1e9)
 
 
@@ -348,3 +355,40 @@ def test_rtt_grid_is_grid_point(grid: list[float], pick: int, nudge: float, rtt:
     near = grid[pick % len(grid)]
     for r in (rtt, max(near * (1 + nudge), 0.0), max(near + nudge, 0.0)):
         assert lookup.locate(r) == grid_point(grid, r)
+
+
+def test_a_late_on_vehicle_floor_earns_nothing() -> None:
+    """The paper's rule (eq. model-utility): the on-vehicle model slower than the SLO (this
+    CPU's ED1 at 413.8 ms) earns f_s(0) with accuracy 0, so a cloud configuration less
+    accurate than it is a step, not "dominated" by a floor that is never on time. "keep"
+    (late_utility None) is the old rule: the floor keeps its accuracy."""
+    late_ed1 = cand("ed1-vehicle", 0.0, 413.8, 0.401)
+    weak = cand("ed0-input-jpeg90", 0.5, 40.0, 0.30)
+    paper = service_curve("front", (late_ed1, weak, ED4_INPUT_JPEG90), RTT, SLO)
+    assert [(s.config, s.utility, s.accuracy) for s in paper.steps] == [
+        ("ed1-vehicle", 0.0, 0.0),
+        ("ed0-input-jpeg90", 0.30, 0.30),
+        ("ed4-input-jpeg90", 0.487, 0.487),
+    ]
+    weighted = service_curve("front", (late_ed1, weak), RTT, SLO, late_utility=0.1)
+    assert weighted.steps[0].utility == 0.1
+    kept = service_curve("front", (late_ed1, weak, ED4_INPUT_JPEG90), RTT, SLO, None)
+    assert [s.config for s in kept.steps] == ["ed1-vehicle", "ed4-input-jpeg90"]
+    assert kept.steps[0].accuracy == 0.401
+    assert dict(kept.dropped)["ed0-input-jpeg90"] == "dominated by ed1-vehicle"
+
+
+def test_slack_is_exact_in_milliseconds() -> None:
+    """t_exec on a 0.1 ms lattice plus an integer RTT equal to the SLO (150 or 250 ms) leaves
+    no slack: infeasible. Computed in seconds, 63 of these pairs left a positive residue
+    (8.7e-18 s) and a finite b_c of ~1e23 bit/s."""
+    t_exec = np.arange(3001) / 10
+    rtt = np.arange(301.0)
+    pairs = [(slo, t, r) for slo in (150.0, 250.0) for r in rtt for t in t_exec if t + r == slo]
+    assert len(pairs) == 151 + 251
+    in_seconds = [p for p in pairs if p[0] / 1e3 - p[1] / 1e3 - p[2] / 1e3 > 0.0]
+    assert len(in_seconds) == 63
+    for slo, t, r in pairs:
+        assert critical_bandwidth(1e6, slo, t, r) == math.inf
+        assert slack(slo, math.nextafter(t, -1.0), r) > 0.0  # a hair faster: feasible
+        assert slack(slo, math.nextafter(t, math.inf), r) < 0.0
