@@ -1,10 +1,20 @@
-"""The application-level utility curve, eq. (application-utility), as an exact Pareto frontier.
+"""The application-level utility curve, eq. (application-utility), as a Pareto frontier that
+is exact or provably within an absolute epsilon of it.
 
 Every choice of one step per service gives a point (sum of b_s, sum of f_s(U_s)); the
 frontier keeps the points no other point beats with less or equal bandwidth, where "beats"
-means by more than `curves.utility.UTILITY_TOL` (a gain of rounding noise buys nothing).
-Allocating a budget B is then a lookup of the last frontier point within B, instead of solving
-the ILP.
+means by more than the tolerance rule (`curves.utility.utility_threshold`: a gain of rounding
+noise buys nothing). Allocating a budget B is then a lookup of the last frontier point within
+B, instead of solving the ILP.
+
+Exact frontiers grow about K^1.8 in the number of services on real tables and 2^K in the worst
+case, so a frontier may be approximate: with epsilon > 0 each of the K merges keeps, of the
+points whose utility falls in one epsilon/K-wide bucket, only the cheapest. A dropped point's
+bucket-mate costs no more and is worth less than epsilon/K below it, and the losses of the K
+merges add, so the lookup's utility is within epsilon of the optimum at every budget
+(`curves.utility.allowance`). A frontier that would exceed `max_points` at any merge is rebuilt
+with the epsilon that guarantees the cap (K * utility span / (max_points - 1), at most
+max_points buckets per merge) and marked `capped`.
 """
 
 from __future__ import annotations
@@ -20,12 +30,19 @@ import numpy.typing as npt
 
 from curves.utility import ServiceCurve, budget_limit, utility_threshold
 
+DEFAULT_MAX_POINTS = 4096
+"""Default cap on frontier points per RTT (the six-service reference has at most ~300)."""
+
 
 @dataclass(frozen=True, eq=False)
 class ApplicationFrontier:
-    """U_app at one RTT (`rtt_s`, the RTT of the curves it was built from): bandwidth strictly
-    increasing from 0, utility increasing by more than the tolerance at every point
-    (`curves.utility.utility_threshold`).
+    """U_app at one RTT (`rtt_s`, the RTT of the curves it was built from): bandwidth and
+    utility strictly increasing from bandwidth 0 (an exact frontier's utility by more than the
+    tolerance, `curves.utility.utility_threshold`, at every point).
+
+    `epsilon` is the absolute utility the lookup may lie below the optimum (0: exact, see the
+    module docstring); `capped` says the frontier hit the cap and `epsilon` is the one that
+    made it fit.
 
     `choice[i, k]` indexes the step of service `services[k]` chosen at point i (into that
     service curve's `steps`), so point 0 is the all-on-vehicle allocation. The arrays are
@@ -37,6 +54,8 @@ class ApplicationFrontier:
     choice: npt.NDArray[np.intp]
     services: tuple[str, ...]
     rtt_s: float
+    epsilon: float = 0.0
+    capped: bool = False
     _bandwidths: list[float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -53,8 +72,12 @@ class ApplicationFrontier:
             raise ValueError("frontier must be finite and start at bandwidth 0")
         if (np.diff(bandwidth) <= 0.0).any():
             raise ValueError("frontier bandwidth must be strictly increasing")
-        if (utility[1:] <= utility_threshold(utility[:-1])).any():
-            raise ValueError("frontier utility must increase by more than the tolerance")
+        if not (math.isfinite(self.epsilon) and self.epsilon >= 0.0):
+            raise ValueError(f"frontier epsilon must be finite and >= 0, got {self.epsilon}")
+        if (np.diff(utility) <= 0.0).any():
+            raise ValueError("frontier utility must be strictly increasing")
+        if self.epsilon == 0.0 and (utility[1:] <= utility_threshold(utility[:-1])).any():
+            raise ValueError("exact frontier utility must increase by more than the tolerance")
         rtt = float(self.rtt_s)
         if not (math.isfinite(rtt) and rtt >= 0.0):
             raise ValueError(f"frontier RTT must be finite and >= 0 s, got {self.rtt_s}")
@@ -115,17 +138,42 @@ def sums_mismatch(frontier: ApplicationFrontier, curves: Sequence[ServiceCurve])
     return None
 
 
-def application_frontier(curves: Sequence[ServiceCurve]) -> ApplicationFrontier:
-    """Merge service staircases pairwise: Minkowski sum of step sets, then Pareto filter.
+def _thin_exact(utility: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+    """Of strictly increasing utilities, keep each that beats the last kept one by more than
+    the tolerance (`utility_threshold`): a chain of gains each below it adds up to a point.
+    Loops only over the places where a gain is below the tolerance (rounding noise: rare)."""
+    n = len(utility)
+    keep = np.ones(n, dtype=bool)
+    threshold = utility_threshold(utility)
+    small = np.flatnonzero(utility[1:] <= threshold[:-1]) + 1  # gain over the previous point
+    last, i = 0, 1
+    while i < n:
+        at = int(np.searchsorted(small, i))
+        if at == len(small):
+            break
+        p = int(small[at])  # points i .. p - 1 are kept, each beats its predecessor
+        last = p - 1
+        nxt = int(np.searchsorted(utility, threshold[last], side="right"))
+        keep[p:nxt] = False
+        last, i = nxt, nxt + 1
+    return keep
 
-    The filter sorts by bandwidth (ties: higher utility first, then earlier combination) and
-    keeps a point only if its utility beats the best of every cheaper point by more than the
-    tolerance (`utility_threshold`), so the result is deterministic and each point is the
-    cheapest way to its utility; gains below the tolerance (rounding of sums) are not points.
-    Raises ValueError for no curves, duplicate services or curves from different RTTs.
-    """
-    check_curves(curves)
-    services = tuple(curve.service for curve in curves)
+
+def _thin_buckets(utility: npt.NDArray[np.float64], width: float) -> npt.NDArray[np.bool_]:
+    """Of strictly increasing utilities (by increasing cost), keep the first, the cheapest, of
+    each `width`-wide bucket: a dropped point is worth less than `width` above a kept one that
+    costs no more."""
+    bucket = np.floor((utility - utility[0]) / width)
+    keep = np.ones(len(utility), dtype=bool)
+    keep[1:] = bucket[1:] != bucket[:-1]
+    return keep
+
+
+def _merge(
+    curves: Sequence[ServiceCurve], epsilon: float, max_points: int | None
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.intp]] | None:
+    """The frontier's arrays (see application_frontier), or None once a merge exceeds the cap."""
+    width = epsilon / len(curves)
     bandwidth = np.zeros(1)
     utility = np.zeros(1)
     choice = np.zeros((1, 0), dtype=np.intp)
@@ -136,13 +184,51 @@ def application_frontier(curves: Sequence[ServiceCurve]) -> ApplicationFrontier:
         sum_utility = (utility[:, None] + step_utility).ravel()
         order = np.lexsort((-sum_utility, sum_bandwidth))
         ranked_utility = sum_utility[order]
-        keep = np.ones(len(order), dtype=bool)
-        keep[1:] = ranked_utility[1:] > utility_threshold(
-            np.maximum.accumulate(ranked_utility)[:-1]
-        )
-        kept = order[keep]
+        pareto = np.ones(len(order), dtype=bool)  # beats every cheaper point, exactly
+        pareto[1:] = ranked_utility[1:] > np.maximum.accumulate(ranked_utility)[:-1]
+        kept = order[pareto]
+        thin = _thin_buckets(sum_utility[kept], width) if width > 0.0 else None
+        kept = kept[_thin_exact(sum_utility[kept]) if thin is None else thin]
+        if max_points is not None and len(kept) > max_points:
+            return None
         prefix, step = np.divmod(kept, len(step_bandwidth))
         choice = np.column_stack((choice[prefix], step))
         bandwidth = sum_bandwidth[kept]
         utility = sum_utility[kept]
-    return ApplicationFrontier(bandwidth, utility, choice, services, curves[0].rtt_s)
+    return bandwidth, utility, choice
+
+
+def cap_epsilon(curves: Sequence[ServiceCurve], max_points: int) -> float:
+    """The epsilon that keeps every merge within `max_points` points: K * (sum over services
+    of top minus floor utility) / (max_points - 1), a little more for rounding."""
+    span = sum(curve.steps[-1].utility - curve.steps[0].utility for curve in curves)
+    return len(curves) * span / (max_points - 1) * (1.0 + 1e-9)
+
+
+def application_frontier(
+    curves: Sequence[ServiceCurve], epsilon: float = 0.0, max_points: int | None = None
+) -> ApplicationFrontier:
+    """Merge service staircases pairwise: Minkowski sum of step sets, then Pareto filter.
+
+    The filter sorts by bandwidth (ties: higher utility first, then earlier combination) and
+    keeps the points that beat every cheaper one; then, exact (epsilon 0), those that beat the
+    last kept point by more than the tolerance (`utility_threshold`), so each point is the
+    cheapest way to its utility and gains of rounding noise are no points; approximate, the
+    cheapest of each epsilon/K-wide utility bucket (see the module docstring). With
+    `max_points` (>= 2), a frontier that would exceed it at any merge is rebuilt with
+    `cap_epsilon` and marked capped. Deterministic. Raises ValueError for no curves, duplicate
+    services, curves from different RTTs, a negative epsilon or a cap below 2.
+    """
+    check_curves(curves)
+    if not (math.isfinite(epsilon) and epsilon >= 0.0):
+        raise ValueError(f"frontier epsilon must be finite and >= 0, got {epsilon}")
+    if max_points is not None and max_points < 2:
+        raise ValueError(f"a frontier cap must be at least 2 points, got {max_points}")
+    services = tuple(curve.service for curve in curves)
+    arrays = _merge(curves, epsilon, max_points)
+    capped = arrays is None
+    if arrays is None:
+        assert max_points is not None  # only a cap gives up
+        epsilon = max(epsilon, cap_epsilon(curves, max_points))
+        arrays = _merge(curves, epsilon, None)
+    return ApplicationFrontier(*arrays, services, curves[0].rtt_s, epsilon, capped)

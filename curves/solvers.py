@@ -55,7 +55,10 @@ class _Backend(Protocol):
 
     def set_lower(self, row: int, lower: float) -> None: ...
 
-    def solve(self, objective: Sequence[float], maximize: bool) -> list[float]: ...
+    def solve(self, objective: Sequence[float], maximize: bool) -> list[float] | None:
+        """Column values of a proven optimum; None when the model is proven infeasible;
+        SolverError for anything else (a time limit, a numerical failure)."""
+        ...
 
 
 class _Cbc:
@@ -71,6 +74,7 @@ class _Cbc:
             self._problem.add_variable(f"x_{j}", cat=pulp.LpBinary) for j in range(n_columns)
         ]
         self._rows: list[str] = []
+        self._time_limit_s = time_limit_s
         self._solver = pulp.PULP_CBC_CMD(
             msg=False, gapRel=0, gapAbs=0, timeLimit=time_limit_s, options=["preprocess off"]
         )
@@ -97,7 +101,7 @@ class _Cbc:
     def set_lower(self, row: int, lower: float) -> None:
         self._problem.constraints[self._rows[row]].constant = -lower  # expression - lower >= 0
 
-    def solve(self, objective: Sequence[float], maximize: bool) -> list[float]:
+    def solve(self, objective: Sequence[float], maximize: bool) -> list[float] | None:
         problem = self._problem
         problem.sense = pulp.LpMaximize if maximize else pulp.LpMinimize
         problem.setObjective(self._sum(range(len(self._x)), objective))
@@ -105,10 +109,21 @@ class _Cbc:
             problem.solve(self._solver)  # a subprocess whose output PuLP discards
         except pulp.PulpSolverError as exc:
             raise SolverError(f"{self.name} failed: {exc}") from None
-        if problem.sol_status != pulp.LpSolutionOptimal:
+        if problem.status == pulp.LpStatusInfeasible:
+            return None
+        if problem.sol_status == pulp.LpSolutionIntegerFeasible:
+            # PuLP reports CBC's "Stopped on time" with a solution as status "Optimal".
+            raise SolverError(
+                f"{self.name} (CBC) stopped at its time limit of {self._time_limit_s:g} s "
+                "with a solution it had not proven optimal"
+            )
+        if problem.status != pulp.LpStatusOptimal or problem.sol_status != pulp.LpSolutionOptimal:
             status = pulp.LpStatus[problem.status]
             solution = pulp.LpSolution.get(problem.sol_status, problem.sol_status)
-            raise SolverError(f"{self.name} returned status {status} ({solution})")
+            raise SolverError(
+                f"{self.name} (CBC) ended without a proven optimum within its time limit of "
+                f"{self._time_limit_s:g} s: status {status}, solution {solution}"
+            )
         return [math.nan if (v := var.value()) is None else float(v) for var in self._x]
 
 
@@ -144,7 +159,7 @@ class _Highs:
     def set_lower(self, row: int, lower: float) -> None:
         self._lower[row] = lower
 
-    def solve(self, objective: Sequence[float], maximize: bool) -> list[float]:
+    def solve(self, objective: Sequence[float], maximize: bool) -> list[float] | None:
         lengths = [len(columns) for columns, _ in self._rows]
         matrix = csr_array(
             (
@@ -164,6 +179,13 @@ class _Highs:
             constraints=LinearConstraint(matrix, self._lower, self._upper),
             options={"time_limit": self._time_limit_s, "mip_rel_gap": 0.0, "presolve": False},
         )
+        if result.status == 2:  # scipy's milp: "the problem is infeasible"
+            return None
+        if result.status == 1:
+            raise SolverError(
+                f"{self.name} stopped at its time limit of {self._time_limit_s:g} s without a "
+                f"proven optimum ({result.message})"
+            )
         if result.status != 0 or result.x is None:
             raise SolverError(f"{self.name} returned status {result.status} ({result.message})")
         if not math.isfinite(result.fun):  # HiGHS has called a NaN objective optimal
@@ -239,10 +261,15 @@ def allocate_ilp(
     pass (see _solver_floor): every answer is checked exactly in Python, and a rejected one is
     cut off, with every choice that is as bad for the same reason (dearer in every service
     that pays, or no more useful in any; and its twin permutations), and the model solved
-    again. Phase 1 maximises utility; phase 2 minimises bandwidth among the choices within
+    again. Phase 1 maximises utility; the proof then adds the row utility >
+    `utility_threshold(best)` and solves until the solver proves it infeasible (each answer
+    that passes the exact check raises the bar), so the result is optimal by the tolerance
+    rule whatever the solver's own gaps; phase 2 minimises bandwidth among the choices within
     the utility tolerance of that optimum, so ties go to the cheapest, as on the frontier.
-    Raises SolverError when a solve ends without a proven optimum or after `max_solves`
-    solves, ValueError for an unknown solver.
+    Raises SolverError when a solve ends without a proven optimum (a time limit included: CBC
+    reports it as "Optimal" with an integer-feasible solution, which is refused), when a
+    solver calls a model infeasible that is not, or after `max_solves` solves; ValueError for
+    an unknown solver.
     """
     if solver not in ("pulp", "highs"):
         raise ValueError(f"unknown ILP solver {solver!r}: use 'pulp' or 'highs'")
@@ -259,7 +286,6 @@ def allocate_ilp(
     starts = list(itertools.accumulate((len(steps) for steps in fitting), initial=0))
     columns = [(s, m) for s, steps in enumerate(fitting) for m in steps]
     step_of = [curves[s].steps[m] for s, m in columns]
-    backend: _Backend = (_Highs if solver == "highs" else _Cbc)(len(columns), limit_s)
     utilities = [step.utility for step in step_of]
     scale = budget_bps if budget_bps > 0.0 else 1.0
     if solver == "highs":
@@ -270,21 +296,29 @@ def allocate_ilp(
         bandwidths = [step.bandwidth_bps / scale for step in step_of]
         rhs = limit / scale
     everything = range(len(columns))
-    for s in range(len(curves)):
-        backend.add_row(range(starts[s], starts[s + 1]), [1.0] * len(fitting[s]), 1.0, 1.0)
-    backend.add_row(everything, bandwidths, -math.inf, rhs)
+
+    def model(bar: float) -> tuple[_Backend, int]:
+        """The ILP, and its utility row (utility >= bar) for phase 2 and the proof."""
+        backend: _Backend = (_Highs if solver == "highs" else _Cbc)(len(columns), limit_s)
+        for s in range(len(curves)):
+            backend.add_row(range(starts[s], starts[s + 1]), [1.0] * len(fitting[s]), 1.0, 1.0)
+        backend.add_row(everything, bandwidths, -math.inf, rhs)
+        return backend, backend.add_row(everything, utilities, bar, math.inf)
+
     # A rejected answer would come back once per permutation of twins, one solve each, so each
     # cut is added for every permutation that is rejected for the same reason.
     # (Symmetry-breaking rows instead made CBC call feasible models infeasible.)
     groups = _twin_groups(curves)
     solves = 0
 
-    def solve(objective: Sequence[float], maximize: bool) -> list[int]:
+    def solve(objective: Sequence[float], maximize: bool) -> list[int] | None:
         nonlocal solves
         solves += 1
         if solves > most:
             raise SolverError(f"{backend.name}: no exact optimum after {most} solves")
         values = backend.solve(objective, maximize)
+        if values is None:
+            return None
         indices = []
         for s, steps in enumerate(fitting):
             row = values[starts[s] : starts[s + 1]]
@@ -296,16 +330,20 @@ def allocate_ilp(
             indices.append(chosen[0])
         return indices
 
+    def useful(utility: float) -> bool:
+        """Whether a choice's utility passes the current bar (above it while proving)."""
+        return utility > floor if proving else utility >= floor
+
     def cut(indices: Sequence[int], dearer: bool) -> None:
         """Cut off a rejected answer and every choice that is as bad for the same reason: with
         `dearer`, every choice whose steps cost at least as much in each service that pays
         (over the budget too: float sums are monotone); else every choice whose steps are no
-        more useful in any service (below the utility floor too). The same for each of its
+        more useful in any service (below the utility bar too). The same for each of its
         twin permutations that the exact check rejects too (sums in another order round
         differently)."""
         for choice in _permutations(groups, indices):
             bandwidth, utility = _totals(curves, choice)
-            if (bandwidth <= limit) if dearer else (utility >= floor):
+            if (bandwidth <= limit) if dearer else useful(utility):
                 continue
             if dearer:
                 paying = [s for s, m in enumerate(choice) if curves[s].steps[m].bandwidth_bps > 0]
@@ -316,31 +354,63 @@ def allocate_ilp(
                 bound = len(choice) - 1
             backend.add_row(terms, [1.0] * len(terms), -math.inf, float(bound))
 
-    # Phase 1: the best utility within the budget.
-    floor = -math.inf
+    def infeasible(what: str) -> SolverError:
+        return SolverError(f"{backend.name} called a model infeasible that has {what}")
+
+    # Every choice passes the first bar (a finite row: CBC takes no infinite bounds); a proof
+    # that finds a better choice raises it, and the search starts again on a fresh model.
+    least = sum(min(step.utility for step in curve.steps) for curve in curves)
+    most_useful = sum(
+        max(curves[s].steps[m].utility for m in steps) for s, steps in enumerate(fitting)
+    )
+    bar = start = least - max(1.0, abs(least))
     while True:
-        best = solve(utilities, maximize=True)
-        best_bandwidth, best_utility = _totals(curves, best)
-        if best_bandwidth <= limit:
+        backend, optimum = model(bar)
+        # Phase 1: the best utility within the budget.
+        floor, proving = bar, False
+        while True:
+            found = solve(utilities, maximize=True)
+            if found is None:
+                raise infeasible("the all-on-vehicle choice" if bar == start else "a choice")
+            best_bandwidth, best_utility = _totals(curves, found)
+            best = found
+            if best_bandwidth <= limit and best_utility >= floor:
+                break
+            cut(best, dearer=best_bandwidth > limit)
+        # Phase 2: the cheapest choice within the tolerance of that utility.
+        floor = _utility_floor(best_utility)
+        backend.set_lower(optimum, _solver_floor(best_utility))
+        while True:
+            cheapest = solve(bandwidths, maximize=False)
+            if cheapest is None:
+                raise infeasible(f"the choice {best} of utility {best_utility!r}")
+            bandwidth, utility = _totals(curves, cheapest)
+            if bandwidth > limit or utility < floor:
+                cut(cheapest, dearer=bandwidth > limit)
+                continue
+            if utility > utility_threshold(best_utility):  # phase 1 stopped short
+                best, best_bandwidth, best_utility = cheapest, bandwidth, utility
+                floor = _utility_floor(best_utility)
+                backend.set_lower(optimum, _solver_floor(best_utility))
+                continue
             break
-        cut(best, dearer=True)
-    # Phase 2: the cheapest choice within the tolerance of that utility.
-    floor = _utility_floor(best_utility)
-    optimum = backend.add_row(everything, utilities, _solver_floor(best_utility), math.inf)
-    while True:
-        cheapest = solve(bandwidths, maximize=False)
-        bandwidth, utility = _totals(curves, cheapest)
-        if bandwidth > limit or utility < floor:
-            cut(cheapest, dearer=bandwidth > limit)
-            continue
-        if utility > utility_threshold(best_utility):  # phase 1 stopped short: raise the bar
-            best, best_bandwidth, best_utility = cheapest, bandwidth, utility
-            floor = _utility_floor(best_utility)
-            backend.set_lower(optimum, _solver_floor(best_utility))
-            continue
-        break
-    if bandwidth < best_bandwidth:
-        best = cheapest
+        if bandwidth < best_bandwidth:
+            best, best_bandwidth = cheapest, bandwidth
+        # Proof: no choice within the budget beats it (curves.utility.utility_threshold): the
+        # model with utility above the threshold must be infeasible. A solver's own gaps let
+        # it stop short (CBC by 9.9e-6, HiGHS by 9e-7 on a 14-service instance).
+        floor, proving = utility_threshold(best_utility), True
+        if most_useful <= floor:  # nothing can beat it (CBC fails on such a model)
+            break
+        backend.set_lower(optimum, floor)
+        while (better := solve(utilities, maximize=True)) is not None:
+            bandwidth, utility = _totals(curves, better)
+            if bandwidth <= limit and useful(utility):
+                break
+            cut(better, dearer=bandwidth > limit)
+        if better is None:
+            break
+        bar = _solver_floor(utility)
     services = choices(curves, best)
     rtt = curves[0].rtt_s if rtt_s is None else rtt_s
     total = sum(choice.utility for choice in services)

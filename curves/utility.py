@@ -82,6 +82,13 @@ def utility_threshold(
     return best + max(epsilon, UTILITY_TOL * max(1.0, abs(best)))
 
 
+def allowance(optimum: float, epsilon: float = 0.0, services: int = 1) -> float:
+    """How far below `optimum` an allocation may lie by the tolerance rule: an approximate
+    frontier's epsilon plus one rounding tolerance per service merged (a frontier of K
+    services; 1 for the ILPs, which prove optimality in one comparison)."""
+    return epsilon + services * UTILITY_TOL * max(1.0, abs(optimum))
+
+
 def rtt_fits(rtt_s: float, curves_rtt_s: float) -> bool:
     """Whether curves computed for `curves_rtt_s` may serve a measured RTT (see RTT_RTOL)."""
     return rtt_s <= curves_rtt_s * (1.0 + RTT_RTOL) + RTT_ATOL_S
@@ -382,7 +389,8 @@ def service_curves(
     feasible = np.isfinite(sorted_bandwidth)
     sorted_utility = np.where(feasible, utility[order], -np.inf)
     best_before = np.maximum.accumulate(
-        np.concatenate([np.full((len(rtts_ms), 1), -np.inf), sorted_utility[:, :-1]], axis=1), axis=1
+        np.concatenate([np.full((len(rtts_ms), 1), -np.inf), sorted_utility[:, :-1]], axis=1),
+        axis=1,
     )
     keep = sorted_utility > best_before
     # Position of the last kept step at or before each position: who dominates a dropped one.

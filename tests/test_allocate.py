@@ -423,8 +423,24 @@ def test_a_solve_without_a_proven_optimum_is_an_error(solver: str) -> None:
     """A solve that stops on its time limit (here at once) is a SolverError, never its
     incumbent: CBC reports that as status Not Solved, or Optimal with solution status
     Integer Feasible ("Solution Found"); HiGHS as "Time limit reached"."""
-    with pytest.raises(SolverError, match=f"^{solver} returned status "):
+    with pytest.raises(SolverError, match=f"^{solver}.* time limit of 0 s") as raised:
         allocate_ilp(CURVES, 30e6, solver, time_limit_s=0.0)
+    assert "Optimal" not in str(raised.value)
+
+
+def test_cbc_stopped_on_time_is_not_called_optimal(monkeypatch: pytest.MonkeyPatch) -> None:
+    """PuLP reports CBC's "Stopped on time" with an incumbent as status Optimal, solution
+    Integer Feasible (with 24 identical services, in 5 of 30 calls): an error that says so."""
+    import pulp
+
+    def stopped(problem: pulp.LpProblem, solver: object = None) -> int:
+        problem.assignStatus(pulp.LpStatusOptimal, pulp.LpSolutionIntegerFeasible)
+        return pulp.LpStatusOptimal
+
+    monkeypatch.setattr(pulp.LpProblem, "solve", stopped)
+    with pytest.raises(SolverError, match="stopped at its time limit of 2 s") as raised:
+        allocate_ilp(CURVES, 30e6, "pulp")
+    assert "Optimal" not in str(raised.value)
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
