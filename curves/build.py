@@ -168,6 +168,17 @@ def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> d
         ],
         "slo_ms": dict(settings.slo_ms),
         "rtt_ms": list(settings.rtt_ms),
+        "frontier": {
+            "epsilon": settings.frontier_epsilon,
+            "relative": settings.frontier_relative,
+            "max_points": settings.max_points,
+            "epsilon_per_rtt": [f.epsilon for f in compilation.frontiers],
+            "capped_rtt_ms": [
+                rtt
+                for rtt, f in zip(settings.rtt_ms, compilation.frontiers, strict=True)
+                if f.capped
+            ],
+        },
         "services": [
             {
                 "name": s.name,

@@ -10,13 +10,14 @@ from __future__ import annotations
 import itertools
 import re
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from curves.allocate import Allocation, FrontierPoints, allocate, as_float
 from curves.errors import BundleError, CurvesInputError
@@ -34,6 +35,7 @@ INSTALLED_BUNDLE = "bundle.curves.zip"
 INSTALLED_LINKS = ("current", "previous")
 """A vehicle's installed state: STATE/LINK/INSTALLED_BUNDLE, LINK a symlink swapped by rename
 (shipping.vehicle installs; Bundle.load_installed reads)."""
+_T = TypeVar("_T")
 MALFORMED = (AttributeError, IndexError, KeyError, TypeError, ValueError)
 """What reading malformed manifest values or tables raises (a list where an object belongs)."""
 
@@ -74,64 +76,149 @@ def _groups(
     return list(itertools.pairwise(bounds))
 
 
-def _rebuild_curves(
-    services: Sequence[str], grid: Sequence[float], steps: pa.Table, dropped: pa.Table
-) -> tuple[tuple[ServiceCurve, ...], ...]:
-    """ServiceCurve objects per (RTT, service) from the long tables, in manifest order."""
-    order = steps["step"].to_numpy()
-    names = ("config", "bandwidth_bps", "utility", "accuracy")
-    all_steps = list(map(UtilityStep, *(_pylist(steps[c]) for c in names)))
-    all_dropped = list(zip(_pylist(dropped["config"]), _pylist(dropped["reason"]), strict=True))
-    step_groups = _groups(steps, services, grid)
-    dropped_groups = _groups(dropped, services, grid)
-    n = len(services)
-    curves = []
-    for i, rtt in enumerate(grid):
-        at_rtt = []
-        for k, service in enumerate(services):
-            a, b = step_groups[i * n + k]
-            if not np.array_equal(order[a:b], np.arange(b - a)):
-                raise BundleError(f"steps of {service} at {rtt:g} ms are not numbered 0, 1, ...")
-            c, d = dropped_groups[i * n + k]
-            at_rtt.append(
-                ServiceCurve(service, rtt / 1e3, tuple(all_steps[a:b]), tuple(all_dropped[c:d]))
-            )
-        curves.append(tuple(at_rtt))
-    return tuple(curves)
-
-
-def _rebuild_frontiers(
-    services: Sequence[str], grid: Sequence[float], table: pa.Table
-) -> tuple[ApplicationFrontier, ...]:
-    """One frontier per grid RTT: rows grouped by exact grid RTT, in grid order, numbered
-    0, 1, ... within each group, one choice per service."""
-    rtt = table["rtt_ms"].to_numpy()
-    bandwidth = table["bandwidth_bps"].to_numpy()
-    utility = table["utility"].to_numpy()
+def _frontier_rows(
+    services: Sequence[str], at: float, table: pa.Table, record: Mapping[str, Any]
+) -> ApplicationFrontier:
+    """One grid RTT's frontier from its rows (numbered 0, 1, ..., one choice per service),
+    with the epsilon and cap the manifest records for it."""
     points = table["point"].to_numpy()
+    if not np.array_equal(points, np.arange(len(points))):
+        raise BundleError(f"frontier points at {at:g} ms are not numbered 0, 1, ...")
     flat = table["choice"].combine_chunks()
     lengths = flat.value_lengths().to_numpy(zero_copy_only=False)
     if len(lengths) and (lengths != len(services)).any():
         raise BundleError("frontier rows do not have one choice per service")
     choice = flat.flatten().to_numpy().reshape(-1, len(services))
-    grid_array = np.asarray(grid)
-    index = np.searchsorted(grid_array, rtt)
-    if (index >= len(grid)).any() or not np.array_equal(grid_array[index], rtt):
-        raise BundleError("frontier rows at an RTT that is not on the grid")
-    if (np.diff(index) < 0).any():
-        raise BundleError("frontier rows are not grouped by RTT in grid order")
-    bounds = np.searchsorted(index, np.arange(len(grid) + 1)).tolist()
-    frontiers = []
-    for at, (a, b) in zip(grid, itertools.pairwise(bounds), strict=True):
-        if not np.array_equal(points[a:b], np.arange(b - a)):
-            raise BundleError(f"frontier points at {at:g} ms are not numbered 0, 1, ...")
-        # The RTT is the group's: rtt_ms / 1e3, as the curves of that grid point have it.
-        frontiers.append(
-            ApplicationFrontier(
-                bandwidth[a:b], utility[a:b], choice[a:b], tuple(services), at / 1e3
+    # The RTT is the group's: rtt_ms / 1e3, as the curves of that grid point have it.
+    return ApplicationFrontier(
+        table["bandwidth_bps"].to_numpy(),
+        table["utility"].to_numpy(),
+        choice,
+        tuple(services),
+        at / 1e3,
+        float(record.get("epsilon", 0.0)),
+        bool(record.get("capped", False)),
+    )
+
+
+class _PerRtt:
+    """Curves, frontiers and their points, built for one grid RTT when first asked for.
+
+    A 1.2.0 bundle's frontier member has one row group per grid RTT, read on first use; any
+    other layout (1.1.0 bundles) is read whole, once, at load. Steps and dropped candidates are
+    read at load (their order checked) and become ServiceCurve objects per RTT on first use.
+    """
+
+    def __init__(
+        self,
+        services: tuple[str, ...],
+        grid: tuple[float, ...],
+        steps: pa.Table,
+        dropped: pa.Table,
+        frontier: pq.ParquetFile,
+        records: Sequence[Mapping[str, Any]],
+    ) -> None:
+        self.services, self.grid, self.frontier_file = services, grid, frontier
+        self._records = records
+        self._step_groups = _groups(steps, services, grid)
+        self._dropped_groups = _groups(dropped, services, grid)
+        order = steps["step"].to_numpy()
+        starts = np.repeat([a for a, _ in self._step_groups], [b - a for a, b in self._step_groups])
+        if not np.array_equal(order, np.arange(len(order)) - starts):
+            bad = int(np.flatnonzero(order != np.arange(len(order)) - starts)[0])
+            group = next(g for g, (a, b) in enumerate(self._step_groups) if a <= bad < b)
+            rtt, service = grid[group // len(services)], services[group % len(services)]
+            raise BundleError(f"steps of {service} at {rtt:g} ms are not numbered 0, 1, ...")
+        self._steps, self._dropped = steps, dropped
+        self._curves: dict[int, tuple[ServiceCurve, ...]] = {}
+        self._frontiers: dict[int, ApplicationFrontier] = {}
+        self._points: dict[int, FrontierPoints] = {}
+        self._row_groups = self._aligned()
+        if not self._row_groups:
+            for i, frontier in enumerate(self._whole_frontier()):
+                self._frontiers[i] = frontier
+            for i in range(len(grid)):
+                self.points(i)
+
+    def _aligned(self) -> bool:
+        """Whether row group i holds exactly the rows at grid RTT i (from the footer)."""
+        metadata = self.frontier_file.metadata
+        if metadata.num_row_groups != len(self.grid):
+            return False
+        column = self.frontier_file.schema_arrow.get_field_index("rtt_ms")
+        for i, at in enumerate(self.grid):
+            stats = metadata.row_group(i).column(column).statistics
+            if stats is None or not stats.has_min_max or not (stats.min == stats.max == at):
+                return False
+        return True
+
+    def _whole_frontier(self) -> list[ApplicationFrontier]:
+        """Every grid RTT's frontier from the whole table: rows grouped by exact grid RTT."""
+        table = self.frontier_file.read()
+        rtt = table["rtt_ms"].to_numpy()
+        grid_array = np.asarray(self.grid)
+        index = np.searchsorted(grid_array, rtt)
+        if (index >= len(self.grid)).any() or not np.array_equal(grid_array[index], rtt):
+            raise BundleError("frontier rows at an RTT that is not on the grid")
+        if (np.diff(index) < 0).any():
+            raise BundleError("frontier rows are not grouped by RTT in grid order")
+        bounds = np.searchsorted(index, np.arange(len(self.grid) + 1)).tolist()
+        return [
+            _frontier_rows(self.services, at, table.slice(a, b - a), record)
+            for at, (a, b), record in zip(
+                self.grid, itertools.pairwise(bounds), self._records, strict=True
             )
-        )
-    return tuple(frontiers)
+        ]
+
+    def curves(self, i: int) -> tuple[ServiceCurve, ...]:
+        if i not in self._curves:
+            n = len(self.services)
+            at_rtt = []
+            for k, service in enumerate(self.services):
+                a, b = self._step_groups[i * n + k]
+                c, d = self._dropped_groups[i * n + k]
+                rows = self._steps.slice(a, b - a)
+                names = ("config", "bandwidth_bps", "utility", "accuracy")
+                steps = tuple(map(UtilityStep, *(_pylist(rows[c]) for c in names)))
+                gone = self._dropped.slice(c, d - c)
+                dropped = tuple(zip(_pylist(gone["config"]), _pylist(gone["reason"]), strict=True))
+                at_rtt.append(ServiceCurve(service, self.grid[i] / 1e3, steps, dropped))
+            self._curves[i] = tuple(at_rtt)
+        return self._curves[i]
+
+    def frontier(self, i: int) -> ApplicationFrontier:
+        if i not in self._frontiers:
+            table = self.frontier_file.read_row_group(i)
+            self._frontiers[i] = _frontier_rows(
+                self.services, self.grid[i], table, self._records[i]
+            )
+        return self._frontiers[i]
+
+    def points(self, i: int) -> FrontierPoints:
+        if i not in self._points:
+            frontier, at_rtt = self.frontier(i), self.curves(i)
+            at = self.grid[i]
+            if (frontier.choice >= [len(c.steps) for c in at_rtt]).any():
+                raise BundleError(f"frontier at {at:g} ms chooses a step that is not there")
+            try:
+                self._points[i] = FrontierPoints(frontier, at_rtt)
+            except ValueError as exc:
+                raise BundleError(f"frontier at {at:g} ms: {exc}") from None
+        return self._points[i]
+
+
+def frontier_records(manifest: Mapping[str, Any], n: int) -> list[Mapping[str, Any]]:
+    """Per grid RTT, what the manifest's `frontier` records (epsilon, capped); exact and
+    uncapped where it records nothing (bundles before 1.2.0)."""
+    frontier = manifest.get("frontier", {})
+    epsilons = frontier.get("epsilon_per_rtt", [0.0] * n)
+    capped = set(frontier.get("capped_rtt_ms", []))
+    grid = [float(r) for r in manifest["rtt_ms"]]
+    if len(epsilons) != n:
+        raise BundleError("frontier epsilon_per_rtt does not have one value per grid RTT")
+    return [
+        {"epsilon": float(e), "capped": at in capped} for e, at in zip(epsilons, grid, strict=True)
+    ]
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,13 +232,11 @@ class Bundle:
     configurations: pa.Table
     steps: pa.Table
     dropped: pa.Table
-    frontier_table: pa.Table
     services: tuple[str, ...]
     rtt_grid_ms: tuple[float, ...]
-    _curves: tuple[tuple[ServiceCurve, ...], ...]
-    _frontiers: tuple[ApplicationFrontier, ...]
-    _points: tuple[FrontierPoints, ...]
-    """Per grid RTT, the frontier's allocations, built once: what `allocate` looks up."""
+    _per_rtt: _PerRtt
+    """Per grid RTT, curves, frontier and the frontier's allocations, built once on first
+    use: what `allocate` looks up."""
     _grid: RttGrid
     """The grid in seconds, as the curves hold their RTT (rtt_ms / 1e3)."""
 
@@ -177,25 +262,21 @@ class Bundle:
         """
         file = Path(path)
         try:
-            archive = read_archive(file)
+            archive = read_archive(file, lazy=frozenset({"frontier.parquet"}))
         except FormatError as exc:
             raise BundleError(str(exc)) from None
         manifest, tables = archive.manifest, archive.tables
         try:
             services = tuple(str(s["name"]) for s in manifest["services"])
             grid = tuple(float(r) for r in manifest["rtt_ms"])
-            curves = _rebuild_curves(
-                services, grid, tables["steps.parquet"], tables["dropped.parquet"]
+            per_rtt = _PerRtt(
+                services,
+                grid,
+                tables["steps.parquet"],
+                tables["dropped.parquet"],
+                archive.files["frontier.parquet"],
+                frontier_records(manifest, len(grid)),
             )
-            frontiers = _rebuild_frontiers(services, grid, tables["frontier.parquet"])
-            points = []
-            for rtt, frontier, at_rtt in zip(grid, frontiers, curves, strict=True):
-                if (frontier.choice >= [len(c.steps) for c in at_rtt]).any():
-                    raise BundleError(f"frontier at {rtt:g} ms chooses a step that is not there")
-                try:
-                    points.append(FrontierPoints(frontier, at_rtt))
-                except ValueError as exc:
-                    raise BundleError(f"frontier at {rtt:g} ms: {exc}") from None
         except BundleError as exc:
             raise BundleError(f"{file}: {exc}") from None
         except (*MALFORMED, pa.ArrowException) as exc:
@@ -207,14 +288,25 @@ class Bundle:
             tables["configurations.parquet"],
             tables["steps.parquet"],
             tables["dropped.parquet"],
-            tables["frontier.parquet"],
             services,
             grid,
-            curves,
-            frontiers,
-            tuple(points),
+            per_rtt,
             RttGrid([r / 1e3 for r in grid]),
         )
+
+    def _at(self, build: Callable[[int], _T], i: int) -> _T:
+        """One grid RTT's record, built on first use; a malformed one is a BundleError."""
+        try:
+            return build(i)
+        except BundleError as exc:
+            raise BundleError(f"{self.path}: {exc}") from None
+        except (*MALFORMED, pa.ArrowException) as exc:
+            raise BundleError(f"{self.path}: inconsistent bundle ({exc})") from None
+
+    @property
+    def frontier_table(self) -> pa.Table:
+        """The whole frontier member as one table (every RTT: `export` reads it)."""
+        return self._per_rtt.frontier_file.read()
 
     @property
     def rtt_grid_s(self) -> tuple[float, ...]:
@@ -238,11 +330,11 @@ class Bundle:
 
     def curves(self, rtt_ms: float) -> tuple[ServiceCurve, ...]:
         """The service curves at the grid RTT at or above `rtt_ms` (manifest service order)."""
-        return self._curves[self._index(rtt_ms)]
+        return self._at(self._per_rtt.curves, self._index(rtt_ms))
 
     def frontier(self, rtt_ms: float) -> ApplicationFrontier:
         """The application frontier at the grid RTT at or above `rtt_ms`."""
-        return self._frontiers[self._index(rtt_ms)]
+        return self._at(self._per_rtt.frontier, self._index(rtt_ms))
 
     def allocate(
         self, bandwidth_mbps: float, rtt_ms: float, solver: str = "frontier"
@@ -267,9 +359,8 @@ class Bundle:
         if i < n and not on_grid:
             used = self.rtt_grid_ms[at]
             note = between_grid_points(rtt, used)  # type: ignore[arg-type]
-        return allocate(
-            self._curves[at], budget_bps, rtt_s, solver, note=note, points=self._points[at]
-        )
+        points = self._at(self._per_rtt.points, at)
+        return allocate(points.curves, budget_bps, rtt_s, solver, note=note, points=points)
 
     def resolution(self) -> tuple[Settings, Resolution]:
         """The settings and configurations (with their accuracies) the bundle was compiled
@@ -335,7 +426,7 @@ class Bundle:
                         for s in curve.steps
                     ],
                 }
-                for curve in self._curves[i]
+                for curve in self._at(self._per_rtt.curves, i)
             ],
         }
 

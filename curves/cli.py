@@ -14,6 +14,7 @@ import json
 import os
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -22,6 +23,7 @@ from curves.build import build
 from curves.bundle import Bundle
 from curves.compile import DEFAULT_SLO_MS, Settings
 from curves.errors import BundleError, CurvesInputError, SolverError
+from curves.frontier import DEFAULT_MAX_POINTS
 from curves.plot import XSCALES, figure_format, plot_heatmap, plot_policies, plot_service_curves
 from curves.profiles import STATISTICS
 from curves.simulate import SPLITS
@@ -73,6 +75,17 @@ def parse_weights(items: Sequence[str]) -> dict[str, AffineWeight]:
     return weights
 
 
+def parse_frontier_epsilon(text: str) -> tuple[float, bool]:
+    """EPS (absolute utility) or PCT% (that fraction of each RTT's best utility) ->
+    (frontier_epsilon, frontier_relative) of Settings."""
+    relative = text.endswith("%")
+    try:
+        value = float(text[:-1] if relative else text)
+    except ValueError:
+        raise CurvesInputError(f"--frontier-epsilon {text!r} is not a number or N%") from None
+    return (value / 100.0 if relative else value), relative
+
+
 def _print_warnings(warnings: Sequence[str]) -> None:
     for warning in warnings:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
@@ -82,16 +95,19 @@ def _print_warnings(warnings: Sequence[str]) -> None:
 
 
 def cmd_build(args: argparse.Namespace) -> int:
+    epsilon, relative = parse_frontier_epsilon(args.frontier_epsilon)
     settings = Settings(
         slo_ms=parse_slo(args.slo),
-        rtt_ms=None
-        if args.rtt is None
-        else parse_range(args.rtt, parse_duration_ms, "--rtt", "ms"),
         weights=parse_weights(args.weight),
         statistic=args.statistic,
         strict=args.strict,
         late_fallback=args.late_fallback,
+        frontier_epsilon=epsilon,
+        frontier_relative=relative,
+        max_points=args.max_points or None,
     )
+    if args.rtt is not None:  # else the default grid, to the largest SLO
+        settings = replace(settings, rtt_ms=parse_range(args.rtt, parse_duration_ms, "--rtt", "ms"))
     result = build(
         args.output,
         accuracy=args.accuracy,
@@ -105,6 +121,17 @@ def cmd_build(args: argparse.Namespace) -> int:
     resolution = compilation.resolution
     for late in resolution.late:
         print(f"{PROG}: note: {late.sentence(settings.late_fallback)}", file=sys.stderr)
+    capped = [
+        rtt for rtt, f in zip(settings.rtt_ms, compilation.frontiers, strict=True) if f.capped
+    ]
+    if capped:
+        worst = max(f.epsilon for f in compilation.frontiers)
+        print(
+            f"{PROG}: note: the frontier hit its cap of {settings.max_points} points at "
+            f"{len(capped)} RTTs ({capped[0]:g}-{capped[-1]:g} ms): allocations there lie up to "
+            f"{worst:.3g} utility below the optimum (recorded in the bundle)",
+            file=sys.stderr,
+        )
     print(
         f"wrote {args.output}: {len(resolution.services)} services, "
         f"{len(resolution.configurations)} configurations ({len(resolution.excluded)} left "
@@ -247,6 +274,21 @@ def _add_build(sub: Any) -> None:
         default="zero",
         help="what an on-vehicle model slower than its SLO earns: zero (the paper's rule, "
         "default) or keep (its accuracy, as before; recorded in the bundle)",
+    )
+    p.add_argument(
+        "--frontier-epsilon",
+        default="0",
+        metavar="EPS|PCT%",
+        help="let each RTT's allocation lie up to EPS utility (or PCT%% of the RTT's best "
+        "utility) below the optimum, for a smaller frontier (default 0: exact)",
+    )
+    p.add_argument(
+        "--max-points",
+        type=int,
+        default=DEFAULT_MAX_POINTS,
+        metavar="N",
+        help=f"cap on frontier points per RTT; a capped RTT gets the epsilon that fits N "
+        f"(recorded; default {DEFAULT_MAX_POINTS}, 0: no cap)",
     )
     p.add_argument("-o", "--output", type=Path, required=True, metavar="BUNDLE")
     p.set_defaults(func=cmd_build)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from curves.errors import CurvesInputError
-from curves.frontier import ApplicationFrontier, application_frontier
+from curves.frontier import DEFAULT_MAX_POINTS, ApplicationFrontier, application_frontier
 from curves.units import inclusive_range
 from curves.utility import (
     LATE_FALLBACKS,
@@ -59,6 +59,12 @@ class Settings:
     statistic: str = "p99"
     strict: bool = False
     late_fallback: str = "zero"
+    frontier_epsilon: float = 0.0
+    """How far below the optimum the frontier's allocation may lie (0: exact): absolute utility,
+    or with `frontier_relative` a fraction of the RTT's best possible utility."""
+    frontier_relative: bool = False
+    max_points: int | None = DEFAULT_MAX_POINTS
+    """Cap on frontier points per RTT (None: none); a capped RTT's epsilon is what fits it."""
 
     def __post_init__(self) -> None:
         for task, slo in self.slo_ms.items():
@@ -68,6 +74,12 @@ class Settings:
             raise CurvesInputError(
                 f"late fallback {self.late_fallback!r} is not one of {', '.join(LATE_FALLBACKS)}"
             )
+        if not (math.isfinite(self.frontier_epsilon) and self.frontier_epsilon >= 0.0):
+            raise CurvesInputError(
+                f"frontier epsilon must be finite and >= 0, got {self.frontier_epsilon:g}"
+            )
+        if self.max_points is not None and self.max_points < 2:
+            raise CurvesInputError(f"frontier cap must be at least 2 points, got {self.max_points}")
         if self.rtt_ms is None:
             object.__setattr__(self, "rtt_ms", default_rtt_grid(self.slo_ms))
         grid = np.asarray(self.rtt_ms, dtype=np.float64)
@@ -339,8 +351,19 @@ def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:
         for spec in resolution.services
     ]
     curves = tuple(zip(*per_service, strict=True))
-    frontiers = tuple(application_frontier(at_rtt) for at_rtt in curves)
+    frontiers = tuple(
+        application_frontier(at_rtt, frontier_epsilon(settings, at_rtt), settings.max_points)
+        for at_rtt in curves
+    )
     return Compilation(settings, resolution, curves, frontiers)
+
+
+def frontier_epsilon(settings: Settings, curves: Sequence[ServiceCurve]) -> float:
+    """The absolute epsilon of one RTT's frontier: the setting, or with `frontier_relative`
+    that fraction of the best utility the RTT allows (each service's top step, summed)."""
+    if not settings.frontier_relative:
+        return settings.frontier_epsilon
+    return settings.frontier_epsilon * abs(sum(curve.steps[-1].utility for curve in curves))
 
 
 def compile_rows(

@@ -231,4 +231,8 @@ def application_frontier(
         assert max_points is not None  # only a cap gives up
         epsilon = max(epsilon, cap_epsilon(curves, max_points))
         arrays = _merge(curves, epsilon, None)
-    return ApplicationFrontier(*arrays, services, curves[0].rtt_s, epsilon, capped)
+    assert arrays is not None  # without a cap every merge completes
+    bandwidth, utility, choice = arrays
+    return ApplicationFrontier(
+        bandwidth, utility, choice, services, curves[0].rtt_s, epsilon, capped
+    )

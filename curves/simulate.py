@@ -1,8 +1,9 @@
 """The paper's simulation figures (section 5.1): mean accuracy of allocation policies.
 
 A policy is a set of configurations a service may use (its on-vehicle ones always) and a way
-to share the bandwidth: equally, max-min fair as TCP's fair share would (`SPLITS`), or optimally (the application
-frontier). Baselines B0-B2, TURBO and the factor analysis D1-D3 are all such policies.
+to share the bandwidth: equally, max-min fair as TCP's fair share would (`SPLITS`), or
+optimally (the application frontier). Baselines B0-B2, TURBO and the factor analysis D1-D3
+are all such policies.
 
 Given a bundle's RTT grid, a simulation does what the vehicle does (`Bundle.allocate`): an
 RTT uses the curves of the grid point at or above it, and above the grid every service runs

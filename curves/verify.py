@@ -33,6 +33,7 @@ def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec,
         ServiceSpec(s["name"], s["task"], float(s["slo_ms"]), AffineWeight(**s["weight"]))
         for s in manifest["services"]
     )
+    frontier = manifest.get("frontier", {})
     settings = Settings(
         slo_ms={k: float(v) for k, v in manifest["slo_ms"].items()},
         rtt_ms=tuple(float(r) for r in manifest["rtt_ms"]),
@@ -40,6 +41,10 @@ def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec,
         statistic=str(manifest["statistic"]),
         # Bundles before schema 1.2.0 have no late_fallback: they kept late floors' accuracy.
         late_fallback=str(manifest.get("late_fallback", "keep")),
+        # Before 1.2.0 frontiers were exact and uncapped.
+        frontier_epsilon=float(frontier.get("epsilon", 0.0)),
+        frontier_relative=bool(frontier.get("relative", False)),
+        max_points=None if frontier.get("max_points") is None else int(frontier["max_points"]),
     )
     return settings, specs
 
@@ -111,6 +116,8 @@ def verify(bundle: Bundle) -> None:
         if not (
             _same(want_f.bandwidth_bps, got_f.bandwidth_bps)
             and _same(want_f.utility, got_f.utility)
+            and _same(np.array([want_f.epsilon]), np.array([got_f.epsilon]))
+            and want_f.capped == got_f.capped
         ):
             raise BundleError(f"{bundle.path}: application frontier at {rtt:g} ms is not exact")
     _check_choices(bundle)

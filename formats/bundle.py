@@ -10,14 +10,16 @@ bytes: the manifest records every member's digest, so the ID covers the whole bu
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import zipfile
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -28,8 +30,10 @@ from formats.header import header
 from formats.metadata import check_schema_version, minor_version
 from formats.tables import CONFIG_SCHEMA
 
-SCHEMA_VERSION = "1.1.0"
-"""1.1.0 added the header's `machine` field to the manifest; readers of 1.x read every 1.y."""
+SCHEMA_VERSION = "1.2.0"
+"""1.1.0 added the header's `machine` field to the manifest; 1.2.0 writes `frontier.parquet`
+with one row group per grid RTT (read one RTT at a time) and the manifest's late-fallback and
+frontier records. Readers of 1.x read every 1.y."""
 KIND = "bundle"
 FORMAT = "turbo-curves-bundle"
 MANIFEST = "manifest.json"
@@ -94,19 +98,36 @@ class InputFile:
 
 @dataclass(frozen=True)
 class BundleArchive:
-    """A read archive: the manifest, the known member tables, and the bundle ID."""
+    """A read archive: the manifest, the known member tables, and the bundle ID.
+
+    Members asked for lazily are in `files` instead of `tables`: digest, columns and row count
+    checked, their row groups not yet decoded (`pyarrow.parquet.ParquetFile.read_row_group`).
+    """
 
     manifest: dict[str, Any]
     tables: dict[str, pa.Table]
     bundle_id: str
+    files: dict[str, pq.ParquetFile] = field(default_factory=dict)
 
 
 # --- writing ------------------------------------------------------------------------------
 
 
-def _parquet_bytes(table: pa.Table) -> bytes:
+ROW_GROUPED = {"frontier.parquet": "rtt_ms"}
+"""Members written with one row group per run of equal values of a column (its rows are
+grouped by it): a reader reads one grid RTT's frontier without decoding the others."""
+
+
+def _parquet_bytes(table: pa.Table, group_by: str | None = None) -> bytes:
     buffer = io.BytesIO()
-    pq.write_table(table, buffer)
+    if group_by is None or table.num_rows == 0:
+        pq.write_table(table, buffer)
+        return buffer.getvalue()
+    values = table[group_by].to_numpy()
+    bounds = [0, *(np.flatnonzero(values[1:] != values[:-1]) + 1).tolist(), len(values)]
+    with pq.ParquetWriter(buffer, table.schema) as writer:
+        for start, stop in itertools.pairwise(bounds):
+            writer.write_table(table.slice(start, stop - start))
     return buffer.getvalue()
 
 
@@ -116,7 +137,7 @@ def write_archive(
     """Write atomically each table of MEMBERS, then the manifest (the header, `fields`, and
     every member's digest, size and row count): a reader sees the old file or the whole new
     one, never a part."""
-    blobs = {name: _parquet_bytes(tables[name]) for name in MEMBERS}
+    blobs = {name: _parquet_bytes(tables[name], ROW_GROUPED.get(name)) for name in MEMBERS}
     digests = {
         name: {"sha256": bytes_sha256(blob), "bytes": len(blob), "rows": tables[name].num_rows}
         for name, blob in blobs.items()
@@ -249,6 +270,21 @@ def _same_type(found: pa.DataType, want: pa.DataType) -> bool:
     return bool(found == want)
 
 
+def _checked(
+    path: Path, name: str, found_schema: pa.Schema, num_rows: int, schema: pa.Schema, rows: object
+) -> None:
+    """A known member's columns are of the schema's types and its row count is recorded."""
+    missing = [c for c in schema.names if c not in found_schema.names]
+    if missing:
+        raise FormatError(f"{path}: {name} lacks columns {', '.join(missing)}")
+    for field_ in schema:
+        found = found_schema.field(field_.name).type
+        if not _same_type(found, field_.type):
+            raise FormatError(f"{path}: {name} column {field_.name} is {found}, not {field_.type}")
+    if rows != num_rows:
+        raise FormatError(f"{path}: {name} has {num_rows} rows, the manifest records {rows!r}")
+
+
 def _table(path: Path, name: str, blob: bytes, schema: pa.Schema, rows: object) -> pa.Table:
     """A known member's table, its columns of the schema's types and its row count recorded."""
     strings = [f.name for f in schema if f.type == pa.string()]
@@ -256,24 +292,28 @@ def _table(path: Path, name: str, blob: bytes, schema: pa.Schema, rows: object) 
         table = pq.read_table(pa.BufferReader(blob), read_dictionary=strings)
     except (OSError, pa.ArrowException) as exc:
         raise FormatError(f"{path}: {name} is not a readable Parquet table ({exc})") from None
-    missing = [c for c in schema.names if c not in table.column_names]
-    if missing:
-        raise FormatError(f"{path}: {name} lacks columns {', '.join(missing)}")
-    for field_ in schema:
-        found = table.schema.field(field_.name).type
-        if not _same_type(found, field_.type):
-            raise FormatError(f"{path}: {name} column {field_.name} is {found}, not {field_.type}")
-    if rows != table.num_rows:
-        raise FormatError(
-            f"{path}: {name} has {table.num_rows} rows, the manifest records {rows!r}"
-        )
+    _checked(path, name, table.schema, table.num_rows, schema, rows)
     return table
 
 
-def read_archive(path: str | Path, max_bytes: int = MAX_BUNDLE_BYTES) -> BundleArchive:
+def _file(path: Path, name: str, blob: bytes, schema: pa.Schema, rows: object) -> pq.ParquetFile:
+    """A known member as an open Parquet file, checked from its footer as `_table` checks."""
+    try:
+        file = pq.ParquetFile(pa.BufferReader(blob))
+        found = file.schema_arrow
+    except (OSError, pa.ArrowException) as exc:
+        raise FormatError(f"{path}: {name} is not a readable Parquet table ({exc})") from None
+    _checked(path, name, found, file.metadata.num_rows, schema, rows)
+    return file
+
+
+def read_archive(
+    path: str | Path, max_bytes: int = MAX_BUNDLE_BYTES, lazy: frozenset[str] = frozenset()
+) -> BundleArchive:
     """Read and validate a bundle archive: the entry checks first (no duplicate names, sizes
     within the cap and the manifest's records, nothing the manifest does not list), then
-    every member's digest, then the known members' columns and row counts."""
+    every member's digest, then the known members' columns and row counts. Members named in
+    `lazy` come back as open Parquet files (`BundleArchive.files`), not decoded."""
     file = Path(path)
     try:
         with _open(file, max_bytes) as archive:
@@ -293,5 +333,11 @@ def read_archive(path: str | Path, max_bytes: int = MAX_BUNDLE_BYTES) -> BundleA
     tables = {
         name: _table(file, name, blobs[name], schema, recorded[name].get("rows"))
         for name, schema in MEMBERS.items()
+        if name not in lazy
     }
-    return BundleArchive(manifest, tables, bytes_sha256(manifest_blob))
+    files = {
+        name: _file(file, name, blobs[name], schema, recorded[name].get("rows"))
+        for name, schema in MEMBERS.items()
+        if name in lazy
+    }
+    return BundleArchive(manifest, tables, bytes_sha256(manifest_blob), files)

@@ -120,7 +120,8 @@ def test_a_failing_solver_is_one_line_and_exit_2(
     argv = ["allocate", str(bundle), "--bandwidth", "150", "--rtt", "20", "--solver", solver]
     code, out, err = run(capsys, *argv)
     assert code == 2 and out == ""
-    assert err.startswith(f"turbo-curves: error: {solver} returned status ")
+    assert err.startswith(f"turbo-curves: error: {solver}")
+    assert "time limit of 0 s" in err and "Optimal" not in err
     assert err.count("\n") == 1
 
 

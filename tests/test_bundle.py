@@ -72,7 +72,7 @@ def test_round_trip(compilation: Compilation, bundle: Bundle) -> None:
         assert np.array_equal(got.utility, want_f.utility)
         assert np.array_equal(got.choice, want_f.choice)
     manifest = bundle.manifest
-    assert manifest["schema_version"] == "1.1.0"
+    assert manifest["schema_version"] == "1.2.0"
     assert {"platform", "python", "libraries"} <= set(manifest["machine"])
     assert manifest["slo_ms"] == {"detection": 150.0, "motion": 250.0}
     assert manifest["inputs"] == [{"role": "accuracy-table", "path": "a.csv", "sha256": "0" * 64}]
@@ -601,14 +601,14 @@ def _extra_member(schema_version: str) -> Callable[[dict[str, bytes]], None]:
 
 
 def test_a_newer_minor_may_add_members(bundle_path: Path, tmp_path: Path) -> None:
-    """A 1.1 reader reads a 1.2 bundle with a member it does not know (digest checked)."""
-    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.2.0")))
+    """A 1.2 reader reads a 1.3 bundle with a member it does not know (digest checked)."""
+    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.3.0")))
     newer.verify()
-    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.1"):
-        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.1.3")))
+    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.2"):
+        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.2.3")))
 
     def bad_digest(members: dict[str, bytes]) -> None:
-        _extra_member("1.2.0")(members)
+        _extra_member("1.3.0")(members)
         members["extra.json"] = b"[]"
 
     with pytest.raises(BundleError, match=r"extra\.json does not match its SHA-256"):
@@ -724,3 +724,42 @@ def test_bundle_id_is_the_manifest_digest(bundle_path: Path, tmp_path: Path) -> 
         bundle_path, tmp_path / "edited.zip", _manifest_edit(lambda m: m.update(warnings=["x"]))
     )
     assert Bundle.load(edited).bundle_id != loaded.bundle_id
+
+
+def _as_1_1(members: dict[str, bytes]) -> None:
+    """The bundle as 1.1.0 wrote it: the frontier in one row group, no 1.2.0 manifest keys."""
+    frontier = pq.read_table(pa.BufferReader(members["frontier.parquet"]))
+    buffer = io.BytesIO()
+    pq.write_table(frontier, buffer)
+    members["frontier.parquet"] = buffer.getvalue()
+    manifest = json.loads(members["manifest.json"])
+    manifest["schema_version"] = "1.1.0"
+    for key in ("frontier", "late_fallback", "late_on_vehicle"):
+        del manifest[key]
+    manifest["members"]["frontier.parquet"].update(
+        sha256=hashlib.sha256(members["frontier.parquet"]).hexdigest(),
+        bytes=len(members["frontier.parquet"]),
+    )
+    members["manifest.json"] = json.dumps(manifest).encode()
+
+
+def test_a_1_1_bundle_still_loads_whole(bundle_path: Path, tmp_path: Path) -> None:
+    """1.2.0 reads one row group per grid RTT when first asked; a 1.1.0 frontier (one row
+    group) is read whole at load, exact and uncapped, and verifies with the rules it was
+    built by (late floors kept)."""
+    new = Bundle.load(bundle_path)
+    assert new.frontier(0) is new.frontier(0)  # built once, on first use
+    old = Bundle.load(rewrite(bundle_path, tmp_path / "old.zip", _as_1_1))
+    old.verify()
+    for rtt in GRID:
+        assert np.array_equal(old.frontier(rtt).utility, new.frontier(rtt).utility)
+        assert old.allocate(150, rtt).services == new.allocate(150, rtt).services
+    assert old.frontier(0).epsilon == 0.0 and not old.frontier(0).capped
+
+
+def test_frontier_row_groups_are_one_per_grid_rtt(bundle_path: Path) -> None:
+    with zipfile.ZipFile(bundle_path) as archive:
+        file = pq.ParquetFile(pa.BufferReader(archive.read("frontier.parquet")))
+    assert file.metadata.num_row_groups == len(GRID)
+    for i, rtt in enumerate(GRID):
+        assert set(file.read_row_group(i)["rtt_ms"].to_pylist()) == {rtt}

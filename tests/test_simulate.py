@@ -220,7 +220,10 @@ def test_bundle_services_give_the_bundles_curves(bundle: Bundle) -> None:
     assert [s.name for s in services] == list(bundle.services)
     assert [s.t_slo_ms for s in services] == [150.0] * 5 + [250.0]
     for rtt_ms in bundle.rtt_grid_ms:
-        got = [service_curve(s.name, s.candidates, rtt_ms, s.t_slo_ms, s.late_utility) for s in services]
+        got = [
+            service_curve(s.name, s.candidates, rtt_ms, s.t_slo_ms, s.late_utility)
+            for s in services
+        ]
         assert tuple(got) == bundle.curves(rtt_ms)
 
 

@@ -78,9 +78,9 @@ def test_import_on_vehicle_row(authors: dict[str, ConfigRow]) -> None:
 def test_hand_computed_critical_bandwidth(authors: dict[str, ConfigRow]) -> None:
     """58.98 Mb / (0.150 - 0.020 - 0.0451) s = 694.7 Mbps (issue 3)."""
     row = authors["ed4-image-raw"]
-    b_c = critical_bandwidth(row.size_bits, 0.150, row.t_exec_ms / 1e3, 0.020)
+    b_c = critical_bandwidth(row.size_bits, 150.0, row.t_exec_ms, 20.0)
     assert b_c / 1e6 == pytest.approx(694.7, abs=0.05)
-    assert math.isinf(critical_bandwidth(row.size_bits, 0.150, row.t_exec_ms / 1e3, 0.105))
+    assert math.isinf(critical_bandwidth(row.size_bits, 150.0, row.t_exec_ms, 105.0))
 
 
 def test_import_refuses_a_third_uncompressed_row(tmp_path: Path) -> None:
