@@ -132,7 +132,8 @@ class _PerRtt:
         self._steps, self._dropped = steps, dropped
         self._curves: dict[int, tuple[ServiceCurve, ...]] = {}
         self._frontiers: dict[int, ApplicationFrontier] = {}
-        self._points: dict[int, FrontierPoints] = {}
+        self.built: dict[int, FrontierPoints] = {}
+        """Frontier points of the grid RTTs asked for so far (the lookup's fast path)."""
         self._row_groups = self._aligned()
         if not self._row_groups:
             for i, frontier in enumerate(self._whole_frontier()):
@@ -195,16 +196,16 @@ class _PerRtt:
         return self._frontiers[i]
 
     def points(self, i: int) -> FrontierPoints:
-        if i not in self._points:
+        if i not in self.built:
             frontier, at_rtt = self.frontier(i), self.curves(i)
             at = self.grid[i]
             if (frontier.choice >= [len(c.steps) for c in at_rtt]).any():
                 raise BundleError(f"frontier at {at:g} ms chooses a step that is not there")
             try:
-                self._points[i] = FrontierPoints(frontier, at_rtt)
+                self.built[i] = FrontierPoints(frontier, at_rtt)
             except ValueError as exc:
                 raise BundleError(f"frontier at {at:g} ms: {exc}") from None
-        return self._points[i]
+        return self.built[i]
 
 
 def frontier_records(manifest: Mapping[str, Any], n: int) -> list[Mapping[str, Any]]:
@@ -359,7 +360,7 @@ class Bundle:
         if i < n and not on_grid:
             used = self.rtt_grid_ms[at]
             note = between_grid_points(rtt, used)  # type: ignore[arg-type]
-        points = self._at(self._per_rtt.points, at)
+        points = self._per_rtt.built.get(at) or self._at(self._per_rtt.points, at)
         return allocate(points.curves, budget_bps, rtt_s, solver, note=note, points=points)
 
     def resolution(self) -> tuple[Settings, Resolution]:

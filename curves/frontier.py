@@ -180,18 +180,23 @@ def _merge(
     for curve in curves:
         step_bandwidth = np.array([step.bandwidth_bps for step in curve.steps])
         step_utility = np.array([step.utility for step in curve.steps])
-        sum_bandwidth = (bandwidth[:, None] + step_bandwidth).ravel()
-        sum_utility = (utility[:, None] + step_utility).ravel()
-        order = np.lexsort((-sum_utility, sum_bandwidth))
+        # Step-major: one increasing run per step, which the stable sort (timsort) merges.
+        sum_bandwidth = (step_bandwidth[:, None] + bandwidth).ravel()
+        sum_utility = (step_utility[:, None] + utility).ravel()
+        order = np.argsort(sum_bandwidth, kind="stable")
         ranked_utility = sum_utility[order]
         pareto = np.ones(len(order), dtype=bool)  # beats every cheaper point, exactly
         pareto[1:] = ranked_utility[1:] > np.maximum.accumulate(ranked_utility)[:-1]
         kept = order[pareto]
+        # Of kept points at one bandwidth the last is the most useful: drop the others.
+        same = sum_bandwidth[kept[1:]] == sum_bandwidth[kept[:-1]]
+        if same.any():
+            kept = kept[np.append(~same, True)]
         thin = _thin_buckets(sum_utility[kept], width) if width > 0.0 else None
         kept = kept[_thin_exact(sum_utility[kept]) if thin is None else thin]
         if max_points is not None and len(kept) > max_points:
             return None
-        prefix, step = np.divmod(kept, len(step_bandwidth))
+        step, prefix = np.divmod(kept, len(bandwidth))
         choice = np.column_stack((choice[prefix], step))
         bandwidth = sum_bandwidth[kept]
         utility = sum_utility[kept]
