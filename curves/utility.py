@@ -396,32 +396,32 @@ def service_curves(
     # Position of the last kept step at or before each position: who dominates a dropped one.
     dominator = np.maximum.accumulate(np.where(keep, np.arange(len(configs)), 0), axis=1)
 
-    dominated_by = [f"dominated by {config}" for config in configs]
-    unusable = [
-        MISSES_SLO_ON_VEHICLE if v and not u else INFEASIBLE
-        for v, u in zip(on_vehicle.tolist(), usable.tolist(), strict=True)
-    ]
+    # Each dropped candidate's reason, as object arrays over the sorted positions: the rows
+    # below then only slice them (the Python work is per step, not per candidate).
+    dominated_by = np.array([f"dominated by {config}" for config in configs], dtype=object)
+    unusable = np.array(
+        [
+            MISSES_SLO_ON_VEHICLE if v and not u else INFEASIBLE
+            for v, u in zip(on_vehicle.tolist(), usable.tolist(), strict=True)
+        ],
+        dtype=object,
+    )
+    names = np.array(configs, dtype=object)[order]
+    reasons = np.where(
+        feasible, dominated_by[np.take_along_axis(order, dominator, axis=1)], unusable[order]
+    )
     curves = []
-    for rtt_ms, row_order, row_bandwidth, row_keep, row_feasible, row_dominator in zip(
-        rtts_ms.tolist(),
-        order.tolist(),
-        sorted_bandwidth.tolist(),
-        keep.tolist(),
-        feasible.tolist(),
-        dominator.tolist(),
-        strict=True,
-    ):
-        steps = []
-        dropped = []
-        for i, b, kept, ok, d in zip(
-            row_order, row_bandwidth, row_keep, row_feasible, row_dominator, strict=True
-        ):
-            c = candidates[i]
-            if kept:
-                steps.append(UtilityStep(c.config, b, c.utility, c.accuracy))
-            else:
-                dropped.append((c.config, dominated_by[row_order[d]] if ok else unusable[i]))
-        curves.append(ServiceCurve(service, rtt_ms / 1e3, tuple(steps), tuple(dropped)))
+    for r, rtt_ms in enumerate(rtts_ms.tolist()):
+        kept = keep[r]
+        steps = tuple(
+            UtilityStep(candidates[i].config, b, candidates[i].utility, candidates[i].accuracy)
+            for i, b in zip(
+                order[r, kept].tolist(), sorted_bandwidth[r, kept].tolist(), strict=True
+            )
+        )
+        gone = ~kept
+        dropped = tuple(zip(names[r, gone].tolist(), reasons[r, gone].tolist(), strict=True))
+        curves.append(ServiceCurve(service, rtt_ms / 1e3, steps, dropped))
     return tuple(curves)
 
 
