@@ -1,5 +1,6 @@
-"""The scale instances of issue 13: the TURBO authors' 49 cloud configurations and ED1,
-jittered per service with a fixed seed, for K detection services (benchmarks/test_bench_scale.py)."""
+"""The scale instances of issue 13 (benchmarks/test_bench_scale.py): the TURBO authors' 49
+cloud configurations and ED1, jittered per service with a fixed seed, for K detection
+services."""
 
 from __future__ import annotations
 

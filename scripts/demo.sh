@@ -3,7 +3,8 @@
 # on the built-in sample frames; build a utility-curve bundle from that profile, the published
 # cloud reference (or a measured H100 profile in artifacts/profiles/ when there is one) and the
 # reference accuracy table; verify it; show and plot the curves at 20 ms RTT; allocate 150 Mbps;
-# simulate the paper's policies (B0, B1, B2, TURBO) over 0-1000 Mbps.
+# simulate the paper's policies (B0, B1, B2, TURBO) over 0-1000 Mbps. Where this CPU's on-vehicle
+# model misses its SLO, build (stderr), show and plot say so: it earns nothing when late.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
