@@ -208,6 +208,12 @@ class _PerRtt:
         return self.built[i]
 
 
+def approximate(epsilon: float, capped: bool) -> str:
+    """The note of a lookup on an approximate frontier: how far below the optimum it may be."""
+    why = "capped" if capped else "approximate"
+    return f"{why} frontier at this RTT: within {epsilon:.3g} utility of the optimum"
+
+
 def frontier_records(manifest: Mapping[str, Any], n: int) -> list[Mapping[str, Any]]:
     """Per grid RTT, what the manifest's `frontier` records (epsilon, capped); exact and
     uncapped where it records nothing (bundles before 1.2.0)."""
@@ -345,7 +351,9 @@ class Bundle:
         Readings are numbers as `curves.allocate.as_float` takes them (not strings). An RTT
         between grid points uses the next point above (noted); above the grid, or a reading
         that is NaN, negative, infinite or not a number, gives the on-vehicle allocation with
-        `fallback` set. Only a failing ILP solver ("pulp", "highs") raises (SolverError).
+        `fallback` set. On an approximate or capped frontier `note` gives the recorded bound
+        (the ILPs, "pulp" and "highs", are exact there). Only a failing ILP solver raises
+        (SolverError).
         """
         bandwidth, rtt = as_float(bandwidth_mbps), as_float(rtt_ms)
         budget_bps = None if bandwidth is None else bandwidth * 1e6
@@ -361,6 +369,10 @@ class Bundle:
             used = self.rtt_grid_ms[at]
             note = between_grid_points(rtt, used)  # type: ignore[arg-type]
         points = self._per_rtt.built.get(at) or self._at(self._per_rtt.points, at)
+        epsilon = points.frontier.epsilon
+        if epsilon > 0.0 and solver == "frontier" and i < n:
+            bound = approximate(epsilon, points.frontier.capped)
+            note = bound if note is None else f"{note}; {bound}"
         return allocate(points.curves, budget_bps, rtt_s, solver, note=note, points=points)
 
     def resolution(self) -> tuple[Settings, Resolution]:

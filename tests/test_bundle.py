@@ -763,3 +763,28 @@ def test_frontier_row_groups_are_one_per_grid_rtt(bundle_path: Path) -> None:
     assert file.metadata.num_row_groups == len(GRID)
     for i, rtt in enumerate(GRID):
         assert set(file.read_row_group(i)["rtt_ms"].to_pylist()) == {rtt}
+
+
+def test_a_capped_bundle_records_and_notes_its_bound(
+    reference_tables: ReferenceTables, tmp_path: Path
+) -> None:
+    """An RTT whose frontier would exceed the cap keeps the lookup, within the recorded bound
+    (the vehicle's base install has no ILP solver), and says so in the allocation's note."""
+    path = tmp_path / "capped.zip"
+    settings = Settings(rtt_ms=GRID, max_points=16)
+    write_bundle(path, compile_rows(*reference_tables, settings), [])
+    bundle = Bundle.load(path)
+    bundle.verify()
+    record = bundle.manifest["frontier"]
+    assert record["max_points"] == 16 and record["capped_rtt_ms"]
+    at = record["capped_rtt_ms"][0]
+    frontier = bundle.frontier(at)
+    assert frontier.capped and len(frontier) <= 16
+    assert frontier.epsilon == record["epsilon_per_rtt"][GRID.index(at)] > 0.0
+    allocation = bundle.allocate(150, at)
+    assert allocation.note == (
+        f"capped frontier at this RTT: within {frontier.epsilon:.3g} utility of the optimum"
+    )
+    exact = bundle.allocate(150, at, "highs")
+    assert exact.note is None
+    assert exact.utility - frontier.epsilon - 1e-9 <= allocation.utility <= exact.utility + 1e-9
