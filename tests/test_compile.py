@@ -546,3 +546,32 @@ def test_the_default_rtt_grid_ends_at_the_largest_slo() -> None:
     assert Settings(slo_ms={"detection": 100.0}).rtt_ms[-1] == 100.0
     with pytest.raises(CurvesInputError, match="late fallback"):
         Settings(late_fallback="sometimes")
+
+
+def test_the_issue_13_allocation_under_the_papers_rule(reference_tables: ReferenceTables) -> None:
+    """This CPU's ED1 at 413.8 ms against 150 ms: B0 reads 0.037 (not 0.371); at 50 Mbps / 20
+    ms the old rule claimed 0.435 for an allocation worth 0.368 under the paper's rule, whose
+    best is 0.431."""
+    from curves.allocate import allocate
+
+    rows, accuracy = reference_tables
+    late = [
+        dataclasses.replace(r, t_exec_ms=413.8, t_vehicle_ms=413.8)
+        if r.config == "ed1-vehicle"
+        else r
+        for r in rows
+    ]
+
+    def mean(choices: Sequence[Any]) -> float:
+        return sum(c.accuracy for c in choices) / len(choices)
+
+    paper = compile_rows(late, accuracy, Settings(rtt_ms=(20.0,)))
+    kept = compile_rows(late, accuracy, Settings(rtt_ms=(20.0,), late_fallback="keep"))
+    assert mean([c.steps[0] for c in paper.curves[0]]) == pytest.approx(0.0369, abs=1e-4)
+    old = allocate(kept.curves[0], 50e6, 0.02, frontier=kept.frontiers[0])
+    new = allocate(paper.curves[0], 50e6, 0.02, frontier=paper.frontiers[0])
+    assert mean(old.services) == pytest.approx(0.4348, abs=1e-4)
+    assert mean(new.services) == pytest.approx(0.4306, abs=1e-4)
+    steps = {(c.service, s.config): s for c in paper.curves[0] for s in c.steps}
+    worth = [steps[c.service, c.config].accuracy for c in old.services]
+    assert sum(worth) / len(worth) == pytest.approx(0.3679, abs=1e-4)
