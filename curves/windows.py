@@ -16,21 +16,27 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import replace
 
-from curves.compile import Resolution, service_candidates
+from curves.compile import Resolution, Settings, late_utility, service_candidates
 from curves.utility import ServiceCurve, service_curve
 
 
 def curves_with_accuracies(
-    resolution: Resolution, accuracy: Mapping[tuple[str, str], float], rtt_s: float
+    settings: Settings,
+    resolution: Resolution,
+    accuracy: Mapping[tuple[str, str], float],
+    rtt_ms: float,
 ) -> tuple[ServiceCurve, ...]:
-    """The service curves at `rtt_s` (a grid RTT) of `resolution`'s configurations, each
-    (service, config)'s accuracy replaced by `accuracy`'s where it has one (service order)."""
+    """The service curves at `rtt_ms` (a grid RTT) of `resolution`'s configurations, each
+    (service, config)'s accuracy replaced by `accuracy`'s where it has one (service order),
+    under the bundle's settings (its late-fallback rule among them)."""
     configs = tuple(
         replace(c, accuracy=float(accuracy.get((c.service, c.row.config), c.accuracy)))
         for c in resolution.configurations
     )
     changed = replace(resolution, configurations=configs)
     return tuple(
-        service_curve(s.name, service_candidates(changed, s), rtt_s, s.slo_ms / 1e3)
+        service_curve(
+            s.name, service_candidates(changed, s), rtt_ms, s.slo_ms, late_utility(settings, s)
+        )
         for s in changed.services
     )

@@ -220,11 +220,11 @@ def bundle_allocator(bundle: object, rtt_ms: float) -> Allocator:
     i = bundle.grid_index(rtt_ms)
     if not (rtt_ms >= 0.0 and i < len(bundle.rtt_grid_ms)):
         raise EvalInputError(f"RTT {rtt_ms:g} ms is outside the bundle's grid")
-    grid_rtt_s = bundle.rtt_grid_ms[i] / 1e3
-    _, resolution = bundle.resolution()
+    grid_rtt_ms = bundle.rtt_grid_ms[i]
+    settings, resolution = bundle.resolution()
 
     def run(accuracy: Mapping[Key, float], budget_bps: float) -> Mapping[str, str]:
-        curves = curves_with_accuracies(resolution, accuracy, grid_rtt_s)
+        curves = curves_with_accuracies(settings, resolution, accuracy, grid_rtt_ms)
         alloc = allocate(curves, budget_bps, rtt_ms / 1e3)
         return {c.service: c.config for c in alloc.services}
 

@@ -729,3 +729,67 @@ def test_bundle_id_is_the_manifest_digest(bundle_path: Path, tmp_path: Path) -> 
         bundle_path, tmp_path / "edited.zip", _manifest_edit(lambda m: m.update(warnings=["x"]))
     )
     assert Bundle.load(edited).bundle_id != loaded.bundle_id
+
+
+def _as_1_1(members: dict[str, bytes]) -> None:
+    """The bundle as 1.1.0 wrote it: the frontier in one row group, no 1.2.0 manifest keys."""
+    frontier = pq.read_table(pa.BufferReader(members["frontier.parquet"]))
+    buffer = io.BytesIO()
+    pq.write_table(frontier, buffer)
+    members["frontier.parquet"] = buffer.getvalue()
+    manifest = json.loads(members["manifest.json"])
+    manifest["schema_version"] = "1.1.0"
+    for key in ("frontier", "late_fallback", "late_on_vehicle"):
+        del manifest[key]
+    manifest["members"]["frontier.parquet"].update(
+        sha256=hashlib.sha256(members["frontier.parquet"]).hexdigest(),
+        bytes=len(members["frontier.parquet"]),
+    )
+    members["manifest.json"] = json.dumps(manifest).encode()
+
+
+def test_a_1_1_bundle_still_loads_whole(bundle_path: Path, tmp_path: Path) -> None:
+    """1.2.0 reads one row group per grid RTT when first asked; a 1.1.0 frontier (one row
+    group) is read whole at load, exact and uncapped, and verifies with the rules it was
+    built by (late floors kept)."""
+    new = Bundle.load(bundle_path)
+    assert new.frontier(0) is new.frontier(0)  # built once, on first use
+    old = Bundle.load(rewrite(bundle_path, tmp_path / "old.zip", _as_1_1))
+    old.verify()
+    for rtt in GRID:
+        assert np.array_equal(old.frontier(rtt).utility, new.frontier(rtt).utility)
+        assert old.allocate(150, rtt).services == new.allocate(150, rtt).services
+    assert old.frontier(0).epsilon == 0.0 and not old.frontier(0).capped
+
+
+def test_frontier_row_groups_are_one_per_grid_rtt(bundle_path: Path) -> None:
+    with zipfile.ZipFile(bundle_path) as archive:
+        file = pq.ParquetFile(pa.BufferReader(archive.read("frontier.parquet")))
+    assert file.metadata.num_row_groups == len(GRID)
+    for i, rtt in enumerate(GRID):
+        assert set(file.read_row_group(i)["rtt_ms"].to_pylist()) == {rtt}
+
+
+def test_a_capped_bundle_records_and_notes_its_bound(
+    reference_tables: ReferenceTables, tmp_path: Path
+) -> None:
+    """An RTT whose frontier would exceed the cap keeps the lookup, within the recorded bound
+    (the vehicle's base install has no ILP solver), and says so in the allocation's note."""
+    path = tmp_path / "capped.zip"
+    settings = Settings(rtt_ms=GRID, max_points=16)
+    write_bundle(path, compile_rows(*reference_tables, settings), [])
+    bundle = Bundle.load(path)
+    bundle.verify()
+    record = bundle.manifest["frontier"]
+    assert record["max_points"] == 16 and record["capped_rtt_ms"]
+    at = record["capped_rtt_ms"][0]
+    frontier = bundle.frontier(at)
+    assert frontier.capped and len(frontier) <= 16
+    assert frontier.epsilon == record["epsilon_per_rtt"][GRID.index(at)] > 0.0
+    allocation = bundle.allocate(150, at)
+    assert allocation.note == (
+        f"capped frontier at this RTT: within {frontier.epsilon:.3g} utility of the optimum"
+    )
+    exact = bundle.allocate(150, at, "highs")
+    assert exact.note is None
+    assert exact.utility - frontier.epsilon - 1e-9 <= allocation.utility <= exact.utility + 1e-9

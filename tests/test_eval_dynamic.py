@@ -255,9 +255,9 @@ def test_windowed_accuracies_reach_the_bundle_and_the_allocator(
 
 
 def test_window_curves_without_overrides_are_the_stored_curves(reference_bundle: Bundle) -> None:
-    _, resolution = reference_bundle.resolution()
+    settings, resolution = reference_bundle.resolution()
     for rtt in reference_bundle.rtt_grid_ms[:3]:
-        assert curves_with_accuracies(resolution, {}, rtt / 1e3) == reference_bundle.curves(rtt)
+        assert curves_with_accuracies(settings, resolution, {}, rtt) == reference_bundle.curves(rtt)
 
 
 def test_window_rows_of_unknown_configurations_are_left_out_with_a_warning(
