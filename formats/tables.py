@@ -37,9 +37,11 @@ ACCURACY_SOURCES = ("measured", "published", "assumed")
 INHERITED = "inherited"
 """Source recorded for a lossless configuration that takes its model's accuracy."""
 
-CODEC_FORMATS = ("raw", "png", "jpeg")
-"""Codec formats the toolkit knows (a codec id is a format and an optional number: `jpeg90`)."""
-LOSSLESS_FORMATS = ("raw", "png")
+CODEC_FORMATS = ("raw", "png", "jpeg", "float16", "zstd")
+"""Codec formats the toolkit knows (a codec id is a format and an optional number: `jpeg90`):
+images raw, PNG or JPEG; motion tracks raw (float32), float16 (lossy: ~1 cm at 100 m) or zstd
+of the float32 bytes (lossless)."""
+LOSSLESS_FORMATS = ("raw", "png", "zstd")
 """Formats that deliver the model's exact input; a row's `lossless` must agree with them."""
 
 CONFIG_SCHEMA = pa.schema(
@@ -84,7 +86,8 @@ ACCURACY_SCHEMA = pa.schema(
 
 
 def codec_is_lossless(codec_format: str | None) -> bool:
-    """On-vehicle (no codec), raw and PNG deliver the model's exact input; anything else may not.
+    """On-vehicle (no codec), raw, PNG and zstd deliver the model's exact input; anything else
+    may not.
 
     Unknown formats count as lossy, so they need an accuracy of their own.
     """
@@ -92,8 +95,11 @@ def codec_is_lossless(codec_format: str | None) -> bool:
 
 
 def codec_format(codec: str | None) -> str | None:
-    """The format of a codec id: `jpeg90` -> `jpeg`, `png` -> `png` (None: no codec)."""
-    return None if codec is None else re.sub(r"\d+$", "", codec)
+    """The format of a codec id: `jpeg90` -> `jpeg`, `png` -> `png`, `float16` -> `float16`
+    (a known format is its own id; None: no codec)."""
+    if codec is None or codec in CODEC_FORMATS:
+        return codec
+    return re.sub(r"\d+$", "", codec)
 
 
 def _finite_nonnegative(value: float | None) -> bool:

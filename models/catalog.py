@@ -5,7 +5,8 @@ Configuration IDs are stable: `{model}-vehicle` for on-vehicle models and
 `{model}-{placement}-{codec}` for cloud ones (e.g. `ed4-input-jpeg50`).
 
 The catalog is generic: a model entry's keys besides `architecture` are checked by its model
-family, a service's keys besides `task` and `slo_ms` by its task family (see models.registry).
+family, a service's keys besides `task` and `slo_ms` by its task family (see models.registry),
+which also says which placements and codec formats its cloud configurations may use.
 Reading a catalog imports no torch.
 """
 
@@ -37,7 +38,6 @@ else:  # the standard backport, a base dependency on 3.10
     import tomli as tomllib
 
 SCHEMA_VERSION = 1
-PLACEMENTS = ("image", "input")  # original image, or the preprocessed model input
 #: What each table may hold; any other key is an error (a typo would otherwise be ignored).
 TOP_LEVEL_KEYS = ("schema_version", "models", "codecs", "tasks", "services")
 #: Model and service entries add the keys their model or task family declares.
@@ -68,7 +68,7 @@ class ModelRef:
 
 @dataclass(frozen=True)
 class Codec:
-    """How a payload travels: raw bytes, PNG, or JPEG at a quality."""
+    """How a payload travels: raw bytes, PNG, JPEG at a quality, float16 or zstd (tracks)."""
 
     key: str
     format: str
@@ -192,9 +192,11 @@ def _parse(doc: Mapping[str, Any], path: str, sha256: str) -> Catalog:
     models = {k: _model(k, v) for k, v in _table(doc, "models", ()).items()}
     codecs = {k: _codec(k, v) for k, v in _table(doc, "codecs", CODEC_KEYS).items()}
     task_table = _table(doc, "tasks", TASK_KEYS)
-    tasks = {k: _task_configurations(k, v, models, codecs) for k, v in task_table.items()}
-    slos = {k: _slo(f"task {k!r}", v.get("slo_ms", 150)) for k, v in task_table.items()}
     families = {k: _task_family(k, v) for k, v in task_table.items()}
+    tasks = {
+        k: _task_configurations(k, v, families[k], models, codecs) for k, v in task_table.items()
+    }
+    slos = {k: _slo(f"task {k!r}", v.get("slo_ms", 150)) for k, v in task_table.items()}
     services = {
         k: _service(k, v, tasks, slos, families) for k, v in _table(doc, "services", ()).items()
     }
@@ -245,8 +247,14 @@ def _names(task: str, entry: Mapping[str, Any], field: str, known: Mapping[str, 
 
 
 def _task_configurations(
-    task: str, entry: Mapping[str, Any], models: Mapping[str, ModelRef], codecs: Mapping[str, Codec]
+    task: str,
+    entry: Mapping[str, Any],
+    family_name: str,
+    models: Mapping[str, ModelRef],
+    codecs: Mapping[str, Codec],
 ) -> tuple[Configuration, ...]:
+    family = task_family(family_name)
+    assert family is not None  # checked by _task_family
     vehicle = _names(task, entry, "vehicle", models)
     if not vehicle:
         raise CatalogError(f"task {task!r} needs at least one vehicle model (the fallback)")
@@ -254,8 +262,17 @@ def _task_configurations(
     if not isinstance(placements, list):
         raise CatalogError(f"task {task!r}: placements must be a list")
     for p in placements:
-        if p not in PLACEMENTS:
-            raise CatalogError(f"task {task!r}: unknown placement {p!r}")
+        if p not in family.placements:
+            raise CatalogError(
+                f"task {task!r}: unknown placement {p!r} "
+                f"({family.name} knows {', '.join(family.placements) or 'none'})"
+            )
+    for key in _names(task, entry, "codecs", codecs):
+        if codecs[key].format not in family.codecs:
+            raise CatalogError(
+                f"task {task!r}: codec {key!r} ({codecs[key].format}) does not suit "
+                f"{family.name} (formats: {', '.join(family.codecs) or 'none'})"
+            )
     configs = [
         Configuration(id=f"{m}-vehicle", task=task, model=m, side="vehicle") for m in vehicle
     ]

@@ -16,7 +16,6 @@ raster centre by default) heading to the right (+u); world +y left of the agent 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -24,11 +23,10 @@ import numpy as np
 import timm
 import torch
 
-from models.motion_checkpoint import MotionCheckpoint, load_checked_state_dict
+from models.checkpoints import WeightsFile, load_state_dict
+from models.motion import MotionCNNConfig
 from models.motion_payload import (
-    FUTURE_STEPS,
     HEADING,
-    HISTORY_STEPS,
     LENGTH,
     POLYLINE_TYPES,
     VALID,
@@ -37,38 +35,6 @@ from models.motion_payload import (
     X,
     Y,
 )
-from models.registry import register_model
-
-
-@dataclass(frozen=True)
-class MotionCNNConfig:
-    """A MotionCNN variant: backbone, raster geometry and output shape."""
-
-    name: str = "motioncnn-xception71"
-    family: str = "motion"
-    backbone: str = "xception71"
-    raster_size: int = 224
-    #: ~171 m across at 224 px (the reference notes' 1.31 px/m).
-    pixels_per_metre: float = 1.31
-    agent_px: tuple[int, int] = (112, 112)
-    history_steps: int = HISTORY_STEPS
-    modes: int = 6
-    future_steps: int = FUTURE_STEPS
-    #: RGB per POLYLINE_TYPES code: lanes, road edges, road lines, crosswalks.
-    road_colours: tuple[tuple[int, int, int], ...] = (
-        (255, 255, 255),
-        (255, 0, 0),
-        (0, 255, 0),
-        (0, 0, 255),
-    )
-
-    @property
-    def channels(self) -> int:
-        return 3 + 2 * self.history_steps
-
-    @property
-    def num_outputs(self) -> int:
-        return self.modes * self.future_steps * 2 + self.modes
 
 
 class MotionCNN(torch.nn.Module):
@@ -77,7 +43,7 @@ class MotionCNN(torch.nn.Module):
     def __init__(self, config: MotionCNNConfig) -> None:
         super().__init__()
         self.config = config
-        self.checkpoint: MotionCheckpoint | None = None
+        self.checkpoint: WeightsFile | None = None
         self.model = timm.create_model(
             config.backbone,
             pretrained=False,
@@ -163,11 +129,8 @@ def predict(model: MotionCNN, raster: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def build_motioncnn(config: MotionCNNConfig, *, checkpoint: str | Path | None = None) -> MotionCNN:
-    """Random weights, or a state dict checked against the model (`MotionCheckpointError`)."""
+    """Random weights, or a state dict checked against the model (`CheckpointError`)."""
     net = MotionCNN(config)
     if checkpoint is not None:
-        net.checkpoint = load_checked_state_dict(net, checkpoint, config.name)
+        net.checkpoint = load_state_dict(net, checkpoint, config.name)
     return net.eval()
-
-
-register_model(MotionCNNConfig(), build_motioncnn)

@@ -35,13 +35,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from models.motion_checkpoint import MotionCheckpoint, load_checked_state_dict
+from models.checkpoints import WeightsFile, load_state_dict
+from models.motion import MTRConfig
 from models.motion_payload import (
     AGENT_TYPES,
-    FUTURE_STEPS,
     HEADING,
-    HISTORY_STEPS,
-    MAX_CENTRE_AGENTS,
     STEP_S,
     VALID,
     VX,
@@ -51,45 +49,6 @@ from models.motion_payload import (
     Y,
     Z,
 )
-from models.registry import register_model
-
-
-@dataclass(frozen=True)
-class MTRConfig:
-    """MTR's Waymo configuration (`mtr+100_percent_data.yaml`) as data."""
-
-    name: str = "mtr-waymo"
-    family: str = "motion"
-    history_steps: int = HISTORY_STEPS
-    future_steps: int = FUTURE_STEPS
-    agent_features: int = 29
-    map_polylines: int = 768
-    map_points: int = 20
-    map_features: int = 9
-    max_centre_agents: int = MAX_CENTRE_AGENTS
-    # encoder
-    d_model: int = 256
-    encoder_layers: int = 6
-    heads: int = 8
-    neighbours: int = 16
-    agent_mlp_channels: int = 256
-    agent_mlp_layers: int = 3
-    map_mlp_channels: int = 64
-    map_mlp_layers: int = 5
-    map_pre_mlp_layers: int = 3
-    # decoder
-    decoder_d_model: int = 512
-    decoder_map_d_model: int = 256
-    decoder_layers: int = 6
-    queries: int = 64
-    base_map_polylines: int = 256
-    waypoint_map_polylines: int = 128
-    map_centre_offset: tuple[float, float] = (30.0, 0.0)
-    modes: int = 6
-    nms_distance_m: float = 2.5
-    #: the trajectory head's values per step: x, y, log-std x, y, correlation, vx, vy
-    step_values: int = 7
-
 
 # --- building blocks -------------------------------------------------------------------------
 
@@ -326,7 +285,7 @@ class MTR(nn.Module):
     def __init__(self, config: MTRConfig):
         super().__init__()
         c = self.config = config
-        self.checkpoint: MotionCheckpoint | None = None
+        self.checkpoint: WeightsFile | None = None
         d, dd, dm = c.d_model, c.decoder_d_model, c.decoder_map_d_model
         self.agent_encoder = PolylineEncoder(
             c.agent_features + 1, c.agent_mlp_channels, c.agent_mlp_layers, 1, d
@@ -470,10 +429,10 @@ def predict(model: MTR, inputs: MTRInputs) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_mtr(config: MTRConfig, *, checkpoint: str | Path | None = None) -> MTR:
-    """Random weights, or a state dict checked against the model (`MotionCheckpointError`)."""
+    """Random weights, or a state dict checked against the model (`CheckpointError`)."""
     net = MTR(config)
     if checkpoint is not None:
-        net.checkpoint = load_checked_state_dict(net, checkpoint, config.name)
+        net.checkpoint = load_state_dict(net, checkpoint, config.name)
     return net.eval()
 
 
@@ -601,6 +560,3 @@ def build_mtr_inputs(
         track_index_to_predict=torch.from_numpy(centres),
         centre_pose=torch.from_numpy(pose.astype(np.float32)),
     )
-
-
-register_model(MTRConfig(), build_mtr)

@@ -48,11 +48,14 @@ class ModelFamily:
 @dataclass(frozen=True)
 class TaskFamily:
     """What every service of a task declares: `keys`, checked by `declared` (ValueError with a
-    one-line reason), which returns the declared values (a camera's frame size, say)."""
+    one-line reason), which returns the declared values (a camera's frame size, say); and
+    what its cloud configurations may send (`placements`) and how (`codecs`: codec formats)."""
 
     name: str
     keys: tuple[str, ...]
     declared: Callable[[Mapping[str, Any]], dict[str, Any]]
+    placements: tuple[str, ...] = ()
+    codecs: tuple[str, ...] = ()
 
 
 _REGISTRY: dict[str, ModelEntry] = {}

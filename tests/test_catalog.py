@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import hashlib
 import itertools
-from dataclasses import dataclass
+import re
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from models import catalog as catalog_module
 from models import registry
 from models.catalog import (
     Catalog,
@@ -43,8 +42,11 @@ def default() -> Catalog:
 # --- the default catalog ------------------------------------------------------------------
 
 
+MOTION_IDS = ["motioncnn-vehicle", "mtr-tracks-raw", "mtr-tracks-float16", "mtr-tracks-zstd"]
+
+
 def test_default_services(default: Catalog) -> None:
-    assert list(default.services) == list(SERVICES)
+    assert list(default.services) == [*SERVICES, "motion"]
     for name, (width, height) in SERVICES.items():
         service = default.services[name]
         assert service.name == name
@@ -54,9 +56,18 @@ def test_default_services(default: Catalog) -> None:
         assert service.slo_ms == 150.0
 
 
+def test_default_motion_service(default: Catalog) -> None:
+    motion = default.services["motion"]
+    assert (motion.family, motion.task, motion.slo_ms) == ("motion", "motion", 250.0)
+    assert motion.declared == {"max_agents": 128, "centre_agents": 8}
+    assert [c.id for c in motion.configurations] == MOTION_IDS
+    assert {c.placement for c in motion.configurations[1:]} == {"tracks"}
+    assert default.models["motioncnn"].family == default.models["mtr"].family == "motion"
+
+
 def test_default_configurations_are_the_49_turbo_ids(default: Catalog) -> None:
     assert len(EXPECTED_IDS) == 49
-    for service in default.services.values():
+    for service in (default.services[name] for name in SERVICES):
         ids = [c.id for c in service.configurations]
         assert len(ids) == 49
         assert len(set(ids)) == 49
@@ -92,8 +103,11 @@ def test_default_configuration_fields(default: Catalog) -> None:
 
 
 def test_default_models_and_codecs(default: Catalog) -> None:
+    detectors = {k: m for k, m in default.models.items() if m.family == "efficientdet"}
     archs = {k: m.architecture for k, m in default.models.items()}
     assert archs == {
+        "motioncnn": "motioncnn-xception71",
+        "mtr": "mtr-waymo",
         "ed1": "tf_efficientdet_d1",
         "ed2": "tf_efficientdet_d2",
         "ed4": "tf_efficientdet_d4",
@@ -102,12 +116,14 @@ def test_default_models_and_codecs(default: Catalog) -> None:
     }
     sizes = {
         k: registry.get_model_config(m.architecture, **m.overrides).input_size
-        for k, m in default.models.items()
+        for k, m in detectors.items()
     }
     assert sizes == {"ed1": 640, "ed2": 768, "ed4": 1024, "ed6": 1280, "ed7x": 1536}
-    assert all(m.options == {"num_classes": 5} for m in default.models.values())
+    assert all(m.options == {"num_classes": 5} for m in detectors.values())
     # The TURBO authors' models detect 5 classes (shared/reference/README.md), not COCO's 90.
-    assert {m.family for m in default.models.values()} == {"efficientdet"}
+    assert len(detectors) == 5
+    assert default.codecs["zstd"] == Codec("zstd", "zstd")
+    assert default.codecs["float16"] == Codec("float16", "float16")
     assert default.codecs["raw"] == Codec("raw", "raw")
     # PNG keeps cv2's defaults: no level.
     assert default.codecs["png"] == Codec("png", "png", quality=None, level=None)
@@ -131,9 +147,9 @@ def test_default_catalog_path_and_digest(default: Catalog) -> None:
 
 def test_select_everything(default: Catalog) -> None:
     pairs = default.select()
-    assert len(pairs) == 5 * 49
-    assert [s.name for s, _ in pairs[::49]] == list(SERVICES)
-    assert len({(s.name, c.id) for s, c in pairs}) == 5 * 49
+    assert len(pairs) == 5 * 49 + len(MOTION_IDS)
+    assert [s.name for s, _ in pairs[::49]] == [*SERVICES, "motion"]
+    assert len({(s.name, c.id) for s, c in pairs}) == 5 * 49 + len(MOTION_IDS)
 
 
 def test_select_services(default: Catalog) -> None:
@@ -157,7 +173,7 @@ def test_select_services(default: Catalog) -> None:
     ],
 )
 def test_select_glob(default: Catalog, glob: str, per_service: int) -> None:
-    pairs = default.select(configs=glob)
+    pairs = default.select(list(SERVICES), configs=glob)
     assert len(pairs) == 5 * per_service
     one = default.select(["front"], glob)
     assert len(one) == per_service
@@ -297,50 +313,76 @@ def test_digest_follows_content(tmp_path: Path) -> None:
     assert a.sha256 != b.sha256
 
 
-@dataclass(frozen=True)
-class _MotionConfig:
-    name: str
-    family: str = "motion"
-
-
-@pytest.mark.usefixtures("isolated_registry")
-def test_motion_ids_fit_the_scheme(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Once motion families are registered (and `tracks` is a placement), the same scheme
-    gives `motioncnn-vehicle` and `mtr-tracks-raw`."""
-    registry.register_task(
-        registry.TaskFamily("motion", ("max_agents",), lambda e: {"max_agents": e["max_agents"]})
-    )
-    for name in ("motioncnn_xception71", "mtr_waymo"):
-        registry.register_model(_MotionConfig(name), lambda config, checkpoint=None: config)
-    monkeypatch.setattr(catalog_module, "PLACEMENTS", (*catalog_module.PLACEMENTS, "tracks"))
+def test_motion_ids_fit_the_scheme(tmp_path: Path) -> None:
+    """The motion families give `motioncnn-vehicle` and `mtr-tracks-raw` in the same scheme;
+    a motion service declares its scene limits, not a frame size."""
     text = (
         BASE
         + """
+[codecs.zstd]
+format = "zstd"
+
 [models.motioncnn]
-architecture = "motioncnn_xception71"
+architecture = "motioncnn-xception71"
 
 [models.mtr]
-architecture = "mtr_waymo"
+architecture = "mtr-waymo"
 
 [tasks.motion]
-slo_ms = 150
 vehicle = ["motioncnn"]
 cloud = ["mtr"]
 placements = ["tracks"]
-codecs = ["raw"]
+codecs = ["raw", "zstd"]
 
 [services.motion]
 task = "motion"
-max_agents = 128
+max_agents = 64
 """
     )
     cat = load_catalog(write(tmp_path, text))
     ids = [c.id for c in cat.services["motion"].configurations]
-    assert ids == ["motioncnn-vehicle", "mtr-tracks-raw"]
-    # a motion service declares what its task family asks for, not a frame size
-    assert cat.services["motion"].declared == {"max_agents": 128}
+    assert ids == ["motioncnn-vehicle", "mtr-tracks-raw", "mtr-tracks-zstd"]
+    assert cat.services["motion"].declared == {"max_agents": 64, "centre_agents": 8}
     assert cat.models["mtr"].options == {}
     assert len(cat.services["front"].configurations) == 7
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ('placements = ["tracks"]', 'placements = ["image"]', "unknown placement 'image'"),
+        ('codecs = ["raw", "zstd"]', 'codecs = ["png"]', "codec 'png' (png) does not suit motion"),
+        ("max_agents = 64", "max_agents = 129", "max_agents must be an integer in 1..128"),
+    ],
+)
+def test_motion_family_refuses_what_it_does_not_know(
+    tmp_path: Path, old: str, new: str, message: str
+) -> None:
+    text = (
+        BASE
+        + """
+[codecs.zstd]
+format = "zstd"
+
+[models.motioncnn]
+architecture = "motioncnn-xception71"
+
+[models.mtr]
+architecture = "mtr-waymo"
+
+[tasks.motion]
+vehicle = ["motioncnn"]
+cloud = ["mtr"]
+placements = ["tracks"]
+codecs = ["raw", "zstd"]
+
+[services.motion]
+task = "motion"
+max_agents = 64
+"""
+    )
+    with pytest.raises(CatalogError, match=re.escape(message)):
+        load_catalog(write(tmp_path, text.replace(old, new)))
 
 
 # --- bad catalogs -------------------------------------------------------------------------

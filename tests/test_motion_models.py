@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from models import motioncnn, mtr
-from models.motion_checkpoint import MotionCheckpointError
+from models.checkpoints import CheckpointError
 from models.motion_payload import HISTORY_STEPS, TRACK_ATTRIBUTES, road_map_from_polylines
 from models.registry import get_model_config
 from profiler.scenes import generate_scene
@@ -103,11 +103,11 @@ def test_raster_places_agents_and_roads_in_the_target_frame() -> None:
 
 def test_motioncnn_checkpoint_refusals(tmp_path: Path) -> None:
     config = motioncnn.MotionCNNConfig()
-    with pytest.raises(MotionCheckpointError, match="does not exist"):
+    with pytest.raises(CheckpointError, match="does not exist"):
         motioncnn.build_motioncnn(config, checkpoint=tmp_path / "none.pt")
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
-    with pytest.raises(MotionCheckpointError, match="cannot be read") as err:
+    with pytest.raises(CheckpointError, match="cannot be read") as err:
         motioncnn.build_motioncnn(config, checkpoint=bad)
     assert "\n" not in str(err.value)
 
@@ -227,11 +227,11 @@ def test_mtr_checkpoint_round_trip_and_refusals(tmp_path: Path, tiny_scene) -> N
     for what, broken in cases.items():
         path = tmp_path / f"{what}.pt"
         torch.save(broken, path)
-        with pytest.raises(MotionCheckpointError, match="does not fit mtr-tiny") as err:
+        with pytest.raises(CheckpointError, match="does not fit mtr-tiny") as err:
             mtr.build_mtr(TINY, checkpoint=path)
         assert "\n" not in str(err.value)
     torch.save({"state_dict": [1, 2]}, tmp_path / "list.pt")
-    with pytest.raises(MotionCheckpointError, match="no state dict"):
+    with pytest.raises(CheckpointError, match="no state dict"):
         mtr.build_mtr(TINY, checkpoint=tmp_path / "list.pt")
 
 

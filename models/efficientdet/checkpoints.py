@@ -1,14 +1,14 @@
 """Reading EfficientDet checkpoints: effdet `.pth` state dicts and the TURBO authors' Lightning
-`.ckpt` files, never unpickling arbitrary objects (`weights_only=True`)."""
+`.ckpt` files, through the generic weights-only reader (models.checkpoints)."""
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from formats.digest import file_sha256
+from models.checkpoints import CheckpointError, read_weights
 
 if TYPE_CHECKING:
     import torch
@@ -19,10 +19,6 @@ LIGHTNING_BENCH_PREFIX = "model."
 #: effdet anchors: 3 scales x 3 aspect ratios per location.
 ANCHORS_PER_LOCATION = 9
 _CLASS_BIAS_KEY = "class_net.predict.conv_pw.bias"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be read or does not look like an EfficientDet."""
 
 
 @dataclass(frozen=True)
@@ -37,40 +33,13 @@ class CheckpointInfo:
     normalization: str | None  # None: the model config's own
 
 
-_ANSI_ESCAPE = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
-#: torch's weights-only unpickler puts the reason after this marker, amid advice on unsafe loading.
-_UNPICKLER_MARKER = "WeightsUnpickler error:"
-
-
-def _reason(exc: BaseException) -> str:
-    """The one useful line of a `torch.load` failure, without terminal escape codes."""
-    text = _ANSI_ESCAPE.sub("", str(exc))
-    _, marker, after = text.partition(_UNPICKLER_MARKER)
-    lines = [line.strip() for line in (after if marker else text).splitlines()]
-    reason = next((line for line in lines if line), type(exc).__name__)
-    if marker:
-        # "Unsupported global: GLOBAL x.Y was not an allowed global by default. Please use ...":
-        # the first sentence says what is wrong; the rest is advice on allowlisting it.
-        reason = reason.split(". ")[0].rstrip(".")
-    return reason
-
-
 def _strip(state: dict[str, Any], prefix: str) -> dict[str, Any]:
     return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
 
 
 def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo]:
     """The EfficientDet state dict inside `path` and what kind of file it was."""
-    import torch  # here, so that CheckpointInfo and CheckpointError stay light
-
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # pickle.UnpicklingError, RuntimeError (zip), EOFError, ...
-        raise CheckpointError(f"checkpoint {path} cannot be read: {_reason(exc)}") from None
-    if not isinstance(raw, dict):
-        raise CheckpointError(f"checkpoint {path} holds no state dict")
+    raw = read_weights(path)
     hparams = raw.get("hyper_parameters") or {}
     state: dict[str, Any]
     if "state_dict" in raw and any(k.startswith(LIGHTNING_NET_PREFIX) for k in raw["state_dict"]):

@@ -14,12 +14,9 @@ warnings.filterwarnings("ignore", "`torch.jit.script` is deprecated", FutureWarn
 import effdet  # noqa: E402  (after the filter: effdet scripts functions at import)
 import torch  # noqa: E402
 
+from models.checkpoints import CheckpointError, check_fits  # noqa: E402
 from models.efficientdet import DetectorConfig, check_normalization  # noqa: E402
-from models.efficientdet.checkpoints import (  # noqa: E402
-    CheckpointError,
-    CheckpointInfo,
-    read_checkpoint,
-)
+from models.efficientdet.checkpoints import CheckpointInfo, read_checkpoint  # noqa: E402
 
 #: What the network is handed: float32 NCHW in torch's default (contiguous) memory format.
 #: A permuted HWC array keeps HWC strides, i.e. channels_last, which changes which kernels
@@ -102,17 +99,7 @@ def load_checkpoint(
         )
     config = _resolve_normalization(replace(config, num_classes=info.num_classes), info)
     net = _net(config)
-    own = net.state_dict()
-    missing = [k for k in own if k not in state]
-    unexpected = [k for k in state if k not in own]
-    wrong = [k for k in state if k in own and state[k].shape != own[k].shape]
-    if missing or unexpected or wrong:
-        raise CheckpointError(
-            f"checkpoint {checkpoint} does not fit {config.name}: "
-            f"{len(missing)} missing keys (e.g. {missing[:1]}), "
-            f"{len(unexpected)} unexpected (e.g. {unexpected[:1]}), "
-            f"{len(wrong)} of another shape (e.g. {wrong[:1]})"
-        )
+    check_fits(state, net, checkpoint, config.name)
     net.load_state_dict(state)
     return net, config, info
 
