@@ -72,3 +72,16 @@ def isolated_registry(monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[str, Any
     monkeypatch.setattr(registry, "_FAMILIES", dict(registry._FAMILIES))
     monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
     yield copy
+
+
+@pytest.fixture()
+def tiny_motion_models(isolated_registry: dict[str, Any]) -> None:
+    """`motioncnn-tiny` and `mtr-tiny` (tests/helpers.py) registered, as
+    tests/data/tiny_motion_catalog.toml names them."""
+    from helpers import TINY_MOTIONCNN, TINY_MTR
+    from models.motioncnn import build_motioncnn
+    from models.mtr import build_mtr
+    from models.registry import register_model
+
+    register_model(TINY_MOTIONCNN, build_motioncnn)
+    register_model(TINY_MTR, build_mtr)

@@ -18,9 +18,13 @@ from formats.errors import FormatError
 from formats.header import header
 from formats.metadata import read_metadata, with_metadata
 
-SCHEMA_VERSION = "1.2.0"
-"""1.1.0 added the samples file's `source` column; 1.2.0 the header's `machine` field.
-Readers of 1.x accept every 1.y: the stage table did not change."""
+SCHEMA_VERSION = "1.3.0"
+"""1.1.0 added the samples file's `source` column; 1.2.0 the header's `machine` field; 1.3.0
+`result` rows (bits that travel back per frame, like payload rows), each configuration's
+`result` and each source's `kind` (frames or scenes). Readers of 1.x accept every 1.y: the
+stage table's columns did not change."""
+SIZE_OPS = ("payload", "result")
+"""Rows of these ops hold sizes (bits columns), not times."""
 PROFILE_KIND = "profile"
 SAMPLES_KIND = "profile-samples"
 
@@ -123,7 +127,7 @@ def read_profile(path: str | Path) -> Profile:
     if len(rows) != table.num_rows:
         raise FormatError(f"{path}: duplicate stage_id rows")
     for sid, row in rows.items():
-        columns = BITS_COLUMNS if row["op"] == "payload" else TIME_COLUMNS
+        columns = BITS_COLUMNS if row["op"] in SIZE_OPS else TIME_COLUMNS
         for col in columns:
             value = row[col]
             if value is None or not math.isfinite(value) or value < 0:

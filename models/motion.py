@@ -98,6 +98,13 @@ def _build_mtr(config: MTRConfig, *, checkpoint: str | Path | None = None) -> An
     return build_mtr(config, checkpoint=checkpoint)
 
 
-register_family(ModelFamily(FAMILY, (), lambda _: {}))
+def _check_weights(config: MotionCNNConfig | MTRConfig, path: str) -> Any:
+    """Build the model with the weights (checked key by key): what a profile records."""
+    if isinstance(config, MotionCNNConfig):
+        return _build_motioncnn(config, checkpoint=path).checkpoint
+    return _build_mtr(config, checkpoint=path).checkpoint
+
+
+register_family(ModelFamily(FAMILY, (), lambda _: {}, _check_weights))
 register_model(MotionCNNConfig(), _build_motioncnn)
 register_model(MTRConfig(), _build_mtr)

@@ -38,11 +38,14 @@ class ModelEntry:
 class ModelFamily:
     """What the catalog asks of a model family: the keys a `[models.X]` entry may hold besides
     `architecture`, and `overrides`, which checks them (ValueError with a one-line reason) and
-    returns what `create_model(architecture, **overrides)` takes."""
+    returns what `create_model(architecture, **overrides)` takes. `check_weights(config, path)`
+    reads a weights file and checks it fits the model (a ValueError if not), returning what a
+    profile records (with `path` and `sha256`): run before anything is measured."""
 
     name: str
     keys: tuple[str, ...]
     overrides: Callable[[Mapping[str, Any]], dict[str, Any]]
+    check_weights: Callable[[Any, str], Any] | None = None
 
 
 @dataclass(frozen=True)

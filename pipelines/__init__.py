@@ -2,6 +2,7 @@
 times them) and evaluators (which fold them over labelled frames). Start at `pipeline`."""
 
 from pipelines import detection as detection  # registers the detection task family's steps
+from pipelines import motion as motion  # registers the motion task family's steps
 from pipelines.core import (
     Op,
     Options,

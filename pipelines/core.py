@@ -72,12 +72,14 @@ class Payload:
 @dataclass(frozen=True)
 class Pipeline:
     """The ordered steps of one (service, configuration), its payload (None on the vehicle),
-    and `restore`, which maps the last step's output of a frame back to that frame's
-    coordinates (detections in original-image pixels, say)."""
+    `restore`, which maps the last step's output of a frame back to that frame's coordinates
+    (detections in original-image pixels, say), and `result`, where a family records what
+    travels back (the output of all `after` steps; None: not recorded)."""
 
     steps: tuple[Step, ...]
     payload: Payload | None
     restore: Callable[[Any, tuple[int, ...]], Any] = field(compare=False)
+    result: Payload | None = None
 
     def __post_init__(self) -> None:
         sides = [s.side for s in self.steps]
@@ -158,5 +160,6 @@ def fold(pipe: Pipeline, frame: np.ndarray, ops: Mapping[str, Op]) -> Any:
 
 
 def size_bits(x: Any) -> int:
-    """Bits of a payload on the wire: an array is sent as its bytes, a buffer as itself."""
-    return (int(x.nbytes) if isinstance(x, np.ndarray) else len(x)) * 8
+    """Bits of a payload on the wire: an array (or a record with `nbytes`) is sent as its
+    bytes, a buffer as itself."""
+    return (int(x.nbytes) if hasattr(x, "nbytes") else len(x)) * 8

@@ -16,14 +16,15 @@ import torch
 
 from formats.profile import checkpoint_path, samples_path, write_profile
 from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
-from models.efficientdet.checkpoints import CheckpointError, CheckpointInfo
-from models.efficientdet.detector import load_checkpoint
-from models.tasks import frame_size
-from pipelines.detection import model_config
+from models.checkpoints import CheckpointError
+from models.registry import get_model_config, model_family
+from models.tasks import frame_size, scene_limits
 from profiler.device import DeviceError, DeviceInfo, resolve_device
-from profiler.frames import FrameError, FrameSet, resolve_frames
+from profiler.frames import FrameError, resolve_frames
 from profiler.plan import Plan, build_plan, configuration_record
 from profiler.runner import ProfileRun, ResumeError, RunSettings, run_plan
+from profiler.scenes import SceneError, resolve_scenes
+from profiler.stages import Source
 from profiler.stats import P99_MIN_SAMPLES
 
 
@@ -45,6 +46,9 @@ class ProfileRequest:
     checkpoints: Mapping[str, str]  # model key -> weights file, as given
     builtin_frames: int = 4  # frames per built-in set (used when `frames` is None)
     force: bool = False  # profile as `device` even if this machine is not that class
+    scenes: str | None = None  # scene file or folder for motion services; None: synthetic
+    builtin_scenes: int = 8  # synthetic scenes (used when `scenes` is None)
+    scene_seed: int = 0  # the first synthetic scene's seed
 
     @classmethod
     def from_args(
@@ -66,6 +70,9 @@ class ProfileRequest:
         threads: int | None = None,
         builtin_frames: int = 4,
         force: bool = False,
+        scenes: str | None = None,
+        builtin_scenes: int = 8,
+        scene_seed: int = 0,
     ) -> ProfileRequest:
         for name, value, low in (
             ("--samples", samples, 1),
@@ -73,6 +80,8 @@ class ProfileRequest:
             ("--max-frames", max_frames, 1),
             ("--threads", threads, 1),
             ("--builtin-frames", builtin_frames, 1),
+            ("--builtin-scenes", builtin_scenes, 1),
+            ("--scene-seed", scene_seed, 0),
         ):
             if value is not None and value < low:
                 raise UsageError(f"{name} must be at least {low}, got {value}")
@@ -108,21 +117,52 @@ class ProfileRequest:
             checkpoints=weights,
             builtin_frames=builtin_frames,
             force=force,
+            scenes=scenes,
+            builtin_scenes=builtin_scenes,
+            scene_seed=scene_seed,
         )
 
-    def resolve(self) -> tuple[DeviceInfo, dict[str, FrameSet], Plan]:
-        """The device, the frames of every service (each of the service's size), every
-        checkpoint read and checked against its model, and the plan; UsageError if any is
-        bad. Nothing is measured or written."""
+    def _cameras(self, services: Mapping[str, Service]) -> dict[str, Source]:
+        sizes = {name: frame_size(s.declared) for name, s in services.items()}
+        return dict(
+            resolve_frames(
+                self.frames, sizes, max_frames=self.max_frames, builtin_count=self.builtin_frames
+            )
+        )
+
+    def _scenes(self, services: Mapping[str, Service]) -> dict[str, Source]:
+        limits = {name: scene_limits(s.declared) for name, s in services.items()}
+        return dict(
+            resolve_scenes(
+                self.scenes,
+                limits,
+                count=self.builtin_scenes,
+                seed=self.scene_seed,
+                max_scenes=self.max_frames,
+            )
+        )
+
+    def sources(self) -> dict[str, Source]:
+        """What every selected service is measured on, by its task family's source hook:
+        frame sets for cameras, scene sets for motion."""
+        hooks = {"detection": self._cameras, "motion": self._scenes}
+        by_family: dict[str, dict[str, Service]] = {}
+        for s, _ in self.pairs:
+            by_family.setdefault(s.family, {})[s.name] = s
+        out: dict[str, Source] = {}
+        for family, services in by_family.items():
+            if family not in hooks:
+                raise UsageError(f"task family {family!r} has no profiling source")
+            out.update(hooks[family](services))
+        return out
+
+    def resolve(self) -> tuple[DeviceInfo, dict[str, Source], Plan]:
+        """The device, the frames or scenes of every service (each of the service's size or
+        limits), every checkpoint read and checked against its model, and the plan;
+        UsageError if any is bad. Nothing is measured or written."""
         try:
             device = resolve_device(self.device, force=self.force)
-            services = {s.name: frame_size(s.declared) for s, _ in self.pairs}
-            frame_sets = resolve_frames(
-                self.frames,
-                services,
-                max_frames=self.max_frames,
-                builtin_count=self.builtin_frames,
-            )
+            frame_sets = self.sources()
             plan = build_plan(
                 self.catalog,
                 self.pairs,
@@ -131,16 +171,21 @@ class ProfileRequest:
                 implementation=self.settings.implementation,
                 weights=self.read_checkpoints(),
             )
-        except (DeviceError, FrameError, CheckpointError, ValueError) as exc:
+        except (DeviceError, FrameError, SceneError, CheckpointError, ValueError) as exc:
             raise UsageError(str(exc)) from None
         return device, frame_sets, plan
 
-    def read_checkpoints(self) -> dict[str, CheckpointInfo]:
-        """Read every `--checkpoint` and check it fits its catalog model (architecture, class
-        count, every tensor's shape), as building the model will; CheckpointError if not."""
+    def read_checkpoints(self) -> dict[str, Any]:
+        """Read every `--checkpoint` and check it fits its catalog model (for EfficientDets:
+        architecture, class count; for all: every tensor's name and shape), as building the
+        model will, through the model's family; CheckpointError if not."""
         infos = {}
         for key, path in self.checkpoints.items():
-            _, _, infos[key] = load_checkpoint(model_config(self.catalog.models[key]), path)
+            ref = self.catalog.models[key]
+            check = model_family(ref.family).check_weights
+            if check is None:
+                raise UsageError(f"--checkpoint {key}: family {ref.family} reads no weights")
+            infos[key] = check(get_model_config(ref.architecture, **ref.overrides), path)
         return infos
 
 

@@ -15,6 +15,7 @@ import random
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar, Protocol
 
 import cv2
 import numpy as np
@@ -82,6 +83,7 @@ class FrameSet:
     silently change what the others measure and what ``sha256`` claims.
     """
 
+    kind: ClassVar[str] = "frames"
     name: str
     origin: str
     frames: tuple[Frame, ...]
@@ -131,7 +133,17 @@ class FrameSet:
         return digest.hexdigest()
 
 
-def frames_digest(frame_sets: Iterable[FrameSet]) -> str:
+class Digested(Protocol):
+    """A frame or scene set as its digest sees it."""
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def sha256(self) -> str: ...
+
+
+def frames_digest(frame_sets: Iterable[Digested]) -> str:
     """Digest of all distinct frame sets (by name and content), independent of their order."""
     entries = sorted({f"{fs.name}:{fs.sha256}" for fs in frame_sets})
     return hashlib.sha256("\n".join(entries).encode()).hexdigest()

@@ -14,10 +14,16 @@ from typing import Any
 
 from models.catalog import Catalog, Configuration, Service
 from pipelines import Options, Pipeline, StageSpec, Step, pipeline
-from profiler.frames import FrameSet
+from profiler.stages import Source
 
 ROLES = ("vehicle", "cloud", "all")
-_OP_ORDER = {"preprocess": 0, "encode": 1, "decode": 2, "infer": 3}
+_OP_ORDER = {
+    **dict.fromkeys(("preprocess", "rasterize"), 0),
+    **dict.fromkeys(("encode", "serialize"), 1),
+    **dict.fromkeys(("decode", "deserialize"), 2),
+    "mtr_inputs": 3,
+    "infer": 4,
+}
 
 Inputs = tuple[tuple[str, tuple[Step, ...]], ...]
 """Per frame source a stage (or payload) runs on: the steps that make its input from a frame."""
@@ -42,10 +48,16 @@ class Chain:
         payload = self.pipeline.payload
         return payload.spec.id if payload is not None else None
 
+    @property
+    def result(self) -> str | None:
+        result = self.pipeline.result
+        return result.spec.id if result is not None else None
+
     def to_dict(self) -> dict[str, object]:
         return {
             **configuration_record(self.service, self.config),
             "payload": self.payload,
+            "result": self.result,
             "stages": [{"stage_id": s, "side": side} for s, side in self.stages],
         }
 
@@ -72,6 +84,7 @@ class Plan:
     inputs: Mapping[str, Inputs]  # per stage or payload: what makes its input, per source
     measured: tuple[str, ...]  # stage ids to time in this role, in run order
     payloads: tuple[str, ...]
+    results: tuple[str, ...]  # what travels back, sized where the role measures the cloud
     role: str
     weights: Mapping[str, Any]  # model key -> checkpoint read for it
 
@@ -101,7 +114,7 @@ def _shortest(prefixes: dict[str, tuple[Step, ...]], source: str, prefix: tuple[
 def build_plan(
     catalog: Catalog,
     pairs: Sequence[tuple[Service, Configuration]],
-    frame_sets: Mapping[str, FrameSet],
+    frame_sets: Mapping[str, Source],
     role: str,
     *,
     implementation: str = "cv2",
@@ -129,15 +142,18 @@ def build_plan(
             add(step.spec)
             steps.setdefault(step.spec.id, step)
             _shortest(inputs.setdefault(step.spec.id, {}), source, pipe.steps[:k])
-        if pipe.payload is not None:
-            add(pipe.payload.spec)
-            prefix = pipe.steps[: pipe.payload.after]
-            _shortest(inputs.setdefault(pipe.payload.spec.id, {}), source, prefix)
+        for sent in (pipe.payload, pipe.result):
+            if sent is not None:
+                add(sent.spec)
+                _shortest(inputs.setdefault(sent.spec.id, {}), source, pipe.steps[: sent.after])
 
     sides = _sides(role)
     timed = {s for ch in chains for s, side in ch.stages if side in sides}
     measured = tuple(sorted(timed, key=lambda s: (_OP_ORDER.get(specs[s].op, 9), s)))
     payloads = tuple(sorted({ch.payload for ch in chains if ch.payload is not None}))
+    results = tuple(
+        sorted({ch.result for ch in chains if ch.result is not None and "cloud" in sides})
+    )
     used = {ch.config.model for ch in chains}
     return Plan(
         chains=tuple(chains),
@@ -146,6 +162,7 @@ def build_plan(
         inputs={sid: tuple(per.items()) for sid, per in inputs.items()},
         measured=measured,
         payloads=payloads,
+        results=results,
         role=role,
         weights={k: v for k, v in options.weights.items() if k in used},
     )

@@ -30,10 +30,10 @@ from models.catalog import Catalog
 from models.efficientdet.detector import INPUT_DTYPE, INPUT_MEMORY_FORMAT
 from pipelines import Op, StageSpec, size_bits
 from profiler.device import DeviceInfo, environment
-from profiler.frames import FrameSet, frames_digest
+from profiler.frames import frames_digest
 from profiler.harness import TIMER, Measurement, Stage, measure
 from profiler.plan import Plan
-from profiler.stages import StepStage, Workspace
+from profiler.stages import Source, StepStage, Workspace
 from profiler.stats import NOISY_IQR_RATIO, P99_MIN_SAMPLES, PERCENTILE_METHOD, summarize
 
 P99_UPPER_CONFIDENCE = 0.95
@@ -60,7 +60,7 @@ class ProfileRun:
     meta: dict[str, Any]
 
 
-def _source_frames(plan: Plan, frame_sets: Mapping[str, FrameSet]) -> dict[str, FrameSet]:
+def _source_frames(plan: Plan, frame_sets: Mapping[str, Source]) -> dict[str, Source]:
     return {fs.name: fs for fs in frame_sets.values() if fs.name in {c.source for c in plan.chains}}
 
 
@@ -201,7 +201,8 @@ def _stage_row(spec: StageSpec, m: Measurement, device: str) -> dict[str, Any]:
 
 
 def _payload(pid: str, plan: Plan, ws: Workspace) -> tuple[dict[str, Any], list[int]]:
-    """Bits that cross the network per frame: the vehicle steps' output."""
+    """Bits that cross the network per frame: the vehicle steps' output (a payload), or all
+    steps' (a result, travelling back)."""
     ((source, prefix),) = plan.inputs[pid]
     n = ws.sources[source].n_frames
     bits = [size_bits(ws.output(source, i, prefix)) for i in range(n)]
@@ -225,7 +226,7 @@ def _payload(pid: str, plan: Plan, ws: Workspace) -> tuple[dict[str, Any], list[
 
 
 def _preprocess_meta(
-    plan: Plan, sources: Mapping[str, FrameSet], implementation: str
+    plan: Plan, sources: Mapping[str, Source], implementation: str
 ) -> dict[str, Any]:
     """The implementation and, per stage that describes itself (preprocessing: the library
     filter it applies), what it says for its source's frames."""
@@ -296,10 +297,11 @@ def _measure_all(
 
 
 def _payloads(plan: Plan, ws: Workspace) -> tuple[list[dict[str, Any]], pa.Table]:
-    """Payload rows and their per-frame sizes; untimed, so computed for every role."""
+    """Payload rows and their per-frame sizes; untimed, so computed for every role (results
+    where the role measures the cloud side)."""
     rows = []
     cols: dict[str, list[Any]] = {name: [] for name in SAMPLE_SCHEMA.names}
-    for pid in plan.payloads:
+    for pid in (*plan.payloads, *plan.results):
         row, bits = _payload(pid, plan, ws)
         rows.append(row)
         n = len(bits)
@@ -340,12 +342,13 @@ def _harness_meta(settings: RunSettings, device: DeviceInfo) -> dict[str, Any]:
     }
 
 
-def _frames_meta(plan: Plan, sources: Mapping[str, FrameSet], digest: str) -> dict[str, Any]:
+def _frames_meta(plan: Plan, sources: Mapping[str, Source], digest: str) -> dict[str, Any]:
     return {
         "sha256": digest,
         "sources": [
             {
                 "name": fs.name,
+                "kind": fs.kind,
                 "origin": fs.origin,
                 "services": sorted({c.service.name for c in plan.chains if c.source == name}),
                 "n_frames": fs.n_frames,
@@ -361,7 +364,7 @@ def _frames_meta(plan: Plan, sources: Mapping[str, FrameSet], digest: str) -> di
 def run_plan(
     plan: Plan,
     catalog: Catalog,
-    frame_sets: Mapping[str, FrameSet],
+    frame_sets: Mapping[str, Source],
     device: DeviceInfo,
     settings: RunSettings,
     *,

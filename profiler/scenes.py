@@ -11,9 +11,13 @@ authors' 146.2 kbit (P99 of their WOMD scenes). 128 is the Waymo motion data's m
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pyarrow as pa
@@ -39,6 +43,7 @@ from models.motion_payload import (
     Y,
     road_map_from_polylines,
 )
+from pipelines.motion import MotionFrame, motion_frame
 
 
 class SceneError(ValueError):
@@ -365,3 +370,118 @@ def _road_map(where: str, rows: dict[str, np.ndarray]) -> RoadMap:
         starts=np.append(starts, len(poly)).astype(np.int64),
         types=types.astype(np.int8),
     )
+
+
+# --- scene sets: what turbo-profile measures motion on ------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class SceneSet:
+    """Scenes measured together, as the motion steps take them (`pipelines.motion.MotionFrame`,
+    the map already stored the cloud's way): the motion counterpart of a `FrameSet`, with the
+    same attributes a profile records (name, origin, n_frames, sha256)."""
+
+    kind: ClassVar[str] = "scenes"
+    name: str
+    origin: str
+    frames: tuple[MotionFrame, ...]
+    files: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        if not self.frames:
+            raise SceneError(f"scene set {self.name!r} has no scenes: {self.origin}")
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames)
+
+    @property
+    def width(self) -> None:
+        return None
+
+    @property
+    def height(self) -> None:
+        return None
+
+    @functools.cached_property
+    def sha256(self) -> str:
+        """Digest of every scene's tracks, map, agent types and centre agents, in order."""
+        digest = hashlib.sha256()
+        for f in self.frames:
+            for part in (f.tracks, f.road_map.points, f.road_map.starts, f.road_map.types,
+                         f.agent_types, f.centre_agents):  # fmt: skip
+                digest.update(f"{part.dtype}{part.shape};".encode())
+                digest.update(np.ascontiguousarray(part).data)
+        return digest.hexdigest()
+
+
+def _frame(scene: Scene, centres: int) -> MotionFrame:
+    """A scene as the motion steps take it, predicting at most `centres` of its centre agents."""
+    return motion_frame(
+        scene.tracks, scene.road_map, scene.agent_types, scene.centre_agents[:centres]
+    )
+
+
+def synthetic_scenes(name: str, count: int, seed: int, max_agents: int, centres: int) -> SceneSet:
+    """`count` generated scenes, seeds `seed`, `seed + 1`, ...: deterministic."""
+    if count < 1:
+        raise SceneError(f"synthetic scene count must be at least 1, got {count}")
+    config = SceneConfig(max_agents=max_agents, centre_agents=centres)
+    seeds = range(seed, seed + count)
+    return SceneSet(
+        name=name,
+        origin=(
+            f"synthetic: seeds {seed}..{seed + count - 1}, agents N({config.agents_mean:g}, "
+            f"{config.agents_sd:g}) rounded and clipped to 1..{max_agents}"
+        ),
+        frames=tuple(_frame(generate_scene(s, config), centres) for s in seeds),
+        files=tuple(f"{name}/seed{s}" for s in seeds),
+    )
+
+
+def scene_files(path: str | Path) -> list[Path]:
+    """A scene file, or the `.parquet` files of a folder (sorted)."""
+    p = Path(path)
+    if p.is_dir():
+        files = sorted(f for f in p.iterdir() if f.suffix.lower() == ".parquet" and f.is_file())
+        if not files:
+            raise SceneError(f"scene folder {p} holds no .parquet files")
+        return files
+    if not p.is_file():
+        raise SceneError(f"scene path {p} does not exist")
+    return [p]
+
+
+def load_scenes(
+    name: str, path: str | Path, max_agents: int, centres: int, max_scenes: int | None = None
+) -> SceneSet:
+    """The scene files at `path` (one file or a folder of them); SceneError on any bad one."""
+    files = scene_files(path)[:max_scenes]
+    return SceneSet(
+        name=name,
+        origin=str(path),
+        frames=tuple(_frame(load_scene(f, max_agents), centres) for f in files),
+        files=tuple(str(f) for f in files),
+    )
+
+
+def resolve_scenes(
+    path: str | Path | None,
+    services: Mapping[str, tuple[int, int]],
+    *,
+    count: int = 8,
+    seed: int = 0,
+    max_scenes: int | None = None,
+) -> dict[str, SceneSet]:
+    """Service -> SceneSet for motion services (name -> (most agents, most centre agents)):
+    synthetic scenes by default, else the scene files at `path`. Services with equal limits
+    share one set (named `scenes`, or `scenes-a<agents>-c<centres>` when limits differ)."""
+    limits = sorted(set(services.values()))
+    sets = {}
+    for agents, centres in limits:
+        name = "scenes" if len(limits) == 1 else f"scenes-a{agents}-c{centres}"
+        if path is None:
+            sets[agents, centres] = synthetic_scenes(name, count, seed, agents, centres)
+        else:
+            sets[agents, centres] = load_scenes(name, path, agents, centres, max_scenes)
+    return {service: sets[limit] for service, limit in services.items()}

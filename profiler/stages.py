@@ -11,21 +11,26 @@ import numpy as np
 import numpy.typing as npt
 
 from pipelines import Op, Step, make_ops, run_steps
+from pipelines.motion import MotionFrame
 from profiler.frames import FrameSet
+from profiler.scenes import SceneSet
+
+Source = FrameSet | SceneSet
+"""What a service is measured on, per its task family: camera frames or motion scenes."""
 
 
 class Workspace:
     """A memoised "run the prefix" executor: the untimed input of a step for frame i is the
     output of the steps before it, computed once per (source, frame, prefix) and cached, so
-    preparing a stage never counts against its time. Host steps only (the prefix of a model
-    step never holds a model step)."""
+    preparing a stage never counts against its time. The prefix of a timed step holds host
+    steps only; a result (what travels back) runs a whole chain, its model on the CPU."""
 
-    def __init__(self, sources: Mapping[str, FrameSet]) -> None:
+    def __init__(self, sources: Mapping[str, Source]) -> None:
         self.sources = dict(sources)
         self._ops: dict[str, Op] = {}
         self._cache: dict[tuple[str, int, tuple[str, ...]], Any] = {}
 
-    def frame(self, source: str, i: int) -> npt.NDArray[np.uint8]:
+    def frame(self, source: str, i: int) -> npt.NDArray[np.uint8] | MotionFrame:
         return self.sources[source].frames[i]
 
     def output(self, source: str, i: int, steps: Sequence[Step]) -> Any:

@@ -17,6 +17,29 @@ from curves.cli import main
 from curves.frontier import check_curves
 from curves.utility import ServiceCurve, budget_limit, utility_threshold
 from formats.tables import AccuracyRow, ConfigRow
+from models.motion import MotionCNNConfig, MTRConfig
+
+#: A small MTR of the same structure, for tests that run many forwards.
+TINY_MTR = MTRConfig(
+    name="mtr-tiny",
+    map_polylines=48,
+    d_model=32,
+    heads=2,
+    neighbours=4,
+    agent_mlp_channels=16,
+    map_mlp_channels=8,
+    decoder_d_model=32,
+    decoder_map_d_model=16,
+    encoder_layers=2,
+    decoder_layers=2,
+    queries=16,
+    base_map_polylines=12,
+    waypoint_map_polylines=6,
+)
+#: A small MotionCNN: a ResNet-10 on 64 x 64 rasters (same channels and outputs).
+TINY_MOTIONCNN = MotionCNNConfig(
+    name="motioncnn-tiny", backbone="resnet10t", raster_size=64, agent_px=(32, 32)
+)
 
 ReferenceTables = tuple[tuple[ConfigRow, ...], tuple[AccuracyRow, ...]]
 """The `reference_tables` fixture (conftest.py at the repository root)."""

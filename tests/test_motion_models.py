@@ -17,25 +17,7 @@ from models.motion_payload import HISTORY_STEPS, TRACK_ATTRIBUTES, road_map_from
 from models.registry import get_model_config
 from profiler.scenes import generate_scene
 
-#: A small MTR of the same structure, for tests that run many forwards.
-TINY = replace(
-    mtr.MTRConfig(),
-    name="mtr-tiny",
-    map_polylines=48,
-    d_model=32,
-    heads=2,
-    neighbours=4,
-    agent_mlp_channels=16,
-    map_mlp_channels=8,
-    decoder_d_model=32,
-    decoder_map_d_model=16,
-    encoder_layers=2,
-    decoder_layers=2,
-    queries=16,
-    base_map_polylines=12,
-    waypoint_map_polylines=6,
-)
-
+from helpers import TINY_MTR as TINY
 
 def n_params(net: torch.nn.Module) -> int:
     return sum(p.numel() for p in net.parameters())

@@ -93,7 +93,13 @@ def _build(config: DetectorConfig, *, checkpoint: str | None = None) -> Any:
     return build_detector(config, checkpoint=checkpoint)
 
 
+def _check_weights(config: DetectorConfig, path: str) -> Any:
+    from models.efficientdet.detector import load_checkpoint
+
+    return load_checkpoint(config, path)[2]
+
+
 CATALOG_KEYS = ("input_size", "normalization", "num_classes")
-register_family(ModelFamily(FAMILY, CATALOG_KEYS, catalog_overrides))
+register_family(ModelFamily(FAMILY, CATALOG_KEYS, catalog_overrides, _check_weights))
 for _name, _size in INPUT_SIZES.items():
     register_model(DetectorConfig(name=_name, input_size=_size), _build)
