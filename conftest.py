@@ -79,6 +79,7 @@ def tiny_motion_models(isolated_registry: dict[str, Any]) -> None:
     """`motioncnn-tiny` and `mtr-tiny` (tests/helpers.py) registered, as
     tests/data/tiny_motion_catalog.toml names them."""
     from helpers import TINY_MOTIONCNN, TINY_MTR
+
     from models.motioncnn import build_motioncnn
     from models.mtr import build_mtr
     from models.registry import register_model

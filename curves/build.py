@@ -161,6 +161,7 @@ def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> d
     settings, resolution = compilation.settings, compilation.resolution
     return {
         "statistic": settings.statistic,
+        "charge_download": settings.charge_download,
         "slo_ms": dict(settings.slo_ms),
         "rtt_ms": list(settings.rtt_ms),
         "services": [

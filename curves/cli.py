@@ -87,6 +87,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         weights=parse_weights(args.weight),
         statistic=args.statistic,
         strict=args.strict,
+        charge_download=args.charge_download,
     )
     result = build(
         args.output,
@@ -232,6 +233,12 @@ def _add_build(sub: Any) -> None:
         "--strict",
         action="store_true",
         help="refuse configurations without an accuracy or with missing stages",
+    )
+    p.add_argument(
+        "--charge-download",
+        action="store_true",
+        help="count the result's download (output_bits) with the upload in each critical "
+        "bandwidth (default: upload only, as the paper); recorded in the manifest",
     )
     p.add_argument("-o", "--output", type=Path, required=True, metavar="BUNDLE")
     p.set_defaults(func=cmd_build)

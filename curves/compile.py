@@ -42,6 +42,9 @@ class Settings:
     weights: Mapping[str, AffineWeight] = field(default_factory=dict)
     statistic: str = "p99"
     strict: bool = False
+    #: Charge the result's download (`output_bits`) with the upload in the critical bandwidth:
+    #: b_c = (S_up + S_down) / slack. Off by default, as the paper counts the upload only.
+    charge_download: bool = False
 
     def __post_init__(self) -> None:
         for task, slo in self.slo_ms.items():
@@ -243,10 +246,16 @@ def resolve(
     return Resolution(tuple(specs), tuple(configurations), tuple(excluded), tuple(warnings))
 
 
-def _candidate(c: ServiceConfig, spec: ServiceSpec) -> Candidate:
+def transfer_bits(row: ConfigRow, charge_download: bool) -> float:
+    """The bits a configuration's critical bandwidth carries: the upload, plus the result's
+    download where it is charged and known."""
+    return row.size_bits + (row.output_bits or 0.0 if charge_download else 0.0)
+
+
+def _candidate(c: ServiceConfig, spec: ServiceSpec, charge_download: bool = False) -> Candidate:
     return Candidate(
         config=c.row.config,
-        size_bits=c.row.size_bits,
+        size_bits=transfer_bits(c.row, charge_download),
         t_exec_s=c.row.t_exec_ms / 1e3,
         accuracy=c.accuracy,
         utility=spec.weight(c.accuracy),
@@ -254,16 +263,28 @@ def _candidate(c: ServiceConfig, spec: ServiceSpec) -> Candidate:
     )
 
 
-def service_candidates(resolution: Resolution, spec: ServiceSpec) -> tuple[Candidate, ...]:
-    """A service's resolved configurations as the curve math's candidates (utility = f_s)."""
-    return tuple(_candidate(c, spec) for c in resolution.configurations if c.service == spec.name)
+def service_candidates(
+    resolution: Resolution, spec: ServiceSpec, charge_download: bool = False
+) -> tuple[Candidate, ...]:
+    """A service's resolved configurations as the curve math's candidates (utility = f_s),
+    their sizes with the download where `charge_download`."""
+    return tuple(
+        _candidate(c, spec, charge_download)
+        for c in resolution.configurations
+        if c.service == spec.name
+    )
 
 
 def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:
     """Service staircases per RTT (vectorised over the grid), then the frontier per RTT."""
     rtts_s = np.asarray(settings.rtt_ms) / 1e3
     per_service = [
-        service_curves(spec.name, service_candidates(resolution, spec), rtts_s, spec.slo_ms / 1e3)
+        service_curves(
+            spec.name,
+            service_candidates(resolution, spec, settings.charge_download),
+            rtts_s,
+            spec.slo_ms / 1e3,
+        )
         for spec in resolution.services
     ]
     curves = tuple(zip(*per_service, strict=True))

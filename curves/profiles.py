@@ -4,7 +4,8 @@ t_exec of a configuration is the sum, over its stages, of each stage's statistic
 default): vehicle-side stages from the vehicle profile, cloud-side from the cloud profile.
 A sum of per-stage P99s equals the P99 of the end-to-end time when stage latencies move
 together and is above it when they are independent with ordinary tails: conservative, though
-not a bound for every distribution (docs/bundle-format.md). S is the payload's P99 in bits.
+not a bound for every distribution (docs/bundle-format.md). S is the payload's P99 in bits;
+`output_bits` the P99 of what travels back, where the profile records a result (motion).
 """
 
 from __future__ import annotations
@@ -76,8 +77,11 @@ def _side_profiles(vehicle: Profile | None, cloud: Profile | None) -> dict[str, 
     }
 
 
-def _payload(profile: Profile, entry: Mapping[str, Any]) -> Mapping[str, Any] | None:
-    payload_id = entry.get("payload")
+def _payload(
+    profile: Profile, entry: Mapping[str, Any], key: str = "payload"
+) -> Mapping[str, Any] | None:
+    """The size row an entry names under `key` (its payload, or its result)."""
+    payload_id = entry.get(key)
     return profile.stages.get(payload_id) if payload_id is not None else None
 
 
@@ -150,6 +154,13 @@ def config_rows_from_profiles(
         if absent:
             missing.append(Incomplete(service, config, tuple(absent)))
             continue
+        # what travels back is sized where the cloud side is measured
+        cloud_entry = entries["cloud"]
+        result = (
+            _payload(sides["cloud"], cloud_entry, "result")
+            if sides["cloud"] is not None and cloud_entry is not None
+            else None
+        )
         rows.append(
             ConfigRow(
                 service=service,
@@ -164,6 +175,7 @@ def config_rows_from_profiles(
                 t_exec_ms=times["vehicle"] + times["cloud"],
                 t_vehicle_ms=times["vehicle"],
                 t_cloud_ms=times["cloud"],
+                output_bits=float(result["bits_p99"]) if result else None,
                 statistic=statistic,
                 source=f"profiles: sum of per-stage {column}; payload bits_p99",
             )

@@ -65,12 +65,12 @@ def bundle_services(bundle: Bundle) -> tuple[Service, ...]:
     f_s from the manifest (utility = f_s(accuracy)), i.e. what the bundle's curves were
     compiled from: at a grid RTT, `service_curve` of these gives the bundle's own curves.
     """
-    _, resolution = bundle.resolution()
+    settings, resolution = bundle.resolution()
     return tuple(
         Service(
             spec.name,
             spec.slo_ms / 1e3,
-            service_candidates(resolution, spec),
+            service_candidates(resolution, spec, settings.charge_download),
             tuple(c.row.model for c in resolution.configurations if c.service == spec.name),
         )
         for spec in resolution.services

@@ -38,6 +38,7 @@ def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec,
         rtt_ms=tuple(float(r) for r in manifest["rtt_ms"]),
         weights={s.name: s.weight for s in specs},
         statistic=str(manifest["statistic"]),
+        charge_download=bool(manifest.get("charge_download", False)),
     )
     return settings, specs
 

@@ -133,3 +133,12 @@ def create_model(name: str, *, checkpoint: str | None = None, **overrides: Any) 
     """Build a variant by name; `checkpoint` loads weights, otherwise weights are random."""
     config = get_model_config(name, **overrides)
     return _REGISTRY[name].builder(config, checkpoint=checkpoint)
+
+
+def count_parameters(name: str) -> int:
+    """A variant's parameter count, built on torch's meta device (no memory, no weights)."""
+    import torch
+
+    with torch.device("meta"):
+        model = create_model(name)
+    return sum(p.numel() for p in model.parameters())

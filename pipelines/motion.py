@@ -222,11 +222,11 @@ def motion_pipeline(
     centres = int(service.declared["centre_agents"])
     if config.side == "vehicle":
         raster = _spec("rasterize", model.key, source, raster_size=cfg.raster_size)
-        steps = (
+        on_vehicle = (
             Step(raster, "vehicle", _rasterize(cfg)),
             Step(infer, "vehicle", _motioncnn(model, info), accelerated=True),
         )
-        return Pipeline(steps, None, _restore)
+        return Pipeline(on_vehicle, None, _restore)
     codec = catalog.codecs[str(config.codec)]
     encoding = ENCODING[codec.format]
     tracks = dict(codec=codec.key, encoding=encoding)

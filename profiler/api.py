@@ -5,6 +5,7 @@ Everything a request can get wrong is checked before anything is measured or wri
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -17,7 +18,7 @@ import torch
 from formats.profile import checkpoint_path, samples_path, write_profile
 from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
 from models.checkpoints import CheckpointError
-from models.registry import get_model_config, model_family
+from models.registry import count_parameters, get_model_config, list_models, model_family
 from models.tasks import frame_size, scene_limits
 from profiler.device import DeviceError, DeviceInfo, resolve_device
 from profiler.frames import FrameError, resolve_frames
@@ -207,6 +208,20 @@ def _check_out(target: Path) -> None:
 
 def list_configurations(request: ProfileRequest) -> list[dict[str, Any]]:
     return [configuration_record(s, c) for s, c in request.pairs]
+
+
+def list_model_records() -> list[dict[str, Any]]:
+    """Every registered model: its name, family and parameter count (built on the meta
+    device, so no weights are made)."""
+    logging.getLogger("timm").setLevel(logging.ERROR)  # deprecation notes of some variants
+    return [
+        {
+            "name": name,
+            "family": get_model_config(name).family,
+            "parameters": count_parameters(name),
+        }
+        for name in list_models()
+    ]
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ from profiler.api import (
     UsageError,
     format_summary,
     list_configurations,
+    list_model_records,
     profile,
     summary,
 )
@@ -24,8 +25,9 @@ EXIT_USAGE = 2
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="turbo-profile",
-        description="Measure preprocessing, PNG/JPEG encode/decode and inference of every "
-        "configuration on this device, sharing stages, and write a Parquet profile.",
+        description="Measure the stages of every configuration on this device (cameras: "
+        "preprocessing, PNG/JPEG encode/decode, inference; motion: rasterizing, track "
+        "(de)serialization, MTR inputs, inference), sharing stages, and write a Parquet profile.",
     )
     p.add_argument(
         "--device",
@@ -59,6 +61,22 @@ def _parser() -> argparse.ArgumentParser:
         help="frames per built-in sample set, when no --frames are given (default 4; a payload "
         "P99 claim needs 459)",
     )
+    p.add_argument(
+        "--scenes",
+        metavar="FILE.parquet|DIR",
+        help="motion scenes: a scene file or a folder of them (docs/scene-format.md); default: "
+        "synthetic scenes",
+    )
+    p.add_argument(
+        "--builtin-scenes",
+        type=int,
+        default=8,
+        metavar="N",
+        help="synthetic scenes per motion service, when no --scenes are given (default 8)",
+    )
+    p.add_argument(
+        "--scene-seed", type=int, default=0, help="seed of the first synthetic scene (default 0)"
+    )
     p.add_argument("--samples", type=int, default=500, help="timed runs per stage (default 500)")
     p.add_argument("--warmup", type=int, default=10, help="untimed runs before (default 10)")
     p.add_argument("--budget", type=float, metavar="SECONDS", help="stop cleanly after this long")
@@ -73,6 +91,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--preprocess", default="cv2", choices=["cv2", "pil"], help="implementation")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
     p.add_argument("--list-configs", action="store_true", help="list configurations and exit")
+    p.add_argument(
+        "--list-models",
+        action="store_true",
+        help="list every registered model with its family and parameter count, and exit",
+    )
     p.add_argument("--json", action="store_true", help="print the summary (or list) as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -95,6 +118,14 @@ def _os_error(exc: OSError) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.list_models:
+        models = list_model_records()
+        if args.json:
+            print(json.dumps(models, indent=2))
+        else:
+            for m in models:
+                print(f"{m['name']:<24} {m['family']:<13} {m['parameters']:>12,}")
+        return 0
     try:
         request = ProfileRequest.from_args(
             device=args.device,
@@ -113,6 +144,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             threads=args.threads,
             builtin_frames=args.builtin_frames,
             force=args.force,
+            scenes=args.scenes,
+            builtin_scenes=args.builtin_scenes,
+            scene_seed=args.scene_seed,
         )
         if args.list_configs:
             rows = list_configurations(request)

@@ -4,12 +4,12 @@ brute-force reference, batch independence, NMS, input layout) and their checkpoi
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import TINY_MTR as TINY
 
 from models import motioncnn, mtr
 from models.checkpoints import CheckpointError
@@ -17,7 +17,6 @@ from models.motion_payload import HISTORY_STEPS, TRACK_ATTRIBUTES, road_map_from
 from models.registry import get_model_config
 from profiler.scenes import generate_scene
 
-from helpers import TINY_MTR as TINY
 
 def n_params(net: torch.nn.Module) -> int:
     return sum(p.numel() for p in net.parameters())

@@ -4,6 +4,7 @@ uint8 image batch becomes detections; inference stages only adapt it (device cop
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -41,6 +42,10 @@ class Detector:
         shape = (1, 3, 1, 1)
         self.mean = torch.tensor([255 * m for m in self.config.mean]).view(shape)
         self.std = torch.tensor([255 * s for s in self.config.norm_std]).view(shape)
+
+    def parameters(self) -> Iterator[torch.nn.Parameter]:
+        """The network's parameters (the bench holds no others)."""
+        return self.bench.parameters()
 
     def to(self, device: torch.device) -> Detector:
         """Move the bench and the normalisation to `device` (in place)."""
