@@ -74,6 +74,7 @@ class ProfileRequest:
         scenes: str | None = None,
         builtin_scenes: int = 8,
         scene_seed: int = 0,
+        task_samples: Sequence[str] = (),
     ) -> ProfileRequest:
         for name, value, low in (
             ("--samples", samples, 1),
@@ -88,6 +89,12 @@ class ProfileRequest:
                 raise UsageError(f"{name} must be at least {low}, got {value}")
         if budget_s is not None and not (math.isfinite(budget_s) and budget_s > 0):
             raise UsageError(f"--budget must be a finite number of seconds > 0, got {budget_s}")
+        overrides = []
+        for item in task_samples:
+            task, sep, count = item.partition("=")
+            if not sep or not count.isdigit() or int(count) < 1:
+                raise UsageError(f"--task-samples {item!r}: expected TASK_FAMILY=N with N >= 1")
+            overrides.append((task, int(count)))
         try:
             cat = load_catalog(catalog)
             pairs = tuple(cat.select(services, configs))
@@ -113,7 +120,7 @@ class ProfileRequest:
             pairs=pairs,
             frames=tuple(frames) if frames else None,
             max_frames=max_frames,
-            settings=RunSettings(samples, warmup, budget_s, preprocess),
+            settings=RunSettings(samples, warmup, budget_s, preprocess, tuple(overrides)),
             threads=threads,
             checkpoints=weights,
             builtin_frames=builtin_frames,
@@ -255,9 +262,10 @@ def profile(
     device, frame_sets, plan = request.resolve()
     if device.class_warning is not None:
         log(f"warning: {device.class_warning}")
-    if request.settings.samples < P99_MIN_SAMPLES:
+    fewest = min(request.settings.stage_samples(plan).values(), default=P99_MIN_SAMPLES)
+    if fewest < P99_MIN_SAMPLES:
         log(
-            f"warning: {request.settings.samples} samples per stage are fewer than "
+            f"warning: {fewest} samples per stage are fewer than "
             f"the {P99_MIN_SAMPLES} a P99 claim needs (MLPerf early stopping, 99% confidence)"
         )
     threads = torch.get_num_threads()

@@ -78,6 +78,14 @@ def _parser() -> argparse.ArgumentParser:
         "--scene-seed", type=int, default=0, help="seed of the first synthetic scene (default 0)"
     )
     p.add_argument("--samples", type=int, default=500, help="timed runs per stage (default 500)")
+    p.add_argument(
+        "--task-samples",
+        action="append",
+        default=[],
+        metavar="FAMILY=N",
+        help="timed runs per stage of one task family's services instead (repeat), e.g. "
+        "motion=5 where a model takes seconds a run",
+    )
     p.add_argument("--warmup", type=int, default=10, help="untimed runs before (default 10)")
     p.add_argument("--budget", type=float, metavar="SECONDS", help="stop cleanly after this long")
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
@@ -147,6 +155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             scenes=args.scenes,
             builtin_scenes=args.builtin_scenes,
             scene_seed=args.scene_seed,
+            task_samples=args.task_samples,
         )
         if args.list_configs:
             rows = list_configurations(request)

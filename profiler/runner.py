@@ -49,6 +49,18 @@ class RunSettings:
     warmup: int
     budget_s: float | None = None
     implementation: str = "cv2"
+    #: (task family, samples) overrides: a motion model on a CPU may take seconds a run.
+    task_samples: tuple[tuple[str, int], ...] = ()
+
+    def stage_samples(self, plan: Plan) -> dict[str, int]:
+        """Timed samples per measured stage: its task family's override, else `samples`."""
+        override = dict(self.task_samples)
+        per: dict[str, int] = {}
+        for ch in plan.chains:
+            n = override.get(ch.service.family, self.samples)
+            for sid, _ in ch.stages:
+                per[sid] = max(per.get(sid, 0), n)
+        return {sid: per[sid] for sid in plan.measured}
 
 
 @dataclass(frozen=True)
@@ -89,6 +101,7 @@ def _fingerprint(plan: Plan, settings: RunSettings, device: DeviceInfo, frames_s
         {
             "measured": [plan.specs[s].params_json + s for s in plan.measured],
             "samples": settings.samples,
+            "task_samples": settings.task_samples,
             "warmup": settings.warmup,
             "device": device.to_dict(),
             "frames": frames_sha,
@@ -136,7 +149,7 @@ def _measurements_table(done: list[_Done]) -> pa.Table:
     return pa.table(cols, schema=SAMPLE_SCHEMA)
 
 
-def _read_checkpoint(path: Path, fingerprint: str) -> _RunState:
+def _read_checkpoint(path: Path, fingerprint: str, samples: Mapping[str, int]) -> _RunState:
     meta = read_metadata(path, required=False)
     if meta.get("fingerprint") != fingerprint:
         raise ResumeError(
@@ -151,7 +164,7 @@ def _read_checkpoint(path: Path, fingerprint: str) -> _RunState:
                 g["time_ns"].to_numpy(np.int64),
                 g["frame"].to_numpy(np.int64),
                 int(meta["warmup"]),
-                int(meta["samples"]),
+                samples.get(str(sid), int(meta["samples"])),
             ),
             g["source"].to_numpy(object),
         )
@@ -262,8 +275,9 @@ def _measure_all(
     """Measure the stages not yet done, one at a time, saving progress after each."""
     sync = device.sync()
     todo = [s for s in plan.measured if s not in state.done]
+    samples = settings.stage_samples(plan)
     save(state)  # a run stopped before its first stage can still be resumed
-    with _progress(len(todo) * settings.samples, progress) as bar:
+    with _progress(sum(samples[s] for s in todo), progress) as bar:
         for sid in todo:
             if deadline is not None and time.perf_counter_ns() > deadline:
                 state.stopped = "budget"
@@ -277,7 +291,7 @@ def _measure_all(
                 sid,
                 stage,
                 range(len(labels)),
-                samples=settings.samples,
+                samples=samples[sid],
                 warmup=settings.warmup,
                 sync=sync,
                 deadline_ns=deadline,
@@ -331,6 +345,7 @@ def _harness_meta(settings: RunSettings, device: DeviceInfo) -> dict[str, Any]:
     return {
         "timer": TIMER,
         "samples": settings.samples,
+        "task_samples": dict(settings.task_samples),
         "warmup": settings.warmup,
         "gc_disabled": True,
         "percentile_method": PERCENTILE_METHOD,
@@ -382,7 +397,7 @@ def run_plan(
     state = _RunState()
     if resume and checkpoint is not None:
         if checkpoint.is_file():
-            state = _read_checkpoint(checkpoint, fingerprint)
+            state = _read_checkpoint(checkpoint, fingerprint, settings.stage_samples(plan))
             log(f"resuming: {len(state.done)} of {len(plan.measured)} stages already measured")
         else:
             log(f"no checkpoint at {checkpoint}: starting fresh")

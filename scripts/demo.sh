@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
 # The main job on the built-in defaults: set up .venv; profile this machine's CPU as the vehicle
-# on the built-in sample frames; build a utility-curve bundle from that profile, the published
-# cloud reference (or a measured H100 profile in artifacts/profiles/ when there is one) and the
-# reference accuracy table; verify it; show and plot the curves at 20 ms RTT; allocate 150 Mbps;
-# simulate the paper's policies (B0, B1, B2, TURBO) over 0-1000 Mbps.
+# on the built-in sample frames (cameras) and synthetic scenes (motion: rasterize + MotionCNN,
+# and the track serialization of the cloud configurations; MotionCNN takes seconds a run on a
+# CPU, so motion stages get MOTION_SAMPLES runs); build a utility-curve bundle from that
+# profile, the published cloud references (or a measured H100 profile in artifacts/profiles/
+# when there is one; motion-configs.parquet serves only the cloud MTR row, the measured
+# motioncnn-vehicle row replaces its published one) and the reference accuracy table; verify
+# it; show and plot the curves at 20 ms RTT; allocate 150 Mbps; simulate the paper's policies
+# (B0, B1, B2, TURBO) over 0-1000 Mbps.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -12,6 +16,7 @@ OUT=${OUT:-out}
 REF=artifacts/reference
 mkdir -p "$OUT"
 .venv/bin/turbo-profile --device cpu --role vehicle --samples "${SAMPLES:-30}" --warmup 2 --resume \
+    --task-samples "motion=${MOTION_SAMPLES:-3}" --builtin-scenes "${SCENES:-4}" \
     --out "$OUT/cpu-vehicle.parquet"
 cloud=(--config-table "$REF/turbo-authors-configs.parquet")
 if [ -f artifacts/profiles/h100-cloud.parquet ]; then

@@ -121,7 +121,7 @@ def test_synthetic_scene_sets_are_deterministic_and_limited() -> None:
 @pytest.fixture()
 def motion_profile(tmp_path: Path, tiny_motion_models: None) -> Path:
     out = tmp_path / "motion.parquet"
-    assert main(["--catalog", CATALOG, *FAST, "--out", str(out)]) == 0
+    assert main(["--catalog", CATALOG, *FAST, "--task-samples", "motion=3", "--out", str(out)]) == 0
     return out
 
 
@@ -132,7 +132,9 @@ def test_profile_of_motion(motion_profile: Path) -> None:
     assert (source["kind"], source["name"], source["n_frames"]) == ("scenes", "scenes", 2)
     assert source["origin"].startswith("synthetic: seeds 0..1")
     timed = [r for r in prof.stages.values() if r["op"] not in ("payload", "result")]
-    assert len(timed) == 10 and all(r["n"] == 2 for r in timed)
+    # --task-samples motion=3 overrides --samples 2 for the motion service's stages
+    assert len(timed) == 10 and all(r["n"] == r["requested"] == 3 for r in timed)
+    assert prof.meta["harness"]["task_samples"] == {"motion": 3}
     scenes = resolve_scenes(None, {"motion": (48, CENTRES)}, count=2)["motion"].frames
     for codec, bytes_per_value in (("raw", 4), ("float16", 2)):
         row = prof.stages[f"payload/{codec}/tracks@scenes"]
