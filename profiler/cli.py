@@ -7,7 +7,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from profiler.api import (
     ProfileRequest,
@@ -124,15 +124,19 @@ def _os_error(exc: OSError) -> str:
     return f"{exc.filename}: {what}" if exc.filename else what
 
 
+def _print_list(rows: list[dict[str, Any]], line: str, as_json: bool) -> None:
+    """A `--list-*` answer: JSON, or one formatted line per row."""
+    if as_json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for row in rows:
+            print(line.format(**row))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.list_models:
-        models = list_model_records()
-        if args.json:
-            print(json.dumps(models, indent=2))
-        else:
-            for m in models:
-                print(f"{m['name']:<24} {m['family']:<13} {m['parameters']:>12,}")
+        _print_list(list_model_records(), "{name:<24} {family:<13} {parameters:>12,}", args.json)
         return 0
     try:
         request = ProfileRequest.from_args(
@@ -158,12 +162,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             task_samples=args.task_samples,
         )
         if args.list_configs:
-            rows = list_configurations(request)
-            if args.json:
-                print(json.dumps(rows, indent=2))
-            else:
-                for r in rows:
-                    print(f"{r['service']:<12} {r['config']:<20} {r['side']}")
+            _print_list(
+                list_configurations(request), "{service:<12} {config:<20} {side}", args.json
+            )
             return 0
         result = profile(request, resume=args.resume, progress=not args.quiet, log=_log)
     except UsageError as exc:

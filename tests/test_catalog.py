@@ -313,12 +313,9 @@ def test_digest_follows_content(tmp_path: Path) -> None:
     assert a.sha256 != b.sha256
 
 
-def test_motion_ids_fit_the_scheme(tmp_path: Path) -> None:
-    """The motion families give `motioncnn-vehicle` and `mtr-tracks-raw` in the same scheme;
-    a motion service declares its scene limits, not a frame size."""
-    text = (
-        BASE
-        + """
+MOTION = (
+    BASE
+    + """
 [codecs.zstd]
 format = "zstd"
 
@@ -338,8 +335,14 @@ codecs = ["raw", "zstd"]
 task = "motion"
 max_agents = 64
 """
-    )
-    cat = load_catalog(write(tmp_path, text))
+)
+"""BASE with a motion task and service."""
+
+
+def test_motion_ids_fit_the_scheme(tmp_path: Path) -> None:
+    """The motion families give `motioncnn-vehicle` and `mtr-tracks-raw` in the same scheme;
+    a motion service declares its scene limits, not a frame size."""
+    cat = load_catalog(write(tmp_path, MOTION))
     ids = [c.id for c in cat.services["motion"].configurations]
     assert ids == ["motioncnn-vehicle", "mtr-tracks-raw", "mtr-tracks-zstd"]
     assert cat.services["motion"].declared == {"max_agents": 64, "centre_agents": 8}
@@ -358,31 +361,8 @@ max_agents = 64
 def test_motion_family_refuses_what_it_does_not_know(
     tmp_path: Path, old: str, new: str, message: str
 ) -> None:
-    text = (
-        BASE
-        + """
-[codecs.zstd]
-format = "zstd"
-
-[models.motioncnn]
-architecture = "motioncnn-xception71"
-
-[models.mtr]
-architecture = "mtr-waymo"
-
-[tasks.motion]
-vehicle = ["motioncnn"]
-cloud = ["mtr"]
-placements = ["tracks"]
-codecs = ["raw", "zstd"]
-
-[services.motion]
-task = "motion"
-max_agents = 64
-"""
-    )
     with pytest.raises(CatalogError, match=re.escape(message)):
-        load_catalog(write(tmp_path, text.replace(old, new)))
+        load_catalog(write(tmp_path, MOTION.replace(old, new)))
 
 
 # --- bad catalogs -------------------------------------------------------------------------

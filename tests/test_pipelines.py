@@ -161,7 +161,11 @@ def test_a_task_family_adds_steps_not_branches(tmp_path, monkeypatch):
 
     monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
     monkeypatch.setattr(core, "_BUILDERS", dict(core._BUILDERS))
-    registry.register_task(registry.TaskFamily("toy", ("width", "height"), dict))
+    # the tiny catalog's cloud configurations: the family says which placements and codecs fit
+    toy_family = registry.TaskFamily(
+        "toy", ("width", "height"), dict, ("image", "input"), ("raw", "png", "jpeg")
+    )
+    registry.register_task(toy_family)
 
     def toy(catalog: Catalog, service: Service, config: Any, source: str, _: Options) -> Pipeline:
         def step(op: str, side: str, fn: Any) -> Step:
@@ -180,7 +184,8 @@ def test_a_task_family_adds_steps_not_branches(tmp_path, monkeypatch):
     frames = builtin_frames({"front": (32, 24)}, 2)
     plan = build_plan(catalog, catalog.select(["front"], "v0-vehicle"), frames, "all")
     src = frames["front"].name
-    assert plan.measured == (f"count@{src}", f"serialize@{src}")
+    # ops the plan knows run in their order (serialize is motion's), others after, by id
+    assert plan.measured == (f"serialize@{src}", f"count@{src}")
     run = run_plan(plan, catalog, frames, resolve_device("cpu"), RunSettings(3, 0), progress=False)
     rows = {r["stage_id"]: r for r in run.stages.to_pylist()}
     assert rows[f"serialize@{src}"]["n"] == 3
