@@ -20,8 +20,9 @@ TINY = Path(__file__).parent / "data" / "tiny_catalog.toml"
 @pytest.fixture(scope="module")
 def default_plan_inputs():
     catalog = load_catalog()
-    pairs = catalog.select()
-    frames = builtin_frames({s.name: frame_size(s.declared) for s in catalog.services.values()}, 1)
+    cameras = [s for s in catalog.services.values() if s.family == "detection"]
+    pairs = catalog.select([s.name for s in cameras])
+    frames = builtin_frames({s.name: frame_size(s.declared) for s in cameras}, 1)
     return catalog, pairs, frames
 
 
