@@ -259,3 +259,13 @@ def test_motion_frame_segments_the_stored_map() -> None:
     frame = motion_frame(scene.tracks, scene.road_map, scene.agent_types, scene.centre_agents)
     assert frame.segments.points.shape[1:] == (20, 7)
     assert frame.shape == scene.tracks.shape
+
+
+@pytest.mark.parametrize("bad", ["motion", "motion=0", "motion=x"])
+def test_task_samples_need_a_family_and_a_count(
+    bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        main(["--task-samples", bad, "--list-configs"])
+    assert exit_.value.code == 2
+    assert "expected TASK_FAMILY=N" in capsys.readouterr().err
