@@ -169,6 +169,7 @@ def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> d
             {"service": f.service, "config": f.config, "t_exec_ms": f.t_exec_ms, "slo_ms": f.slo_ms}
             for f in resolution.late
         ],
+        "charge_download": settings.charge_download,
         "slo_ms": dict(settings.slo_ms),
         "rtt_ms": list(settings.rtt_ms),
         "frontier": {

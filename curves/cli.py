@@ -101,6 +101,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         frontier_epsilon=epsilon,
         frontier_relative=relative,
         max_points=args.max_points or None,
+        charge_download=args.charge_download,
     )
     if args.rtt is not None:  # else the default grid, to the largest SLO
         settings = replace(settings, rtt_ms=parse_range(args.rtt, parse_duration_ms, "--rtt", "ms"))
@@ -298,6 +299,12 @@ def _add_build(sub: Any) -> None:
         metavar="N",
         help=f"cap on frontier points per RTT; a capped RTT gets the epsilon that fits N "
         f"(recorded; default {DEFAULT_MAX_POINTS}, 0: no cap)",
+    )
+    p.add_argument(
+        "--charge-download",
+        action="store_true",
+        help="count the result's download (output_bits) with the upload in each critical "
+        "bandwidth (default: upload only, as the paper); recorded in the manifest",
     )
     p.add_argument("-o", "--output", type=Path, required=True, metavar="BUNDLE")
     p.set_defaults(func=cmd_build)

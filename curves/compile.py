@@ -65,6 +65,9 @@ class Settings:
     frontier_relative: bool = False
     max_points: int | None = DEFAULT_MAX_POINTS
     """Cap on frontier points per RTT (None: none); a capped RTT's epsilon is what fits it."""
+    #: Charge the result's download (`output_bits`) with the upload in the critical bandwidth:
+    #: b_c = (S_up + S_down) / slack. Off by default, as the paper counts the upload only.
+    charge_download: bool = False
 
     def __post_init__(self) -> None:
         for task, slo in self.slo_ms.items():
@@ -330,10 +333,16 @@ def resolve(
     )
 
 
-def _candidate(c: ServiceConfig, spec: ServiceSpec) -> Candidate:
+def transfer_bits(row: ConfigRow, charge_download: bool) -> float:
+    """The bits a configuration's critical bandwidth carries: the upload, plus the result's
+    download where it is charged and known."""
+    return row.size_bits + ((row.output_bits or 0.0) if charge_download else 0.0)
+
+
+def _candidate(c: ServiceConfig, spec: ServiceSpec, charge_download: bool = False) -> Candidate:
     return Candidate(
         config=c.row.config,
-        size_bits=c.row.size_bits,
+        size_bits=transfer_bits(c.row, charge_download),
         t_exec_ms=c.row.t_exec_ms,
         accuracy=c.accuracy,
         utility=spec.weight(c.accuracy),
@@ -341,9 +350,16 @@ def _candidate(c: ServiceConfig, spec: ServiceSpec) -> Candidate:
     )
 
 
-def service_candidates(resolution: Resolution, spec: ServiceSpec) -> tuple[Candidate, ...]:
-    """A service's resolved configurations as the curve math's candidates (utility = f_s)."""
-    return tuple(_candidate(c, spec) for c in resolution.configurations if c.service == spec.name)
+def service_candidates(
+    resolution: Resolution, spec: ServiceSpec, charge_download: bool = False
+) -> tuple[Candidate, ...]:
+    """A service's resolved configurations as the curve math's candidates (utility = f_s),
+    their sizes with the download where `charge_download`."""
+    return tuple(
+        _candidate(c, spec, charge_download)
+        for c in resolution.configurations
+        if c.service == spec.name
+    )
 
 
 def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:
@@ -351,7 +367,7 @@ def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:
     per_service = [
         service_curves(
             spec.name,
-            service_candidates(resolution, spec),
+            service_candidates(resolution, spec, settings.charge_download),
             settings.rtt_ms,
             spec.slo_ms,
             late_utility(settings, spec),

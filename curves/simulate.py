@@ -74,7 +74,7 @@ def bundle_services(bundle: Bundle) -> tuple[Service, ...]:
         Service(
             spec.name,
             spec.slo_ms,
-            service_candidates(resolution, spec),
+            service_candidates(resolution, spec, settings.charge_download),
             tuple(c.row.model for c in resolution.configurations if c.service == spec.name),
             late_utility(settings, spec),
         )

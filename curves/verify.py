@@ -48,6 +48,7 @@ def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec,
         frontier_epsilon=float(frontier.get("epsilon", 0.0)),
         frontier_relative=bool(frontier.get("relative", False)),
         max_points=None if frontier.get("max_points") is None else int(frontier["max_points"]),
+        charge_download=bool(manifest.get("charge_download", False)),
     )
     return settings, specs
 

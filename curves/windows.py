@@ -36,7 +36,11 @@ def curves_with_accuracies(
     changed = replace(resolution, configurations=configs)
     return tuple(
         service_curve(
-            s.name, service_candidates(changed, s), rtt_ms, s.slo_ms, late_utility(settings, s)
+            s.name,
+            service_candidates(changed, s, settings.charge_download),
+            rtt_ms,
+            s.slo_ms,
+            late_utility(settings, s),
         )
         for s in changed.services
     )

@@ -38,21 +38,27 @@ class ModelEntry:
 class ModelFamily:
     """What the catalog asks of a model family: the keys a `[models.X]` entry may hold besides
     `architecture`, and `overrides`, which checks them (ValueError with a one-line reason) and
-    returns what `create_model(architecture, **overrides)` takes."""
+    returns what `create_model(architecture, **overrides)` takes. `check_weights(config, path)`
+    reads a weights file and checks it fits the model (a ValueError if not), returning what a
+    profile records (with `path` and `sha256`): run before anything is measured."""
 
     name: str
     keys: tuple[str, ...]
     overrides: Callable[[Mapping[str, Any]], dict[str, Any]]
+    check_weights: Callable[[Any, str], Any] | None = None
 
 
 @dataclass(frozen=True)
 class TaskFamily:
     """What every service of a task declares: `keys`, checked by `declared` (ValueError with a
-    one-line reason), which returns the declared values (a camera's frame size, say)."""
+    one-line reason), which returns the declared values (a camera's frame size, say); and
+    what its cloud configurations may send (`placements`) and how (`codecs`: codec formats)."""
 
     name: str
     keys: tuple[str, ...]
     declared: Callable[[Mapping[str, Any]], dict[str, Any]]
+    placements: tuple[str, ...] = ()
+    codecs: tuple[str, ...] = ()
 
 
 _REGISTRY: dict[str, ModelEntry] = {}
@@ -127,3 +133,12 @@ def create_model(name: str, *, checkpoint: str | None = None, **overrides: Any) 
     """Build a variant by name; `checkpoint` loads weights, otherwise weights are random."""
     config = get_model_config(name, **overrides)
     return _REGISTRY[name].builder(config, checkpoint=checkpoint)
+
+
+def count_parameters(name: str) -> int:
+    """A variant's parameter count, built on torch's meta device (no memory, no weights)."""
+    import torch
+
+    with torch.device("meta"):
+        model = create_model(name)
+    return sum(p.numel() for p in model.parameters())

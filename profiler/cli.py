@@ -7,7 +7,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from formats.cli import EXIT_INTERRUPTED, EXIT_USAGE, OneLineParser
 from formats.extras import MissingExtraError, require
@@ -20,8 +20,9 @@ if TYPE_CHECKING:  # imported in main, after the check for the profile extra
 def _parser() -> argparse.ArgumentParser:
     p = OneLineParser(
         prog="turbo-profile",
-        description="Measure preprocessing, PNG/JPEG encode/decode and inference of every "
-        "configuration on this device, sharing stages, and write a Parquet profile.",
+        description="Measure the stages of every configuration on this device (cameras: "
+        "preprocessing, PNG/JPEG encode/decode, inference; motion: rasterizing, track "
+        "(de)serialization, MTR inputs, inference), sharing stages, and write a Parquet profile.",
     )
     p.add_argument(
         "--device",
@@ -55,7 +56,31 @@ def _parser() -> argparse.ArgumentParser:
         help="frames per built-in sample set, when no --frames are given (default 4; a payload "
         "P99 claim needs 459)",
     )
+    p.add_argument(
+        "--scenes",
+        metavar="FILE.parquet|DIR",
+        help="motion scenes: a scene file or a folder of them (docs/scene-format.md); default: "
+        "synthetic scenes",
+    )
+    p.add_argument(
+        "--builtin-scenes",
+        type=int,
+        default=8,
+        metavar="N",
+        help="synthetic scenes per motion service, when no --scenes are given (default 8)",
+    )
+    p.add_argument(
+        "--scene-seed", type=int, default=0, help="seed of the first synthetic scene (default 0)"
+    )
     p.add_argument("--samples", type=int, default=500, help="timed runs per stage (default 500)")
+    p.add_argument(
+        "--task-samples",
+        action="append",
+        default=[],
+        metavar="FAMILY=N",
+        help="timed runs per stage of one task family's services instead (repeat), e.g. "
+        "motion=5 where a model takes seconds a run",
+    )
     p.add_argument("--warmup", type=int, default=10, help="untimed runs before (default 10)")
     p.add_argument("--budget", type=float, metavar="SECONDS", help="stop cleanly after this long")
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
@@ -69,6 +94,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--preprocess", default="cv2", choices=["cv2", "pil"], help="implementation")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
     p.add_argument("--list-configs", action="store_true", help="list configurations and exit")
+    p.add_argument(
+        "--list-models",
+        action="store_true",
+        help="list every registered model with its family and parameter count, and exit",
+    )
     p.add_argument("--json", action="store_true", help="print the summary (or list) as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -102,6 +132,15 @@ def _interrupted(request: ProfileRequest | None) -> int:
     return EXIT_INTERRUPTED
 
 
+def _print_list(rows: list[dict[str, Any]], line: str, as_json: bool) -> None:
+    """A `--list-*` answer: JSON, or one formatted line per row."""
+    if as_json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for row in rows:
+            print(line.format(**row))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     request = None
@@ -115,10 +154,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         UsageError,
         format_summary,
         list_configurations,
+        list_model_records,
         profile,
         summary,
     )
 
+    if args.list_models:
+        _print_list(list_model_records(), "{name:<24} {family:<13} {parameters:>12,}", args.json)
+        return 0
     try:
         request = ProfileRequest.from_args(
             device=args.device,
@@ -137,14 +180,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             threads=args.threads,
             builtin_frames=args.builtin_frames,
             force=args.force,
+            scenes=args.scenes,
+            builtin_scenes=args.builtin_scenes,
+            scene_seed=args.scene_seed,
+            task_samples=args.task_samples,
         )
         if args.list_configs:
-            rows = list_configurations(request)
-            if args.json:
-                print(json.dumps(rows, indent=2))
-            else:
-                for r in rows:
-                    print(f"{r['service']:<12} {r['config']:<20} {r['side']}")
+            _print_list(
+                list_configurations(request), "{service:<12} {config:<20} {side}", args.json
+            )
             return 0
         result = profile(request, resume=args.resume, progress=not args.quiet, log=_log)
     except UsageError as exc:

@@ -32,10 +32,10 @@ from models.catalog import Catalog
 from models.efficientdet.detector import INPUT_DTYPE, INPUT_MEMORY_FORMAT
 from pipelines import Op, StageSpec, size_bits
 from profiler.device import DeviceInfo, environment
-from profiler.frames import FrameSet, frames_digest
+from profiler.frames import frames_digest
 from profiler.harness import TIMER, Measurement, Stage, measure
 from profiler.plan import Plan
-from profiler.stages import StepStage, Workspace
+from profiler.stages import Source, StepStage, Workspace
 from profiler.stats import NOISY_IQR_RATIO, P99_MIN_SAMPLES, PERCENTILE_METHOD, summarize
 
 P99_UPPER_CONFIDENCE = 0.95
@@ -51,6 +51,18 @@ class RunSettings:
     warmup: int
     budget_s: float | None = None
     implementation: str = "cv2"
+    #: (task family, samples) overrides: a motion model on a CPU may take seconds a run.
+    task_samples: tuple[tuple[str, int], ...] = ()
+
+    def stage_samples(self, plan: Plan) -> dict[str, int]:
+        """Timed samples per measured stage: its task family's override, else `samples`."""
+        override = dict(self.task_samples)
+        per: dict[str, int] = {}
+        for ch in plan.chains:
+            n = override.get(ch.service.family, self.samples)
+            for sid, _ in ch.stages:
+                per[sid] = max(per.get(sid, 0), n)
+        return {sid: per[sid] for sid in plan.measured}
 
 
 @dataclass(frozen=True)
@@ -62,7 +74,7 @@ class ProfileRun:
     meta: dict[str, Any]
 
 
-def _source_frames(plan: Plan, frame_sets: Mapping[str, FrameSet]) -> dict[str, FrameSet]:
+def _source_frames(plan: Plan, frame_sets: Mapping[str, Source]) -> dict[str, Source]:
     return {fs.name: fs for fs in frame_sets.values() if fs.name in {c.source for c in plan.chains}}
 
 
@@ -91,6 +103,7 @@ def _fingerprint(plan: Plan, settings: RunSettings, device: DeviceInfo, frames_s
         {
             "measured": [plan.specs[s].params_json + s for s in plan.measured],
             "samples": settings.samples,
+            "task_samples": settings.task_samples,
             "warmup": settings.warmup,
             "device": device.to_dict(),
             "frames": frames_sha,
@@ -159,8 +172,9 @@ def _read_checkpoint(path: Path, fingerprint: str, plan: Plan, settings: RunSett
     if missing or not isinstance(weights, dict):
         raise ResumeError(f"checkpoint {path} is not a checkpoint of this toolkit; {start_over}")
     done = {}
+    planned = settings.stage_samples(plan)
     for sid, g in table.to_pandas().groupby("stage_id", sort=False):
-        problem = _checkpoint_problem(str(sid), g, plan, settings)
+        problem = _checkpoint_problem(str(sid), g, planned)
         if problem is not None:
             raise ResumeError(f"checkpoint {path} {problem}; {start_over}")
         done[str(sid)] = _Done(
@@ -169,19 +183,20 @@ def _read_checkpoint(path: Path, fingerprint: str, plan: Plan, settings: RunSett
                 g["time_ns"].to_numpy(np.int64),
                 g["frame"].to_numpy(np.int64),
                 settings.warmup,
-                settings.samples,
+                planned[str(sid)],
             ),
             g["source"].to_numpy(object),
         )
     return _RunState(done=done, weights=weights)
 
 
-def _checkpoint_problem(sid: str, g: Any, plan: Plan, settings: RunSettings) -> str | None:
-    """What is wrong with one stage's samples in a checkpoint (a pandas group), if anything."""
-    if sid not in plan.measured:
+def _checkpoint_problem(sid: str, g: Any, planned: Mapping[str, int]) -> str | None:
+    """What is wrong with one stage's samples in a checkpoint (a pandas group), if anything;
+    `planned` holds the timed samples of each stage this run measures."""
+    if sid not in planned:
         return f"names stage {sid!r}, which this run does not measure"
-    if len(g) != settings.samples:
-        return f"holds {len(g)} samples of {sid}, not {settings.samples}"
+    if len(g) != planned[sid]:
+        return f"holds {len(g)} samples of {sid}, not {planned[sid]}"
     if g["time_ns"].isna().any() or (g["time_ns"] < 0).any():
         return f"has missing or negative times of {sid}"
     if g["frame"].isna().any() or (g["frame"] < 0).any() or g["source"].isna().any():
@@ -230,7 +245,8 @@ def _stage_row(spec: StageSpec, m: Measurement, device: str) -> dict[str, Any]:
 
 
 def _payload(pid: str, plan: Plan, ws: Workspace) -> tuple[dict[str, Any], list[int]]:
-    """Bits that cross the network per frame: the vehicle steps' output."""
+    """Bits that cross the network per frame: the vehicle steps' output (a payload), or all
+    steps' (a result, travelling back)."""
     ((source, prefix),) = plan.inputs[pid]
     n = ws.sources[source].n_frames
     bits = [size_bits(ws.output(source, i, prefix)) for i in range(n)]
@@ -254,7 +270,7 @@ def _payload(pid: str, plan: Plan, ws: Workspace) -> tuple[dict[str, Any], list[
 
 
 def _preprocess_meta(
-    plan: Plan, sources: Mapping[str, FrameSet], implementation: str
+    plan: Plan, sources: Mapping[str, Source], implementation: str
 ) -> dict[str, Any]:
     """The implementation and, per stage that describes itself (preprocessing: the library
     filter it applies), what it says for its source's frames."""
@@ -290,8 +306,9 @@ def _measure_all(
     """Measure the stages not yet done, one at a time, saving progress after each."""
     sync = device.sync()
     todo = [s for s in plan.measured if s not in state.done]
+    samples = settings.stage_samples(plan)
     save(state)  # a run stopped before its first stage can still be resumed
-    with _progress(len(todo) * settings.samples, progress) as bar:
+    with _progress(sum(samples[s] for s in todo), progress) as bar:
         for sid in todo:
             if deadline is not None and time.perf_counter_ns() > deadline:
                 state.stopped = "budget"
@@ -305,7 +322,7 @@ def _measure_all(
                 sid,
                 stage,
                 range(len(labels)),
-                samples=settings.samples,
+                samples=samples[sid],
                 warmup=settings.warmup,
                 sync=sync,
                 deadline_ns=deadline,
@@ -325,10 +342,11 @@ def _measure_all(
 
 
 def _payloads(plan: Plan, ws: Workspace) -> tuple[list[dict[str, Any]], pa.Table]:
-    """Payload rows and their per-frame sizes; untimed, so computed for every role."""
+    """Payload rows and their per-frame sizes; untimed, so computed for every role (results
+    where the role measures the cloud side)."""
     rows = []
     cols: dict[str, list[Any]] = {name: [] for name in SAMPLE_SCHEMA.names}
-    for pid in plan.payloads:
+    for pid in (*plan.payloads, *plan.results):
         row, bits = _payload(pid, plan, ws)
         rows.append(row)
         n = len(bits)
@@ -358,6 +376,7 @@ def _harness_meta(settings: RunSettings, device: DeviceInfo) -> dict[str, Any]:
     return {
         "timer": TIMER,
         "samples": settings.samples,
+        "task_samples": dict(settings.task_samples),
         "warmup": settings.warmup,
         "gc_disabled": True,
         "percentile_method": PERCENTILE_METHOD,
@@ -369,12 +388,13 @@ def _harness_meta(settings: RunSettings, device: DeviceInfo) -> dict[str, Any]:
     }
 
 
-def _frames_meta(plan: Plan, sources: Mapping[str, FrameSet], digest: str) -> dict[str, Any]:
+def _frames_meta(plan: Plan, sources: Mapping[str, Source], digest: str) -> dict[str, Any]:
     return {
         "sha256": digest,
         "sources": [
             {
                 "name": fs.name,
+                "kind": fs.kind,
                 "origin": fs.origin,
                 "services": sorted({c.service.name for c in plan.chains if c.source == name}),
                 "n_frames": fs.n_frames,
@@ -390,7 +410,7 @@ def _frames_meta(plan: Plan, sources: Mapping[str, FrameSet], digest: str) -> di
 def run_plan(
     plan: Plan,
     catalog: Catalog,
-    frame_sets: Mapping[str, FrameSet],
+    frame_sets: Mapping[str, Source],
     device: DeviceInfo,
     settings: RunSettings,
     *,

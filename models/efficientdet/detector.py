@@ -4,6 +4,7 @@ uint8 image batch becomes detections; inference stages only adapt it (device cop
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -14,12 +15,9 @@ warnings.filterwarnings("ignore", "`torch.jit.script` is deprecated", FutureWarn
 import effdet  # noqa: E402  (after the filter: effdet scripts functions at import)
 import torch  # noqa: E402
 
+from models.checkpoints import CheckpointError, check_fits  # noqa: E402
 from models.efficientdet import DetectorConfig, check_normalization  # noqa: E402
-from models.efficientdet.checkpoints import (  # noqa: E402
-    CheckpointError,
-    CheckpointInfo,
-    read_checkpoint,
-)
+from models.efficientdet.checkpoints import CheckpointInfo, read_checkpoint  # noqa: E402
 
 #: What the network is handed: float32 NCHW in torch's default (contiguous) memory format.
 #: A permuted HWC array keeps HWC strides, i.e. channels_last, which changes which kernels
@@ -44,6 +42,10 @@ class Detector:
         shape = (1, 3, 1, 1)
         self.mean = torch.tensor([255 * m for m in self.config.mean]).view(shape)
         self.std = torch.tensor([255 * s for s in self.config.norm_std]).view(shape)
+
+    def parameters(self) -> Iterator[torch.nn.Parameter]:
+        """The network's parameters (the bench holds no others)."""
+        return self.bench.parameters()
 
     def to(self, device: torch.device) -> Detector:
         """Move the bench and the normalisation to `device` (in place)."""
@@ -102,17 +104,7 @@ def load_checkpoint(
         )
     config = _resolve_normalization(replace(config, num_classes=info.num_classes), info)
     net = _net(config)
-    own = net.state_dict()
-    missing = [k for k in own if k not in state]
-    unexpected = [k for k in state if k not in own]
-    wrong = [k for k in state if k in own and state[k].shape != own[k].shape]
-    if missing or unexpected or wrong:
-        raise CheckpointError(
-            f"checkpoint {checkpoint} does not fit {config.name}: "
-            f"{len(missing)} missing keys (e.g. {missing[:1]}), "
-            f"{len(unexpected)} unexpected (e.g. {unexpected[:1]}), "
-            f"{len(wrong)} of another shape (e.g. {wrong[:1]})"
-        )
+    check_fits(state, net, checkpoint, config.name)
     net.load_state_dict(state)
     return net, config, info
 
