@@ -61,6 +61,21 @@ def read_weights(path: Path) -> dict[str, Any]:
     return raw
 
 
+def check_tensors(state: Mapping[Any, Any], path: str | Path) -> None:
+    """CheckpointError unless every entry of `state` is a tensor under a string key."""
+    import torch
+
+    bad = next(
+        (k for k, v in state.items() if not (isinstance(k, str) and isinstance(v, torch.Tensor))),
+        None,
+    )
+    if bad is not None:
+        raise CheckpointError(
+            f"checkpoint {path}: state dict entry {bad!r} is a {type(state[bad]).__name__}, "
+            "not a tensor"
+        )
+
+
 def check_fits(
     state: Mapping[str, Any], module: torch.nn.Module, path: str | Path, model: str
 ) -> None:
@@ -80,13 +95,12 @@ def check_fits(
 
 def load_state_dict(module: torch.nn.Module, path: str | Path, model: str) -> WeightsFile:
     """Load a plain state dict (optionally under `state_dict`) into `module` if it fits."""
-    import torch
-
     path = Path(path)
     raw = read_weights(path)
     state = raw.get("state_dict", raw)
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise CheckpointError(f"checkpoint {path} holds no state dict of tensors")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} holds no state dict (a {type(state).__name__})")
+    check_tensors(state, path)
     check_fits(state, module, path, model)
     module.load_state_dict(state)
     return WeightsFile(path=str(path), sha256=file_sha256(path))

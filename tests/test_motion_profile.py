@@ -160,10 +160,11 @@ def test_build_takes_motion_rows_and_charges_the_download(
     )
     # an SLO no CPU run misses, so that no cloud configuration is late
     slo = {"detection": 150.0, "motion": 1e6}
+    rtts = (0.0, 10.0, 20.0)  # the default grid would run to the 1e6 ms SLO
     plain = build(tmp_path / "a.zip", accuracy=accuracy, vehicle_profile=motion_profile,
-                  settings=Settings(slo_ms=slo))  # fmt: skip
+                  settings=Settings(slo_ms=slo, rtt_ms=rtts))  # fmt: skip
     charged = build(tmp_path / "b.zip", accuracy=accuracy, vehicle_profile=motion_profile,
-                    settings=Settings(slo_ms=slo, charge_download=True))  # fmt: skip
+                    settings=Settings(slo_ms=slo, rtt_ms=rtts, charge_download=True))  # fmt: skip
     rows = {c.row.config: c.row for c in plain.compilation.resolution.configurations}
     assert set(rows) == {"mcnn-vehicle", "mtr-tracks-raw", "mtr-tracks-zstd"}  # float16: lossy
     raw = rows["mtr-tracks-raw"]

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from formats.digest import file_sha256
-from models.checkpoints import CheckpointError, read_weights
+from models.checkpoints import CheckpointError, check_tensors, read_weights
 
 if TYPE_CHECKING:
     import torch
@@ -66,15 +66,7 @@ def read_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], CheckpointInfo
         if any(isinstance(k, str) and k.startswith("module.") for k in state):
             state = _strip(state, "module.")
         normalization = None
-    bad = next(
-        (k for k, v in state.items() if not (isinstance(k, str) and isinstance(v, torch.Tensor))),
-        None,
-    )
-    if bad is not None:
-        raise CheckpointError(
-            f"checkpoint {path}: state dict entry {bad!r} is a {type(state[bad]).__name__}, "
-            "not a tensor"
-        )
+    check_tensors(state, path)
     for key, kind in (("num_classes", int), ("base_model", str), ("normalization", str)):
         value = hparams.get(key)
         if value is not None and (not isinstance(value, kind) or isinstance(value, bool)):
