@@ -78,3 +78,35 @@ def test_preprocess_cv2_against_pil(benchmark):
         f"PIL {pil_s * 1e3:.2f} ms ({ratio:.1f}x)"
     )
     assert ratio > 1.0
+
+
+COPY_MAKE_BORDER_TARGET = 1.0  # speed-up of copyMakeBorder over canvas-then-paste, at least
+
+
+def test_preprocess_copy_make_border_against_canvas_then_paste(benchmark):
+    """The cv2 path pads with copyMakeBorder (byte-identical, tests/test_preprocess.py) instead
+    of filling an S x S canvas and pasting: the fill wrote the content area twice."""
+    import time
+
+    from pipelines.preprocess import ResizePad
+    from profiler.frames import builtin_frames
+    from tests.helpers import canvas_then_paste
+
+    frame = builtin_frames({"front": (1920, 1280)}, 1)["front"].frames[0]
+    resize = ResizePad(1536, (124, 116, 104), implementation="cv2")
+    benchmark(resize.function(), frame)
+    if benchmark.disabled:
+        return
+    runs = []
+    for _ in range(30):
+        t0 = time.perf_counter()
+        canvas_then_paste(resize, frame)
+        runs.append(time.perf_counter() - t0)
+    old_s = sorted(runs)[len(runs) // 2]
+    ratio = old_s / benchmark.stats.stats.median
+    benchmark.extra_info.update(canvas_then_paste_ms=old_s * 1e3, speedup=ratio)
+    print(
+        f"\npreprocess 1920x1280 -> 1536: copyMakeBorder {benchmark.stats.stats.median * 1e3:.2f}"
+        f" ms, np.full + paste {old_s * 1e3:.2f} ms ({ratio:.2f}x)"
+    )
+    assert ratio > COPY_MAKE_BORDER_TARGET

@@ -64,15 +64,15 @@ class ResizePad:
             return self._cv2
         raise ValueError(f"unknown preprocessing implementation {self.implementation!r}")
 
-    def _canvas(self) -> np.ndarray:
-        return np.full((self.size, self.size, 3), self.fill, dtype=np.uint8)
-
     def _cv2(self, frame: np.ndarray) -> np.ndarray:
+        """Resize, then pad right and bottom with the fill: `copyMakeBorder` writes each pixel
+        once (filling a whole canvas first, then pasting, wrote the content area twice)."""
         h, w = frame.shape[:2]
         sh, sw = self.scaled_shape(h, w)
-        out = self._canvas()
-        out[:sh, :sw] = cv2.resize(frame, (sw, sh), interpolation=self._cv2_flag(h, w))
-        return out
+        content = cv2.resize(frame, (sw, sh), interpolation=self._cv2_flag(h, w))
+        return cv2.copyMakeBorder(
+            content, 0, self.size - sh, 0, self.size - sw, cv2.BORDER_CONSTANT, value=self.fill
+        )
 
     def _pil(self, frame: np.ndarray) -> np.ndarray:
         h, w = frame.shape[:2]

@@ -7,6 +7,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from decimal import Decimal
+from typing import Any
 
 import numpy as np
 import pytest
@@ -78,3 +79,15 @@ def allocate_bruteforce(curves: Sequence[ServiceCurve], budget_bps: float) -> Al
         best_seen = max(best_seen, -combo[1])
     services = choices(curves, answer[2])
     return Allocation(budget_bps, curves[0].rtt_s, "bruteforce", -answer[1], services)
+
+
+def canvas_then_paste(resize: Any, frame: np.ndarray) -> np.ndarray:
+    """The cv2 preprocessing as it was before `copyMakeBorder`: fill an S x S canvas with
+    `np.full`, then paste the resized frame at the top left (the oracle of the faster path)."""
+    import cv2
+
+    h, w = frame.shape[:2]
+    sh, sw = resize.scaled_shape(h, w)
+    out = np.full((resize.size, resize.size, 3), resize.fill, dtype=np.uint8)
+    out[:sh, :sw] = cv2.resize(frame, (sw, sh), interpolation=resize._cv2_flag(h, w))
+    return out

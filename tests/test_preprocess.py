@@ -8,6 +8,7 @@ from effdet.data.transforms import ResizePad as EffdetResizePad
 
 from pipelines.preprocess import ResizePad
 from profiler.frames import builtin_frames
+from tests.helpers import canvas_then_paste
 
 FILL = (124, 116, 104)
 
@@ -53,3 +54,51 @@ def test_library_interpolation_is_recorded():
 def test_unknown_implementation():
     with pytest.raises(ValueError, match="implementation"):
         ResizePad(640, FILL, implementation="numba").function()
+
+
+@pytest.mark.parametrize(
+    ("width", "height", "size"),
+    [
+        (1920, 1280, 512),  # landscape, downscale
+        (1920, 886, 1536),  # Waymo side cameras' aspect
+        (1280, 1920, 768),  # portrait: padding on the right
+        (640, 640, 640),  # square, same size: no padding at all
+        (320, 240, 1024),  # upscale
+        (1001, 333, 896),  # odd sizes and rounding of the scaled shape
+    ],
+)
+def test_copy_make_border_is_byte_identical_to_canvas_then_paste(width, height, size):
+    frame = builtin_frames({"x": (width, height)}, 1)["x"].frames[0]
+    resize = ResizePad(size, FILL, "bilinear", "cv2")
+    out = resize.function()(frame)
+    expected = canvas_then_paste(resize, frame)
+    assert out.dtype == expected.dtype and out.flags.c_contiguous
+    assert out.tobytes() == expected.tobytes() and out.shape == expected.shape
+
+
+CV2_FROM_PIL_MAX_MEAN = {"input": 1.5, "content": 2.5}
+"""Grey levels: the largest mean |cv2 - PIL| per channel accepted, over the whole S x S input
+and over its resized content alone (README, Preprocessing, states the measured figures)."""
+
+
+def test_cv2_distance_from_effdets_pil_transform_per_channel():
+    """How far the default cv2 path is from effdet's PIL transform: mean absolute difference
+    per channel over the 4 built-in frames, at every EfficientDet input size."""
+    frames = builtin_frames({"front": (1920, 1280)}, 4)["front"].frames
+    worst = {"input": np.zeros(3), "content": np.zeros(3)}
+    for size in (512, 640, 768, 896, 1024, 1280, 1536):
+        sh, sw = ResizePad(size, FILL).scaled_shape(1280, 1920)
+        diffs = [
+            np.abs(
+                ResizePad(size, FILL, "bilinear", "cv2").function()(f).astype(np.int16)
+                - ResizePad(size, FILL, "bilinear", "pil").function()(f).astype(np.int16)
+            )
+            for f in frames
+        ]
+        for area, d in (("input", diffs), ("content", [x[:sh, :sw] for x in diffs])):
+            mean = np.mean([x.reshape(-1, 3).mean(axis=0) for x in d], axis=0)
+            worst[area] = np.maximum(worst[area], mean)
+            print(f"S={size} {area}: mean |cv2 - PIL| per channel {np.round(mean, 2)}")
+    for area, limit in CV2_FROM_PIL_MAX_MEAN.items():
+        assert (worst[area] > 0).all()  # they differ: the profile records which one ran
+        assert (worst[area] < limit).all(), (area, worst[area])
