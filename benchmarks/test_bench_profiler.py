@@ -8,7 +8,11 @@ from __future__ import annotations
 from profiler.harness import measure
 
 SAMPLES = 100_000
-OVERHEAD_TARGET_S = 1e-6  # per sample, on an empty stage (floor: ~0.1 us for the clock + call)
+# Per sample, on an empty stage: what lands inside the wall-clock reads (floor: ~0.1 us for the
+# clock + call), and the whole loop, which also reads the process CPU clock twice per sample
+# outside them (CLOCK_PROCESS_CPUTIME_ID is a system call, 0.6-1.5 us each on a VM).
+INSIDE_CLOCK_TARGET_S = 1e-6
+OVERHEAD_TARGET_S = 10e-6
 SHARING_TARGET = 5.0  # naive executions / executed, default catalog, role all
 
 
@@ -36,6 +40,7 @@ def test_harness_overhead_per_sample(benchmark):
     benchmark.extra_info.update(per_sample_us=per_sample * 1e6, timed_interval_ns=timed_ns)
     print(f"\nharness: {per_sample * 1e9:.0f} ns per sample, {timed_ns:.0f} ns inside the clock")
     assert per_sample <= OVERHEAD_TARGET_S
+    assert timed_ns * 1e-9 <= INSIDE_CLOCK_TARGET_S
 
 
 def test_stage_sharing_ratio_default_catalog(benchmark):

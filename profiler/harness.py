@@ -3,7 +3,9 @@
 A stage offers an untimed `prepare(frame)` and a timed `run(x)`; nothing inside a stage reads a
 timer. Timing hygiene lives here: warm-up runs excluded, garbage collection off inside the timed
 loop, device synchronisation before the clock is read, a deadline for budgets (checked during
-the warm-up too).
+the warm-up too). Beside each wall-clock sample it keeps the process's CPU time over the same
+run (profiler.interference.CpuClock), read outside the wall clock's reads so it does not
+lengthen them: a host stage that got less CPU than wall time was waiting for a core.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
+
+from profiler.interference import CpuClock
 
 TIMER = "time.perf_counter_ns"
 _PROGRESS_EVERY = 16  # samples between progress callbacks: keeps the loop's overhead tiny
@@ -42,6 +46,9 @@ class Measurement:
     frames: npt.NDArray[np.int64]
     warmup: int
     requested: int
+    #: Process CPU time per sample (all threads), read just outside the wall clock's reads;
+    #: None for samples from before it was recorded (an older checkpoint).
+    cpu_ns: npt.NDArray[np.int64] | None = None
 
     @property
     def n(self) -> int:
@@ -83,6 +90,7 @@ def measure(
     run, clock = stage.run, time.perf_counter_ns
     deadline = deadline_ns if deadline_ns is not None else np.iinfo(np.int64).max
     times = np.empty(samples, dtype=np.int64)
+    cpu = CpuClock(samples)
     n = 0 if clock() > deadline else samples  # preparing may have used up the budget
     gc.collect()
     gc_was_enabled = gc.isenabled()
@@ -96,10 +104,12 @@ def measure(
                 break
         for i in range(n):
             x = inputs[i % k]
+            cpu.start()
             t0 = clock()
             run(x)
             sync()
             t1 = clock()
+            cpu.stop(i)
             times[i] = t1 - t0
             if t1 > deadline:
                 n = i + 1
@@ -112,4 +122,6 @@ def measure(
     if progress is not None:
         progress(n % _PROGRESS_EVERY if n == samples else 0)
     frame_ids = np.asarray(frames, dtype=np.int64)[np.arange(n) % k]
-    return Measurement(stage_id, times[:n].copy(), frame_ids, warmup, samples)
+    return Measurement(
+        stage_id, times[:n].copy(), frame_ids, warmup, samples, cpu.times_ns[:n].copy()
+    )

@@ -17,6 +17,12 @@ from scipy.stats import binom
 PERCENTILE_METHOD: Final = "linear"
 """numpy's default quantile method (Hyndman-Fan type 7); recorded in profiles."""
 
+P99_CONFIDENCE: Final = 0.99
+"""The confidence of every P99 claim: the sample rule's (MLPerf's 459 samples, for times and
+for payload frames alike) and the distribution-free upper bound's. At the same confidence the
+bound exists exactly when the rule is met: with fewer than 459 samples even the maximum does
+not bound P99 at 99% (`p99_upper` is then NaN)."""
+
 NOISY_IQR_RATIO = 0.1
 """IQR/median above this flags a noisy stage (torch.utils.benchmark warns at the same ratio)."""
 
@@ -43,7 +49,9 @@ def quantile_upper_bound_rank(n: int, q: float, confidence: float) -> int | None
     return rank if rank <= n else None
 
 
-def min_samples(q: float = 0.99, confidence: float = 0.99, overruns: int = 0) -> int:
+def min_samples(
+    q: float = 0.99, confidence: float = P99_CONFIDENCE, overruns: int = 0
+) -> int:
     """Smallest n such that a threshold exceeded by at most `overruns` of n samples bounds the
     q-quantile at `confidence`: P(Binomial(n, 1-q) <= overruns) <= 1 - confidence.
 
@@ -71,7 +79,7 @@ def min_samples(q: float = 0.99, confidence: float = 0.99, overruns: int = 0) ->
     return hi
 
 
-P99_MIN_SAMPLES = min_samples(0.99, 0.99, 0)
+P99_MIN_SAMPLES = min_samples(0.99, P99_CONFIDENCE, 0)
 """Samples a P99 claim needs at 99% confidence with no overrun (MLPerf: 459)."""
 
 
@@ -94,7 +102,7 @@ def _upper_bound(x: npt.NDArray[np.float64], q: float, confidence: float) -> flo
 
 
 def quantile_upper_bound(
-    samples: npt.ArrayLike, q: float = 0.99, confidence: float = 0.95
+    samples: npt.ArrayLike, q: float = 0.99, confidence: float = P99_CONFIDENCE
 ) -> float:
     """Order statistic that is >= the true q-quantile with at least `confidence`; NaN when
     there are too few samples for any order statistic to qualify."""
@@ -157,7 +165,9 @@ class Summary:
         return {"n": self.n} | {f"{k}{suffix}": v for k, v in values.items()}
 
 
-def summarize(samples: npt.ArrayLike, *, unit: str = "", confidence: float = 0.95) -> Summary:
+def summarize(
+    samples: npt.ArrayLike, *, unit: str = "", confidence: float = P99_CONFIDENCE
+) -> Summary:
     """Summarise raw samples measured in `unit`; `confidence` is that of the P99 upper bound.
 
     Raises ValueError on empty or non-finite samples rather than reporting NaN statistics.

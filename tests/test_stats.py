@@ -12,6 +12,7 @@ from scipy import stats as sps
 
 from profiler.stats import (
     NOISY_IQR_RATIO,
+    P99_CONFIDENCE,
     P99_MIN_SAMPLES,
     PERCENTILE_METHOD,
     Summary,
@@ -110,12 +111,12 @@ def test_min_samples_rejects_bad_arguments(q: float, confidence: float, overruns
 
 def test_upper_bound_is_the_order_statistic_of_that_rank() -> None:
     values = np.random.default_rng(0).permutation(np.arange(1, 5001))
-    expected_rank = int(sps.binom.ppf(0.95, 5000, 0.99)) + 1
+    expected_rank = int(sps.binom.ppf(0.99, 5000, 0.99)) + 1
     assert quantile_upper_bound(values) == expected_rank
     assert quantile_upper_bound(values) < values.max()
 
 
-@pytest.mark.parametrize("n", [300, 1000])
+@pytest.mark.parametrize("n", [500, 2000])
 def test_upper_bound_covers_true_p99_at_the_stated_confidence(n: int) -> None:
     trials = 2000
     rng = np.random.default_rng(1234 + n)
@@ -123,10 +124,10 @@ def test_upper_bound_covers_true_p99_at_the_stated_confidence(n: int) -> None:
     draws = rng.exponential(1.0, size=(trials, n))
     covered = np.mean([quantile_upper_bound(row) >= true_p99 for row in draws])
     # 3.5 Monte-Carlo standard errors below the nominal level.
-    assert covered >= 0.95 - 3.5 * math.sqrt(0.95 * 0.05 / trials)
-    if n == 1000:
-        # Not trivially the maximum, whose coverage would be 1 - 0.99^1000 > 0.9999.
-        assert covered < 0.99
+    assert covered >= 0.99 - 3.5 * math.sqrt(0.99 * 0.01 / trials)
+    if n == 2000:
+        # Not trivially the maximum, whose coverage would be 1 - 0.99^2000 > 0.999999.
+        assert covered < 1.0
 
 
 def test_upper_bound_is_nan_when_too_few_samples() -> None:
@@ -177,7 +178,14 @@ def test_ten_samples_have_no_p99_upper_bound() -> None:
     s = summarize(np.arange(1, 11))
     assert s.n == 10
     assert math.isnan(s.p99_upper)
-    assert s.p99_upper_confidence == 0.95
+    assert s.p99_upper_confidence == 0.99
+
+
+def test_upper_bound_exists_exactly_when_the_sample_rule_holds() -> None:
+    """One confidence for the rule and the bound: the bound needs the rule's 459 samples."""
+    assert P99_CONFIDENCE == 0.99 and P99_MIN_SAMPLES == 459
+    assert quantile_upper_bound_rank(P99_MIN_SAMPLES - 1, 0.99, P99_CONFIDENCE) is None
+    assert quantile_upper_bound_rank(P99_MIN_SAMPLES, 0.99, P99_CONFIDENCE) == P99_MIN_SAMPLES
 
 
 def test_enough_for_p99_threshold() -> None:
