@@ -1,12 +1,14 @@
 """The one fixture set of tests/ and benchmarks/: the shipped reference tables
 (artifacts/reference/), their compilation at the default settings, the compiled reference
-bundle, and an isolated model registry."""
+bundle, an isolated model registry, and a quiet host for the profiles tests make."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+import sys
 
 import pytest
 
@@ -72,3 +74,21 @@ def isolated_registry(monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[str, Any
     monkeypatch.setattr(registry, "_FAMILIES", dict(registry._FAMILIES))
     monkeypatch.setattr(registry, "_TASKS", dict(registry._TASKS))
     yield copy
+
+
+@pytest.fixture(scope="session", autouse=True)
+def quiet_host() -> Iterator[None]:
+    """Profiles made in tests read a quiet host instead of watching `/proc` for 0.2 s before
+    and after every stage (and re-measuring whatever else the machine runs): tests assert
+    behaviour, not this machine's load. Only where the profiler is imported (test modules are
+    imported before any fixture runs), so tests that never profile import no torch for it."""
+    runner = sys.modules.get("profiler.runner")
+    if runner is None:
+        yield
+        return
+    from profiler.interference import HostLoad
+
+    quiet = HostLoad(0.0, 0.0, (0,), 0.0, 0.0, 0.0, ())
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(runner, "host_load", lambda: quiet)
+        yield

@@ -18,9 +18,10 @@ from formats.errors import FormatError
 from formats.header import header
 from formats.metadata import read_metadata, with_metadata
 
-SCHEMA_VERSION = "1.2.0"
-"""1.1.0 added the samples file's `source` column; 1.2.0 the header's `machine` field.
-Readers of 1.x accept every 1.y: the stage table did not change."""
+SCHEMA_VERSION = "1.3.0"
+"""1.1.0 added the samples file's `source` column; 1.2.0 the header's `machine` field; 1.3.0
+the stage table's `interfered` column, the samples' `cpu_ns` and metadata `interference` and
+`device.state`. Readers of 1.x accept every 1.y (a column added since reads as null)."""
 PROFILE_KIND = "profile"
 SAMPLES_KIND = "profile-samples"
 
@@ -40,6 +41,7 @@ STAGE_SCHEMA = pa.schema(
         ],
         ("enough_for_p99", pa.bool_()),
         ("noisy", pa.bool_()),
+        ("interfered", pa.bool_()),
         *[(f"bits_{s}", pa.float64()) for s in ("mean", "p50", "p99", "max")],
     ]
 )
@@ -51,8 +53,11 @@ SAMPLE_SCHEMA = pa.schema(
         ("frame", pa.int64()),
         ("time_ns", pa.int64()),
         ("bits", pa.int64()),
+        ("cpu_ns", pa.int64()),
     ]
 )
+ADDED_COLUMNS = frozenset({"interfered", "cpu_ns"})
+"""Columns added in a 1.y: a file from before them reads them as null."""
 TIME_COLUMNS = ("mean_ms", "min_ms", "p50_ms", "p90_ms", "p99_ms", "max_ms")
 BITS_COLUMNS = ("bits_mean", "bits_p50", "bits_p99", "bits_max")
 
@@ -116,10 +121,13 @@ def read_profile(path: str | Path) -> Profile:
         raise FormatError(f"{path}: no such profile file")
     meta = read_metadata(path, PROFILE_KIND, SCHEMA_VERSION)
     table = pq.read_table(path)
-    missing = [c for c in STAGE_SCHEMA.names if c not in table.column_names]
+    missing = [
+        c for c in STAGE_SCHEMA.names if c not in table.column_names and c not in ADDED_COLUMNS
+    ]
     if missing:
         raise FormatError(f"{path}: missing columns {', '.join(missing)}")
-    rows = {r["stage_id"]: r for r in table.to_pylist()}
+    added = {c: None for c in ADDED_COLUMNS & set(STAGE_SCHEMA.names)}
+    rows = {r["stage_id"]: {**added, **r} for r in table.to_pylist()}
     if len(rows) != table.num_rows:
         raise FormatError(f"{path}: duplicate stage_id rows")
     for sid, row in rows.items():

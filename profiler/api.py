@@ -22,6 +22,7 @@ from models.tasks import frame_size
 from pipelines.detection import model_config
 from profiler.device import DeviceError, DeviceInfo, resolve_device
 from profiler.frames import FrameError, FrameSet, resolve_frames
+from profiler.interference import CpuSpecError, parse_cpus, pinned
 from profiler.plan import Plan, build_plan, configuration_record
 from profiler.runner import ProfileRun, ResumeError, RunSettings, run_plan
 from profiler.stats import P99_MIN_SAMPLES
@@ -66,6 +67,7 @@ class ProfileRequest:
         threads: int | None = None,
         builtin_frames: int = 4,
         force: bool = False,
+        cpus: str | None = None,
     ) -> ProfileRequest:
         for name, value, low in (
             ("--samples", samples, 1),
@@ -76,6 +78,11 @@ class ProfileRequest:
         ):
             if value is not None and value < low:
                 raise UsageError(f"{name} must be at least {low}, got {value}")
+        if cpus is not None:
+            try:
+                parse_cpus(cpus, os.sched_getaffinity(0))
+            except CpuSpecError as exc:
+                raise UsageError(str(exc)) from None
         if budget_s is not None and not (math.isfinite(budget_s) and budget_s > 0):
             raise UsageError(f"--budget must be a finite number of seconds > 0, got {budget_s}")
         try:
@@ -103,7 +110,7 @@ class ProfileRequest:
             pairs=pairs,
             frames=tuple(frames) if frames else None,
             max_frames=max_frames,
-            settings=RunSettings(samples, warmup, budget_s, preprocess),
+            settings=RunSettings(samples, warmup, budget_s, preprocess, cpus),
             threads=threads,
             checkpoints=weights,
             builtin_frames=builtin_frames,
@@ -160,6 +167,26 @@ def _check_out(target: Path) -> None:
         raise UsageError(f"--out {target}: cannot write in {folder}")
 
 
+def _source_sets(plan: Plan, frame_sets: Mapping[str, FrameSet]) -> list[FrameSet]:
+    """The distinct frame sets the plan's configurations run on (payloads come from these)."""
+    used = {c.source for c in plan.chains}
+    return list({fs.name: fs for fs in frame_sets.values() if fs.name in used}.values())
+
+
+def payload_warnings(fs: FrameSet) -> list[str]:
+    """Why payload P99s from this frame set are weak: too few frames, stand-in frames."""
+    out = []
+    if fs.n_frames < P99_MIN_SAMPLES:
+        out.append(
+            f"payloads of {fs.name} come from {fs.n_frames} frames, fewer than the "
+            f"{P99_MIN_SAMPLES} a payload P99 claim needs (99% confidence): bits_p99 is an "
+            "interpolation, and turbo-curves build refuses it without --allow-weak"
+        )
+    if fs.stand_in:
+        out.append(f"{fs.name}: {fs.provenance.get('note', 'built-in stand-in frames')}")
+    return out
+
+
 def list_configurations(request: ProfileRequest) -> list[dict[str, Any]]:
     return [configuration_record(s, c) for s, c in request.pairs]
 
@@ -184,7 +211,8 @@ def profile(
     """Measure, then write the profile atomically; the checkpoint goes once it is written.
 
     `log` receives one-line notes and warnings (the CLI prints them on stderr). Torch's
-    thread count is set to `request.threads` for the run and restored afterwards. OSError
+    thread count is set to `request.threads` for the run and restored afterwards, and the
+    process is pinned to `--cpus` (when given) for the run only. OSError
     when writing the checkpoint or the profile propagates."""
     ckpt = checkpoint_path(request.out)
     if ckpt.exists() and not resume:
@@ -200,22 +228,26 @@ def profile(
             f"warning: {request.settings.samples} samples per stage are fewer than "
             f"the {P99_MIN_SAMPLES} a P99 claim needs (MLPerf early stopping, 99% confidence)"
         )
+    for fs in _source_sets(plan, frame_sets):
+        for warning in payload_warnings(fs):
+            log(f"warning: {warning}")
     threads = torch.get_num_threads()
     if request.threads is not None:
         torch.set_num_threads(request.threads)
     try:
-        run = run_plan(
-            plan,
-            request.catalog,
-            frame_sets,
-            device,
-            request.settings,
-            checkpoint=ckpt,
-            resume=resume,
-            progress=progress,
-            log=log,
-        )
-    except (ResumeError, CheckpointError) as exc:
+        with pinned(request.settings.cpus):
+            run = run_plan(
+                plan,
+                request.catalog,
+                frame_sets,
+                device,
+                request.settings,
+                checkpoint=ckpt,
+                resume=resume,
+                progress=progress,
+                log=log,
+            )
+    except (ResumeError, CheckpointError, CpuSpecError) as exc:
         raise UsageError(str(exc)) from None
     finally:
         torch.set_num_threads(threads)
@@ -229,6 +261,7 @@ def summary(result: ProfileResult) -> dict[str, Any]:
     """The run's summary as JSON-able data: stages, configurations' measured sides, sharing."""
     rows = {r["stage_id"]: r for r in result.run.stages.to_pylist()}
     meta = result.run.meta
+    stand_in = {fs["name"]: fs["stand_in"] for fs in meta["frames"]["sources"]}
     configs = []
     for ch in meta["configurations"]:
         sides: dict[str, float | None] = {"vehicle": 0.0, "cloud": 0.0}
@@ -244,9 +277,11 @@ def summary(result: ProfileResult) -> dict[str, Any]:
                 "vehicle_p99_ms": sides["vehicle"],
                 "cloud_p99_ms": sides["cloud"],
                 "payload_p99_mbit": payload["bits_p99"] / 1e6 if payload else 0.0,
+                "payload_n": payload["n"] if payload else None,
+                "payload_stand_in": stand_in.get(payload["source"]) if payload else None,
             }
         )
-    keys = ("stage_id", "n", "p50_ms", "p99_ms", "p99_upper_ms", "bits_p99")
+    keys = ("stage_id", "n", "p50_ms", "p99_ms", "p99_upper_ms", "bits_p99", "noisy", "interfered")
     return {
         "profile": str(result.path),
         "device": meta["device"],
@@ -264,22 +299,25 @@ def _fmt(value: float | None, scale: float = 1.0) -> str:
 
 def format_summary(report: dict[str, Any]) -> str:
     """The summary as the two tables a person reads at the end of a run."""
-    lines = [f"{'stage':<40} {'n':>5} {'p50 ms':>9} {'p99 ms':>9} {'p99 ub':>9}"]
+    lines = [f"{'stage':<40} {'n':>5} {'p50 ms':>9} {'p99 ms':>9} {'p99 ub':>9}  flags"]
     for s in report["stages"]:
         if s["bits_p99"] is None:
+            flags = [f for f in ("noisy", "interfered") if s[f]]
             lines.append(
                 f"{s['stage_id']:<40} {s['n']:>5} {_fmt(s['p50_ms']):>9} "
-                f"{_fmt(s['p99_ms']):>9} {_fmt(s['p99_upper_ms']):>9}"
+                f"{_fmt(s['p99_ms']):>9} {_fmt(s['p99_upper_ms']):>9}  {','.join(flags)}"
             )
     lines += [
         "",
         f"{'service':<12} {'config':<20} {'vehicle p99 ms':>15} {'cloud p99 ms':>13} "
-        f"{'payload p99 Mb':>15}",
+        f"{'payload p99 Mb':>15} {'n':>5}",
     ]
     for c in report["configurations"]:
+        n = "-" if c["payload_n"] is None else str(c["payload_n"])
         lines.append(
             f"{c['service']:<12} {c['config']:<20} {_fmt(c['vehicle_p99_ms']):>15} "
-            f"{_fmt(c['cloud_p99_ms']):>13} {c['payload_p99_mbit']:>15.2f}"
+            f"{_fmt(c['cloud_p99_ms']):>13} {c['payload_p99_mbit']:>15.2f} {n:>5}"
+            + (" (stand-in frames)" if c["payload_stand_in"] else "")
         )
     ex, st = report["executions"], report["status"]
     lines += [

@@ -72,6 +72,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--preprocess", default="cv2", choices=["cv2", "pil"], help="implementation")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+    p.add_argument(
+        "--cpus",
+        metavar="SPEC",
+        help="pin the run to these CPUs, e.g. 0-3,6 (recorded; README: a quiet profile)",
+    )
     p.add_argument("--list-configs", action="store_true", help="list configurations and exit")
     p.add_argument("--json", action="store_true", help="print the summary (or list) as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -113,6 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             threads=args.threads,
             builtin_frames=args.builtin_frames,
             force=args.force,
+            cpus=args.cpus,
         )
         if args.list_configs:
             rows = list_configurations(request)

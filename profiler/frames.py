@@ -13,14 +13,17 @@ import hashlib
 import importlib.resources
 import random
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from formats.digest import file_sha256
 
 Frame = npt.NDArray[np.uint8]
 
@@ -86,6 +89,9 @@ class FrameSet:
     origin: str
     frames: tuple[Frame, ...]
     files: tuple[str, ...]
+    #: Where the frames came from, as profiles record it: `{"kind": "builtin", ...}`,
+    #: `{"kind": "folder" | "waymo-v2", "path", "files", "sha256"}` (BUILTIN_NOTE, loaders).
+    provenance: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.frames:
@@ -104,6 +110,12 @@ class FrameSet:
             if not frame.flags.c_contiguous:
                 raise FrameError(f"frame {label} is not C-contiguous: {self.origin}")
             frame.flags.writeable = False
+
+    @property
+    def stand_in(self) -> bool:
+        """Built-in mosaics of sample photos, not driving frames: payload sizes measured on
+        them stand in for real ones, and everything built from them says so."""
+        return self.origin == "builtin"
 
     @property
     def n_frames(self) -> int:
@@ -190,6 +202,24 @@ def _mosaic(width: int, height: int, index: int) -> Frame:
     return canvas
 
 
+BUILTIN_NOTE = (
+    "built-in stand-in frames: mosaics of 15 sample photos (6 greyscale), not driving frames"
+)
+
+
+def _files_provenance(kind: str, path: Path, files: Sequence[Path]) -> dict[str, Any]:
+    """The path, how many files were read and one digest over their names and contents."""
+    digest = hashlib.sha256()
+    for f in files:
+        digest.update(f"{f.name}\0{file_sha256(f)}\n".encode())
+    return {
+        "kind": kind,
+        "path": str(path.resolve()),
+        "files": len(files),
+        "sha256": digest.hexdigest(),
+    }
+
+
 def builtin_frames(
     services: Mapping[str, tuple[int, int]], n_frames: int = 4
 ) -> dict[str, FrameSet]:
@@ -213,6 +243,7 @@ def builtin_frames(
                 origin="builtin",
                 frames=tuple(_mosaic(width, height, i) for i in range(n_frames)),
                 files=tuple(f"{name}/mosaic{i}" for i in range(n_frames)),
+                provenance={"kind": "builtin", "stand_in": True, "note": BUILTIN_NOTE},
             )
         result[service] = by_size[width, height]
     return result
@@ -253,6 +284,7 @@ def load_directory(path: str | Path, name: str, *, max_frames: int | None = None
         origin=str(folder),
         frames=tuple(frames),
         files=tuple(p.name for p in images[:max_frames]),
+        provenance=_files_provenance("folder", folder, images[:max_frames]),
     )
 
 
@@ -299,6 +331,7 @@ def load_waymo_parquet(path: str | Path, max_frames: int | None = None) -> dict[
     wanted = sorted(r for rows in rows_by_service.values() for r in rows)
     images = _read_rows(parquet, wanted, origin)
     result = {}
+    provenance = _files_provenance("waymo-v2", Path(path), [Path(path)])
     for service, rows in rows_by_service.items():
         frames, files = [], []
         for row in rows:
@@ -308,7 +341,9 @@ def load_waymo_parquet(path: str | Path, max_frames: int | None = None) -> dict[
                 raise FrameError(f"cannot decode JPEG of {label}: {origin}")
             frames.append(_to_rgb(bgr))
             files.append(label)
-        result[service] = FrameSet(service, origin, tuple(frames), tuple(files))
+        result[service] = FrameSet(
+            service, origin, tuple(frames), tuple(files), {**provenance, "rows": len(rows)}
+        )
     return {service: result[service] for service in WAYMO_CAMERAS.values() if service in result}
 
 

@@ -333,19 +333,21 @@ def watched(
     host: bool,
     load: Callable[[], HostLoad] = host_load,
     cpus_online: int | None = None,
+    again: Callable[[T], bool] = lambda _: True,
 ) -> Watched[T]:
-    """Measure between two `load()` readings; when the evidence says interfered, measure once
-    more and keep the second (still flagged if it is interfered too). `samples` gives a
-    result's wall and CPU times per sample."""
+    """Measure between two `load()` readings; when the evidence says interfered and `again`
+    allows it for that result (a run out of budget cannot redo a stage), measure once more
+    and keep the second (still flagged if it is interfered too). `samples` gives a result's
+    wall and CPU times per sample."""
     online = cpus_online or os.cpu_count() or 1
     first_reason = None
-    for _ in range(2):
+    for attempt in range(2):
         before = load()
         result = measure_once()
         after = load()
         evidence = Evidence(*samples(result), host, before, after, online)
         reason = interfered(evidence)
-        if reason is None or first_reason is not None:
+        if reason is None or attempt == 1 or not again(result):
             break
         first_reason = reason
     return Watched(result, evidence, first_reason)

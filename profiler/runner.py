@@ -1,12 +1,15 @@
 """Running a plan: build each stage, hand it to the harness, and assemble the profile.
 
 A checkpoint of finished stages is written after each one, so `--resume` continues an
-interrupted run; a budget stops cleanly with what was measured.
+interrupted run; a budget stops cleanly with what was measured. Each stage is measured between
+two readings of the host's load (profiler.interference.watched): a stage the evidence says was
+interfered with is measured once more, and flagged in its row if it still is.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import time
@@ -29,14 +32,19 @@ from formats.profile import SAMPLE_SCHEMA, STAGE_SCHEMA
 from models.catalog import Catalog
 from models.efficientdet.detector import INPUT_DTYPE, INPUT_MEMORY_FORMAT
 from pipelines import Op, StageSpec, size_bits
-from profiler.device import DeviceInfo, environment
+from profiler.device import DeviceInfo, device_state, environment
 from profiler.frames import FrameSet, frames_digest
 from profiler.harness import TIMER, Measurement, Stage, measure
+from profiler.interference import host_load, thread_settings, watched
 from profiler.plan import Plan
 from profiler.stages import StepStage, Workspace
-from profiler.stats import NOISY_IQR_RATIO, P99_MIN_SAMPLES, PERCENTILE_METHOD, summarize
-
-P99_UPPER_CONFIDENCE = 0.95
+from profiler.stats import (
+    NOISY_IQR_RATIO,
+    P99_CONFIDENCE,
+    P99_MIN_SAMPLES,
+    PERCENTILE_METHOD,
+    summarize,
+)
 
 
 class ResumeError(ValueError):
@@ -49,6 +57,8 @@ class RunSettings:
     warmup: int
     budget_s: float | None = None
     implementation: str = "cv2"
+    #: The `--cpus` list the run is pinned to (recorded; the caller pins), or None.
+    cpus: str | None = None
 
 
 @dataclass(frozen=True)
@@ -114,7 +124,9 @@ def _labelled(m: Measurement, labels: FrameLabels) -> _Done:
     """The harness numbers frames by their position in `labels`: name them instead."""
     sources = np.array([labels[f][0] for f in m.frames], dtype=object)
     frames = np.array([labels[f][1] for f in m.frames], dtype=np.int64)
-    return _Done(Measurement(m.stage_id, m.times_ns, frames, m.warmup, m.requested), sources)
+    return _Done(
+        Measurement(m.stage_id, m.times_ns, frames, m.warmup, m.requested, m.cpu_ns), sources
+    )
 
 
 def _measurements_table(done: list[_Done]) -> pa.Table:
@@ -124,6 +136,7 @@ def _measurements_table(done: list[_Done]) -> pa.Table:
         "source": [],
         "frame": [],
         "time_ns": [],
+        "cpu_ns": [],
     }
     for d in done:
         m = d.m
@@ -132,6 +145,7 @@ def _measurements_table(done: list[_Done]) -> pa.Table:
         cols["source"] += d.sources.tolist()
         cols["frame"] += m.frames.tolist()
         cols["time_ns"] += m.times_ns.tolist()
+        cols["cpu_ns"] += [None] * m.n if m.cpu_ns is None else m.cpu_ns.tolist()
     cols["bits"] = [None] * len(cols["stage_id"])
     return pa.table(cols, schema=SAMPLE_SCHEMA)
 
@@ -152,12 +166,22 @@ def _read_checkpoint(path: Path, fingerprint: str) -> _RunState:
                 g["frame"].to_numpy(np.int64),
                 int(meta["warmup"]),
                 int(meta["samples"]),
+                _cpu_times(g),
             ),
             g["source"].to_numpy(object),
         )
         for sid, g in table.groupby("stage_id", sort=False)
     }
-    return _RunState(done=done, weights=meta.get("weights", {}))
+    return _RunState(
+        done=done, weights=meta.get("weights", {}), evidence=meta.get("interference", {})
+    )
+
+
+def _cpu_times(group: Any) -> npt.NDArray[np.int64] | None:
+    """A checkpointed stage's CPU times, or None (a checkpoint from before they were kept)."""
+    if "cpu_ns" not in group or group["cpu_ns"].isna().any():
+        return None
+    return np.asarray(group["cpu_ns"].to_numpy(), dtype=np.int64)
 
 
 def _write_checkpoint(path: Path, state: _RunState, fingerprint: str, s: RunSettings) -> None:
@@ -166,6 +190,7 @@ def _write_checkpoint(path: Path, state: _RunState, fingerprint: str, s: RunSett
         "warmup": s.warmup,
         "samples": s.samples,
         "weights": state.weights,
+        "interference": state.evidence,
     }
     table = _measurements_table(list(state.done.values()))
     with atomic_output(path) as tmp:
@@ -181,9 +206,12 @@ def _progress(total: int, enabled: bool) -> Iterator[tqdm]:
         bar.close()
 
 
-def _stage_row(spec: StageSpec, m: Measurement, device: str) -> dict[str, Any]:
+def _stage_row(
+    spec: StageSpec, m: Measurement, device: str, evidence: Mapping[str, Any] | None
+) -> dict[str, Any]:
+    """The stage's statistics; `interfered` from its evidence (null when there is none)."""
     assert m.n > 0, m.stage_id  # a stage with no samples (cut in its warm-up) has no row
-    s = summarize(m.times_ns, unit="ns", confidence=P99_UPPER_CONFIDENCE).to("ms")
+    s = summarize(m.times_ns, unit="ns", confidence=P99_CONFIDENCE).to("ms")
     row: dict[str, Any] = {
         "stage_id": m.stage_id,
         "op": spec.op,
@@ -195,6 +223,7 @@ def _stage_row(spec: StageSpec, m: Measurement, device: str) -> dict[str, Any]:
         **s.columns(),
         "enough_for_p99": s.enough_for_p99,
         "noisy": s.noisy,
+        "interfered": None if evidence is None else evidence["interfered"] is not None,
     }
     row["p99_upper_ms"] = None if np.isnan(row["p99_upper_ms"]) else row["p99_upper_ms"]
     return row
@@ -243,6 +272,8 @@ class _RunState:
 
     done: dict[str, _Done] = field(default_factory=dict)
     weights: dict[str, dict[str, Any]] = field(default_factory=dict)  # loaded checkpoints
+    #: Per measured stage, its interference evidence (`Watched.summary()`).
+    evidence: dict[str, dict[str, Any]] = field(default_factory=dict)
     stopped: str | None = None
     partial: _Done | None = None  # the stage a budget cut short in its timed runs
 
@@ -257,6 +288,7 @@ def _measure_all(
     deadline: int | None,
     save: Callable[[_RunState], None],
     progress: bool,
+    log: Callable[[str], None],
 ) -> None:
     """Measure the stages not yet done, one at a time, saving progress after each."""
     sync = device.sync()
@@ -272,7 +304,8 @@ def _measure_all(
             if op.weights is not None:
                 key, record = op.weights
                 state.weights[key] = dict(record)
-            m = measure(
+            once = functools.partial(
+                measure,
                 sid,
                 stage,
                 range(len(labels)),
@@ -282,7 +315,20 @@ def _measure_all(
                 deadline_ns=deadline,
                 progress=bar.update,
             )
-            del stage, op
+            w = watched(
+                once,
+                lambda m: (m.times_ns, m.cpu_ns),
+                host=not (device.is_cuda and plan.steps[sid].accelerated),
+                load=host_load,
+                again=lambda m: m.complete,  # a budget-cut stage has no time left to redo
+            )
+            m = w.result
+            state.evidence[sid] = w.summary()
+            if w.remeasured is not None:
+                log(f"{sid}: measured again ({w.remeasured})")
+            if w.interfered is not None:
+                log(f"warning: {sid} is flagged interfered: {w.interfered}")
+            del stage, op, once, w
             if device.is_cuda:
                 torch.cuda.empty_cache()
             if not m.complete:
@@ -308,6 +354,7 @@ def _payloads(plan: Plan, ws: Workspace) -> tuple[list[dict[str, Any]], pa.Table
         cols["source"] += [row["source"]] * n
         cols["frame"] += list(range(n))
         cols["time_ns"] += [None] * n
+        cols["cpu_ns"] += [None] * n
         cols["bits"] += bits
     return rows, pa.table(cols, schema=SAMPLE_SCHEMA)
 
@@ -332,7 +379,7 @@ def _harness_meta(settings: RunSettings, device: DeviceInfo) -> dict[str, Any]:
         "warmup": settings.warmup,
         "gc_disabled": True,
         "percentile_method": PERCENTILE_METHOD,
-        "p99_upper_confidence": P99_UPPER_CONFIDENCE,
+        "p99_upper_confidence": P99_CONFIDENCE,
         "noise_threshold": NOISY_IQR_RATIO,
         "min_samples_p99": P99_MIN_SAMPLES,
         "cuda_sync": "torch.cuda.synchronize before each clock read" if device.is_cuda else None,
@@ -347,6 +394,8 @@ def _frames_meta(plan: Plan, sources: Mapping[str, FrameSet], digest: str) -> di
             {
                 "name": fs.name,
                 "origin": fs.origin,
+                "stand_in": fs.stand_in,
+                "provenance": dict(fs.provenance),
                 "services": sorted({c.service.name for c in plan.chains if c.source == name}),
                 "n_frames": fs.n_frames,
                 "width": fs.width,
@@ -389,7 +438,19 @@ def run_plan(
             _write_checkpoint(checkpoint, s, fingerprint, settings)
 
     ws = Workspace(sources)
-    _measure_all(plan, ws, device, settings, state, deadline=deadline, save=save, progress=progress)
+    state_start = device_state(device)
+    _measure_all(
+        plan,
+        ws,
+        device,
+        settings,
+        state,
+        deadline=deadline,
+        save=save,
+        progress=progress,
+        log=log,
+    )
+    state_end = device_state(device)
     cut = {state.partial.m.stage_id: state.partial} if state.partial is not None else {}
     measured = [d for s in plan.measured if (d := state.done.get(s) or cut.get(s)) is not None]
     payload_rows, payload_samples = _payloads(plan, ws)
@@ -399,6 +460,7 @@ def run_plan(
             plan.specs[d.m.stage_id],
             d.m,
             device.torch_device if plan.steps[d.m.stage_id].accelerated else "cpu",
+            state.evidence.get(d.m.stage_id),
         )
         for d in measured
     ]
@@ -407,13 +469,17 @@ def run_plan(
     env = environment()
     meta = {
         "role": plan.role,
-        "device": device.to_dict(),
+        "device": {**device.to_dict(), "state": {"start": state_start, "end": state_end}},
         "environment": env,
         "harness": _harness_meta(settings, device),
         "preprocess": _preprocess_meta(plan, sources, settings.implementation),
         "catalog": {"path": catalog.path, "sha256": catalog.sha256},
         "frames": _frames_meta(plan, sources, frames_sha),
         "checkpoints": state.weights,
+        "interference": {
+            "threads": thread_settings(settings.cpus),
+            "stages": {d.m.stage_id: state.evidence.get(d.m.stage_id) for d in measured},
+        },
         "configurations": [c.to_dict() for c in plan.chains],
         "executions": {
             "executed": executed,

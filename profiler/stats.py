@@ -49,9 +49,7 @@ def quantile_upper_bound_rank(n: int, q: float, confidence: float) -> int | None
     return rank if rank <= n else None
 
 
-def min_samples(
-    q: float = 0.99, confidence: float = P99_CONFIDENCE, overruns: int = 0
-) -> int:
+def min_samples(q: float = 0.99, confidence: float = P99_CONFIDENCE, overruns: int = 0) -> int:
     """Smallest n such that a threshold exceeded by at most `overruns` of n samples bounds the
     q-quantile at `confidence`: P(Binomial(n, 1-q) <= overruns) <= 1 - confidence.
 

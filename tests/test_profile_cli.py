@@ -94,7 +94,7 @@ def test_profile_file_is_complete_and_versioned(profile_all):
         "cudnn_deterministic",
     ):
         assert isinstance(numerics[key], bool), key
-    assert meta["schema_version"] == SCHEMA_VERSION == "1.2.0"
+    assert meta["schema_version"] == SCHEMA_VERSION == "1.3.0"
     assert meta["preprocess"]["implementation"] == "cv2"
     assert set(meta["preprocess"]["filters"]) == {
         r["stage_id"] for r in timed if r["op"] == "preprocess"
