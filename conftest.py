@@ -4,11 +4,10 @@ bundle, an isolated model registry, and a quiet host for the profiles tests make
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
-
-import sys
 
 import pytest
 
