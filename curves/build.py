@@ -13,7 +13,7 @@ import pyarrow as pa
 
 from curves.compile import Compilation, ServiceConfig, Settings, compile_rows
 from curves.errors import CurvesInputError
-from curves.profiles import config_rows_from_profiles
+from curves.profiles import WeakRow, config_rows_from_profiles
 from formats.bundle import (
     CONFIGURATIONS_SCHEMA,
     DROPPED_SCHEMA,
@@ -32,6 +32,8 @@ from formats.tables import CONFIG_SCHEMA, ConfigRow, read_accuracy_table, read_c
 class BuildResult:
     compilation: Compilation
     warnings: tuple[str, ...]
+    #: Rows built with --allow-weak that cannot support the P99 they use (in the manifest).
+    weak: tuple[WeakRow, ...] = ()
 
 
 def _input(role: str, path: str | Path) -> InputFile:
@@ -43,22 +45,31 @@ def gather_rows(
     vehicle_profile: str | Path | None,
     cloud_profile: str | Path | None,
     settings: Settings,
-) -> tuple[list[ConfigRow], list[InputFile], list[str]]:
-    """Rows from every source with the input files they came from, and warnings.
+    allow_weak: bool = False,
+) -> tuple[list[ConfigRow], list[InputFile], list[str], list[WeakRow]]:
+    """Rows from every source with the input files they came from, warnings and weak rows.
 
     Profile rows are per service and so replace a table's service-less row of the same
     configuration; a configuration the profiles cannot complete is reported unless a table
-    row covers it.
+    row covers it. Profile rows whose stages or payload cannot support the P99 they use are
+    refused (CurvesInputError) unless `allow_weak`, and then returned as weak rows.
     """
     rows: list[ConfigRow] = []
     origins: list[str] = []
     inputs: list[InputFile] = []
     for path in config_tables:
         table_rows = read_config_table(path).rows
+        other = sorted({r.statistic for r in table_rows} - {settings.statistic})
+        if other:
+            raise CurvesInputError(
+                f"{path}: rows at statistic {', '.join(other)}, the build's is "
+                f"{settings.statistic}: pass --statistic {other[0]} to build from this table"
+            )
         rows += table_rows
         origins += [str(path)] * len(table_rows)
         inputs.append(_input("config-table", path))
     warnings: list[str] = []
+    weak: list[WeakRow] = []
     if vehicle_profile or cloud_profile:
         vehicle = read_profile(vehicle_profile) if vehicle_profile else None
         cloud = read_profile(cloud_profile) if cloud_profile else None
@@ -68,6 +79,14 @@ def gather_rows(
         if missing and settings.strict:
             raise CurvesInputError(f"stages missing: {'; '.join(missing)}")
         warnings += [f"left out {m}" for m in missing]
+        weak = list(measured.weak)
+        if weak and not allow_weak:
+            w = weak[0]
+            raise CurvesInputError(
+                f"{len(weak)} profile rows cannot support the P99 of {settings.statistic}, e.g. "
+                f"{w.service}/{w.config} {w.stage}: {w.why}; pass --allow-weak to build anyway "
+                "(each is then recorded in the manifest's weak_rows)"
+            )
         rows += measured.table.rows
         given = [str(p) for p in (vehicle_profile, cloud_profile) if p is not None]
         origins += [f"profiles {' + '.join(given)}"] * len(measured.table.rows)
@@ -79,7 +98,7 @@ def gather_rows(
     if not rows and not inputs:
         raise CurvesInputError("give --config-table or --vehicle-profile/--cloud-profile")
     _refuse_duplicates(rows, origins)
-    return rows, inputs, warnings
+    return rows, inputs, warnings, weak
 
 
 def _refuse_duplicates(rows: Sequence[ConfigRow], origins: Sequence[str]) -> None:
@@ -155,9 +174,11 @@ def _curve_tables(compilation: Compilation) -> tuple[pa.Table, pa.Table, pa.Tabl
     return _long_table(steps, STEPS_SCHEMA), _long_table(dropped, DROPPED_SCHEMA), frontier
 
 
-def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> dict[str, Any]:
+def _manifest_fields(
+    compilation: Compilation, inputs: Sequence[InputFile], weak: Sequence[WeakRow]
+) -> dict[str, Any]:
     """What the manifest says besides the header and the members: settings, services, what
-    was left out and why, and the input files."""
+    was left out and why, rows built with --allow-weak, and the input files."""
     settings, resolution = compilation.settings, compilation.resolution
     return {
         "statistic": settings.statistic,
@@ -177,18 +198,26 @@ def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> d
             for e in resolution.excluded
         ],
         "warnings": list(resolution.warnings),
+        "weak_rows": [w.to_dict() for w in weak],
         "inputs": [{"role": i.role, "path": i.path, "sha256": i.sha256} for i in inputs],
     }
 
 
-def write_bundle(path: str | Path, compilation: Compilation, inputs: Sequence[InputFile]) -> None:
+def write_bundle(
+    path: str | Path,
+    compilation: Compilation,
+    inputs: Sequence[InputFile],
+    weak: Sequence[WeakRow] = (),
+) -> None:
     """Write the compiled curves as a bundle archive, atomically (formats.bundle)."""
     tables = (
         _configurations_table(compilation.resolution.configurations),
         *_curve_tables(compilation),
     )
     write_archive(
-        path, dict(zip(MEMBERS, tables, strict=True)), _manifest_fields(compilation, inputs)
+        path,
+        dict(zip(MEMBERS, tables, strict=True)),
+        _manifest_fields(compilation, inputs, weak),
     )
 
 
@@ -200,10 +229,14 @@ def build(
     vehicle_profile: str | Path | None = None,
     cloud_profile: str | Path | None = None,
     settings: Settings | None = None,
+    allow_weak: bool = False,
 ) -> BuildResult:
-    """Compile and atomically write a bundle; nothing is written if any input is bad."""
+    """Compile and atomically write a bundle; nothing is written if any input is bad (a weak
+    profile row too, unless `allow_weak`)."""
     settings = settings or Settings()
-    rows, inputs, warnings = gather_rows(config_tables, vehicle_profile, cloud_profile, settings)
+    rows, inputs, warnings, weak = gather_rows(
+        config_tables, vehicle_profile, cloud_profile, settings, allow_weak
+    )
     accuracies = read_accuracy_table(accuracy)
     inputs.append(_input("accuracy-table", accuracy))
     compilation = compile_rows(rows, accuracies, settings)
@@ -212,5 +245,7 @@ def build(
         compilation.resolution, warnings=(*warnings, *compilation.resolution.warnings)
     )
     compilation = replace(compilation, resolution=resolution)
-    write_bundle(output, compilation, inputs)
-    return BuildResult(compilation, resolution.warnings)
+    held = {(c.service, c.row.config) for c in resolution.configurations}
+    weak = [w for w in weak if (w.service, w.config) in held]  # of configurations kept
+    write_bundle(output, compilation, inputs, weak)
+    return BuildResult(compilation, resolution.warnings, tuple(weak))

@@ -13,7 +13,7 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -22,8 +22,15 @@ from curves.build import build
 from curves.bundle import Bundle
 from curves.compile import DEFAULT_SLO_MS, Settings
 from curves.errors import BundleError, CurvesInputError, SolverError
-from curves.plot import XSCALES, figure_format, plot_heatmap, plot_policies, plot_service_curves
-from curves.profiles import STATISTICS
+from curves.plot import (
+    XSCALES,
+    figure_format,
+    plot_heatmap,
+    plot_policies,
+    plot_service_curves,
+    trust_notes,
+)
+from curves.profiles import DEFAULT_STATISTIC, STATISTICS
 from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
 from curves.utility import AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
@@ -77,6 +84,26 @@ def _print_warnings(warnings: Sequence[str]) -> None:
         print(f"{PROG}: warning: {warning}", file=sys.stderr)
 
 
+def weak_summary(weak: Sequence[Mapping[str, str]]) -> list[str]:
+    """Weak rows (built with --allow-weak) as lines: one per (stage, why), with how many
+    configurations use it."""
+    counts: dict[tuple[str, str], int] = {}
+    for w in weak:
+        counts[w["stage"], w["why"]] = counts.get((w["stage"], w["why"]), 0) + 1
+    return [f"{stage}: {why} ({n} configurations)" for (stage, why), n in counts.items()]
+
+
+def _print_weak(weak: Sequence[Mapping[str, str]]) -> None:
+    if weak:
+        print(
+            f"{PROG}: warning: {len(weak)} weak rows (built with --allow-weak; manifest "
+            "weak_rows):",
+            file=sys.stderr,
+        )
+        for line in weak_summary(weak):
+            print(f"  {line}", file=sys.stderr)
+
+
 # --- subcommands --------------------------------------------------------------------------
 
 
@@ -95,8 +122,10 @@ def cmd_build(args: argparse.Namespace) -> int:
         vehicle_profile=args.vehicle_profile,
         cloud_profile=args.cloud_profile,
         settings=settings,
+        allow_weak=args.allow_weak,
     )
     _print_warnings(result.warnings)
+    _print_weak([w.to_dict() for w in result.weak])
     compilation = result.compilation
     resolution = compilation.resolution
     print(
@@ -121,10 +150,14 @@ def cmd_verify(args: argparse.Namespace) -> int:
     except BundleError as exc:
         print(f"{PROG}: invalid: {exc}", file=sys.stderr)
         return 1
+    weak = bundle.manifest.get("weak_rows", [])
     print(
         f"{args.bundle}: valid (schema {bundle.manifest['schema_version']}, "
-        f"{len(bundle.services)} services, {len(bundle.rtt_grid_ms)} RTTs)"
+        f"{len(bundle.services)} services, {len(bundle.rtt_grid_ms)} RTTs"
+        + (f"; {len(weak)} weak rows, built with --allow-weak" if weak else "")
+        + ")"
     )
+    _print_weak(weak)
     return 0
 
 
@@ -147,10 +180,18 @@ def cmd_show(args: argparse.Namespace) -> int:
     bundle = _verified(args.bundle)
     shown = bundle.show(rtt)
     _note_grid(bundle, rtt)
+    weak = bundle.manifest.get("weak_rows", [])
+    notes = trust_notes(bundle)
     if args.json:
-        print(json.dumps(shown, allow_nan=False))
+        print(json.dumps({**shown, "weak_rows": weak, "notes": list(notes)}, allow_nan=False))
         return 0
     print(f"bundle {shown['bundle_id']}")
+    for note in notes:
+        print(f"note: {note}")
+    if weak:
+        print(f"weak rows (built with --allow-weak): {len(weak)}")
+        for line in weak_summary(weak):
+            print(f"  {line}")
     print(f"RTT {shown['rtt_ms']:g} ms")
     for curve in bundle.curves(rtt):
         print(f"\n{curve.service}")
@@ -227,7 +268,19 @@ def _add_build(sub: Any) -> None:
         metavar="SERVICE=A[,B]",
         help="f_s(u) = A*u + B (default identity)",
     )
-    p.add_argument("--statistic", choices=tuple(STATISTICS), default="p99")
+    p.add_argument(
+        "--statistic",
+        choices=tuple(STATISTICS),
+        default=DEFAULT_STATISTIC,
+        help=f"per-stage t_exec statistic (default {DEFAULT_STATISTIC}: the upper confidence "
+        "bound of P99 at 99%%; p99: the point estimate)",
+    )
+    p.add_argument(
+        "--allow-weak",
+        action="store_true",
+        help="build from profile rows that cannot support the P99 (too few samples or frames, "
+        "noisy, interfered), recording each in the manifest's weak_rows",
+    )
     p.add_argument(
         "--strict",
         action="store_true",

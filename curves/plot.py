@@ -63,6 +63,20 @@ def figure_format(path: str | os.PathLike[str]) -> str:
     return fmt
 
 
+def trust_notes(bundle: Bundle) -> tuple[str, ...]:
+    """What the title must say about the bundle's numbers: payloads from built-in stand-in
+    frames, and rows built with --allow-weak."""
+    sources = bundle.configurations.column("source").to_pylist()
+    stand_ins = sum("stand-in frames" in (s or "") for s in sources)
+    weak = bundle.manifest.get("weak_rows", [])
+    notes = []
+    if stand_ins:
+        notes.append(f"payloads of {stand_ins} configurations from built-in stand-in frames")
+    if weak:
+        notes.append(f"{len(weak)} weak rows (too few samples/frames, noisy or interfered)")
+    return tuple(notes)
+
+
 def plot_service_curves(
     bundle: Bundle, rtt_ms: float, path: str | os.PathLike[str], xscale: str = "symlog"
 ) -> float:
@@ -90,7 +104,10 @@ def plot_service_curves(
     axes.set_xlabel("bandwidth allocated to the service [Mbps]")
     axes.set_ylabel("service utility $f_s(U_s)$")
     set_title_with_provenance(
-        axes, f"Service utility curves at RTT {used:g} ms", bundle.accuracy_provenance()
+        axes,
+        f"Service utility curves at RTT {used:g} ms",
+        bundle.accuracy_provenance(),
+        trust_notes(bundle),
     )
     axes.grid(alpha=0.3)
     axes.legend(fontsize="small")

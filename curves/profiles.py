@@ -20,6 +20,12 @@ from formats.tables import ConfigRow, ConfigTable, codec_is_lossless
 
 STATISTICS = {"p99": "p99_ms", "p99_upper": "p99_upper_ms", "p50": "p50_ms"}
 """--statistic name -> profile column."""
+DEFAULT_STATISTIC = "p99_upper"
+"""`turbo-curves build`'s default: the distribution-free upper confidence bound of each stage's
+P99 at 99% confidence, the confidence of the 459-sample rule (docs/bundle-format.md); `p99`
+names the point estimate, which lies below the true P99 about half the time."""
+P99_STATISTICS = ("p99", "p99_upper")
+"""Statistics that claim a P99, and so need the sample rule met."""
 
 ROLES = {"vehicle": ("vehicle", "all"), "cloud": ("cloud", "all")}
 """A side's stages may come from a profile of that role or of role `all`."""
@@ -38,11 +44,55 @@ class Incomplete:
 
 
 @dataclass(frozen=True)
+class WeakRow:
+    """A stage or payload row that cannot support the P99 a configuration uses, and why."""
+
+    service: str
+    config: str
+    stage: str
+    why: str
+
+    def to_dict(self) -> dict[str, str]:
+        return {
+            "service": self.service,
+            "config": self.config,
+            "stage": self.stage,
+            "why": self.why,
+        }
+
+
+@dataclass(frozen=True)
 class ProfileRows:
-    """What the profiles give: usable rows, and configurations left out with the reason."""
+    """What the profiles give: usable rows, configurations left out with the reason, and the
+    rows' weak stages (which `build` refuses unless --allow-weak)."""
 
     table: ConfigTable
     missing: tuple[Incomplete, ...]
+    weak: tuple[WeakRow, ...] = ()
+
+
+def _timing_weakness(row: Mapping[str, Any], statistic: str) -> list[str]:
+    """Why a timed stage row cannot support `statistic`; empty when it can."""
+    why = []
+    if statistic in P99_STATISTICS and not row.get("enough_for_p99"):
+        why.append(f"n={row['n']} samples, too few for a P99 at 99% confidence (459)")
+    if row.get("noisy"):
+        why.append("noisy (IQR above the profile's noise threshold of the median)")
+    if row.get("interfered"):
+        why.append("interfered (profile metadata interference.stages)")
+    return why
+
+
+def _payload_weakness(payload: Mapping[str, Any]) -> list[str]:
+    if payload.get("enough_for_p99"):
+        return []
+    return [f"bits_p99 from n={payload['n']} frames, too few for a P99 at 99% confidence (459)"]
+
+
+def _stand_ins(profile: Profile) -> set[str]:
+    """Frame sources of the profile that are built-in stand-ins, not driving frames."""
+    sources = profile.meta.get("frames", {}).get("sources", [])
+    return {s["name"] for s in sources if s.get("stand_in") or s.get("origin") == "builtin"}
 
 
 def _check_role(profile: Profile, side: str) -> None:
@@ -90,7 +140,9 @@ def config_rows_from_profiles(
     configuration), so the two profiles may have run on different frames; the payload comes
     from the side that produces it (the vehicle) when its profile has it. A profile of role
     `all` serves both sides when the other is not given; configurations with a stage,
-    statistic or payload the profiles lack are returned in `missing` by name.
+    statistic or payload the profiles lack are returned in `missing` by name. Rows whose
+    stages or payload cannot support the P99 (too few samples or frames, noisy, interfered;
+    a null `p99_upper_ms`, for which `max_ms` stands in) are returned with them in `weak`.
     """
     if statistic not in STATISTICS:
         raise CurvesInputError(f"unknown statistic {statistic!r} (known: {', '.join(STATISTICS)})")
@@ -109,8 +161,9 @@ def config_rows_from_profiles(
             if "task" not in e:
                 raise CurvesInputError(f"{p.path}: {e['service']}/{e['config']} names no task")
 
-    rows, missing = [], []
+    rows, missing, weak = [], [], []
     for service, config in keys:
+        weak_here: list[WeakRow] = []
         entries = {
             side: listed[id(p)].get((service, config)) if p is not None else None
             for side, p in sides.items()
@@ -128,10 +181,16 @@ def config_rows_from_profiles(
                     if side_profile is not None and side_entry is not None
                     else None
                 )
-                if row is None or row[column] is None:
+                if row is None or (row[column] is None and column != "p99_upper_ms"):
                     absent.append(f"{stage['stage_id']} ({side} {column})")
-                else:
-                    times[side] += row[column]
+                    continue
+                why = _timing_weakness(row, statistic)
+                value = row[column]
+                if value is None:  # too few samples for the bound: the largest one stands in
+                    value = row["max_ms"]
+                    why.append("p99_upper_ms is null (too few samples): max_ms used")
+                weak_here += [WeakRow(service, config, stage["stage_id"], w) for w in why]
+                times[side] += value
         payload = None
         if entry.get("payload") is not None:
             payload = next(
@@ -147,9 +206,16 @@ def config_rows_from_profiles(
             )
             if payload is None:
                 absent.append(f"{entry['payload']} (payload)")
+            else:
+                weak_here += [
+                    WeakRow(service, config, str(entry["payload"]), w)
+                    for w in _payload_weakness(payload)
+                ]
         if absent:
             missing.append(Incomplete(service, config, tuple(absent)))
             continue
+        weak += weak_here
+        stand_in = payload is not None and any(payload["source"] in _stand_ins(p) for p in profiles)
         rows.append(
             ConfigRow(
                 service=service,
@@ -165,7 +231,8 @@ def config_rows_from_profiles(
                 t_vehicle_ms=times["vehicle"],
                 t_cloud_ms=times["cloud"],
                 statistic=statistic,
-                source=f"profiles: sum of per-stage {column}; payload bits_p99",
+                source=f"profiles: sum of per-stage {column}; payload bits_p99"
+                + (" of built-in stand-in frames (not driving frames)" if stand_in else ""),
             )
         )
-    return ProfileRows(ConfigTable(tuple(rows)), tuple(missing))
+    return ProfileRows(ConfigTable(tuple(rows)), tuple(missing), tuple(weak))

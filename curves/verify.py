@@ -112,6 +112,18 @@ def verify(bundle: Bundle) -> None:
         ):
             raise BundleError(f"{bundle.path}: application frontier at {rtt:g} ms is not exact")
     _check_choices(bundle)
+    _check_weak_rows(bundle, stored)
+
+
+def _check_weak_rows(bundle: Bundle, stored: Resolution) -> None:
+    """Each weak row (built with --allow-weak) names a configuration the bundle holds, and says
+    why it is weak."""
+    held = {(c.service, c.row.config) for c in stored.configurations}
+    for w in bundle.manifest.get("weak_rows", []):
+        if not isinstance(w, dict) or (w.get("service"), w.get("config")) not in held:
+            raise BundleError(f"{bundle.path}: weak row {w!r} names no configuration of it")
+        if not w.get("stage") or not w.get("why"):
+            raise BundleError(f"{bundle.path}: weak row {w!r} lacks its stage or why")
 
 
 def _check_provenance(bundle: Bundle, settings: Settings, resolution: Resolution) -> None:

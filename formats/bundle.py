@@ -28,8 +28,9 @@ from formats.header import header
 from formats.metadata import check_schema_version, minor_version
 from formats.tables import CONFIG_SCHEMA
 
-SCHEMA_VERSION = "1.1.0"
-"""1.1.0 added the header's `machine` field to the manifest; readers of 1.x read every 1.y."""
+SCHEMA_VERSION = "1.2.0"
+"""1.1.0 added the header's `machine` field to the manifest, 1.2.0 its `weak_rows`; readers of
+1.x read every 1.y."""
 KIND = "bundle"
 FORMAT = "turbo-curves-bundle"
 MANIFEST = "manifest.json"

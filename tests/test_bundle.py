@@ -72,7 +72,7 @@ def test_round_trip(compilation: Compilation, bundle: Bundle) -> None:
         assert np.array_equal(got.utility, want_f.utility)
         assert np.array_equal(got.choice, want_f.choice)
     manifest = bundle.manifest
-    assert manifest["schema_version"] == "1.1.0"
+    assert manifest["schema_version"] == "1.2.0"
     assert {"platform", "python", "libraries"} <= set(manifest["machine"])
     assert manifest["slo_ms"] == {"detection": 150.0, "motion": 250.0}
     assert manifest["inputs"] == [{"role": "accuracy-table", "path": "a.csv", "sha256": "0" * 64}]
