@@ -13,7 +13,7 @@ import pyarrow as pa
 
 from curves.compile import Compilation, ServiceConfig, Settings, compile_rows
 from curves.errors import CurvesInputError
-from curves.profiles import WeakRow, config_rows_from_profiles
+from curves.profiles import DEFAULT_STATISTIC, WeakRow, config_rows_from_profiles
 from formats.bundle import (
     CONFIGURATIONS_SCHEMA,
     DROPPED_SCHEMA,
@@ -40,6 +40,16 @@ def _input(role: str, path: str | Path) -> InputFile:
     return InputFile(role, str(path), file_sha256(path))
 
 
+def default_statistic(config_tables: Sequence[str | Path], profiles: bool) -> str:
+    """The build's statistic when none is asked for: DEFAULT_STATISTIC (p99_upper) when it
+    computes t_exec from profiles; from config tables alone, the tables' own statistic (their
+    t_exec are already computed, so no other can be built from them)."""
+    if profiles or not config_tables:
+        return DEFAULT_STATISTIC
+    found = {r.statistic for path in config_tables for r in read_config_table(path).rows}
+    return found.pop() if len(found) == 1 else DEFAULT_STATISTIC
+
+
 def gather_rows(
     config_tables: Sequence[str | Path],
     vehicle_profile: str | Path | None,
@@ -57,14 +67,10 @@ def gather_rows(
     rows: list[ConfigRow] = []
     origins: list[str] = []
     inputs: list[InputFile] = []
+    tables = []
     for path in config_tables:
         table_rows = read_config_table(path).rows
-        other = sorted({r.statistic for r in table_rows} - {settings.statistic})
-        if other:
-            raise CurvesInputError(
-                f"{path}: rows at statistic {', '.join(other)}, the build's is "
-                f"{settings.statistic}: pass --statistic {other[0]} to build from this table"
-            )
+        tables.append(table_rows)
         rows += table_rows
         origins += [str(path)] * len(table_rows)
         inputs.append(_input("config-table", path))
@@ -98,6 +104,13 @@ def gather_rows(
     if not rows and not inputs:
         raise CurvesInputError("give --config-table or --vehicle-profile/--cloud-profile")
     _refuse_duplicates(rows, origins)
+    for path, table in zip(config_tables, tables, strict=True):
+        other = sorted({r.statistic for r in table} - {settings.statistic})
+        if other:
+            raise CurvesInputError(
+                f"{path}: rows at statistic {', '.join(other)}, the build's is "
+                f"{settings.statistic}: pass --statistic {other[0]} to build from this table"
+            )
     return rows, inputs, warnings, weak
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from curves.allocate import SOLVERS
-from curves.build import build
+from curves.build import build, default_statistic
 from curves.bundle import Bundle
 from curves.compile import DEFAULT_SLO_MS, Settings
 from curves.errors import BundleError, CurvesInputError, SolverError
@@ -112,7 +112,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         slo_ms=parse_slo(args.slo),
         rtt_ms=parse_range(args.rtt, parse_duration_ms, "--rtt", "ms"),
         weights=parse_weights(args.weight),
-        statistic=args.statistic,
+        statistic=args.statistic
+        or default_statistic(args.config_table, bool(args.vehicle_profile or args.cloud_profile)),
         strict=args.strict,
     )
     result = build(
@@ -271,9 +272,9 @@ def _add_build(sub: Any) -> None:
     p.add_argument(
         "--statistic",
         choices=tuple(STATISTICS),
-        default=DEFAULT_STATISTIC,
-        help=f"per-stage t_exec statistic (default {DEFAULT_STATISTIC}: the upper confidence "
-        "bound of P99 at 99%%; p99: the point estimate)",
+        help=f"per-stage t_exec statistic (default {DEFAULT_STATISTIC}, the upper confidence "
+        "bound of P99 at 99%%, when building from profiles; from tables alone, theirs; p99: "
+        "the point estimate)",
     )
     p.add_argument(
         "--allow-weak",

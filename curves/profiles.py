@@ -74,7 +74,7 @@ class ProfileRows:
 def _timing_weakness(row: Mapping[str, Any], statistic: str) -> list[str]:
     """Why a timed stage row cannot support `statistic`; empty when it can."""
     why = []
-    if statistic in P99_STATISTICS and not row.get("enough_for_p99"):
+    if statistic in P99_STATISTICS and not row.get("enough_for_p99"):  # null: not recorded
         why.append(f"n={row['n']} samples, too few for a P99 at 99% confidence (459)")
     if row.get("noisy"):
         why.append("noisy (IQR above the profile's noise threshold of the median)")

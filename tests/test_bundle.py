@@ -601,14 +601,14 @@ def _extra_member(schema_version: str) -> Callable[[dict[str, bytes]], None]:
 
 
 def test_a_newer_minor_may_add_members(bundle_path: Path, tmp_path: Path) -> None:
-    """A 1.1 reader reads a 1.2 bundle with a member it does not know (digest checked)."""
-    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.2.0")))
+    """A 1.2 reader reads a 1.3 bundle with a member it does not know (digest checked)."""
+    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.3.0")))
     newer.verify()
-    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.1"):
-        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.1.3")))
+    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.2"):
+        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.2.3")))
 
     def bad_digest(members: dict[str, bytes]) -> None:
-        _extra_member("1.2.0")(members)
+        _extra_member("1.3.0")(members)
         members["extra.json"] = b"[]"
 
     with pytest.raises(BundleError, match=r"extra\.json does not match its SHA-256"):

@@ -44,6 +44,9 @@ def timed(stage_id: str, op: str, p50: float, p99: float, upper: float | None) -
         "n": 500,
         "warmup": 5,
         **{f"{k}_ms": v for k, v in times.items()},
+        "enough_for_p99": True,
+        "noisy": False,
+        "interfered": False,
     }
 
 
@@ -53,10 +56,11 @@ def payload(stage_id: str, codec: str, bits_p99: float) -> dict[str, Any]:
         "stage_id": stage_id,
         "op": "payload",
         "params": f'{{"codec": "{codec}"}}',
-        "requested": 50,
-        "n": 50,
+        "requested": 500,
+        "n": 500,
         "warmup": 0,
         **{f"bits_{k}": v for k, v in bits.items()},
+        "enough_for_p99": True,
     }
 
 
@@ -155,11 +159,12 @@ def test_missing_stages_are_named(tmp_path: Path, profiles: tuple[Path, Path]) -
         "front/ed4-input-jpeg90: missing infer/ed4 (cloud p99_ms)"
     ]
     assert [r.config for r in result.table.rows] == ["ed1-vehicle"]
-    # No cloud profile: every cloud-side stage is missing; a statistic that is null counts too.
+    # No cloud profile: every cloud-side stage is missing. A null p99_upper (too few samples
+    # for the bound) is not missing but weak: max_ms stands in, and the row says so.
     upper = config_rows_from_profiles(vehicle, None, "p99_upper")
     assert [str(m) for m in upper.missing] == [
-        "front/ed4-input-jpeg90: missing encode/jpeg90/input1024@front (vehicle p99_upper_ms), "
-        "decode/jpeg90/input1024@front (cloud p99_upper_ms), infer/ed4 (cloud p99_upper_ms)"
+        "front/ed4-input-jpeg90: missing decode/jpeg90/input1024@front (cloud p99_upper_ms), "
+        "infer/ed4 (cloud p99_upper_ms)"
     ]
 
 
@@ -384,6 +389,8 @@ def test_build_from_profiles(
         str(accuracy),
         "--rtt",
         "0:50:10",
+        "--statistic",
+        "p99",
         "-o",
         str(out),
     ]
@@ -411,7 +418,8 @@ def _build_argv(tmp_path: Path, *extra: str) -> list[str]:
         "service,config,accuracy,source\nfront,ed1,0.40,published\n"
         "front,ed4-input-jpeg90,0.48,assumed\n"
     )
-    return ["build", "--accuracy", str(accuracy), "--rtt", "0:50:10", *extra]
+    # The synthetic profiles have a null p99_upper: build at the point estimate.
+    return ["build", "--accuracy", str(accuracy), "--rtt", "0:50:10", "--statistic", "p99", *extra]
 
 
 def test_the_manifest_records_every_build_warning(

@@ -54,7 +54,8 @@ def test_show_json_shape(bundle: Path, capsys: pytest.CaptureFixture[str]) -> No
     code, out, err = run(capsys, "show", str(bundle), "--rtt", "0.015s", "--json")
     shown = json.loads(out)
     assert code == 0 and "showing 20 ms" in err
-    assert set(shown) == {"bundle_id", "rtt_ms", "services"} and shown["rtt_ms"] == 20.0
+    assert set(shown) == {"bundle_id", "rtt_ms", "services", "weak_rows", "notes"}
+    assert shown["rtt_ms"] == 20.0 and shown["weak_rows"] == [] and shown["notes"] == []
     assert shown["bundle_id"] == bundle_id(bundle)
     assert [s["service"] for s in shown["services"]][-1] == "motion"
     for service in shown["services"]:
