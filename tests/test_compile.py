@@ -517,3 +517,89 @@ def test_equal_jpeg_penalties_leave_only_ed6_image_jpeg_steps(
         "ed6-image-jpeg75": [30.0, 31.0, 32.0, 33.0, 34.0],
         "ed6-image-jpeg95": [35.0, 36.0, 37.0, 38.0, 39.0],
     }
+
+
+# --- rows that cannot support the P99 ------------------------------------------------------
+
+
+def _weak_profiles(tmp_path: Path) -> tuple[Path, Path]:
+    """The synthetic profiles with a quick look's rows: 30 samples (no p99_upper), a noisy
+    and an interfered stage, payload sizes from 4 built-in stand-in frames."""
+    vehicle = [dict(r) for r in VEHICLE_ROWS]
+    for r in vehicle:
+        if r["op"] == "payload":
+            r.update(n=4, requested=4, enough_for_p99=False, source="builtin-1920x1280")
+        else:
+            r.update(n=30, enough_for_p99=False, p99_upper_ms=None)
+    vehicle[0]["noisy"] = True
+    cloud = [{**r, "interfered": r["op"] == "infer"} for r in CLOUD_ROWS]
+    frames = {"sources": [{"name": "builtin-1920x1280", "origin": "builtin", "stand_in": True}]}
+    return (
+        write_synthetic(tmp_path / "v.parquet", "vehicle", vehicle, CONFIGURATIONS, frames=frames),
+        write_synthetic(tmp_path / "c.parquet", "cloud", cloud, CONFIGURATIONS),
+    )
+
+
+def test_weak_rows_are_refused_unless_allowed_and_then_recorded(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from curves.bundle import Bundle
+    from curves.cli import main
+
+    vehicle, cloud = _weak_profiles(tmp_path)
+    out = tmp_path / "b.zip"
+    argv = [*_build_argv(tmp_path)[:-2], "--vehicle-profile", str(vehicle)]
+    argv += ["--cloud-profile", str(cloud), "-o", str(out)]
+    assert main(argv) == 2 and not out.exists()  # the default statistic is p99_upper
+    err = capsys.readouterr().err
+    assert "cannot support the P99 of p99_upper" in err and "--allow-weak" in err
+    assert main([*argv, "--allow-weak"]) == 0
+    bundle = Bundle.load(out)
+    bundle.verify()
+    assert bundle.manifest["statistic"] == "p99_upper"
+    weak = bundle.manifest["weak_rows"]
+    whys = {(w["config"], w["stage"], w["why"]) for w in weak}
+    assert (
+        "ed1-vehicle",
+        "preprocess/s640@front",
+        "n=30 samples, too few for a P99 at 99% confidence (459)",
+    ) in whys
+    assert (
+        "ed1-vehicle",
+        "preprocess/s640@front",
+        "noisy (IQR above the profile's noise threshold of the median)",
+    ) in whys
+    assert any(s == "infer/ed4" and w.startswith("interfered") for _, s, w in whys)
+    assert any(s == JPEG and "n=4 frames" in w for _, s, w in whys)
+    assert any("max_ms used" in w for _, _, w in whys)
+    # max_ms stands in for the missing bound: 2 x p99 in the synthetic rows.
+    ed1 = next(r for r in bundle.configurations.to_pylist() if r["config"] == "ed1-vehicle")
+    assert ed1["t_exec_ms"] == pytest.approx(12.0 * 2 + 120.0 * 2)
+    sources = bundle.configurations.column("source").to_pylist()
+    assert any("built-in stand-in frames" in s for s in sources)
+    capsys.readouterr()
+    assert main(["verify", str(out)]) == 0
+    assert f"{len(weak)} weak rows, built with --allow-weak" in capsys.readouterr().out
+    assert main(["show", str(out), "--rtt", "20"]) == 0
+    shown = capsys.readouterr().out
+    assert f"weak rows (built with --allow-weak): {len(weak)}" in shown
+    assert "note: payloads of 1 configurations from built-in stand-in frames" in shown
+
+
+def test_a_weak_row_naming_no_configuration_fails_verify(tmp_path: Path) -> None:
+    from curves.bundle import Bundle
+    from curves.errors import BundleError
+    from curves.verify import verify
+
+    vehicle, cloud = _weak_profiles(tmp_path)
+    out = tmp_path / "b.zip"
+    argv = [*_build_argv(tmp_path)[:-2], "--vehicle-profile", str(vehicle)]
+    from curves.cli import main
+
+    assert main([*argv, "--cloud-profile", str(cloud), "--allow-weak", "-o", str(out)]) == 0
+    bundle = Bundle.load(out)
+    bundle.manifest["weak_rows"].append(
+        {"service": "rear", "config": "x", "stage": "s", "why": "w"}
+    )
+    with pytest.raises(BundleError, match="names no configuration"):
+        verify(bundle)

@@ -600,3 +600,93 @@ def test_profile_api_logs_through_its_callback_and_restores_threads(tmp_path, fr
     assert result.run.meta["environment"]["torch_threads"] == request.threads
     assert any("fewer than the 459" in n for n in notes)
     assert capsys.readouterr().err == ""
+
+
+# --- trust: interference, device state, CPU time, frames provenance --------------------
+
+
+def test_profile_records_cpu_time_device_state_and_interference(profile_all):
+    prof = read_profile(profile_all)
+    meta = prof.meta
+    samples = prof.samples().to_pylist()
+    timed = [s for s in samples if s["time_ns"] is not None]
+    assert timed and all(s["cpu_ns"] is not None and s["cpu_ns"] >= 0 for s in timed)
+    assert all(s["cpu_ns"] is None for s in samples if s["bits"] is not None)
+    state = meta["device"]["state"]
+    assert set(state) == {"start", "end"}
+    for when in state.values():
+        assert all(v is not None or k in when["unavailable"] for k, v in when["values"].items())
+    assert "state" not in json.dumps(meta["device"]["requested"])
+    threads = meta["interference"]["threads"]
+    assert {"torch_intra_op", "torch_inter_op", "opencv", "affinity", "pinned"} == set(threads)
+    stages = meta["interference"]["stages"]
+    rows = {sid: r for sid, r in prof.stages.items() if r["op"] != "payload"}
+    assert set(stages) == set(rows)
+    for sid, evidence in stages.items():
+        # The host reads quiet here; CPU-time rules may still see this machine's load.
+        assert not (evidence["interfered"] or "").startswith("other processes")
+        assert rows[sid]["interfered"] is (evidence["interfered"] is not None)
+        assert {"before", "after", "cpu_per_wall", "starved_share", "remeasured"} <= set(evidence)
+    assert meta["harness"]["p99_upper_confidence"] == 0.99
+    assert all(r["interfered"] is None for r in prof.stages.values() if r["op"] == "payload")
+
+
+def test_frames_record_provenance(profile_all, frames_dir):
+    sources = {s["name"]: s for s in read_profile(profile_all).meta["frames"]["sources"]}
+    front = sources["front"]
+    assert front["stand_in"] is False
+    prov = front["provenance"]
+    assert prov["kind"] == "folder" and prov["files"] == 2 and len(prov["sha256"]) == 64
+    assert prov["path"] == str(frames_dir.resolve())
+
+
+def test_builtin_frames_are_stand_ins_and_payload_n_is_shown(tmp_path, capsys):
+    out = tmp_path / "b.parquet"
+    args = [*FAST, "--services", "side", "--builtin-frames", "2", "--role", "vehicle"]
+    assert main([*args, "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "fewer than the 459 a payload P99 claim needs" in captured.err
+    assert "not driving frames" in captured.err
+    assert "(stand-in frames)" in captured.out
+    (source,) = read_profile(out).meta["frames"]["sources"]
+    assert source["stand_in"] is True and source["provenance"]["kind"] == "builtin"
+    assert main([*args, "--json", "--out", str(tmp_path / "j.parquet")]) == 0
+    report = json.loads(capsys.readouterr().out)
+    sent = [c for c in report["configurations"] if c["payload_n"] is not None]
+    assert sent and all(c["payload_n"] == 2 and c["payload_stand_in"] for c in sent)
+
+
+def test_an_interfered_stage_is_measured_again_then_flagged(tmp_path, frames_dir, monkeypatch):
+    import profiler.runner as runner
+    from profiler.interference import HostLoad
+
+    busy = HostLoad(9.0, 0.2, (0,), 1.0, 0.0, 1.0, ((1, "hog", 1.0),))
+    monkeypatch.setattr(runner, "host_load", lambda: busy)
+    out = tmp_path / "i.parquet"
+    args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
+    assert main([*args, "--out", str(out)]) == 0
+    prof = read_profile(out)
+    stages = prof.meta["interference"]["stages"]
+    assert stages and all(e["remeasured"] and e["interfered"] for e in stages.values())
+    assert all(prof.stages[sid]["interfered"] is True for sid in stages)
+
+
+def test_cpus_pins_the_run_and_bad_lists_are_refused(tmp_path, frames_dir, capsys):
+    import os
+
+    before = os.sched_getaffinity(0)
+    out = tmp_path / "c.parquet"
+    args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
+    first = min(before)
+    assert main([*args, "--cpus", str(first), "--out", str(out)]) == 0
+    threads = read_profile(out).meta["interference"]["threads"]
+    assert threads["pinned"] == str(first) and threads["affinity"] == [first]
+    assert os.sched_getaffinity(0) == before  # restored after the run
+    capsys.readouterr()
+    for bad in ("x", "3-1", "100000"):
+        with pytest.raises(SystemExit) as exc:
+            main([*args, "--cpus", bad, "--out", str(tmp_path / "bad.parquet")])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("turbo-profile: error: --cpus") and err.count("\n") == 1
+    assert not (tmp_path / "bad.parquet").exists()
