@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 from curves.errors import CurvesInputError
@@ -53,12 +53,8 @@ class WeakRow:
     why: str
 
     def to_dict(self) -> dict[str, str]:
-        return {
-            "service": self.service,
-            "config": self.config,
-            "stage": self.stage,
-            "why": self.why,
-        }
+        """The manifest's `weak_rows` entry."""
+        return asdict(self)
 
 
 @dataclass(frozen=True)
