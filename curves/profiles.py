@@ -1,7 +1,8 @@
 """Configuration rows from stage profiles (docs/profile-format.md).
 
-t_exec of a configuration is the sum, over its stages, of each stage's statistic (P99 by
-default): vehicle-side stages from the vehicle profile, cloud-side from the cloud profile.
+t_exec of a configuration is the sum, over its stages, of each stage's statistic (`turbo-curves
+build` defaults to DEFAULT_STATISTIC): vehicle-side stages from the vehicle profile, cloud-side
+from the cloud profile. Rows that cannot support the P99 are reported as weak (WeakRow).
 A sum of per-stage P99s equals the P99 of the end-to-end time when stage latencies move
 together and is above it when they are independent with ordinary tails: conservative, though
 not a bound for every distribution (docs/bundle-format.md). S is the payload's P99 in bits.
