@@ -1,9 +1,10 @@
 """The one fixture set of tests/ and benchmarks/: the shipped reference tables
 (artifacts/reference/), their compilation at the default settings, the compiled reference
-bundle, and an isolated model registry."""
+bundle, an isolated model registry, and a quiet host for the profiles tests make."""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -98,3 +99,21 @@ def tiny_motion_models(isolated_registry: dict[str, Any]) -> None:
 
     register_model(TINY_MOTIONCNN, build_motioncnn)
     register_model(TINY_MTR, build_mtr)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def quiet_host() -> Iterator[None]:
+    """Profiles made in tests read a quiet host instead of watching `/proc` for 0.2 s before
+    and after every stage (and re-measuring whatever else the machine runs): tests assert
+    behaviour, not this machine's load. Only where the profiler is imported (test modules are
+    imported before any fixture runs), so tests that never profile import no torch for it."""
+    runner = sys.modules.get("profiler.runner")
+    if runner is None:
+        yield
+        return
+    from profiler.interference import HostLoad
+
+    quiet = HostLoad(0.0, 0.0, (0,), 0.0, 0.0, 0.0, ())
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(runner, "host_load", lambda: quiet)
+        yield

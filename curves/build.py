@@ -13,7 +13,7 @@ import pyarrow as pa
 
 from curves.compile import Compilation, ServiceConfig, Settings, compile_rows
 from curves.errors import CurvesInputError
-from curves.profiles import config_rows_from_profiles
+from curves.profiles import DEFAULT_STATISTIC, WeakRow, config_rows_from_profiles
 from formats.bundle import (
     CONFIGURATIONS_SCHEMA,
     DROPPED_SCHEMA,
@@ -35,10 +35,22 @@ from formats.windows import read_window_table
 class BuildResult:
     compilation: Compilation
     warnings: tuple[str, ...]
+    #: Rows built with --allow-weak that cannot support the P99 they use (in the manifest).
+    weak: tuple[WeakRow, ...] = ()
 
 
 def _input(role: str, path: str | Path) -> InputFile:
     return InputFile(role, str(path), file_sha256(path))
+
+
+def default_statistic(config_tables: Sequence[str | Path], profiles: bool) -> str:
+    """The build's statistic when none is asked for: DEFAULT_STATISTIC (p99_upper) when it
+    computes t_exec from profiles; from config tables alone, the tables' own statistic (their
+    t_exec are already computed, so no other can be built from them)."""
+    if profiles or not config_tables:
+        return DEFAULT_STATISTIC
+    found = {r.statistic for path in config_tables for r in read_config_table(path).rows}
+    return found.pop() if len(found) == 1 else DEFAULT_STATISTIC
 
 
 def gather_rows(
@@ -46,22 +58,27 @@ def gather_rows(
     vehicle_profile: str | Path | None,
     cloud_profile: str | Path | None,
     settings: Settings,
-) -> tuple[list[ConfigRow], list[InputFile], list[str]]:
-    """Rows from every source with the input files they came from, and warnings.
+    allow_weak: bool = False,
+) -> tuple[list[ConfigRow], list[InputFile], list[str], list[WeakRow]]:
+    """Rows from every source with the input files they came from, warnings and weak rows.
 
     Profile rows are per service and so replace a table's service-less row of the same
     configuration; a configuration the profiles cannot complete is reported unless a table
-    row covers it.
+    row covers it. Profile rows whose stages or payload cannot support the P99 they use are
+    refused (CurvesInputError) unless `allow_weak`, and then returned as weak rows.
     """
     rows: list[ConfigRow] = []
     origins: list[str] = []
     inputs: list[InputFile] = []
+    tables = []
     for path in config_tables:
         table_rows = read_config_table(path).rows
+        tables.append(table_rows)
         rows += table_rows
         origins += [str(path)] * len(table_rows)
         inputs.append(_input("config-table", path))
     warnings: list[str] = []
+    weak: list[WeakRow] = []
     if vehicle_profile or cloud_profile:
         vehicle = read_profile(vehicle_profile) if vehicle_profile else None
         cloud = read_profile(cloud_profile) if cloud_profile else None
@@ -71,6 +88,14 @@ def gather_rows(
         if missing and settings.strict:
             raise CurvesInputError(f"stages missing: {'; '.join(missing)}")
         warnings += [f"left out {m}" for m in missing]
+        weak = list(measured.weak)
+        if weak and not allow_weak:
+            w = weak[0]
+            raise CurvesInputError(
+                f"{len(weak)} profile rows cannot support the P99 of {settings.statistic}, e.g. "
+                f"{w.service}/{w.config} {w.stage}: {w.why}; pass --allow-weak to build anyway "
+                "(each is then recorded in the manifest's weak_rows)"
+            )
         rows += measured.table.rows
         given = [str(p) for p in (vehicle_profile, cloud_profile) if p is not None]
         origins += [f"profiles {' + '.join(given)}"] * len(measured.table.rows)
@@ -82,7 +107,14 @@ def gather_rows(
     if not rows and not inputs:
         raise CurvesInputError("give --config-table or --vehicle-profile/--cloud-profile")
     _refuse_duplicates(rows, origins)
-    return rows, inputs, warnings
+    for path, table in zip(config_tables, tables, strict=True):
+        other = sorted({r.statistic for r in table} - {settings.statistic})
+        if other:
+            raise CurvesInputError(
+                f"{path}: rows at statistic {', '.join(other)}, the build's is "
+                f"{settings.statistic}: pass --statistic {other[0]} to build from this table"
+            )
+    return rows, inputs, warnings, weak
 
 
 def _refuse_duplicates(rows: Sequence[ConfigRow], origins: Sequence[str]) -> None:
@@ -158,9 +190,11 @@ def _curve_tables(compilation: Compilation) -> tuple[pa.Table, pa.Table, pa.Tabl
     return _long_table(steps, STEPS_SCHEMA), _long_table(dropped, DROPPED_SCHEMA), frontier
 
 
-def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> dict[str, Any]:
+def _manifest_fields(
+    compilation: Compilation, inputs: Sequence[InputFile], weak: Sequence[WeakRow]
+) -> dict[str, Any]:
     """What the manifest says besides the header and the members: settings, services, what
-    was left out and why, and the input files."""
+    was left out and why, rows built with --allow-weak, and the input files."""
     settings, resolution = compilation.settings, compilation.resolution
     return {
         "statistic": settings.statistic,
@@ -197,6 +231,7 @@ def _manifest_fields(compilation: Compilation, inputs: Sequence[InputFile]) -> d
             for e in resolution.excluded
         ],
         "warnings": list(resolution.warnings),
+        "weak_rows": [w.to_dict() for w in weak],
         "inputs": [{"role": i.role, "path": i.path, "sha256": i.sha256} for i in inputs],
     }
 
@@ -249,9 +284,11 @@ def write_bundle(
     inputs: Sequence[InputFile],
     accuracy_provenance: dict[str, Any] | None = None,
     windows: tuple[pa.Table, dict[str, Any]] | None = None,
+    weak: Sequence[WeakRow] = (),
 ) -> None:
     """Write the compiled curves as a bundle archive, atomically (formats.bundle), with the
-    accuracy table's provenance and the per-window accuracies when given (since 1.2.0)."""
+    accuracy table's provenance, the per-window accuracies and the rows built with
+    --allow-weak when given."""
     tables = dict(
         zip(
             MEMBERS,
@@ -262,7 +299,7 @@ def write_bundle(
             strict=True,
         )
     )
-    fields = _manifest_fields(compilation, inputs)
+    fields = _manifest_fields(compilation, inputs, weak)
     if accuracy_provenance is not None:
         fields["accuracy_provenance"] = accuracy_provenance
     if windows is not None:
@@ -279,10 +316,12 @@ def build(
     cloud_profile: str | Path | None = None,
     settings: Settings | None = None,
     window_accuracy: str | Path | None = None,
+    allow_weak: bool = False,
 ) -> BuildResult:
-    """Compile and atomically write a bundle; nothing is written if any input is bad, the
-    output is one of the inputs, or another build holds the output's lock (FormatError).
-    `window_accuracy` (a window-accuracy table) adds per-window accuracies."""
+    """Compile and atomically write a bundle; nothing is written if any input is bad (a weak
+    profile row too, unless `allow_weak`), the output is one of the inputs, or another build
+    holds the output's lock (FormatError). `window_accuracy` (a window-accuracy table) adds
+    per-window accuracies."""
     settings = settings or Settings()
     profiles = [p for p in (vehicle_profile, cloud_profile) if p is not None]
     refuse_overwriting_inputs(
@@ -296,8 +335,8 @@ def build(
         ],
     )
     with output_lock(output):
-        rows, inputs, warnings = gather_rows(
-            config_tables, vehicle_profile, cloud_profile, settings
+        rows, inputs, warnings, weak = gather_rows(
+            config_tables, vehicle_profile, cloud_profile, settings, allow_weak
         )
         accuracies = read_accuracy_table(accuracy)
         inputs.append(_input("accuracy-table", accuracy))
@@ -314,5 +353,7 @@ def build(
             windows = (table, entry)
             resolution = replace(resolution, warnings=(*resolution.warnings, *left_out))
             compilation = replace(compilation, resolution=resolution)
-        write_bundle(output, compilation, inputs, measured_on(accuracy), windows)
-        return BuildResult(compilation, resolution.warnings)
+        held = {(c.service, c.row.config) for c in resolution.configurations}
+        weak = [w for w in weak if (w.service, w.config) in held]  # of configurations kept
+        write_bundle(output, compilation, inputs, measured_on(accuracy), windows, weak)
+        return BuildResult(compilation, resolution.warnings, tuple(weak))

@@ -35,8 +35,8 @@ from formats.windows import WINDOWS_SCHEMA
 SCHEMA_VERSION = "1.2.0"
 """1.1.0 added the header's `machine` field to the manifest; 1.2.0 writes `frontier.parquet`
 with one row group per grid RTT (read one RTT at a time), the manifest's late-fallback and
-frontier records, the optional `windows.parquet` member and the `windows` and
-`accuracy_provenance` manifest keys. Readers of 1.x read every 1.y."""
+frontier records, the optional `windows.parquet` member and the `windows`,
+`accuracy_provenance` and `weak_rows` manifest keys. Readers of 1.x read every 1.y."""
 KIND = "bundle"
 FORMAT = "turbo-curves-bundle"
 MANIFEST = "manifest.json"

@@ -25,8 +25,9 @@ from formats.metadata import read_metadata, with_metadata
 SCHEMA_VERSION = "1.3.0"
 """1.1.0 added the samples file's `source` column; 1.2.0 the header's `machine` field; 1.3.0
 `result` rows (bits that travel back per frame, like payload rows), each configuration's
-`result` and each source's `kind` (frames or scenes). Readers of 1.x accept every 1.y: the
-stage table's columns did not change."""
+`result` and each source's `kind` (frames or scenes), the stage table's `interfered` column,
+the samples' `cpu_ns` and metadata `interference` and `device.state`. Readers of 1.x accept
+every 1.y (a column added since reads as null)."""
 SIZE_OPS = ("payload", "result")
 """Rows of these ops hold sizes (bits columns), not times."""
 PROFILE_KIND = "profile"
@@ -49,6 +50,7 @@ STAGE_SCHEMA = pa.schema(
         ],
         ("enough_for_p99", pa.bool_()),
         ("noisy", pa.bool_()),
+        ("interfered", pa.bool_()),
         *[(f"bits_{s}", pa.float64()) for s in ("mean", "p50", "p99", "max")],
     ]
 )
@@ -60,8 +62,11 @@ SAMPLE_SCHEMA = pa.schema(
         ("frame", pa.int64()),
         ("time_ns", pa.int64()),
         ("bits", pa.int64()),
+        ("cpu_ns", pa.int64()),
     ]
 )
+ADDED_COLUMNS = frozenset({"interfered", "cpu_ns"})
+"""Columns added in a 1.y: a file from before them reads them as null."""
 TIME_COLUMNS = ("mean_ms", "min_ms", "p50_ms", "p90_ms", "p99_ms", "max_ms")
 BITS_COLUMNS = ("bits_mean", "bits_p50", "bits_p99", "bits_max")
 
@@ -216,11 +221,14 @@ def read_profile(path: str | Path) -> Profile:
     if not isinstance(meta.get("role", ""), str):
         raise FormatError(f"{path}: role is {meta['role']!r}, not a string")
     table = read_table(path)
-    missing = [c for c in STAGE_SCHEMA.names if c not in table.column_names]
+    missing = [
+        c for c in STAGE_SCHEMA.names if c not in table.column_names and c not in ADDED_COLUMNS
+    ]
     if missing:
         raise FormatError(f"{path}: missing columns {', '.join(missing)}")
     check_types(path, table, STAGE_SCHEMA)
-    rows = {r["stage_id"]: r for r in table.to_pylist()}
+    added = {c: None for c in ADDED_COLUMNS & set(STAGE_SCHEMA.names)}
+    rows = {r["stage_id"]: {**added, **r} for r in table.to_pylist()}
     if len(rows) != table.num_rows:
         raise FormatError(f"{path}: duplicate stage_id rows")
     for sid, row in rows.items():

@@ -93,6 +93,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--preprocess", default="cv2", choices=["cv2", "pil"], help="implementation")
     p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+    p.add_argument(
+        "--cpus",
+        metavar="SPEC",
+        help="pin the run to these CPUs, e.g. 0-3,6 (recorded; README: a quiet profile)",
+    )
     p.add_argument("--list-configs", action="store_true", help="list configurations and exit")
     p.add_argument(
         "--list-models",
@@ -184,6 +189,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             builtin_scenes=args.builtin_scenes,
             scene_seed=args.scene_seed,
             task_samples=args.task_samples,
+            cpus=args.cpus,
         )
         if args.list_configs:
             _print_list(

@@ -17,7 +17,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import pyarrow as pa
@@ -394,6 +394,19 @@ class SceneSet:
     @property
     def n_frames(self) -> int:
         return len(self.frames)
+
+    @property
+    def stand_in(self) -> bool:
+        """Generated scenes, not recorded driving: payload sizes measured on them stand in for
+        real ones, and everything built from them says so."""
+        return self.origin.startswith("synthetic")
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        """What a profile records of where the scenes came from."""
+        if self.stand_in:
+            return {"kind": "synthetic", "stand_in": True, "note": self.origin}
+        return {"kind": "scene-files", "path": self.origin, "files": len(self.files)}
 
     @property
     def width(self) -> None:

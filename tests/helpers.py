@@ -7,6 +7,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from decimal import Decimal
+from typing import Any
 
 import numpy as np
 import pytest
@@ -109,3 +110,15 @@ needs_compile = pytest.mark.skipif(
 )
 """For `vehicle` tests that also compare against the ILPs: the vehicle-only CI job (base
 install) skips them; the full suite has every extra and runs them."""
+
+
+def canvas_then_paste(resize: Any, frame: np.ndarray) -> np.ndarray:
+    """The cv2 preprocessing as it was before `copyMakeBorder`: fill an S x S canvas with
+    `np.full`, then paste the resized frame at the top left (the oracle of the faster path)."""
+    import cv2
+
+    h, w = frame.shape[:2]
+    sh, sw = resize.scaled_shape(h, w)
+    out = np.full((resize.size, resize.size, 3), resize.fill, dtype=np.uint8)
+    out[:sh, :sw] = cv2.resize(frame, (sw, sh), interpolation=resize._cv2_flag(h, w))
+    return out

@@ -44,6 +44,9 @@ def timed(stage_id: str, op: str, p50: float, p99: float, upper: float | None) -
         "n": 500,
         "warmup": 5,
         **{f"{k}_ms": v for k, v in times.items()},
+        "enough_for_p99": True,
+        "noisy": False,
+        "interfered": False,
     }
 
 
@@ -53,10 +56,11 @@ def payload(stage_id: str, codec: str, bits_p99: float) -> dict[str, Any]:
         "stage_id": stage_id,
         "op": "payload",
         "params": f'{{"codec": "{codec}"}}',
-        "requested": 50,
-        "n": 50,
+        "requested": 500,
+        "n": 500,
         "warmup": 0,
         **{f"bits_{k}": v for k, v in bits.items()},
+        "enough_for_p99": True,
     }
 
 
@@ -155,11 +159,12 @@ def test_missing_stages_are_named(tmp_path: Path, profiles: tuple[Path, Path]) -
         "front/ed4-input-jpeg90: missing infer/ed4 (cloud p99_ms)"
     ]
     assert [r.config for r in result.table.rows] == ["ed1-vehicle"]
-    # No cloud profile: every cloud-side stage is missing; a statistic that is null counts too.
+    # No cloud profile: every cloud-side stage is missing. A null p99_upper (too few samples
+    # for the bound) is not missing but weak: max_ms stands in, and the row says so.
     upper = config_rows_from_profiles(vehicle, None, "p99_upper")
     assert [str(m) for m in upper.missing] == [
-        "front/ed4-input-jpeg90: missing encode/jpeg90/input1024@front (vehicle p99_upper_ms), "
-        "decode/jpeg90/input1024@front (cloud p99_upper_ms), infer/ed4 (cloud p99_upper_ms)"
+        "front/ed4-input-jpeg90: missing decode/jpeg90/input1024@front (cloud p99_upper_ms), "
+        "infer/ed4 (cloud p99_upper_ms)"
     ]
 
 
@@ -387,6 +392,8 @@ def test_build_from_profiles(
         str(accuracy),
         "--rtt",
         "0:50:10",
+        "--statistic",
+        "p99",
         "-o",
         str(out),
     ]
@@ -414,7 +421,8 @@ def _build_argv(tmp_path: Path, *extra: str) -> list[str]:
         "service,config,accuracy,source\nfront,ed1,0.40,published\n"
         "front,ed4-input-jpeg90,0.48,assumed\n"
     )
-    return ["build", "--accuracy", str(accuracy), "--rtt", "0:50:10", *extra]
+    # The synthetic profiles have a null p99_upper: build at the point estimate.
+    return ["build", "--accuracy", str(accuracy), "--rtt", "0:50:10", "--statistic", "p99", *extra]
 
 
 def test_the_manifest_records_every_build_warning(
@@ -575,3 +583,89 @@ def test_the_issue_13_allocation_under_the_papers_rule(reference_tables: Referen
     steps = {(c.service, s.config): s for c in paper.curves[0] for s in c.steps}
     worth = [steps[c.service, c.config].accuracy for c in old.services]
     assert sum(worth) / len(worth) == pytest.approx(0.3679, abs=1e-4)
+
+
+# --- rows that cannot support the P99 ------------------------------------------------------
+
+
+def _weak_profiles(tmp_path: Path) -> tuple[Path, Path]:
+    """The synthetic profiles with a quick look's rows: 30 samples (no p99_upper), a noisy
+    and an interfered stage, payload sizes from 4 built-in stand-in frames."""
+    vehicle = [dict(r) for r in VEHICLE_ROWS]
+    for r in vehicle:
+        if r["op"] == "payload":
+            r.update(n=4, requested=4, enough_for_p99=False, source="builtin-1920x1280")
+        else:
+            r.update(n=30, enough_for_p99=False, p99_upper_ms=None)
+    vehicle[0]["noisy"] = True
+    cloud = [{**r, "interfered": r["op"] == "infer"} for r in CLOUD_ROWS]
+    frames = {"sources": [{"name": "builtin-1920x1280", "origin": "builtin", "stand_in": True}]}
+    return (
+        write_synthetic(tmp_path / "v.parquet", "vehicle", vehicle, CONFIGURATIONS, frames=frames),
+        write_synthetic(tmp_path / "c.parquet", "cloud", cloud, CONFIGURATIONS),
+    )
+
+
+def test_weak_rows_are_refused_unless_allowed_and_then_recorded(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from curves.bundle import Bundle
+    from curves.cli import main
+
+    vehicle, cloud = _weak_profiles(tmp_path)
+    out = tmp_path / "b.zip"
+    argv = [*_build_argv(tmp_path)[:-2], "--vehicle-profile", str(vehicle)]
+    argv += ["--cloud-profile", str(cloud), "-o", str(out)]
+    assert main(argv) == 2 and not out.exists()  # the default statistic is p99_upper
+    err = capsys.readouterr().err
+    assert "cannot support the P99 of p99_upper" in err and "--allow-weak" in err
+    assert main([*argv, "--allow-weak"]) == 0
+    bundle = Bundle.load(out)
+    bundle.verify()
+    assert bundle.manifest["statistic"] == "p99_upper"
+    weak = bundle.manifest["weak_rows"]
+    whys = {(w["config"], w["stage"], w["why"]) for w in weak}
+    assert (
+        "ed1-vehicle",
+        "preprocess/s640@front",
+        "n=30 samples, too few for a P99 at 99% confidence (459)",
+    ) in whys
+    assert (
+        "ed1-vehicle",
+        "preprocess/s640@front",
+        "noisy (IQR above the profile's noise threshold of the median)",
+    ) in whys
+    assert any(s == "infer/ed4" and w.startswith("interfered") for _, s, w in whys)
+    assert any(s == JPEG and "n=4 frames" in w for _, s, w in whys)
+    assert any("max_ms used" in w for _, _, w in whys)
+    # max_ms stands in for the missing bound: 2 x p99 in the synthetic rows.
+    ed1 = next(r for r in bundle.configurations.to_pylist() if r["config"] == "ed1-vehicle")
+    assert ed1["t_exec_ms"] == pytest.approx(12.0 * 2 + 120.0 * 2)
+    sources = bundle.configurations.column("source").to_pylist()
+    assert any("built-in stand-in frames" in s for s in sources)
+    capsys.readouterr()
+    assert main(["verify", str(out)]) == 0
+    assert f"{len(weak)} weak rows, built with --allow-weak" in capsys.readouterr().out
+    assert main(["show", str(out), "--rtt", "20"]) == 0
+    shown = capsys.readouterr().out
+    assert f"weak rows (built with --allow-weak): {len(weak)}" in shown
+    assert "note: payloads of 1 configurations from built-in stand-in frames" in shown
+
+
+def test_a_weak_row_naming_no_configuration_fails_verify(tmp_path: Path) -> None:
+    from curves.bundle import Bundle
+    from curves.errors import BundleError
+    from curves.verify import verify
+
+    vehicle, cloud = _weak_profiles(tmp_path)
+    out = tmp_path / "b.zip"
+    argv = [*_build_argv(tmp_path)[:-2], "--vehicle-profile", str(vehicle)]
+    from curves.cli import main
+
+    assert main([*argv, "--cloud-profile", str(cloud), "--allow-weak", "-o", str(out)]) == 0
+    bundle = Bundle.load(out)
+    bundle.manifest["weak_rows"].append(
+        {"service": "rear", "config": "x", "stage": "s", "why": "w"}
+    )
+    with pytest.raises(BundleError, match="names no configuration"):
+        verify(bundle)
