@@ -67,7 +67,9 @@ def work(tmp_path: Path, reference_bundle_file: Path) -> Path:
 
 def _profiles(w: Path) -> list[str]:
     pairs = (("--vehicle-profile", "vehicle.parquet"), ("--cloud-profile", "cloud.parquet"))
-    return [*_flags(w, *pairs, ("--accuracy", "acc.csv")), "--rtt", "0:100:50"]
+    # The synthetic profiles have a null p99_upper: build at the point estimate.
+    flags = [*_flags(w, *pairs, ("--accuracy", "acc.csv")), "--rtt", "0:100:50"]
+    return [*flags, "--statistic", "p99"]
 
 
 def _link(w: Path, kind: str, target: str) -> Path:

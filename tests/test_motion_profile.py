@@ -158,13 +158,15 @@ def test_build_takes_motion_rows_and_charges_the_download(
         "motion,mcnn-vehicle,0.22,published\n"
         "motion,mtr-tracks-raw,0.40,published\n"
     )
-    # an SLO no CPU run misses, so that no cloud configuration is late
+    # an SLO no CPU run misses, so that no cloud configuration is late; a quick profile's
+    # rows (3 samples, 2 scenes) are weak by design
     slo = {"detection": 150.0, "motion": 1e6}
     rtts = (0.0, 10.0, 20.0)  # the default grid would run to the 1e6 ms SLO
     plain = build(tmp_path / "a.zip", accuracy=accuracy, vehicle_profile=motion_profile,
-                  settings=Settings(slo_ms=slo, rtt_ms=rtts))  # fmt: skip
+                  settings=Settings(slo_ms=slo, rtt_ms=rtts), allow_weak=True)  # fmt: skip
     charged = build(tmp_path / "b.zip", accuracy=accuracy, vehicle_profile=motion_profile,
-                    settings=Settings(slo_ms=slo, rtt_ms=rtts, charge_download=True))  # fmt: skip
+                    settings=Settings(slo_ms=slo, rtt_ms=rtts, charge_download=True),
+                    allow_weak=True)  # fmt: skip
     rows = {c.row.config: c.row for c in plain.compilation.resolution.configurations}
     assert set(rows) == {"mcnn-vehicle", "mtr-tracks-raw", "mtr-tracks-zstd"}  # float16: lossy
     raw = rows["mtr-tracks-raw"]
