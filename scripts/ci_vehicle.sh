@@ -59,3 +59,32 @@ if [ "${#files[@]}" -eq 0 ]; then
 fi
 # The venv's pytest (not `python -m`), so the repo root is not on sys.path.
 "$venv/bin/pytest" -q -p no:cacheprovider "${options[@]}" -m vehicle "${files[@]}"
+
+# What a vehicle runs, from the installed commands: a bundle of the reference tables (the
+# compiler's math needs only the base install), its frontier allocation; and `build`, which
+# belongs to the build machines, naming the extra to install (one line, exit 2).
+bundle=$work/reference.curves.zip
+"$venv/bin/python" - "$repo/artifacts/reference" "$bundle" <<'PY'
+import sys
+from pathlib import Path
+
+from curves.build import write_bundle
+from curves.compile import Settings, compile_rows
+from formats.tables import read_accuracy_table, read_config_table
+
+ref, out = Path(sys.argv[1]), sys.argv[2]
+rows = read_config_table(ref / "turbo-authors-configs.parquet").rows
+rows += read_config_table(ref / "motion-configs.parquet").rows
+write_bundle(out, compile_rows(rows, read_accuracy_table(ref / "reference-accuracy.csv"), Settings()), [])
+PY
+"$venv/bin/turbo-curves" allocate "$bundle" --bandwidth 150Mbps --rtt 20ms
+set +e
+"$venv/bin/turbo-curves" build --accuracy "$repo/artifacts/reference/reference-accuracy.csv" \
+    -o "$work/never.curves.zip" 2> "$work/build.err"
+code=$?
+set -e
+if [ "$code" -ne 2 ] || ! grep -q "needs the 'compile' extra" "$work/build.err" || [ -e "$work/never.curves.zip" ]; then
+    echo "ci_vehicle: 'turbo-curves build' on the base install did not refuse with the compile extra (exit $code): $(cat "$work/build.err")" >&2
+    exit 1
+fi
+echo "ci_vehicle: turbo-curves build on the base install: $(cat "$work/build.err")"

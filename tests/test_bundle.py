@@ -770,6 +770,7 @@ def test_frontier_row_groups_are_one_per_grid_rtt(bundle_path: Path) -> None:
         assert set(file.read_row_group(i)["rtt_ms"].to_pylist()) == {rtt}
 
 
+@needs_compile
 def test_a_capped_bundle_records_and_notes_its_bound(
     reference_tables: ReferenceTables, tmp_path: Path
 ) -> None:
