@@ -29,6 +29,8 @@ from evaluator.storage import (
     read_meta,
     write_parquet,
 )
+from formats.columns import read_table
+from formats.errors import FormatError
 
 SHARD_KIND = "eval-shard"
 PERFRAME_KIND = "per-frame-accuracy"
@@ -334,9 +336,9 @@ def write_outputs(data: ShardData, accuracy_path: str | Path, perframe_path: str
 def read_perframe(path: str | Path) -> tuple[pa.Table, dict[str, Any]]:
     meta = read_meta(path, PERFRAME_KIND)
     try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as exc:
-        raise EvalInputError(f"{path}: unreadable ({exc})") from None
+        table = read_table(path)
+    except FormatError as exc:
+        raise EvalInputError(str(exc)) from None
     missing = [n for n in PERFRAME_SCHEMA.names if n not in table.column_names]
     if missing:
         raise EvalInputError(f"{path}: missing columns {', '.join(missing)}")

@@ -23,6 +23,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from formats.columns import read_table
+from formats.errors import FormatError
 from models.motion_payload import (
     AGENT_TYPES,
     FUTURE_STEPS,
@@ -276,8 +278,8 @@ def load_scene(path: str | Path, max_agents: int = MAX_AGENTS) -> Scene:
     """Read a Parquet scene file; anything unusable raises one-line `SceneError`."""
     where = str(path)
     try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as exc:
+        table = read_table(path)
+    except FormatError as exc:
         raise SceneError(f"scene {where} cannot be read: {exc}") from None
     missing = [name for name in SCENE_SCHEMA.names if name not in table.column_names]
     if missing:
