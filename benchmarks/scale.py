@@ -15,7 +15,7 @@ from curves.utility import AffineWeight
 def jittered(front: tuple[ServiceConfig, ...], k: int, seed: int = 13) -> Resolution:
     """K services, each the reference `front` service's configurations with payloads x U(0.9,
     1.1), execution times x U(0.95, 1.05) and accuracies + U(-0.01, 0.01), drawn per service
-    and configuration from one seeded generator."""
+    and configuration from one seeded generator; the accuracies are recorded as assumed."""
     rng = np.random.default_rng(seed)
     specs, configs = [], []
     for s in range(k):
@@ -31,5 +31,14 @@ def jittered(front: tuple[ServiceConfig, ...], k: int, seed: int = 13) -> Resolu
                 t_cloud_ms=None if c.row.t_cloud_ms is None else c.row.t_cloud_ms * time,
             )
             accuracy = c.accuracy + float(rng.uniform(-0.01, 0.01))
-            configs.append(dataclasses.replace(c, service=name, row=row, accuracy=accuracy))
+            configs.append(
+                dataclasses.replace(
+                    c,
+                    service=name,
+                    row=row,
+                    accuracy=accuracy,
+                    accuracy_source="assumed",
+                    accuracy_note=f"{c.accuracy_source} {c.accuracy:.4f} jittered (seed {seed})",
+                )
+            )
     return Resolution(tuple(specs), tuple(configs), (), ())

@@ -59,17 +59,20 @@ def bundles(
 @pytest.mark.parametrize("k", SIZES)
 def test_compile(benchmark, instances, summary, k: int) -> None:  # type: ignore[no-untyped-def]
     compilation = benchmark.pedantic(
-        compile_curves, (instances[k], _settings(k)), rounds=1, iterations=1
+        compile_curves, (instances[k], _settings(k)), rounds=3, iterations=1
     )
-    points = [len(f) for f in compilation.frontiers]
+    # Past SLO - t_exec no cloud configuration is feasible and the frontier is its one
+    # all-on-vehicle point: the median is over the RTTs where the network can add something.
+    points = [len(f) for f in compilation.frontiers if len(f) > 1]
     worst = max(f.epsilon for f in compilation.frontiers)
     benchmark.extra_info.update(
         points_median=int(np.median(points)), points_max=max(points), epsilon_max=worst
     )
     summary.append(
         f"K={k}: compile {benchmark.stats['median']:.2f} s, frontier points per RTT median "
-        f"{int(np.median(points))} / max {max(points)}, "
-        f"{sum(f.capped for f in compilation.frontiers)} RTTs capped, largest bound {worst:.3g}"
+        f"{int(np.median(points))} / max {max(points)} over the {len(points)} RTTs with a cloud "
+        f"step, {sum(f.capped for f in compilation.frontiers)} RTTs capped, "
+        f"largest bound {worst:.3g}"
     )
 
 

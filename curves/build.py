@@ -148,28 +148,23 @@ def _configurations_table(configurations: Sequence[ServiceConfig]) -> pa.Table:
     return pa.Table.from_pylist(rows, schema=CONFIGURATIONS_SCHEMA)
 
 
-def _long_table(rows: Sequence[tuple[Any, ...]], schema: pa.Schema) -> pa.Table:
-    columns = list(zip(*rows, strict=True)) or [()] * len(schema)
-    return pa.Table.from_arrays(
-        [pa.array(c, type=f.type) for c, f in zip(columns, schema, strict=True)], schema=schema
-    )
-
-
-def _curve_tables(compilation: Compilation) -> tuple[pa.Table, pa.Table, pa.Table]:
-    """Steps, dropped candidates and frontier points of every RTT as three long tables."""
-    per_rtt = list(zip(compilation.settings.rtt_ms, compilation.curves, strict=True))
-    steps = [
-        (rtt, curve.service, i, step.config, step.bandwidth_bps, step.utility, step.accuracy)
-        for rtt, at_rtt in per_rtt
-        for curve in at_rtt
-        for i, step in enumerate(curve.steps)
-    ]
-    dropped = [
-        (rtt, curve.service, config, reason)
-        for rtt, at_rtt in per_rtt
-        for curve in at_rtt
-        for config, reason in curve.dropped
-    ]
+def curve_tables(compilation: Compilation) -> tuple[pa.Table, pa.Table, pa.Table]:
+    """Steps, dropped candidates and frontier points of every RTT as the bundle's three long
+    tables (docs/bundle-format.md), rows in grid-major, manifest service order."""
+    steps: dict[str, list[Any]] = {name: [] for name in STEPS_SCHEMA.names}
+    dropped: dict[str, list[Any]] = {name: [] for name in DROPPED_SCHEMA.names}
+    for rtt, at_rtt in zip(compilation.settings.rtt_ms, compilation.curves, strict=True):
+        for curve in at_rtt:
+            n, m = len(curve.steps), len(curve.dropped)
+            steps["rtt_ms"] += [rtt] * n
+            steps["service"] += [curve.service] * n
+            steps["step"] += range(n)
+            for name in ("config", "bandwidth_bps", "utility", "accuracy"):
+                steps[name] += [getattr(step, name) for step in curve.steps]
+            dropped["rtt_ms"] += [rtt] * m
+            dropped["service"] += [curve.service] * m
+            dropped["config"] += [config for config, _ in curve.dropped]
+            dropped["reason"] += [reason for _, reason in curve.dropped]
     frontiers = compilation.frontiers
     lengths = [len(f) for f in frontiers]
     n_services = len(compilation.resolution.services)
@@ -187,7 +182,11 @@ def _curve_tables(compilation: Compilation) -> tuple[pa.Table, pa.Table, pa.Tabl
         ],
         schema=FRONTIER_SCHEMA,
     )
-    return _long_table(steps, STEPS_SCHEMA), _long_table(dropped, DROPPED_SCHEMA), frontier
+    return (
+        pa.Table.from_pydict(steps, schema=STEPS_SCHEMA),
+        pa.Table.from_pydict(dropped, schema=DROPPED_SCHEMA),
+        frontier,
+    )
 
 
 def _manifest_fields(
@@ -294,7 +293,7 @@ def write_bundle(
             MEMBERS,
             (
                 _configurations_table(compilation.resolution.configurations),
-                *_curve_tables(compilation),
+                *curve_tables(compilation),
             ),
             strict=True,
         )

@@ -106,6 +106,17 @@ def _frontier_rows(
     )
 
 
+def _grouped_rows(
+    table: pa.Table, groups: Sequence[tuple[int, int]], names: Sequence[str]
+) -> list[list[tuple[Any, ...]]]:
+    """Per contiguous row range of `table`, its rows as tuples of the named columns: the
+    columns are converted once for all the ranges."""
+    start, stop = groups[0][0], groups[-1][1]
+    rows = table.slice(start, stop - start)
+    values = list(zip(*(_pylist(rows[name]) for name in names), strict=True))
+    return [values[a - start : b - start] for a, b in groups]
+
+
 class _PerRtt:
     """Curves, frontiers and their points, built for one grid RTT when first asked for.
 
@@ -178,18 +189,22 @@ class _PerRtt:
 
     def curves(self, i: int) -> tuple[ServiceCurve, ...]:
         if i not in self._curves:
-            n = len(self.services)
-            at_rtt = []
-            for k, service in enumerate(self.services):
-                a, b = self._step_groups[i * n + k]
-                c, d = self._dropped_groups[i * n + k]
-                rows = self._steps.slice(a, b - a)
-                names = ("config", "bandwidth_bps", "utility", "accuracy")
-                steps = tuple(map(UtilityStep, *(_pylist(rows[c]) for c in names)))
-                gone = self._dropped.slice(c, d - c)
-                dropped = tuple(zip(_pylist(gone["config"]), _pylist(gone["reason"]), strict=True))
-                at_rtt.append(ServiceCurve(service, self.grid[i] / 1e3, steps, dropped))
-            self._curves[i] = tuple(at_rtt)
+            # One RTT's groups are contiguous (grid-major order): convert its rows at once.
+            groups = range(i * len(self.services), (i + 1) * len(self.services))
+            steps = _grouped_rows(
+                self._steps,
+                [self._step_groups[g] for g in groups],
+                ("config", "bandwidth_bps", "utility", "accuracy"),
+            )
+            dropped = _grouped_rows(
+                self._dropped, [self._dropped_groups[g] for g in groups], ("config", "reason")
+            )
+            self._curves[i] = tuple(
+                ServiceCurve(
+                    service, self.grid[i] / 1e3, tuple(UtilityStep(*r) for r in s), tuple(d)
+                )
+                for service, s, d in zip(self.services, steps, dropped, strict=True)
+            )
         return self._curves[i]
 
     def frontier(self, i: int) -> ApplicationFrontier:

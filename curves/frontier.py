@@ -8,12 +8,13 @@ noise buys nothing). Allocating a budget B is then a lookup of the last frontier
 B, instead of solving the ILP.
 
 Exact frontiers grow about K^1.8 in the number of services on real tables and 2^K in the worst
-case, so a frontier may be approximate: with epsilon > 0 each of the K merges keeps, of the
-points whose utility falls in one epsilon/K-wide bucket, only the cheapest. A dropped point's
-bucket-mate costs no more and is worth less than epsilon/K below it, and the losses of the K
-merges add, so the lookup's utility is within epsilon of the optimum at every budget
-(`curves.utility.allowance`). A frontier that would exceed `max_points` at any merge is rebuilt
-with the epsilon that guarantees the cap (K * utility span / (max_points - 1), at most
+case, so a frontier may be approximate. The frontier is built by M merges, one per service with
+more than its floor (a service with one step adds a constant); with epsilon > 0 each merge
+keeps, of the points whose utility falls in one epsilon/M-wide bucket, only the cheapest. A
+dropped point's bucket-mate costs no more and is worth less than epsilon/M below it, and the
+losses of the M merges add, so the lookup's utility is within epsilon of the optimum at every
+budget (`curves.utility.allowance`). A frontier that would exceed `max_points` at any merge is
+rebuilt with the epsilon that guarantees the cap (M * utility span / (max_points - 1), at most
 max_points buckets per merge) and marked `capped`.
 """
 
@@ -172,14 +173,19 @@ def _thin_buckets(utility: npt.NDArray[np.float64], width: float) -> npt.NDArray
 def _merge(
     curves: Sequence[ServiceCurve], epsilon: float, max_points: int | None
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.intp]] | None:
-    """The frontier's arrays (see application_frontier), or None once a merge exceeds the cap."""
-    width = epsilon / len(curves)
+    """The frontier's arrays (see application_frontier), or None once a merge exceeds the cap.
+
+    A one-step curve (the floor alone: every cloud configuration infeasible at this RTT) adds
+    a constant, so those are summed first and only the others are merged (`_merges` of them).
+    """
+    merged = [k for k, curve in enumerate(curves) if len(curve.steps) > 1]
+    width = epsilon / _merges(curves)
     bandwidth = np.zeros(1)
-    utility = np.zeros(1)
-    choice = np.zeros((1, 0), dtype=np.intp)
-    for curve in curves:
-        step_bandwidth = np.array([step.bandwidth_bps for step in curve.steps])
-        step_utility = np.array([step.utility for step in curve.steps])
+    utility = np.array([sum(curve.steps[0].utility for curve in curves if len(curve.steps) == 1)])
+    links = []  # per merge, each point's (step, prefix point): the choice, read back at the end
+    for k in merged:
+        step_bandwidth = np.array([step.bandwidth_bps for step in curves[k].steps])
+        step_utility = np.array([step.utility for step in curves[k].steps])
         # Step-major: one increasing run per step, which the stable sort (timsort) merges.
         sum_bandwidth = (step_bandwidth[:, None] + bandwidth).ravel()
         sum_utility = (step_utility[:, None] + utility).ravel()
@@ -196,18 +202,29 @@ def _merge(
         kept = kept[_thin_exact(sum_utility[kept]) if thin is None else thin]
         if max_points is not None and len(kept) > max_points:
             return None
-        step, prefix = np.divmod(kept, len(bandwidth))
-        choice = np.column_stack((choice[prefix], step))
+        links.append(np.divmod(kept, len(bandwidth)))
         bandwidth = sum_bandwidth[kept]
         utility = sum_utility[kept]
+    choice = np.zeros((len(bandwidth), len(curves)), dtype=np.intp)
+    point = np.arange(len(bandwidth))
+    for k, (step, prefix) in zip(reversed(merged), reversed(links), strict=True):
+        choice[:, k] = step[point]
+        point = prefix[point]
     return bandwidth, utility, choice
 
 
+def _merges(curves: Sequence[ServiceCurve]) -> int:
+    """How many merges can lose utility to thinning (at least 1): the curves of two or more
+    steps, over which an epsilon is shared."""
+    return max(1, sum(len(curve.steps) > 1 for curve in curves))
+
+
 def cap_epsilon(curves: Sequence[ServiceCurve], max_points: int) -> float:
-    """The epsilon that keeps every merge within `max_points` points: K * (sum over services
-    of top minus floor utility) / (max_points - 1), a little more for rounding."""
+    """The epsilon that keeps every merge within `max_points` points: the merges (`_merges`)
+    times the sum over services of top minus floor utility, over max_points - 1, a little more
+    for rounding."""
     span = sum(curve.steps[-1].utility - curve.steps[0].utility for curve in curves)
-    return len(curves) * span / (max_points - 1) * (1.0 + 1e-9)
+    return _merges(curves) * span / (max_points - 1) * (1.0 + 1e-9)
 
 
 def application_frontier(
@@ -219,7 +236,7 @@ def application_frontier(
     keeps the points that beat every cheaper one; then, exact (epsilon 0), those that beat the
     last kept point by more than the tolerance (`utility_threshold`), so each point is the
     cheapest way to its utility and gains of rounding noise are no points; approximate, the
-    cheapest of each epsilon/K-wide utility bucket (see the module docstring). With
+    cheapest of each epsilon/M-wide utility bucket (see the module docstring). With
     `max_points` (>= 2), a frontier that would exceed it at any merge is rebuilt with
     `cap_epsilon` and marked capped. Deterministic. Raises ValueError for no curves, duplicate
     services, curves from different RTTs, a negative epsilon or a cap below 2.

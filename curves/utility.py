@@ -396,32 +396,44 @@ def service_curves(
     # Position of the last kept step at or before each position: who dominates a dropped one.
     dominator = np.maximum.accumulate(np.where(keep, np.arange(len(configs)), 0), axis=1)
 
-    # Each dropped candidate's reason, as object arrays over the sorted positions: the rows
-    # below then only slice them (the Python work is per step, not per candidate).
-    dominated_by = np.array([f"dominated by {config}" for config in configs], dtype=object)
-    unusable = np.array(
-        [
-            MISSES_SLO_ON_VEHICLE if v and not u else INFEASIBLE
-            for v, u in zip(on_vehicle.tolist(), usable.tolist(), strict=True)
-        ],
-        dtype=object,
-    )
-    names = np.array(configs, dtype=object)[order]
-    reasons = np.where(
-        feasible, dominated_by[np.take_along_axis(order, dominator, axis=1)], unusable[order]
-    )
+    # Each dropped candidate as a code: its index times (n + 2) plus its reason (j < n:
+    # dominated by candidate j; n: infeasible; n + 1: misses the SLO on the vehicle). Only the
+    # codes that occur become (config, reason) pairs, shared by every RTT that drops them.
+    n = len(configs)
+    gone = ~keep
+    unusable = np.where(on_vehicle & ~usable, n + 1, n)
+    reason = np.where(feasible, np.take_along_axis(order, dominator, axis=1), unusable[order])
+    codes, at = np.unique((order * (n + 2) + reason)[gone], return_inverse=True)
+    texts = [f"dominated by {config}" for config in configs] + [INFEASIBLE, MISSES_SLO_ON_VEHICLE]
+    pairs = np.empty(len(codes), dtype=object)
+    pairs[:] = [(configs[c], texts[r]) for c, r in zip(*np.divmod(codes, n + 2), strict=True)]
+    dropped = pairs[at].tolist()
+    # Row-major flat lists, sliced per RTT: one conversion per service, not one per RTT.
+    floor_steps = {  # the b = 0 steps recur at every RTT
+        i: UtilityStep(c.config, 0.0, c.utility, c.accuracy)
+        for i, c in enumerate(candidates)
+        if usable[i]
+    }
+    steps = [
+        floor_steps[i]
+        if i in floor_steps
+        else UtilityStep(candidates[i].config, b, candidates[i].utility, candidates[i].accuracy)
+        for i, b in zip(order[keep].tolist(), sorted_bandwidth[keep].tolist(), strict=True)
+    ]
+    step_end = np.cumsum(keep.sum(axis=1)).tolist()
+    dropped_end = np.cumsum(gone.sum(axis=1)).tolist()
     curves = []
-    for r, rtt_ms in enumerate(rtts_ms.tolist()):
-        kept = keep[r]
-        steps = tuple(
-            UtilityStep(candidates[i].config, b, candidates[i].utility, candidates[i].accuracy)
-            for i, b in zip(
-                order[r, kept].tolist(), sorted_bandwidth[r, kept].tolist(), strict=True
+    step_start = dropped_start = 0
+    for rtt_ms, s_end, d_end in zip(rtts_ms.tolist(), step_end, dropped_end, strict=True):
+        curves.append(
+            ServiceCurve(
+                service,
+                rtt_ms / 1e3,
+                tuple(steps[step_start:s_end]),
+                tuple(dropped[dropped_start:d_end]),
             )
         )
-        gone = ~kept
-        dropped = tuple(zip(names[r, gone].tolist(), reasons[r, gone].tolist(), strict=True))
-        curves.append(ServiceCurve(service, rtt_ms / 1e3, steps, dropped))
+        step_start, dropped_start = s_end, d_end
     return tuple(curves)
 
 

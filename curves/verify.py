@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from curves.build import curve_tables
 from curves.bundle import MALFORMED, Bundle
 from curves.compile import Resolution, ServiceConfig, ServiceSpec, Settings, compile_curves
 from curves.errors import BundleError, CurvesInputError
@@ -102,7 +103,46 @@ def verify(bundle: Bundle) -> None:
             raise BundleError(
                 f"{bundle.path}: SLO of service {spec.name} differs from its task {spec.task}'s"
             )
-    for rtt, want in zip(bundle.rtt_grid_ms, expected.curves, strict=True):
+    want_steps, want_dropped, _ = curve_tables(expected)
+    if not (
+        _same_rows(want_steps, bundle.steps, ("bandwidth_bps", "utility", "accuracy"))
+        and _same_rows(want_dropped, bundle.dropped, ())
+    ):
+        _compare_curves(bundle, expected.curves)
+    for rtt, want_f in zip(bundle.rtt_grid_ms, expected.frontiers, strict=True):
+        got_f = bundle.frontier(rtt)
+        if not (
+            _same(want_f.bandwidth_bps, got_f.bandwidth_bps)
+            and _same(want_f.utility, got_f.utility)
+            and _same(np.array([want_f.epsilon]), np.array([got_f.epsilon]))
+            and want_f.capped == got_f.capped
+        ):
+            raise BundleError(f"{bundle.path}: application frontier at {rtt:g} ms is not exact")
+    _check_choices(bundle)
+    _check_weak_rows(bundle, stored)
+
+
+def _same_rows(want: pa.Table, got: pa.Table, floats: tuple[str, ...]) -> bool:
+    """Whether a stored long table holds the recomputed rows in the same order: the `floats`
+    columns within _REL_TOL, the others exactly. The fast path of the comparison: tables that
+    differ are compared curve by curve (`_compare_curves`)."""
+    if want.num_rows != got.num_rows:
+        return False
+    try:
+        return all(
+            _same(want[name].to_numpy(), got[name].to_numpy())
+            if name in floats
+            else want[name].equals(got[name].cast(want[name].type))
+            for name in want.column_names
+        )
+    except pa.ArrowException:
+        return False
+
+
+def _compare_curves(bundle: Bundle, curves: tuple[tuple[ServiceCurve, ...], ...]) -> None:
+    """Compare each stored curve with the recomputed one (steps in order, dropped candidates
+    in any order); raises BundleError naming the first that differs."""
+    for rtt, want in zip(bundle.rtt_grid_ms, curves, strict=True):
         for w, g in zip(want, bundle.curves(rtt), strict=True):
             if not (
                 [s.config for s in w.steps] == [s.config for s in g.steps]
@@ -115,17 +155,6 @@ def verify(bundle: Bundle) -> None:
                     f"{bundle.path}: steps of {g.service} at {rtt:g} ms differ from the "
                     "ones its configurations give"
                 )
-    for rtt, want_f in zip(bundle.rtt_grid_ms, expected.frontiers, strict=True):
-        got_f = bundle.frontier(rtt)
-        if not (
-            _same(want_f.bandwidth_bps, got_f.bandwidth_bps)
-            and _same(want_f.utility, got_f.utility)
-            and _same(np.array([want_f.epsilon]), np.array([got_f.epsilon]))
-            and want_f.capped == got_f.capped
-        ):
-            raise BundleError(f"{bundle.path}: application frontier at {rtt:g} ms is not exact")
-    _check_choices(bundle)
-    _check_weak_rows(bundle, stored)
 
 
 def _check_weak_rows(bundle: Bundle, stored: Resolution) -> None:

@@ -115,6 +115,28 @@ class BundleArchive:
     files: dict[str, pq.ParquetFile] = field(default_factory=dict)
 
 
+MANIFEST_TYPES: Mapping[str, type] = {
+    "services": list,
+    "rtt_ms": list,
+    "statistic": str,
+    "charge_download": bool,
+    "weak_rows": list,
+    "slo_ms": dict,
+    "late_fallback": str,
+    "late_on_vehicle": list,
+    "frontier": dict,
+    "excluded": list,
+    "warnings": list,
+    "inputs": list,
+    "accuracy_provenance": dict,
+    "windows": dict,
+    "units": dict,
+}
+"""The JSON type of each manifest key readers use (docs/bundle-format.md): `services` and
+`rtt_ms` are required, the others may be absent (older minors) but not of another type."""
+REQUIRED_MANIFEST_KEYS = ("services", "rtt_ms")
+
+
 # --- writing ------------------------------------------------------------------------------
 
 
@@ -244,7 +266,21 @@ def _parse_manifest(path: Path, blob: bytes) -> dict[str, Any]:
     recorded = manifest.get("members")
     if not isinstance(recorded, dict) or not all(isinstance(v, dict) for v in recorded.values()):
         raise FormatError(f"{path}: manifest members is not an object of member objects")
+    for key, kind in MANIFEST_TYPES.items():
+        if key not in manifest and key not in REQUIRED_MANIFEST_KEYS:
+            continue
+        value = manifest.get(key)
+        if not isinstance(value, kind):
+            raise FormatError(f"{path}: manifest {key} is not {_JSON_NAMES[kind]}")
     return manifest
+
+
+_JSON_NAMES: Mapping[type, str] = {
+    list: "an array",
+    dict: "an object",
+    str: "a string",
+    bool: "true or false",
+}
 
 
 def _check_member_names(
@@ -307,7 +343,9 @@ def _table(path: Path, name: str, blob: bytes, schema: pa.Schema, rows: object) 
     """A known member's table, its columns of the schema's types and its row count recorded."""
     strings = [f.name for f in schema if f.type == pa.string()]
     try:
-        table = pq.read_table(pa.BufferReader(blob), read_dictionary=strings)
+        # ParquetFile, not read_table: read_table goes through pyarrow.dataset (and pandas,
+        # where installed), ~85 MB a vehicle does not need to read one file.
+        table = pq.ParquetFile(pa.BufferReader(blob), read_dictionary=strings).read()
         table.validate(full=True)  # strings that are not UTF-8 pass Parquet's own checks
     except (OSError, pa.ArrowException) as exc:
         raise FormatError(f"{path}: {name} is not a readable Parquet table ({exc})") from None

@@ -29,7 +29,7 @@ from curves.bundle import Bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
 from curves.errors import BundleError, CurvesInputError
 from curves.utility import grid_point
-from formats.bundle import InputFile, bundle_id, read_archive
+from formats.bundle import MANIFEST_TYPES, InputFile, bundle_id, read_archive
 from formats.errors import FormatError
 from formats.tables import AccuracyRow, ConfigRow
 
@@ -253,6 +253,29 @@ def test_load_refuses_tampered_bundles(
 
 
 @pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        (key, value)
+        for key in sorted(MANIFEST_TYPES)
+        for value in (None, "x", 1, True, [], {})
+        if not isinstance(value, MANIFEST_TYPES[key])
+    ],
+)
+def test_load_refuses_manifest_keys_of_another_type(
+    bundle_path: Path, tmp_path: Path, key: str, value: object
+) -> None:
+    """What `show`, `plot` and `verify` read from the manifest has its documented JSON type, or
+    the bundle does not load: a null `weak_rows` is refused, not a TypeError in `verify`."""
+    crafted = rewrite(
+        bundle_path, tmp_path / "t.zip", _manifest_edit(lambda m: m.update({key: value}))
+    )
+    with pytest.raises(
+        BundleError, match=f"manifest {key} is not (an array|an object|a string|true)"
+    ):
+        Bundle.load(crafted)
+
+
+@pytest.mark.parametrize(
     ("change", "match"),
     [
         (lambda m: _steps_edit(m, rehash=True), "steps of front at 0 ms differ"),
@@ -266,6 +289,42 @@ def test_verify_recomputes_what_digests_cannot_catch(
     tampered = Bundle.load(rewrite(bundle_path, tmp_path / "t.zip", change))
     with pytest.raises(BundleError, match=match):
         tampered.verify()
+
+
+def _dropped_reason(table: pa.Table) -> pa.Table:
+    reasons = table["reason"].to_pylist()
+    reasons[0] = "dominated by nothing"
+    return _set(table, "reason", reasons)
+
+
+def _dropped_reversed_per_group(table: pa.Table) -> pa.Table:
+    """The same dropped candidates, each (RTT, service) group's in reverse order."""
+    keys = list(zip(table["rtt_ms"].to_pylist(), table["service"].to_pylist(), strict=True))
+    order, start = [], 0
+    for end in range(1, len(keys) + 1):
+        if end == len(keys) or keys[end] != keys[start]:
+            order += range(end - 1, start - 1, -1)
+            start = end
+    return table.take(pa.array(order))
+
+
+def test_verify_names_a_changed_dropped_reason(bundle_path: Path, tmp_path: Path) -> None:
+    change = _table_edit("dropped.parquet", _dropped_reason)
+    tampered = Bundle.load(rewrite(bundle_path, tmp_path / "t.zip", change))
+    with pytest.raises(BundleError, match="steps of front at 0 ms differ"):
+        tampered.verify()
+
+
+def test_verify_takes_dropped_candidates_in_any_order(bundle_path: Path, tmp_path: Path) -> None:
+    """The format leaves the order of a group's dropped candidates open: verify compares them
+    as sets once the tables differ row by row."""
+    change = _table_edit("dropped.parquet", _dropped_reversed_per_group)
+    reordered = Bundle.load(rewrite(bundle_path, tmp_path / "t.zip", change))
+    assert (
+        reordered.dropped["config"].to_pylist()
+        != Bundle.load(bundle_path).dropped["config"].to_pylist()
+    )
+    reordered.verify()
 
 
 def test_not_a_bundle(tmp_path: Path) -> None:
@@ -579,7 +638,7 @@ def _garbage(members: dict[str, bytes]) -> None:
             _table_edit("steps.parquet", lambda t: _strings(t, "accuracy")),
             "steps.parquet column accuracy is string, not double",
         ),
-        (_manifest_edit(lambda m: m.update(slo_ms=[150.0])), "inconsistent bundle|settings"),
+        (_manifest_edit(lambda m: m.update(slo_ms=[150.0])), "manifest slo_ms is not an object"),
     ],
 )
 def test_load_refuses_malformed_bundles(
