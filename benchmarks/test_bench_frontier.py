@@ -10,16 +10,19 @@ from curves.frontier import ApplicationFrontier, application_frontier
 from curves.simulate import Service
 from curves.utility import service_curves
 
-RTT_GRID_S = np.arange(301) / 1e3
+RTT_GRID_MS = np.arange(301.0)
 
 
 def compile_frontiers(services: tuple[Service, ...]) -> list[ApplicationFrontier]:
-    per_service = [service_curves(s.name, s.candidates, RTT_GRID_S, s.t_slo_s) for s in services]
+    per_service = [
+        service_curves(s.name, s.candidates, RTT_GRID_MS, s.t_slo_ms, s.late_utility)
+        for s in services
+    ]
     return [application_frontier(curves) for curves in zip(*per_service, strict=True)]
 
 
 def test_compile_frontiers(benchmark, six_services) -> None:  # type: ignore[no-untyped-def]
     frontiers = benchmark(compile_frontiers, six_services)
-    assert len(frontiers) == len(RTT_GRID_S)
+    assert len(frontiers) == len(RTT_GRID_MS)
     benchmark.extra_info["frontier_points_at_20ms"] = len(frontiers[20])
     benchmark.extra_info["frontier_points_total"] = sum(len(f) for f in frontiers)

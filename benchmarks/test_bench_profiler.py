@@ -43,15 +43,14 @@ def test_harness_overhead_per_sample(benchmark):
     assert timed_ns * 1e-9 <= INSIDE_CLOCK_TARGET_S
 
 
-def test_stage_sharing_ratio_default_catalog(benchmark):
-    from models.catalog import load_catalog
-    from models.tasks import frame_size
-    from profiler.frames import builtin_frames
+def test_stage_sharing_ratio_default_catalog(benchmark, tmp_path):
+    from profiler.api import ProfileRequest
     from profiler.plan import build_plan
 
-    catalog = load_catalog()
-    frames = builtin_frames({s.name: frame_size(s.declared) for s in catalog.services.values()}, 1)
-    plan = benchmark(build_plan, catalog, catalog.select(), frames, "all")
+    # The default catalog's frames (detection) and scenes (motion), as `turbo-profile` finds them.
+    request = ProfileRequest.from_args(out=str(tmp_path / "p.parquet"))
+    catalog, sources = request.catalog, request.sources()
+    plan = benchmark(build_plan, catalog, request.pairs, sources, "all")
     executed, naive = plan.executions(samples=500, warmup=10)
     ratio = naive / executed
     benchmark.extra_info.update(executed=executed, naive=naive, ratio=ratio)

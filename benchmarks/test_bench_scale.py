@@ -28,6 +28,9 @@ from curves.compile import Compilation, Resolution, Settings, compile_curves, rt
 SIZES = {6: (0.0, False), 24: (0.0, False), 48: (0.01, True)}
 """K -> (frontier epsilon, relative)."""
 BANDWIDTH_MBPS, RTT_MS = 150.0, 20.0
+TARGET_K = 48
+"""The fleet size the issue's targets are for."""
+COMPILE_TARGET_S, BUNDLE_TARGET_MB, LOAD_TARGET_S, STEADY_TARGET_S = 2.0, 5.0, 0.2, 5e-6
 
 
 def _settings(k: int) -> Settings:
@@ -65,6 +68,8 @@ def test_compile(benchmark, instances, summary, k: int) -> None:  # type: ignore
     # all-on-vehicle point: the median is over the RTTs where the network can add something.
     points = [len(f) for f in compilation.frontiers if len(f) > 1]
     worst = max(f.epsilon for f in compilation.frontiers)
+    if benchmark.disabled:
+        return
     benchmark.extra_info.update(
         points_median=int(np.median(points)), points_max=max(points), epsilon_max=worst
     )
@@ -74,6 +79,8 @@ def test_compile(benchmark, instances, summary, k: int) -> None:  # type: ignore
         f"step, {sum(f.capped for f in compilation.frontiers)} RTTs capped, "
         f"largest bound {worst:.3g}"
     )
+    if k == TARGET_K:
+        assert benchmark.stats["median"] < COMPILE_TARGET_S
 
 
 def _timed(what: Callable[[], object]) -> float:
@@ -95,11 +102,15 @@ def test_load_and_first_allocation(benchmark, bundles, summary, k: int) -> None:
 
     benchmark.pedantic(load, rounds=5, iterations=1)
     size = bundles[k].stat().st_size / 1e6
+    if benchmark.disabled:
+        return
     benchmark.extra_info.update(bundle_mb=size, first_allocation_s=float(np.median(first)))
     summary.append(
         f"K={k}: bundle {size:.2f} MB, load + first allocation {benchmark.stats['median']:.3f} s "
         f"(first allocation {np.median(first) * 1e3:.1f} ms)"
     )
+    if k == TARGET_K:
+        assert size < BUNDLE_TARGET_MB and benchmark.stats["median"] < LOAD_TARGET_S
 
 
 @pytest.mark.parametrize("k", SIZES)
@@ -108,4 +119,8 @@ def test_steady_allocation(benchmark, bundles, summary, k: int) -> None:  # type
     bundle.allocate(BANDWIDTH_MBPS, RTT_MS)
     allocation = benchmark(bundle.allocate, BANDWIDTH_MBPS, RTT_MS)
     assert allocation.fallback is None and len(allocation.services) == k
+    if benchmark.disabled:
+        return
     summary.append(f"K={k}: steady allocation {benchmark.stats['median'] * 1e6:.2f} us")
+    if k == TARGET_K:
+        assert benchmark.stats["median"] <= STEADY_TARGET_S
