@@ -26,6 +26,9 @@ from curves.utility import SLACK, ServiceCurve, UtilityStep, rtt_fits, same_rtt
 SOLVERS = ("frontier", "pulp", "highs")
 """Names `allocate` accepts; "pulp" is the paper's PuLP/CBC, "highs" the same ILP in HiGHS
 (both in `curves.solvers`, imported only when asked for)."""
+AUTO = "auto"
+"""`Bundle.allocate`'s default: the frontier lookup, and an installed ILP at an RTT whose
+frontier the bundle records as capped (`curves.bundle.Bundle.allocate`)."""
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from curves.allocate import Allocation, FrontierPoints, allocate, as_float
+from curves.allocate import AUTO, Allocation, FrontierPoints, allocate, as_float
 from curves.errors import BundleError, CurvesInputError
 from curves.frontier import ApplicationFrontier
 from curves.utility import RttGrid, ServiceCurve, UtilityStep, between_grid_points
@@ -226,6 +226,10 @@ class _PerRtt:
             except ValueError as exc:
                 raise BundleError(f"frontier at {at:g} ms: {exc}") from None
         return self.built[i]
+
+
+NO_ILP = "no ILP solver installed to solve it exactly (pip install 'turbo-toolkit[ilp]')"
+"""What an "auto" allocation at a capped RTT adds to the bound when it could only look up."""
 
 
 def approximate(epsilon: float, capped: bool) -> str:
@@ -436,7 +440,7 @@ class Bundle:
         self,
         bandwidth_mbps: float,
         rtt_ms: float,
-        solver: str = "frontier",
+        solver: str = AUTO,
         window: int | None = None,
     ) -> Allocation:
         """The best allocation for measured readings; never raises on bad readings.
@@ -444,9 +448,14 @@ class Bundle:
         Readings are numbers as `curves.allocate.as_float` takes them (not strings). An RTT
         between grid points uses the next point above (noted); above the grid, or a reading
         that is NaN, negative, infinite or not a number, gives the on-vehicle allocation with
-        `fallback` set. On an approximate or capped frontier `note` gives the recorded bound
-        (the ILPs, "pulp" and "highs", are exact there). Only a failing ILP solver raises
-        (SolverError). With `window`, the curves are that window's (`window_curves`; a window
+        `fallback` set. `solver` "auto" (default) looks the answer up on the frontier, except
+        at an RTT whose frontier the bundle records as capped: there the first installed ILP
+        (`curves.solvers.installed_ilp`) solves it exactly, as the cap asks, or, with none
+        installed, the lookup answers within the recorded bound and `note` says so. "frontier"
+        always looks up ("pulp" and "highs" always solve). A lookup on an approximate or
+        capped frontier gives the recorded bound in `note`. Only a failing ILP solver raises
+        (SolverError; MissingExtraError for one asked for by name and not installed). With
+        `window`, the curves are that window's (`window_curves`, exact frontiers; a window
         the bundle does not have raises CurvesInputError: it is not a reading).
         """
         bandwidth, rtt = as_float(bandwidth_mbps), as_float(rtt_ms)
@@ -472,12 +481,27 @@ class Bundle:
             note = between_grid_points(rtt, used)  # type: ignore[arg-type]
         if window is not None:
             curves, window_points = self._windowed(window, at)
+            solver = "frontier" if solver == AUTO else solver
             return allocate(curves, budget_bps, rtt_s, solver, note=note, points=window_points)
         points = self._per_rtt.built.get(at) or self._at(self._per_rtt.points, at)
-        epsilon = points.frontier.epsilon
-        if epsilon > 0.0 and solver == "frontier" and i < n:
-            bound = approximate(epsilon, points.frontier.capped)
-            note = bound if note is None else f"{note}; {bound}"
+        frontier = points.frontier
+        caveat = None
+        if solver == AUTO:
+            solver = "frontier"
+            if frontier.capped and i < n:
+                from curves.solvers import installed_ilp
+
+                solver = installed_ilp() or "frontier"
+                caveat = (
+                    NO_ILP
+                    if solver == "frontier"
+                    else f"capped frontier at this RTT: solved exactly by {solver}"
+                )
+        if frontier.epsilon > 0.0 and solver == "frontier" and i < n:
+            bound = approximate(frontier.epsilon, frontier.capped)
+            caveat = bound if caveat is None else f"{bound}; {caveat}"
+        if caveat is not None:
+            note = caveat if note is None else f"{note}; {caveat}"
         return allocate(points.curves, budget_bps, rtt_s, solver, note=note, points=points)
 
     def resolution(self) -> tuple[Settings, Resolution]:

@@ -18,7 +18,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from curves.allocate import SOLVERS
+from curves.allocate import AUTO, SOLVERS
 from curves.build import build, default_statistic
 from curves.bundle import Bundle
 from curves.compile import DEFAULT_SLO_MS, Settings
@@ -34,6 +34,7 @@ from curves.plot import (
 )
 from curves.profiles import DEFAULT_STATISTIC, STATISTICS
 from curves.simulate import SPLITS
+from curves.solvers import ILP_IMPORTS
 from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
 from curves.utility import LATE_FALLBACKS, AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
@@ -530,9 +531,10 @@ def _add_allocate(sub: Any) -> None:
     p.add_argument("--rtt", required=True, help="RTT (ms, or with a unit: 0.02s)")
     p.add_argument(
         "--solver",
-        choices=SOLVERS,
-        default="frontier",
-        help="frontier lookup (default), the paper's ILP in PuLP/CBC, or in HiGHS",
+        choices=(AUTO, *SOLVERS),
+        default=AUTO,
+        help="auto (default): the frontier lookup, and an installed ILP where the bundle's "
+        "frontier was capped; frontier: always the lookup; the paper's ILP in PuLP/CBC or HiGHS",
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_allocate)
@@ -607,13 +609,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 COMMAND_EXTRAS = {"build": "compile", "plot": "compile", "simulate": "compile"}
 """What each command needs beyond the vehicle runtime (the base install): the fleet's build
-machines install the `compile` extra; `allocate` needs it only for an ILP solver."""
+machines install the `compile` extra; `allocate` needs one only for an ILP named by
+`--solver` (`curves.solvers.ILP_IMPORTS`: `ilp` for highs, `compile` for pulp)."""
 
 
 def required_extra(args: argparse.Namespace) -> str | None:
     """The optional extra the parsed command needs, if any."""
-    if args.command == "allocate" and args.solver != "frontier":
-        return "compile"
+    if args.command == "allocate" and args.solver in ILP_IMPORTS:
+        return ILP_IMPORTS[args.solver][1]
     return COMMAND_EXTRAS.get(args.command)
 
 

@@ -1,29 +1,54 @@
 """The paper's ILP (section 3.4) in PuLP/CBC ("pulp") or HiGHS ("highs").
 
-Imported only when an ILP is asked for (`curves.allocate.allocate`), so the vehicle's frontier
-lookup loads neither PuLP nor scipy.optimize. HiGHS runs through `scipy.optimize.milp`, which
-prints nothing. Both solvers get the same model and every answer is checked exactly in
-Python against the shared rules (`curves.allocate`), whatever a solver's tolerances.
+Each backend imports its library when it is built, so a vehicle with only scipy (the `ilp`
+extra) can solve with HiGHS, and the frontier lookup loads neither. HiGHS runs through
+`scipy.optimize.milp`, which prints nothing. Both solvers get the same model and every answer
+is checked exactly in Python against the shared rules (`curves.allocate`), whatever a
+solver's tolerances.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Sequence
 from fractions import Fraction
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import numpy.typing as npt
-import pulp
-from scipy.optimize import Bounds, LinearConstraint, milp
-from scipy.sparse import csr_array
 
 from curves.allocate import Allocation, choices
 from curves.errors import SolverError
 from curves.frontier import check_curves
 from curves.utility import UTILITY_TOL, ServiceCurve, budget_limit, utility_threshold
+from formats.extras import MissingExtraError, importable
+
+if TYPE_CHECKING:
+    import pulp
+
+ILP_IMPORTS = {"highs": ("scipy", "ilp"), "pulp": ("pulp", "compile")}
+"""Each ILP solver's library and the extra that installs it, in the order `installed_ilp`
+prefers them: HiGHS needs only scipy and solved faster on the reference bundle
+(benchmarks/test_bench_allocate.py)."""
+
+
+@functools.cache
+def installed_ilp() -> str | None:
+    """The first ILP solver whose library is installed, or None (the vehicle's base install);
+    found without importing it."""
+    return next((name for name, (module, _) in ILP_IMPORTS.items() if importable(module)), None)
+
+
+def _library(solver: str) -> None:
+    """MissingExtraError (one line) unless the solver's library is installed."""
+    module, extra = ILP_IMPORTS[solver]
+    if not importable(module):
+        raise MissingExtraError(
+            f"the {solver} ILP needs {module}: pip install 'turbo-toolkit[{extra}]'"
+        )
+
 
 ILP_TIME_LIMIT_S = 2.0
 """Wall-clock limit of one ILP solve; a solve that stops on it is a SolverError."""
@@ -69,6 +94,9 @@ class _Cbc:
     name = "pulp"
 
     def __init__(self, n_columns: int, time_limit_s: float) -> None:
+        import pulp
+
+        self._pulp = pulp
         self._problem = pulp.LpProblem("turbo_bandwidth_allocation", pulp.LpMaximize)
         self._x = [
             self._problem.add_variable(f"x_{j}", cat=pulp.LpBinary) for j in range(n_columns)
@@ -82,7 +110,7 @@ class _Cbc:
     def _sum(
         self, columns: Sequence[int], coefficients: Sequence[float]
     ) -> pulp.LpAffineExpression:
-        return pulp.lpSum(c * self._x[j] for j, c in zip(columns, coefficients, strict=True))
+        return self._pulp.lpSum(c * self._x[j] for j, c in zip(columns, coefficients, strict=True))
 
     def add_row(
         self, columns: Sequence[int], coefficients: Sequence[float], lower: float, upper: float
@@ -102,7 +130,7 @@ class _Cbc:
         self._rows[row].constant = -lower  # expression - lower >= 0
 
     def solve(self, objective: Sequence[float], maximize: bool) -> list[float] | None:
-        problem = self._problem
+        pulp, problem = self._pulp, self._problem
         problem.sense = pulp.LpMaximize if maximize else pulp.LpMinimize
         problem.setObjective(self._sum(range(len(self._x)), objective))
         try:
@@ -160,6 +188,9 @@ class _Highs:
         self._lower[row] = lower
 
     def solve(self, objective: Sequence[float], maximize: bool) -> list[float] | None:
+        from scipy.optimize import Bounds, LinearConstraint, milp
+        from scipy.sparse import csr_array
+
         lengths = [len(columns) for columns, _ in self._rows]
         matrix = csr_array(
             (
@@ -271,8 +302,9 @@ def allocate_ilp(
     solver calls a model infeasible that is not, or after `max_solves` solves; ValueError for
     an unknown solver.
     """
-    if solver not in ("pulp", "highs"):
+    if solver not in ILP_IMPORTS:
         raise ValueError(f"unknown ILP solver {solver!r}: use 'pulp' or 'highs'")
+    _library(solver)
     check_curves(curves)
     limit_s = ILP_TIME_LIMIT_S if time_limit_s is None else time_limit_s
     most = ILP_MAX_SOLVES if max_solves is None else max_solves

@@ -16,6 +16,7 @@ DISTRIBUTION = "turbo-toolkit"
 EXTRAS: dict[str, tuple[str, ...]] = {
     "profile": ("torch", "torchvision", "effdet", "timm", "cv2", "PIL", "skimage", "tqdm"),
     "compile": ("pulp", "scipy", "matplotlib", "pandas"),
+    "ilp": ("scipy",),
     "eval": ("pycocotools", "ray"),
 }
 
@@ -28,7 +29,7 @@ def missing(extra: str) -> tuple[str, ...]:
     """The import names of `extra` that cannot be found (empty when the extra is installed)."""
     if extra not in EXTRAS:
         raise ValueError(f"unknown extra {extra!r}; known: {', '.join(sorted(EXTRAS))}")
-    return tuple(name for name in EXTRAS[extra] if not _importable(name))
+    return tuple(name for name in EXTRAS[extra] if not importable(name))
 
 
 def require(extra: str, command: str) -> None:
@@ -41,7 +42,7 @@ def require(extra: str, command: str) -> None:
         )
 
 
-def _importable(name: str) -> bool:
+def importable(name: str) -> bool:
     """Whether `name` can be imported, without importing it (find_spec reads no module code)."""
     try:
         return importlib.util.find_spec(name) is not None

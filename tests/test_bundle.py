@@ -24,8 +24,9 @@ from helpers import ANY_READING, ReferenceTables, allocate_bruteforce, needs_com
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from curves import solvers
 from curves.build import write_bundle
-from curves.bundle import Bundle
+from curves.bundle import NO_ILP, Bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
 from curves.errors import BundleError, CurvesInputError
 from curves.utility import grid_point
@@ -829,27 +830,49 @@ def test_frontier_row_groups_are_one_per_grid_rtt(bundle_path: Path) -> None:
         assert set(file.read_row_group(i)["rtt_ms"].to_pylist()) == {rtt}
 
 
-@needs_compile
-def test_a_capped_bundle_records_and_notes_its_bound(
-    reference_tables: ReferenceTables, tmp_path: Path
-) -> None:
-    """An RTT whose frontier would exceed the cap keeps the lookup, within the recorded bound
-    (the vehicle's base install has no ILP solver), and says so in the allocation's note."""
+@pytest.fixture()
+def capped_bundle(reference_tables: ReferenceTables, tmp_path: Path) -> Bundle:
+    """The reference bundle on GRID with a cap of 16 frontier points: some RTTs capped."""
     path = tmp_path / "capped.zip"
-    settings = Settings(rtt_ms=GRID, max_points=16)
-    write_bundle(path, compile_rows(*reference_tables, settings), [])
+    write_bundle(path, compile_rows(*reference_tables, Settings(rtt_ms=GRID, max_points=16)), [])
     bundle = Bundle.load(path)
     bundle.verify()
-    record = bundle.manifest["frontier"]
+    return bundle
+
+
+def test_a_capped_bundle_records_and_notes_its_bound(
+    capped_bundle: Bundle, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An RTT whose frontier would exceed the cap is recorded with its bound. The lookup there
+    says the bound; "auto" on a vehicle without an ILP solver (the base install) looks up too
+    and says that no ILP could solve it exactly."""
+    record = capped_bundle.manifest["frontier"]
     assert record["max_points"] == 16 and record["capped_rtt_ms"]
     at = record["capped_rtt_ms"][0]
-    frontier = bundle.frontier(at)
+    frontier = capped_bundle.frontier(at)
     assert frontier.capped and len(frontier) <= 16
     assert frontier.epsilon == record["epsilon_per_rtt"][GRID.index(at)] > 0.0
-    allocation = bundle.allocate(150, at)
-    assert allocation.note == (
-        f"capped frontier at this RTT: within {frontier.epsilon:.3g} utility of the optimum"
-    )
-    exact = bundle.allocate(150, at, "highs")
-    assert exact.note is None
-    assert exact.utility - frontier.epsilon - 1e-9 <= allocation.utility <= exact.utility + 1e-9
+    bound = f"capped frontier at this RTT: within {frontier.epsilon:.3g} utility of the optimum"
+    lookup = capped_bundle.allocate(150, at, "frontier")
+    assert lookup.solver == "frontier" and lookup.note == bound
+    monkeypatch.setattr(solvers, "installed_ilp", lambda: None)
+    auto = capped_bundle.allocate(150, at)
+    assert auto.solver == "frontier" and auto.note == f"{bound}; {NO_ILP}"
+    assert auto.services == lookup.services
+
+
+@needs_compile
+def test_auto_solves_a_capped_rtt_with_the_installed_ilp(capped_bundle: Bundle) -> None:
+    """Where the cap applied, "auto" solves the ILP (HiGHS first); elsewhere it looks up."""
+    record = capped_bundle.manifest["frontier"]
+    at = record["capped_rtt_ms"][0]
+    frontier = capped_bundle.frontier(at)
+    auto = capped_bundle.allocate(150, at)
+    exact = capped_bundle.allocate(150, at, "highs")
+    assert auto.solver == "highs" and exact.note is None
+    assert auto.note == "capped frontier at this RTT: solved exactly by highs"
+    assert auto.utility == exact.utility and auto.services == exact.services
+    lookup = capped_bundle.allocate(150, at, "frontier")
+    assert exact.utility - frontier.epsilon - 1e-9 <= lookup.utility <= exact.utility + 1e-9
+    uncapped = next(r for r in GRID if r not in record["capped_rtt_ms"])
+    assert capped_bundle.allocate(150, uncapped).solver == "frontier"

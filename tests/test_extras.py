@@ -95,3 +95,23 @@ def test_the_frontier_allocation_needs_no_extra(
     assert curves(argv) == 0
     assert curves([*argv, "--solver", "pulp"]) == 2
     assert "needs the 'compile' extra" in capsys.readouterr().err
+
+
+def test_an_ilp_named_without_its_library_says_which_extra(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], reference_bundle_path: Path
+) -> None:
+    """HiGHS needs only scipy (the `ilp` extra, for vehicles), CBC PuLP (`compile`): by the
+    command, one line, exit 2; by the API, MissingExtraError before any model is built."""
+    from curves.bundle import Bundle
+    from curves.cli import main as curves
+
+    _hide(monkeypatch, "scipy", "pulp")
+    argv = ["allocate", str(reference_bundle_path), "--bandwidth", "150", "--rtt", "20"]
+    assert curves([*argv, "--solver", "highs"]) == 2
+    assert capsys.readouterr().err == (
+        "turbo-curves: error: turbo-curves allocate needs the 'ilp' extra (missing: scipy): "
+        "pip install 'turbo-toolkit[ilp]'\n"
+    )
+    bundle = Bundle.load(reference_bundle_path)
+    with pytest.raises(MissingExtraError, match=r"the highs ILP needs scipy: pip install"):
+        bundle.allocate(150, 20, "highs")
