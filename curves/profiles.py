@@ -6,7 +6,8 @@ from the cloud profile. Rows that cannot support the P99 are reported as weak (W
 A sum of per-stage P99s equals the P99 of the end-to-end time when stage latencies move
 together and is above it when they are independent with ordinary tails: conservative, though
 not a bound for every distribution (docs/bundle-format.md). S is the payload's P99 in bits;
-`output_bits` the P99 of what travels back, where the profile records a result (motion).
+`output_bits` the P99 of what travels back, where the profile records a result (cloud
+configurations: detections, trajectories).
 """
 
 from __future__ import annotations

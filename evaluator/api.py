@@ -141,10 +141,15 @@ def evaluate_shard(request: Request, shard: Shard, progress: Progress | None = N
 
 
 def run_shard(
-    request: Request, shard: Shard, folder: str | Path, progress: Progress | None = None
+    request: Request,
+    shard: Shard,
+    folder: str | Path,
+    progress: Progress | None = None,
+    threads: int | None = None,
 ) -> Path:
-    """Evaluate one shard into `folder/<shard name>/`, atomically; reuse it when it is there
-    from the same request (an interrupted run resumes)."""
+    """Evaluate one shard into `folder/<shard name>/`, atomically, with torch on `threads`
+    CPU threads (None: torch's default); reuse it when it is there from the same request (an
+    interrupted run resumes). Threads change how fast, not what: they are not in the request."""
     target = Path(folder) / shard.name
     if target.exists():
         done = read_shard(target)
@@ -158,20 +163,30 @@ def run_shard(
             progress.total = (progress.total or 0) + n
             progress.update(n)
         return target
-    data = evaluate_shard(request, shard, progress)
+    from pipelines.threads import torch_threads  # torch: `run` needs the profile extra
+
+    with torch_threads(threads):
+        data = evaluate_shard(request, shard, progress)
     with atomic_dir(target) as tmp:
         write_shard(tmp, data)
     return target
 
 
-def _run_ray(request: Request, shards: Sequence[Shard], work: Path) -> list[Path]:
+def _shard_task(request: Request, shard: Shard, folder: str, threads: int | None) -> Path:
+    """`run_shard` in a Ray worker (no progress bar there)."""
+    return run_shard(request, shard, folder, threads=threads)
+
+
+def _run_ray(
+    request: Request, shards: Sequence[Shard], work: Path, threads: int | None
+) -> list[Path]:
     """Shards as Ray tasks on a local instance (2 CPUs, no dashboard)."""
     import ray
 
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        task = ray.remote(run_shard)
-        pending = [task.remote(request, s, str(work)) for s in shards]
+        task = ray.remote(_shard_task)
+        pending = [task.remote(request, s, str(work), threads) for s in shards]
         paths = []
         with tqdm(total=len(pending), desc="shards", unit="shard", disable=None) as bar:
             while pending:
@@ -193,8 +208,10 @@ def evaluate(
     work: str | Path | None = None,
     keep_work: bool = False,
     progress: bool = True,
+    threads: int | None = None,
 ) -> dict[str, Any]:
-    """All shards, then the merge: the accuracy table and the per-frame table."""
+    """All shards, then the merge: the accuracy table and the per-frame table. `threads`:
+    torch's CPU threads in each shard (`run_shard`)."""
     if backend not in BACKENDS:
         raise EvalInputError(f"unknown backend {backend!r}: use {', '.join(BACKENDS)}")
     if shards < 1:
@@ -204,12 +221,12 @@ def evaluate(
     before = {p.name for p in folder.iterdir()} if folder.is_dir() else None
     try:
         if backend == "ray":
-            paths = _run_ray(request, parts, folder)
+            paths = _run_ray(request, parts, folder, threads)
         else:
             with tqdm(
                 desc="frames", unit="frame", file=sys.stderr, disable=None if progress else True
             ) as bar:
-                paths = [run_shard(request, s, folder, bar) for s in parts]
+                paths = [run_shard(request, s, folder, bar, threads) for s in parts]
         merged = merge_shards([read_shard(p) for p in sorted(paths)])
         write_outputs(merged, accuracy_path, perframe_path)
     except EvalInputError:

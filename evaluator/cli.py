@@ -80,7 +80,7 @@ def _run(args: argparse.Namespace) -> int:
         )
     if args.shard:
         shard = Shard.parse(args.shard)
-        path = run_shard(request, shard, args.out)
+        path = run_shard(request, shard, args.out, threads=args.threads)
         print(json.dumps({"shard": str(path)}))
         return 0
     result = evaluate(
@@ -91,6 +91,7 @@ def _run(args: argparse.Namespace) -> int:
         backend=args.backend,
         work=args.work,
         keep_work=args.keep_work,
+        threads=args.threads,
     )
     _warn_skipped(result)
     print(json.dumps(result, sort_keys=True))
@@ -199,6 +200,16 @@ def _size(text: str) -> int:
     return values[0]
 
 
+def _threads(text: str) -> int:
+    try:
+        threads = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: not a whole number of threads") from None
+    if threads < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {threads}")
+    return threads
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog=PROG, description=__doc__)
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
@@ -218,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="weights of a catalog model (effdet .pth or Lightning .ckpt; default: random)",
     )
     run.add_argument("--device", default="cpu", help="torch device of the models (default cpu)")
+    run.add_argument(
+        "--threads", type=_threads, help="torch CPU threads per shard (default: torch's)"
+    )
     run.add_argument("--catalog", help="configuration catalog (TOML); default: the TURBO space")
     run.add_argument("--configs", default="*", help="configuration-id glob")
     run.add_argument("--services", help="comma-separated services (default: the dataset's)")

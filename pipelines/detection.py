@@ -4,7 +4,10 @@ On the vehicle: preprocess and infer. In the cloud, sending the original image (
 `image`) or the preprocessed model input (`input`), raw or PNG/JPEG-coded: the vehicle runs
 what comes before the network (preprocessing for `input`, encoding), the cloud the rest. The
 payload is what the vehicle steps output. Boxes come back in model-input pixels; `restore`
-maps them to the original image (effdet's scale: min(S/h, S/w), pasted at the top left).
+maps them to the original image (effdet's scale: min(S/h, S/w), pasted at the top left). A
+cloud configuration's `result` is what travels back: the detector's output as it leaves the
+model, a fixed max_det x 6 float32 per frame (100 x 6: 19.2 kbit; boxes, score, class), before
+any score threshold a deployment might apply.
 """
 
 from __future__ import annotations
@@ -178,7 +181,10 @@ def detection_pipeline(
     steps = (*head, *coded, *tail, infer)
     sent = sum(1 for step in steps if step.side == "vehicle")  # what the vehicle steps output
     payload = Payload(codec_spec("payload", source, codec, target), sent)
-    return Pipeline(steps, payload, restore)
+    result = StageSpec(
+        id=f"result/{model.key}@{source}", op="result", source=source, params=spec.params
+    )
+    return Pipeline(steps, payload, restore, Payload(result, len(steps)))
 
 
 register_task(FAMILY, detection_pipeline)

@@ -14,8 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from formats.errors import FormatError
 from formats.outputs import output_lock, refuse_overwriting_inputs
 from formats.profile import checkpoint_path, profile_outputs, sidecar_files, write_profile
@@ -23,6 +21,7 @@ from models.catalog import Catalog, CatalogError, Configuration, Service, load_c
 from models.checkpoints import CheckpointError
 from models.registry import count_parameters, get_model_config, list_models, model_family
 from models.tasks import frame_size, scene_limits
+from pipelines.threads import torch_threads
 from profiler.device import DeviceError, DeviceInfo, resolve_device
 from profiler.frames import FrameError, resolve_frames
 from profiler.interference import CpuSpecError, parse_cpus, pinned
@@ -322,11 +321,8 @@ def _profile_locked(
     for fs in _source_sets(plan, frame_sets):
         for warning in payload_warnings(fs):
             log(f"warning: {warning}")
-    threads = torch.get_num_threads()
-    if request.threads is not None:
-        torch.set_num_threads(request.threads)
     try:
-        with pinned(request.settings.cpus):
+        with torch_threads(request.threads), pinned(request.settings.cpus):
             run = run_plan(
                 plan,
                 request.catalog,
@@ -340,8 +336,6 @@ def _profile_locked(
             )
     except (ResumeError, CheckpointError, CpuSpecError) as exc:
         raise UsageError(str(exc)) from None
-    finally:
-        torch.set_num_threads(threads)
     write_profile(request.out, run.stages, run.samples, run.meta)
     if run.meta["status"]["complete"]:
         ckpt.unlink(missing_ok=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from typing import Any
 
 import pyarrow.parquet as pq
 import pytest
@@ -58,10 +59,40 @@ def test_interrupted_run_resumes_from_finished_shards(tmp_path: Path) -> None:
     assert main(run) == 0 and not work.exists()  # removed once merged
 
 
+def test_threads_apply_inside_each_shard_and_are_restored(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import torch
+
+    from evaluator import api
+
+    seen: list[int] = []
+    real = api.evaluate_shard
+
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(api, "evaluate_shard", spy)
+    _, args = _dataset(tmp_path)
+    before = torch.get_num_threads()
+    want = 1 if before > 1 else 2
+    out = tmp_path / "acc.parquet"
+    assert main([*args, "--shards", "2", "--threads", str(want), "-o", str(out)]) == 0
+    assert seen == [want, want] and torch.get_num_threads() == before
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as info:
+        main([*args, "--threads", "0", "-o", str(tmp_path / "never.parquet")])
+    assert info.value.code == 2
+    assert "argument --threads: must be at least 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "never.parquet").exists()
+
+
 @pytest.mark.ray
 def test_ray_backend_runs_shards_as_tasks(tmp_path: Path) -> None:
     _, args = _dataset(tmp_path)
     local, ray = tmp_path / "local.parquet", tmp_path / "ray.parquet"
     assert main([*args, "--shards", "2", "-o", str(local)]) == 0
-    assert main([*args, "--shards", "2", "--backend", "ray", "-o", str(ray)]) == 0
+    ray_run = [*args, "--shards", "2", "--backend", "ray", "--threads", "1", "-o", str(ray)]
+    assert main(ray_run) == 0
     assert _tables(ray) == _tables(local)

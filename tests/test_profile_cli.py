@@ -17,6 +17,7 @@ from formats.digest import file_sha256
 from formats.errors import FormatError
 from formats.profile import (
     SCHEMA_VERSION,
+    SIZE_OPS,
     checkpoint_path,
     read_profile,
     samples_path,
@@ -79,7 +80,7 @@ def test_profile_file_is_complete_and_versioned(profile_all):
     assert len(prof.configurations) == 2 * 7
     ex = meta["executions"]
     assert ex["naive"] > ex["executed"] > 0
-    timed = [r for r in prof.stages.values() if r["op"] != "payload"]
+    timed = [r for r in prof.stages.values() if r["op"] not in SIZE_OPS]
     assert all(r["n"] == 4 and r["warmup"] == 1 for r in timed)
     # executed: the runs the stage rows stand for; naive: the same per configuration
     assert ex["executed"] == sum(r["n"] + r["warmup"] for r in timed)
@@ -151,6 +152,19 @@ def test_samples_name_each_frame_by_source(profile_all):
     ]
 
 
+def test_cloud_detection_records_what_travels_back(profile_all):
+    """A cloud configuration's result is the detector's output per frame, 100 x 6 float32
+    (what `turbo-curves build --charge-download` adds to the upload); on the vehicle, none."""
+    prof = read_profile(profile_all)
+    for c in prof.configurations:
+        if c["side"] == "vehicle":
+            assert c["result"] is None
+            continue
+        row = prof.stages[c["result"]]
+        assert c["result"] == f"result/{c['model']}@{c['service']}"
+        assert row["op"] == "result" and row["bits_p99"] == row["bits_max"] == 100 * 6 * 32
+
+
 def test_a_1_0_0_profile_is_still_read(profile_all, tmp_path):
     copy = tmp_path / "old.parquet"
     table = pq.read_table(profile_all)
@@ -164,7 +178,7 @@ def test_raw_samples_recompute_the_statistics(profile_all):
     samples = prof.samples().to_pandas()
     for sid, row in prof.stages.items():
         g = samples[samples["stage_id"] == sid]
-        if row["op"] == "payload":
+        if row["op"] in SIZE_OPS:
             assert np.percentile(g["bits"], 99) == pytest.approx(row["bits_p99"])
         else:
             assert len(g) == row["n"]
@@ -223,10 +237,10 @@ def test_budget_stops_cleanly_and_resume_completes(tmp_path, both):
     partial = read_profile(out)
     assert partial.meta["status"]["complete"] is False
     assert partial.meta["status"]["stopped"] == "budget"
-    cut = [r for r in partial.stages.values() if r["op"] != "payload" and r["n"] < 60]
+    cut = [r for r in partial.stages.values() if r["op"] not in SIZE_OPS and r["n"] < 60]
     assert len(cut) <= 1  # the stage the budget interrupted is reported with what it measured
     # executions count what the rows stand for, not what the plan would have run
-    timed = [r for r in partial.stages.values() if r["op"] != "payload"]
+    timed = [r for r in partial.stages.values() if r["op"] not in SIZE_OPS]
     assert partial.meta["executions"]["executed"] == sum(r["n"] + r["warmup"] for r in timed)
     ckpt = checkpoint_path(out)
     assert ckpt.is_file()
@@ -240,7 +254,7 @@ def test_budget_stops_cleanly_and_resume_completes(tmp_path, both):
         kept = samples[samples.stage_id == sid]["time_ns"].to_numpy()
         np.testing.assert_array_equal(kept, g["time_ns"].to_numpy())
     assert len(finished.stage_id.unique()) < sum(
-        1 for r in full.stages.values() if r["op"] != "payload"
+        1 for r in full.stages.values() if r["op"] not in SIZE_OPS
     )
 
 
@@ -626,7 +640,7 @@ def test_profile_records_cpu_time_device_state_and_interference(profile_all):
     threads = meta["interference"]["threads"]
     assert {"torch_intra_op", "torch_inter_op", "opencv", "affinity", "pinned"} == set(threads)
     stages = meta["interference"]["stages"]
-    rows = {sid: r for sid, r in prof.stages.items() if r["op"] != "payload"}
+    rows = {sid: r for sid, r in prof.stages.items() if r["op"] not in SIZE_OPS}
     assert set(stages) == set(rows)
     for sid, evidence in stages.items():
         # The host reads quiet here; CPU-time rules may still see this machine's load.
@@ -634,7 +648,7 @@ def test_profile_records_cpu_time_device_state_and_interference(profile_all):
         assert rows[sid]["interfered"] is (evidence["interfered"] is not None)
         assert {"before", "after", "cpu_per_wall", "starved_share", "remeasured"} <= set(evidence)
     assert meta["harness"]["p99_upper_confidence"] == 0.99
-    assert all(r["interfered"] is None for r in prof.stages.values() if r["op"] == "payload")
+    assert all(r["interfered"] is None for r in prof.stages.values() if r["op"] in SIZE_OPS)
 
 
 def test_frames_record_provenance(profile_all, frames_dir):
