@@ -24,7 +24,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from curves.allocate import AUTO, Allocation, FrontierPoints, allocate, as_float
-from curves.errors import BundleError, CurvesInputError
+from curves.errors import BundleError, CurvesInputError, SolverError
 from curves.frontier import ApplicationFrontier
 from curves.utility import RttGrid, ServiceCurve, UtilityStep, between_grid_points
 from formats.bundle import read_archive
@@ -226,6 +226,11 @@ class _PerRtt:
             except ValueError as exc:
                 raise BundleError(f"frontier at {at:g} ms: {exc}") from None
         return self.built[i]
+
+
+def _joined(note: str | None, more: str | None) -> str | None:
+    """Notes in the order they were added, "; "-separated."""
+    return more if note is None else note if more is None else f"{note}; {more}"
 
 
 NO_ILP = "no ILP solver installed to solve it exactly (pip install 'turbo-toolkit[ilp]')"
@@ -453,10 +458,11 @@ class Bundle:
         (`curves.solvers.installed_ilp`) solves it exactly, as the cap asks, or, with none
         installed, the lookup answers within the recorded bound and `note` says so. "frontier"
         always looks up ("pulp" and "highs" always solve). A lookup on an approximate or
-        capped frontier gives the recorded bound in `note`. Only a failing ILP solver raises
-        (SolverError; MissingExtraError for one asked for by name and not installed). With
-        `window`, the curves are that window's (`window_curves`, exact frontiers; a window
-        the bundle does not have raises CurvesInputError: it is not a reading).
+        capped frontier gives the recorded bound in `note`. Only an ILP asked for by name raises
+        when it fails (SolverError; MissingExtraError when not installed): "auto" looks up
+        instead, and says why. With `window`, the curves are that window's (`window_curves`,
+        exact frontiers; a window the bundle does not have raises CurvesInputError: it is not
+        a reading).
         """
         bandwidth, rtt = as_float(bandwidth_mbps), as_float(rtt_ms)
         budget_bps = None if bandwidth is None else bandwidth * 1e6
@@ -485,23 +491,25 @@ class Bundle:
             return allocate(curves, budget_bps, rtt_s, solver, note=note, points=window_points)
         points = self._per_rtt.built.get(at) or self._at(self._per_rtt.points, at)
         frontier = points.frontier
-        caveat = None
+        why_lookup = None  # why "auto" looked up at a capped RTT
         if solver == AUTO:
             solver = "frontier"
             if frontier.capped and i < n:
                 from curves.solvers import installed_ilp
 
-                solver = installed_ilp() or "frontier"
-                caveat = (
-                    NO_ILP
-                    if solver == "frontier"
-                    else f"capped frontier at this RTT: solved exactly by {solver}"
-                )
+                ilp = installed_ilp()
+                why_lookup = NO_ILP
+                if ilp is not None:
+                    solved = f"capped frontier at this RTT: solved exactly by {ilp}"
+                    try:
+                        exact = _joined(note, solved)
+                        curves = points.curves
+                        return allocate(curves, budget_bps, rtt_s, ilp, note=exact, points=points)
+                    except SolverError as exc:  # the vehicle still gets an answer
+                        why_lookup = f"{ilp} failed ({exc}), so this is the lookup"
         if frontier.epsilon > 0.0 and solver == "frontier" and i < n:
             bound = approximate(frontier.epsilon, frontier.capped)
-            caveat = bound if caveat is None else f"{bound}; {caveat}"
-        if caveat is not None:
-            note = caveat if note is None else f"{note}; {caveat}"
+            note = _joined(_joined(note, bound), why_lookup)
         return allocate(points.curves, budget_bps, rtt_s, solver, note=note, points=points)
 
     def resolution(self) -> tuple[Settings, Resolution]:

@@ -28,7 +28,7 @@ from curves import solvers
 from curves.build import write_bundle
 from curves.bundle import NO_ILP, Bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
-from curves.errors import BundleError, CurvesInputError
+from curves.errors import BundleError, CurvesInputError, SolverError
 from curves.utility import grid_point
 from formats.bundle import MANIFEST_TYPES, InputFile, bundle_id, read_archive
 from formats.errors import FormatError
@@ -876,3 +876,28 @@ def test_auto_solves_a_capped_rtt_with_the_installed_ilp(capped_bundle: Bundle) 
     assert exact.utility - frontier.epsilon - 1e-9 <= lookup.utility <= exact.utility + 1e-9
     uncapped = next(r for r in GRID if r not in record["capped_rtt_ms"])
     assert capped_bundle.allocate(150, uncapped).solver == "frontier"
+
+
+def test_auto_looks_up_when_the_ilp_fails(
+    capped_bundle: Bundle, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A vehicle's allocation never raises: where the ILP at a capped RTT fails, "auto" answers
+    from the lookup within the bound and says why; the ILP asked for by name raises."""
+
+    def fails(*args: object, **kwargs: object) -> None:
+        raise SolverError("highs stopped at its time limit of 2 s without a proven optimum")
+
+    monkeypatch.setattr(solvers, "installed_ilp", lambda: "highs")
+    monkeypatch.setattr(solvers, "allocate_ilp", fails)
+    at = capped_bundle.manifest["frontier"]["capped_rtt_ms"][0]
+    frontier = capped_bundle.frontier(at)
+    auto = capped_bundle.allocate(150, at)
+    assert auto.solver == "frontier"
+    assert auto.note == (
+        f"capped frontier at this RTT: within {frontier.epsilon:.3g} utility of the optimum; "
+        "highs failed (highs stopped at its time limit of 2 s without a proven optimum), so "
+        "this is the lookup"
+    )
+    assert auto.services == capped_bundle.allocate(150, at, "frontier").services
+    with pytest.raises(SolverError, match="time limit"):
+        capped_bundle.allocate(150, at, "highs")
