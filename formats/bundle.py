@@ -343,8 +343,8 @@ def _table(path: Path, name: str, blob: bytes, schema: pa.Schema, rows: object) 
     """A known member's table, its columns of the schema's types and its row count recorded."""
     strings = [f.name for f in schema if f.type == pa.string()]
     try:
-        # ParquetFile, not read_table: read_table goes through pyarrow.dataset (and pandas,
-        # where installed), ~85 MB a vehicle does not need to read one file.
+        # ParquetFile, not read_table: read_table imports pyarrow.dataset (Acero, Substrait,
+        # and pandas where installed), which reading one file on a vehicle does not need.
         table = pq.ParquetFile(pa.BufferReader(blob), read_dictionary=strings).read()
         table.validate(full=True)  # strings that are not UTF-8 pass Parquet's own checks
     except (OSError, pa.ArrowException) as exc:
