@@ -227,8 +227,18 @@ def _manifest_bytes(path: Path, archive: zipfile.ZipFile, entries: Mapping[str, 
     return _read_entry(path, archive, info, MAX_MANIFEST_BYTES)
 
 
-ZIP_ERRORS = (OSError, EOFError, zlib.error, zipfile.BadZipFile, zipfile.LargeZipFile)
-"""What zipfile raises for a damaged archive (a short or corrupt deflate stream included)."""
+ZIP_ERRORS = (
+    OSError,
+    EOFError,
+    zlib.error,
+    zipfile.BadZipFile,
+    zipfile.LargeZipFile,
+    NotImplementedError,
+    RuntimeError,
+)
+"""What zipfile raises for a damaged or crafted archive: a short or corrupt deflate stream, an
+unsupported compression method or "version needed to extract" (NotImplementedError), an entry
+flagged as encrypted (RuntimeError: a password is required)."""
 
 
 def _open(path: Path, max_bytes: int) -> zipfile.ZipFile:

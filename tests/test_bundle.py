@@ -699,6 +699,36 @@ def _write_zip(
     return path
 
 
+def _central_field(blob: bytes, offset: int, value: int) -> bytes:
+    """The archive with a 2-byte field of every central-directory entry set to `value`
+    (offset from the entry's signature: 6 version needed, 8 flags, 10 compression method)."""
+    out = bytearray(blob)
+    at = out.find(b"PK\x01\x02")
+    while at != -1:
+        out[at + offset : at + offset + 2] = value.to_bytes(2, "little")
+        at = out.find(b"PK\x01\x02", at + 4)
+    return bytes(out)
+
+
+@pytest.mark.parametrize(
+    ("offset", "value", "match"),
+    [
+        (6, 84, r"not a bundle archive \(zip file version 8\.4\)"),  # version needed
+        (8, 1, "entries encrypted or of an unknown compression"),  # the encrypted flag
+        (10, 99, "entries encrypted or of an unknown compression"),  # compression method
+    ],
+)
+def test_refuses_archives_zipfile_cannot_read(
+    bundle_path: Path, tmp_path: Path, offset: int, value: int, match: str
+) -> None:
+    """Headers a bit flip or an attacker can write, which zipfile would answer with
+    NotImplementedError or RuntimeError: one BundleError, not a traceback."""
+    crafted = tmp_path / "crafted.zip"
+    crafted.write_bytes(_central_field(bundle_path.read_bytes(), offset, value))
+    with pytest.raises(BundleError, match=match):
+        Bundle.load(crafted)
+
+
 @pytest.fixture
 def opened(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     """The names of the entries decompressed since the test last cleared the list."""
