@@ -50,6 +50,8 @@ def _run(args: argparse.Namespace) -> int:
     services = args.services.split(",") if args.services else list(known)
     if unknown := [s for s in services if s not in known]:
         raise EvalInputError(f"the dataset has no frames of {', '.join(unknown)}")
+    detections = _pairs(args.detections, "--detections")
+    checkpoints = _pairs(args.checkpoint, "--checkpoint", "MODEL=PATH")
     request = plan_request(
         args.dataset,
         services,
@@ -57,20 +59,15 @@ def _run(args: argparse.Namespace) -> int:
         factory=args.factory,
         catalog_path=args.catalog,
         configs_glob=args.configs,
-        detections=_pairs(args.detections, "--detections"),
+        detections=detections,
         max_frames=args.max_frames,
-        checkpoints=_pairs(args.checkpoint, "--checkpoint", "MODEL=PATH"),
+        checkpoints=checkpoints,
         device=args.device,
     )
     per_frame = args.per_frame or perframe_path(args.out)
     refuse_overwriting_inputs(
         [args.out, per_frame],
-        [
-            args.dataset,
-            args.catalog,
-            *_pairs(args.detections, "--detections").values(),
-            *_pairs(args.checkpoint, "--checkpoint", "MODEL=PATH").values(),
-        ],
+        [args.dataset, args.catalog, *detections.values(), *checkpoints.values()],
     )
     if random := random_weight_models(request):
         print(
