@@ -14,6 +14,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from formats.documents import load_json
 from formats.errors import FormatError
 
 METADATA_KEY = b"turbo"
@@ -43,10 +44,7 @@ def read_metadata(
         if required:
             raise FormatError(f"{path}: no 'turbo' metadata: not a TURBO {kind or 'file'}")
         return {}
-    try:
-        meta = json.loads(raw[METADATA_KEY])
-    except ValueError as exc:
-        raise FormatError(f"{path}: 'turbo' metadata is not JSON ({exc})") from None
+    meta = load_json(raw[METADATA_KEY], f"{path}: 'turbo' metadata")
     if not isinstance(meta, dict):
         raise FormatError(
             f"{path}: 'turbo' metadata is a JSON {type(meta).__name__}, not an object"

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import fnmatch
 import hashlib
+import math
 import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -21,7 +22,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from formats import toml
+from formats.documents import load_toml
+from formats.errors import FormatError
 from formats.tables import CODEC_FORMATS
 from models.registry import (
     UnknownModelError,
@@ -140,9 +142,11 @@ def load_catalog(path: str | Path | None = None) -> Catalog:
     except OSError as exc:
         raise CatalogError(f"catalog {file}: cannot read ({exc.strerror})") from None
     try:
-        doc = toml.loads(data.decode("utf-8"))
-    except (toml.TOMLDecodeError, UnicodeDecodeError) as exc:
+        doc = load_toml(data.decode("utf-8"), f"catalog {file}")
+    except UnicodeDecodeError as exc:
         raise CatalogError(f"catalog {file}: not valid TOML ({exc})") from None
+    except FormatError as exc:
+        raise CatalogError(str(exc)) from None
     try:
         return _parse(doc, str(file), hashlib.sha256(data).hexdigest())
     except CatalogError as exc:
@@ -314,6 +318,6 @@ def _service(
     except ValueError as exc:
         raise CatalogError(f"service {name!r}: {exc}") from None
     slo = _slo(f"service {name!r}", entry.get("slo_ms", slos[task]))
-    if slo <= 0:
-        raise CatalogError(f"service {name!r}: SLO must be positive")
+    if not (math.isfinite(slo) and slo > 0):  # TOML has nan and inf
+        raise CatalogError(f"service {name!r}: SLO must be positive and finite, got {slo:g} ms")
     return Service(name, task, family.name, slo, tasks[task], declared)

@@ -486,6 +486,14 @@ BAD: list[tuple[str, str, str, tuple[str, ...]]] = [
     ),
     ("zero SLO", "slo_ms = 150", "slo_ms = 0", ("service 'front'", "SLO must be positive")),
     ("negative SLO", "slo_ms = 150", "slo_ms = -5", ("service 'front'", "SLO must be positive")),
+    ("NaN SLO", "slo_ms = 150", "slo_ms = nan", ("service 'front'", "positive and finite")),
+    ("infinite SLO", "slo_ms = 150", "slo_ms = inf", ("service 'front'", "positive and finite")),
+    (
+        "TOML nested deeper than 64",
+        "slo_ms = 150",
+        "slo_ms = 150\nx = " + "[" * 100_000 + "]" * 100_000,
+        ("nested deeper than 64",),
+    ),
     (
         "negative service SLO",
         "height = 1280\n",

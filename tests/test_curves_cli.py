@@ -163,7 +163,7 @@ def _duplicate_accuracy(tmp_path: Path) -> Path:
         ("config-columns", "missing columns size_bits"),
         ("config-nan", "t_exec_ms is"),
         ("config-negative", "size_bits is -1.0"),
-        ("config-notjson", "'turbo' metadata is not JSON"),
+        ("config-notjson", "'turbo' metadata: not JSON"),
         ("config-list", "'turbo' metadata is a JSON list, not an object"),
         ("config-jpeglossless", "ed4-image-jpeg50: lossless True contradicts codec jpeg50"),
         ("config-nosource", "ed4-image-jpeg50: source is empty"),

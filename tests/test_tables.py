@@ -248,7 +248,7 @@ def test_source_is_required(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("meta", "match"),
     [
-        (b"{not json", "'turbo' metadata is not JSON"),
+        (b"{not json", "'turbo' metadata: not JSON"),
         (b'["config-table"]', "'turbo' metadata is a JSON list, not an object"),
     ],
 )
