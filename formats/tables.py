@@ -103,6 +103,19 @@ def codec_format(codec: str | None) -> str | None:
     return re.sub(r"\d+$", "", codec)
 
 
+def check_name(name: object, what: str) -> None:
+    """A service, configuration or model name: printable text without whitespace or `/`,
+    since bundles and notes write `service/config` and `verify` reads it back (a service
+    holding a newline would make a bundle `build` writes and `verify` refuses)."""
+    if not (
+        isinstance(name, str)
+        and name
+        and name.isprintable()
+        and not any(c.isspace() or c == "/" for c in name)
+    ):
+        raise FormatError(f"{what} {name!r} is not a name (printable, no spaces or '/')")
+
+
 def _finite_nonnegative(value: float | None) -> bool:
     return value is not None and math.isfinite(value) and value >= 0.0
 
@@ -140,6 +153,12 @@ class ConfigRow:
         for column in ("task", "config", "model", "statistic", "source"):
             if not getattr(self, column):
                 raise FormatError(f"{name}: {column} is empty")
+        for column in ("service", "config", "model"):
+            if column != "service" or self.service is not None:
+                try:
+                    check_name(getattr(self, column), column)
+                except FormatError as exc:
+                    raise FormatError(f"{name!r}: {exc}") from None
         if self.side not in SIDES:
             raise FormatError(f"{name}: side {self.side!r} is not one of {', '.join(SIDES)}")
         self._resolve_lossless(name)
@@ -333,9 +352,10 @@ def import_turbo_csv(path: str | Path) -> ConfigTable:
     rows = []
     for line, record in enumerate(arrow.to_pylist(), start=2):
         name, size_mb, t_ms = record["Model"], record[size_col], record[time_col]
-        if name is None or not (_finite_nonnegative(size_mb) and _finite_nonnegative(t_ms)):
+        bits = None if size_mb is None else float(size_mb) * 1e6  # 1e308 Mb: inf bits
+        size_bits = float(round(bits)) if bits is not None and _finite_nonnegative(bits) else None
+        if name is None or size_bits is None or not _finite_nonnegative(t_ms):
             raise FormatError(f"{file}:{line}: bad row {record}")
-        size_bits = float(round(size_mb * 1e6))
         try:
             config, extra, where = _authors_config(name, line, size_bits, raw_rows)
             if extra["side"] == "vehicle":  # every stage of an on-vehicle model is vehicle-side
@@ -353,6 +373,13 @@ def import_turbo_csv(path: str | Path) -> ConfigTable:
             )
         except FormatError as exc:
             raise FormatError(f"{file}:{line}: {exc}") from None
+    if lone := [name for name, pair in raw_rows.items() if len(pair) == 1]:
+        line = raw_rows[lone[0]][0][0]
+        raise FormatError(
+            f"{file}:{line}: {lone[0]}: one uncompressed row that sends bits; the authors' "
+            "table has two (the original image, then the preprocessed input), or one of 0 Mb "
+            "(the model on the vehicle)"
+        )
     try:
         table = ConfigTable(tuple(rows))
     except FormatError as exc:
@@ -379,6 +406,11 @@ class AccuracyRow:
         name = f"{self.service}/{self.config}"
         if not self.service or not self.config:
             raise FormatError(f"{name}: service and config must not be empty")
+        try:
+            check_name(self.service, "service")
+            check_name(self.config, "config")
+        except FormatError as exc:
+            raise FormatError(f"{name!r}: {exc}") from None
         if not _finite_nonnegative(self.accuracy):
             raise FormatError(f"{name}: accuracy is {self.accuracy!r}")
         if self.source not in (*ACCURACY_SOURCES, INHERITED):
