@@ -13,17 +13,20 @@ import pyarrow as pa
 
 from curves.compile import Compilation, ServiceConfig, Settings, compile_rows
 from curves.errors import CurvesInputError
-from curves.profiles import DEFAULT_STATISTIC, WeakRow, config_rows_from_profiles
+from curves.profiles import DEFAULT_STATISTIC, STATISTICS, WeakRow, config_rows_from_profiles
 from formats.bundle import (
+    ACCURACY_PROVENANCE,
     CONFIGURATIONS_SCHEMA,
     DROPPED_SCHEMA,
     FRONTIER_SCHEMA,
     MEMBERS,
     STEPS_SCHEMA,
+    WINDOWS_ENTRY,
     InputFile,
     write_archive,
 )
 from formats.digest import file_sha256
+from formats.documents import check_shape
 from formats.metadata import read_metadata
 from formats.outputs import output_lock, refuse_overwriting_inputs
 from formats.profile import read_profile, sidecar_files
@@ -246,12 +249,15 @@ def measured_on(accuracy: str | Path) -> dict[str, Any] | None:
     if not isinstance(data, dict):
         return None
     keys = ("kind", "digest", "frames", "boxes", "random_weights")
-    return {
+    provenance = {
         "source": meta.get("source"),
         "dataset": {k: data[k] for k in keys if k in data},
         "metric": meta.get("metric"),
         "library": meta.get("library"),
     }
+    # What the bundle's manifest holds must load again: refuse it here, not at verify.
+    check_shape(provenance, ACCURACY_PROVENANCE, f"{accuracy}: 'turbo' metadata")
+    return provenance
 
 
 def bundle_windows(
@@ -274,6 +280,7 @@ def bundle_windows(
     kept = table.filter(pa.array(keep, pa.bool_()))
     count = int(np.max(table["window"].to_numpy())) + 1 if table.num_rows else 0
     entry = {"size": meta.get("window_size"), "count": count, "policy": meta.get("policy")}
+    check_shape(entry, WINDOWS_ENTRY, f"{path}: 'turbo' metadata window_size and policy")
     return kept, entry, warnings
 
 
@@ -322,6 +329,11 @@ def build(
     holds the output's lock (FormatError). `window_accuracy` (a window-accuracy table) adds
     per-window accuracies."""
     settings = settings or Settings()
+    if settings.statistic not in STATISTICS:  # a table's own, when no --statistic is given
+        raise CurvesInputError(
+            f"statistic {settings.statistic!r} is not one the toolkit computes (known: "
+            f"{', '.join(STATISTICS)})"
+        )
     profiles = [p for p in (vehicle_profile, cloud_profile) if p is not None]
     refuse_overwriting_inputs(
         [output],

@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 
 from formats.atomic import atomic_output
 from formats.digest import bytes_sha256
+from formats.documents import NUMBER, Each, Maybe, OrNull, Shape, check_shape, load_json
 from formats.errors import FormatError
 from formats.header import header
 from formats.metadata import check_schema_version, minor_version
@@ -115,25 +116,53 @@ class BundleArchive:
     files: dict[str, pq.ParquetFile] = field(default_factory=dict)
 
 
-MANIFEST_TYPES: Mapping[str, type] = {
-    "services": list,
-    "rtt_ms": list,
+ACCURACY_PROVENANCE: Shape = {
+    "source": Maybe(OrNull(str)),
+    "dataset": Maybe(
+        {
+            "kind": Maybe(str),
+            "digest": Maybe(str),
+            "frames": Maybe(int),
+            "boxes": Maybe(int),
+            "random_weights": Maybe([str]),
+        }
+    ),
+    "metric": Maybe(OrNull(str)),
+    "library": Maybe(OrNull(Each(str))),
+}
+"""The manifest's `accuracy_provenance`: what a measured accuracy table's metadata says of
+its data (`build` copies it, and refuses a table whose metadata says it otherwise)."""
+WINDOWS_ENTRY: Shape = {"size": OrNull(int), "count": int, "policy": OrNull(str)}
+"""The manifest's `windows`: the window-accuracy table's size, count and policy."""
+MANIFEST_TYPES: Mapping[str, Shape] = {
+    "services": [
+        {"name": str, "task": str, "slo_ms": NUMBER, "weight": {"a": NUMBER, "b": NUMBER}}
+    ],
+    "rtt_ms": [NUMBER],
     "statistic": str,
     "charge_download": bool,
-    "weak_rows": list,
-    "slo_ms": dict,
+    "weak_rows": [{"service": str, "config": str, "stage": str, "why": str}],
+    "slo_ms": Each(NUMBER),
     "late_fallback": str,
-    "late_on_vehicle": list,
-    "frontier": dict,
-    "excluded": list,
-    "warnings": list,
-    "inputs": list,
-    "accuracy_provenance": dict,
-    "windows": dict,
-    "units": dict,
+    "late_on_vehicle": [{"service": str, "config": str, "t_exec_ms": NUMBER, "slo_ms": NUMBER}],
+    "frontier": {
+        "epsilon": Maybe(NUMBER),
+        "relative": Maybe(bool),
+        "max_points": Maybe(OrNull(int)),
+        "epsilon_per_rtt": Maybe([NUMBER]),
+        "capped_rtt_ms": Maybe([NUMBER]),
+    },
+    "excluded": [{"service": str, "config": str, "reason": str}],
+    "warnings": [str],
+    "inputs": [{"role": str, "path": str, "sha256": str}],
+    "accuracy_provenance": ACCURACY_PROVENANCE,
+    "windows": WINDOWS_ENTRY,
+    "units": Each(str),
 }
-"""The JSON type of each manifest key readers use (docs/bundle-format.md): `services` and
-`rtt_ms` are required, the others may be absent (older minors) but not of another type."""
+"""The shape (formats.documents) of each manifest key a command reads, down to the values
+it reads (docs/bundle-format.md): `services` and `rtt_ms` are required, the others may be
+absent (older minors) but not of another shape, so what loads, `show`, `plot`, `verify` and
+the vehicle can read."""
 REQUIRED_MANIFEST_KEYS = ("services", "rtt_ms")
 
 
@@ -265,10 +294,7 @@ def bundle_id(path: str | Path, max_bytes: int = MAX_BUNDLE_BYTES) -> str:
 
 
 def _parse_manifest(path: Path, blob: bytes) -> dict[str, Any]:
-    try:
-        manifest = json.loads(blob)
-    except ValueError as exc:
-        raise FormatError(f"{path}: {MANIFEST} is not JSON ({exc})") from None
+    manifest = load_json(blob, f"{path}: {MANIFEST}")
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         found = manifest.get("format") if isinstance(manifest, dict) else None
         raise FormatError(f"{path}: not a {FORMAT} (format {found!r})")
@@ -276,21 +302,10 @@ def _parse_manifest(path: Path, blob: bytes) -> dict[str, Any]:
     recorded = manifest.get("members")
     if not isinstance(recorded, dict) or not all(isinstance(v, dict) for v in recorded.values()):
         raise FormatError(f"{path}: manifest members is not an object of member objects")
-    for key, kind in MANIFEST_TYPES.items():
-        if key not in manifest and key not in REQUIRED_MANIFEST_KEYS:
-            continue
-        value = manifest.get(key)
-        if not isinstance(value, kind):
-            raise FormatError(f"{path}: manifest {key} is not {_JSON_NAMES[kind]}")
+    for key, shape in MANIFEST_TYPES.items():
+        if key in manifest or key in REQUIRED_MANIFEST_KEYS:
+            check_shape(manifest.get(key), shape, f"{path}: manifest {key}")
     return manifest
-
-
-_JSON_NAMES: Mapping[type, str] = {
-    list: "an array",
-    dict: "an object",
-    str: "a string",
-    bool: "true or false",
-}
 
 
 def _check_member_names(

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import glob
-import json
 import math
 import re
 from collections.abc import Mapping
@@ -18,6 +17,7 @@ import pyarrow.parquet as pq
 from formats.atomic import atomic_output, remove_stale_temporaries
 from formats.columns import check_types, read_table
 from formats.digest import bytes_sha256, file_sha256
+from formats.documents import load_json
 from formats.errors import FormatError
 from formats.header import header
 from formats.metadata import read_metadata, with_metadata
@@ -69,6 +69,7 @@ ADDED_COLUMNS = frozenset({"interfered", "cpu_ns"})
 """Columns added in a 1.y: a file from before them reads them as null."""
 TIME_COLUMNS = ("mean_ms", "min_ms", "p50_ms", "p90_ms", "p99_ms", "max_ms")
 BITS_COLUMNS = ("bits_mean", "bits_p50", "bits_p99", "bits_max")
+COUNT_COLUMNS = ("requested", "n", "warmup")
 
 
 def _sibling(profile_path: str | Path, kind: str) -> Path:
@@ -239,10 +240,10 @@ def read_profile(path: str | Path) -> Profile:
             value = row[col]
             if value is None or not math.isfinite(value) or value < 0:
                 raise FormatError(f"{path}: stage {sid}: {col} is {value!r}")
-        try:
-            params = json.loads(row["params"] or "{}")
-        except ValueError:
-            params = None
+        for col in COUNT_COLUMNS:  # a negative count would pass as "too few samples"
+            if row[col] is not None and row[col] < 0:
+                raise FormatError(f"{path}: stage {sid}: {col} is {row[col]!r}, not a count")
+        params = load_json(row["params"] or "{}", f"{path}: stage {sid}: params")
         if not isinstance(params, dict):
             raise FormatError(f"{path}: stage {sid}: params is not a JSON object")
     return Profile(path=str(path), meta=meta, stages=rows)

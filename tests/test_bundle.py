@@ -31,6 +31,7 @@ from curves.compile import Compilation, Settings, compile_rows, rtt_grid
 from curves.errors import BundleError, CurvesInputError, SolverError
 from curves.utility import grid_point
 from formats.bundle import MANIFEST_TYPES, InputFile, bundle_id, read_archive
+from formats.documents import matches
 from formats.errors import FormatError
 from formats.tables import AccuracyRow, ConfigRow
 
@@ -259,7 +260,7 @@ def test_load_refuses_tampered_bundles(
         (key, value)
         for key in sorted(MANIFEST_TYPES)
         for value in (None, "x", 1, True, [], {})
-        if not isinstance(value, MANIFEST_TYPES[key])
+        if not matches(value, MANIFEST_TYPES[key])
     ],
 )
 def test_load_refuses_manifest_keys_of_another_type(
