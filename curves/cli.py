@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
@@ -38,10 +37,9 @@ from curves.solvers import ILP_IMPORTS
 from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
 from curves.utility import LATE_FALLBACKS, AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
-from formats.cli import EXIT_INTERRUPTED, OneLineParser
-from formats.errors import FormatError
-from formats.extras import MissingExtraError, require
-from formats.outputs import output_lock, refuse_overwriting_inputs
+from formats.cli import OneLineParser, run_command
+from formats.extras import require
+from formats.outputs import Written, output_lock, refuse_overwriting_inputs
 from formats.tables import import_turbo_csv, write_config_table
 from shipping.cli import add_shipping_commands
 
@@ -620,33 +618,36 @@ def required_extra(args: argparse.Namespace) -> str | None:
     return COMMAND_EXTRAS.get(args.command)
 
 
-def _one_line(exc: Exception) -> str:
-    return " ".join(str(exc).split())
+def _kept(args: argparse.Namespace | None, written: Written | None) -> str:
+    """What an interrupted command leaves: a subcommand that writes in stages says it
+    (`interrupted` in its parser's defaults); every other output is written atomically at the
+    end, so it is there in full or not at all."""
+    said = getattr(args, "interrupted", None)
+    if callable(said):
+        return str(said(args))
+    return "nothing was written" if written is None else written.sentence()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    func: Command = args.func
-    try:
+    parsed: dict[str, Any] = {}
+
+    def body() -> int:
+        args = parsed["args"] = build_parser().parse_args(argv)
+        output = getattr(args, "output", None)
+        parsed["written"] = Written([output] if output is not None else [])
         extra = required_extra(args)
         if extra is not None:
             require(extra, f"{PROG} {args.command}")
+        func: Command = args.func
         return func(args)
-    except MissingExtraError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except (CurvesInputError, FormatError, SolverError) as exc:
-        print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:  # every output is written atomically at the end: none is
-        print(f"{PROG}: interrupted: nothing was written", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except BrokenPipeError:  # e.g. piped into head: stop quietly, as cat does
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 1
-    except OSError as exc:
-        print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
+
+    return run_command(
+        PROG,
+        body,
+        kept=lambda: _kept(parsed.get("args"), parsed.get("written")),
+        errors=(CurvesInputError, SolverError),
+        final=argv is None,
+    )
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Rules every command applies to its outputs before writing: an output is never one of its
-inputs (by path or by file identity, so symlinks and hard links count), and one writer at a
-time holds an output (an advisory lock beside it)."""
+inputs (by file identity, so symlinks and hard links count) nor another of its outputs, and
+one writer at a time holds an output (an advisory lock beside it)."""
 
 from __future__ import annotations
 
@@ -24,17 +24,69 @@ def same_file(a: str | Path, b: str | Path) -> bool:
     return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
 
 
+def _identity(path: str | Path) -> tuple[int, int] | None:
+    """(device, inode) of the file `path` names (through symlinks); None if there is none."""
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError):  # ValueError: a NUL in the name
+        return None
+    return st.st_dev, st.st_ino
+
+
 def refuse_overwriting_inputs(
     outputs: Iterable[str | Path], inputs: Iterable[str | Path | None]
 ) -> None:
-    """FormatError if any output (sidecars included) is the same file as any input."""
-    given = [Path(i) for i in inputs if i is not None]
-    for out in outputs:
-        for source in given:
-            if same_file(out, source):
+    """FormatError if an output (sidecars included) is the same file as an input (by file
+    identity, so symlinks and hard links count), or two outputs are one file. The one rule
+    of every command that writes an artifact: `inputs` lists every file the command reads
+    (a dataset's images, a folder's scene files, a shard's tables), not only those named."""
+    outs = [Path(o) for o in outputs]
+    for i, out in enumerate(outs):
+        for other in outs[:i]:
+            if same_file(out, other):
                 raise FormatError(
-                    f"{out}: this output is the input {source}; refusing to overwrite it"
+                    f"{out}: this output is also the output {other}; give each its own"
                 )
+    # `new/../x` names x once written (the writer makes `new`), though the kernel says no
+    # such file yet: the resolved path tells.
+    existing = {
+        key: out for out in outs if (key := _identity(out) or _identity(out.resolve()))
+    }
+    if not existing:  # a path with no file yet is no input's (an input is there to be read)
+        return
+    for source in inputs:
+        key = _identity(source) if source is not None else None
+        hit = existing.get(key) if key is not None else None
+        if hit is not None:
+            raise FormatError(f"{hit}: this output is the input {source}; refusing to overwrite it")
+
+
+def _state(path: Path) -> tuple[int, int, int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size
+
+
+class Written:
+    """Which of a command's outputs it has written since it started (an atomic write renames
+    a new file into place, so the file there changes): what an interrupted command says it
+    kept."""
+
+    def __init__(self, paths: Iterable[str | Path]) -> None:
+        self._before = {Path(p): _state(Path(p)) for p in paths}
+
+    def since(self) -> list[Path]:
+        """The outputs whose file is another one than at the start, in the given order."""
+        return [p for p, before in self._before.items() if (now := _state(p)) and now != before]
+
+    def sentence(self) -> str:
+        """`X and Y were written in full`, or `nothing was written`."""
+        done = [str(p) for p in self.since()]
+        if not done:
+            return "nothing was written"
+        return f"{' and '.join(done)} {'was' if len(done) == 1 else 'were'} written in full"
 
 
 def lock_path(path: str | Path) -> Path:

@@ -27,7 +27,7 @@ from profiler.frames import FrameError, resolve_frames
 from profiler.interference import CpuSpecError, parse_cpus, pinned
 from profiler.plan import Plan, build_plan, configuration_record
 from profiler.runner import ProfileRun, ResumeError, RunSettings, run_plan
-from profiler.scenes import SceneError, resolve_scenes
+from profiler.scenes import SceneError, resolve_scenes, scene_files
 from profiler.stages import Source
 from profiler.stats import P99_MIN_SAMPLES
 
@@ -125,7 +125,10 @@ class ProfileRequest:
         for item in frames or ():
             given += [item, item.partition("=")[2] or None]
         try:
+            given += [str(f) for f in scene_files(scenes)] if scenes is not None else []
             refuse_overwriting_inputs([*profile_outputs(target), *sidecar_files(target)], given)
+        except SceneError as exc:
+            raise UsageError(str(exc)) from None
         except FormatError as exc:
             raise UsageError(f"--out {exc}") from None
         return cls(

@@ -9,8 +9,9 @@ import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, NoReturn
 
-from formats.cli import EXIT_INTERRUPTED, EXIT_USAGE, OneLineParser
+from formats.cli import EXIT_USAGE, OneLineParser, one_line, os_error, run_command
 from formats.extras import MissingExtraError, require
+from formats.outputs import Written
 from formats.profile import checkpoint_path
 
 if TYPE_CHECKING:  # imported in main, after the check for the profile extra
@@ -110,7 +111,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _fail(message: str) -> NoReturn:
-    print(f"turbo-profile: error: {message}", file=sys.stderr)
+    """Bad input: one line and SystemExit(2), as argparse does (run_command lets it out)."""
+    print(f"turbo-profile: error: {one_line(message)}", file=sys.stderr)
     raise SystemExit(EXIT_USAGE)
 
 
@@ -118,23 +120,17 @@ def _log(message: str) -> None:
     print(f"turbo-profile: {message}", file=sys.stderr)
 
 
-def _os_error(exc: OSError) -> str:
-    """An OSError on one line: the file, and what went wrong."""
-    what = exc.strerror or next(iter(str(exc).splitlines()), "") or type(exc).__name__
-    return f"{exc.filename}: {what}" if exc.filename else what
-
-
-def _interrupted(request: ProfileRequest | None) -> int:
-    """Ctrl-C: one line saying what was kept and how to go on."""
+def _kept(request: ProfileRequest | None, written: Written | None) -> str:
+    """Ctrl-C or SIGTERM: what was kept and how to go on."""
+    if written is not None and written.since():
+        return written.sentence()
     ckpt = None if request is None else checkpoint_path(request.out)
     if ckpt is not None and ckpt.is_file():
-        _log(
-            f"interrupted: the stages measured so far are kept in {ckpt}; "
+        return (
+            f"the stages measured so far are kept in {ckpt}; "
             "run the same command with --resume to continue"
         )
-    else:
-        _log("interrupted: nothing was written")
-    return EXIT_INTERRUPTED
+    return "nothing was written"
 
 
 def _print_list(rows: list[dict[str, Any]], line: str, as_json: bool) -> None:
@@ -146,13 +142,7 @@ def _print_list(rows: list[dict[str, Any]], line: str, as_json: bool) -> None:
             print(line.format(**row))
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    request = None
-    try:
-        require("profile", "turbo-profile")
-    except MissingExtraError as exc:
-        _fail(str(exc))
+def _profile(args: argparse.Namespace, state: dict[str, Any]) -> int:
     # After the check: the API imports torch, OpenCV and the model families.
     from profiler.api import (
         ProfileRequest,
@@ -168,7 +158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _print_list(list_model_records(), "{name:<24} {family:<13} {parameters:>12,}", args.json)
         return 0
     try:
-        request = ProfileRequest.from_args(
+        request = state["request"] = ProfileRequest.from_args(
             device=args.device,
             role=args.role,
             out=args.out,
@@ -196,16 +186,34 @@ def main(argv: Sequence[str] | None = None) -> int:
                 list_configurations(request), "{service:<12} {config:<20} {side}", args.json
             )
             return 0
+        state["written"] = Written([request.out])
         result = profile(request, resume=args.resume, progress=not args.quiet, log=_log)
     except UsageError as exc:
         _fail(str(exc))
     except OSError as exc:  # writing the checkpoint or the profile (disk full, permissions)
-        _fail(_os_error(exc))
-    except KeyboardInterrupt:
-        return _interrupted(request)
+        _fail(os_error(exc))
     report = summary(result)
     print(json.dumps(report, indent=2) if args.json else format_summary(report))
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    state: dict[str, Any] = {}
+
+    def body() -> int:
+        args = _parser().parse_args(argv)
+        try:
+            require("profile", "turbo-profile")
+        except MissingExtraError as exc:
+            _fail(str(exc))
+        return _profile(args, state)
+
+    return run_command(
+        "turbo-profile",
+        body,
+        kept=lambda: _kept(state.get("request"), state.get("written")),
+        final=argv is None,
+    )
 
 
 if __name__ == "__main__":

@@ -5,6 +5,8 @@ and no file of the output folder changed."""
 from __future__ import annotations
 
 import os
+import signal
+import time
 from pathlib import Path
 
 import pytest
@@ -53,3 +55,11 @@ def run_main(main, argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple
 def interrupt(*args: object, **kwargs: object) -> None:
     """Stands in for a command's work: the user pressed Ctrl-C."""
     raise KeyboardInterrupt
+
+
+def terminate(*args: object, **kwargs: object) -> None:
+    """Stands in for a command's work: the process gets SIGTERM (`kill`, a scheduler), and
+    the command's own handler turns it into an exception here."""
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(30)  # the handler raises first
+    raise AssertionError("SIGTERM was not handled")

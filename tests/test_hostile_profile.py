@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from hostile import assert_refused, digests, interrupt, run_main
+from hostile import assert_refused, digests, interrupt, run_main, terminate
 
 import profiler.api
 from formats.metadata import read_metadata, with_metadata
@@ -149,7 +149,34 @@ def _frames_parquet(w: Path) -> Path:
     return path
 
 
+def _scenes(folder: Path) -> Path:
+    """A folder holding one scene file."""
+    from profiler.scenes import generate_scene, write_scene
+
+    folder.mkdir(exist_ok=True)
+    write_scene(folder / "s.parquet", generate_scene(0))
+    return folder
+
+
 OUT_CASES: dict[str, tuple[Callable[[Path], list[str]], str]] = {
+    "--out is the --scenes file": (
+        lambda w: [
+            "--scenes",
+            str(_scenes(w / "scenes") / "s.parquet"),
+            "--out",
+            str(w / "scenes" / "s.parquet"),
+        ],
+        "this output is the input",
+    ),
+    "--out is a file of the --scenes folder": (
+        lambda w: [
+            "--scenes",
+            str(_scenes(w / "scenes")),
+            "--out",
+            str(w / "scenes" / "s.parquet"),
+        ],
+        "this output is the input",
+    ),
     "--out is a --frames file": (
         lambda w: ["--frames", str(_frames_parquet(w)), "--out", str(w / "waymo.parquet")],
         "this output is the input",
@@ -229,6 +256,22 @@ def test_a_second_writer_is_refused(
             code, err, prog=f"{PROG}: error", needle="another process is writing it",
             folder=tmp_path, before=before,
         )  # fmt: skip
+
+
+def test_sigterm_exits_143_saying_what_was_kept(
+    tmp_path: Path,
+    frames: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    out = tmp_path / "p.parquet"
+    monkeypatch.setattr(profiler.api, "profile", terminate)
+    before = digests(tmp_path)
+    code, err = run_main(main, _args(frames, out), capsys)
+    assert_refused(
+        code, err, prog=f"{PROG}: interrupted", needle="nothing was written", folder=tmp_path,
+        before=before, expected_code=143,
+    )  # fmt: skip
 
 
 @pytest.mark.parametrize("kept", [False, True])
