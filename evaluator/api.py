@@ -3,9 +3,11 @@ local or on Ray, then their merge into the two output files."""
 
 from __future__ import annotations
 
-import json
+import contextlib
 import shutil
+import signal
 import sys
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -29,6 +31,8 @@ from evaluator.results import (
 )
 from evaluator.scoring import Detections, Scorer, empty_detections, from_boxes, read_results_json
 from evaluator.storage import atomic_dir
+from formats.documents import load_json
+from formats.errors import FormatError
 from models.catalog import load_catalog
 
 BACKENDS = ("local", "ray")
@@ -77,9 +81,11 @@ def _saved(request: Request, dataset: Dataset) -> dict[tuple[str, str], Detectio
     service_of = {f.image_id: f.service for f in dataset.frames}
     for path in sorted({c.saved for c in request.configs if c.saved}):
         try:
-            data = json.loads(Path(path).read_bytes())
-        except (OSError, ValueError) as exc:
+            data = load_json(Path(path).read_bytes(), path)
+        except OSError as exc:
             raise EvalInputError(f"{path}: not a readable COCO results JSON ({exc})") from None
+        except FormatError as exc:
+            raise EvalInputError(f"{exc} (not a COCO results JSON)") from None
         dets = read_results_json(path, data)
         ids = set(dets[:, 0].astype(np.int64).tolist())
         if unknown := ids - dataset.all_image_ids:
@@ -183,7 +189,10 @@ def _run_ray(
     """Shards as Ray tasks on a local instance (2 CPUs, no dashboard)."""
     import ray
 
+    handler = signal.getsignal(signal.SIGTERM)
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    if handler is not None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, handler)  # ray.init sets its own: keep the toolkit's
     try:
         task = ray.remote(_shard_task)
         pending = [task.remote(request, s, str(work), threads) for s in shards]
@@ -218,7 +227,12 @@ def evaluate(
         raise EvalInputError(f"--shards must be at least 1, got {shards}")
     folder = Path(work) if work is not None else Path(f"{accuracy_path}.work")
     parts = [Shard(i, shards) for i in range(shards)]
-    before = {p.name for p in folder.iterdir()} if folder.is_dir() else None
+    made = [f for f in (folder, *folder.parents) if not f.exists()]
+    if made:  # marked as this command's, so that a run resuming in it removes it too
+        folder.mkdir(parents=True)
+        (folder / WORK_MARK).touch()
+    before = {p.name for p in folder.iterdir()}
+    paths: list[Path] = []
     try:
         if backend == "ray":
             paths = _run_ray(request, parts, folder, threads)
@@ -226,26 +240,38 @@ def evaluate(
             with tqdm(
                 desc="frames", unit="frame", file=sys.stderr, disable=None if progress else True
             ) as bar:
-                paths = [run_shard(request, s, folder, bar, threads) for s in parts]
+                for s in parts:
+                    paths.append(run_shard(request, s, folder, bar, threads))
         merged = merge_shards([read_shard(p) for p in sorted(paths)])
         write_outputs(merged, accuracy_path, perframe_path)
-    except EvalInputError:
-        _forget(folder, before)  # bad input writes nothing; an interruption keeps its shards
+    except EvalInputError:  # bad input writes nothing; an interruption keeps its shards
+        _remove(folder, [p for p in parts if p.name not in before], made)
         raise
     if not keep_work:
-        shutil.rmtree(folder)
+        _remove(folder, parts, made)
     return summary(merged)
 
 
-def _forget(folder: Path, before: set[str] | None) -> None:
-    """Remove what this run wrote into the work folder (and the folder if it made it)."""
-    if before is None:
-        if folder.exists():
-            shutil.rmtree(folder)
-        return
-    for path in folder.iterdir():
-        if path.name not in before:
-            shutil.rmtree(path)
+WORK_MARK = ".turbo-eval-work"
+"""The file `run` leaves in a work folder it made: only such a folder is ever removed."""
+
+
+def _remove(folder: Path, shards: Sequence[Shard], made: Sequence[Path]) -> None:
+    """Remove the shard folders of `shards` from the work folder, then the folder if this
+    command made it (its mark) and nothing else is in it, and the parents this run made that
+    are empty then: never anything else, as a work folder may be one the user made, or hold
+    inputs and outputs."""
+    for shard in shards:
+        target = folder / shard.name
+        if target.is_dir() and not target.is_symlink():
+            shutil.rmtree(target)
+    mark = folder / WORK_MARK
+    if not (mark.is_file() and [p.name for p in folder.iterdir()] == [WORK_MARK]):
+        return  # the user's folder, or something else is in it
+    mark.unlink()
+    for path in dict.fromkeys((folder, *made)):  # innermost first
+        with contextlib.suppress(OSError):  # not empty: something else was written there
+            path.rmdir()
 
 
 def merge(

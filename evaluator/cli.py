@@ -10,11 +10,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from curves.errors import CurvesInputError
 from evaluator.errors import EvalInputError
-from formats.cli import EXIT_INTERRUPTED, OneLineParser
-from formats.errors import FormatError
-from formats.extras import MissingExtraError, require
-from formats.outputs import refuse_overwriting_inputs
+from formats.cli import OneLineParser, run_command
+from formats.extras import require
+from formats.outputs import Written, refuse_overwriting_inputs
+from models.catalog import CatalogError
 
 PROG = "turbo-eval"
 COMMANDS = ("run", "merge", "dynamic", "windows")
@@ -41,12 +42,30 @@ def _pairs(values: Sequence[str], flag: str, form: str = "CONFIG=FILE") -> dict[
     return out
 
 
+def work_folder(args: argparse.Namespace) -> Path:
+    """`run`'s shard folder: --work, else OUT.work beside the output."""
+    return Path(args.work) if args.work else Path(f"{args.out}.work")
+
+
+def outputs(args: argparse.Namespace) -> list[Path]:
+    """The files (and folders) a parsed command writes: what must not be an input, and what
+    an interrupted command reports as written."""
+    if args.command == "run" and args.shard:
+        from evaluator.datasets import Shard
+
+        return [Path(args.out) / Shard.parse(args.shard).name]
+    if args.command in ("run", "merge"):
+        return [Path(args.out), Path(args.per_frame or perframe_path(args.out))]
+    return [Path(p) for p in (args.out if args.command == "windows" else args.output,) if p]
+
+
 def _run(args: argparse.Namespace) -> int:
     from evaluator.api import evaluate, run_shard
-    from evaluator.datasets import Shard, list_services
+    from evaluator.datasets import Shard, survey
     from evaluator.plan import plan_request, random_weight_models
 
-    known = list_services(args.dataset)
+    dataset = survey(args.dataset, args.images)
+    known = dataset.services
     services = args.services.split(",") if args.services else list(known)
     if unknown := [s for s in services if s not in known]:
         raise EvalInputError(f"the dataset has no frames of {', '.join(unknown)}")
@@ -64,10 +83,10 @@ def _run(args: argparse.Namespace) -> int:
         checkpoints=checkpoints,
         device=args.device,
     )
-    per_frame = args.per_frame or perframe_path(args.out)
+    written = outputs(args)
     refuse_overwriting_inputs(
-        [args.out, per_frame],
-        [args.dataset, args.catalog, *detections.values(), *checkpoints.values()],
+        written if args.shard else [*written, work_folder(args)],
+        [*dataset.files, args.catalog, *detections.values(), *checkpoints.values()],
     )
     if random := random_weight_models(request):
         print(
@@ -82,8 +101,7 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     result = evaluate(
         request,
-        args.out,
-        per_frame,
+        *written,
         shards=args.shards,
         backend=args.backend,
         work=args.work,
@@ -108,10 +126,11 @@ def _warn_skipped(result: dict[str, Any]) -> None:
 
 def _merge(args: argparse.Namespace) -> int:
     from evaluator.api import merge
+    from evaluator.results import shard_files
 
-    per_frame = args.per_frame or perframe_path(args.out)
-    refuse_overwriting_inputs([args.out, per_frame], args.shards)
-    result = merge(args.shards, args.out, per_frame)
+    written = outputs(args)
+    refuse_overwriting_inputs(written, [f for s in args.shards for f in shard_files(s)])
+    result = merge(args.shards, *written)
     _warn_skipped(result)
     print(json.dumps(result, sort_keys=True))
     return 0
@@ -119,21 +138,19 @@ def _merge(args: argparse.Namespace) -> int:
 
 def _dynamic(args: argparse.Namespace) -> int:
     from curves import Bundle
-    from curves.bundle import BundleError
+    from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_reading
     from evaluator import dynamic
     from evaluator.results import read_perframe
 
-    if args.output:
-        refuse_overwriting_inputs([args.output], [args.per_frame, args.bundle])
+    bandwidth = parse_reading(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    rtt = parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms")
+    refuse_overwriting_inputs(outputs(args), [args.per_frame, args.bundle])
     table, _ = read_perframe(args.per_frame)
-    try:
-        bundle = Bundle.load(args.bundle)
-    except BundleError as exc:
-        raise EvalInputError(str(exc)) from None
+    bundle = Bundle.load(args.bundle)
     m = dynamic.moments(table)
     dynamic.check_against_bundle(m, bundle)
-    allocate = dynamic.bundle_allocator(bundle, args.rtt)
-    budget = args.bandwidth * 1e6
+    allocate = dynamic.bundle_allocator(bundle, rtt)
+    budget = bandwidth * 1e6
     results = [
         dynamic.summarize(p, dynamic.improvements(m, p, allocate, budget))
         for p in dynamic.policies(args.windows)
@@ -141,16 +158,17 @@ def _dynamic(args: argparse.Namespace) -> int:
     if args.output:
         from evaluator.plot import plot_policies
 
-        plot_policies(results, args.output, args.bandwidth, args.rtt)
+        plot_policies(results, args.output, bandwidth, rtt)
     print(
         json.dumps(
             {
-                "bandwidth_mbps": args.bandwidth,
-                "rtt_ms": args.rtt,
+                "bandwidth_mbps": bandwidth,
+                "rtt_ms": rtt,
                 "unit": "%pt accuracy over on-vehicle only, per moment",
                 "policies": [r.__dict__ for r in results],
             },
             sort_keys=True,
+            allow_nan=False,
         )
     )
     return 0
@@ -161,6 +179,7 @@ def _window_table(args: argparse.Namespace) -> int:
     from evaluator.results import read_perframe
     from evaluator.storage import write_window_table
 
+    refuse_overwriting_inputs(outputs(args), [args.per_frame])
     table, meta = read_perframe(args.per_frame)
     windows = dynamic.window_table(dynamic.moments(table), args.window)
     data = meta.get("dataset", {})
@@ -256,8 +275,10 @@ def build_parser() -> argparse.ArgumentParser:
     dyn = sub.add_parser("dynamic", help="dynamic-utility policies (paper section 5.1.1)")
     dyn.add_argument("per_frame", metavar="PERFRAME.parquet")
     dyn.add_argument("--bundle", required=True)
-    dyn.add_argument("--bandwidth", type=float, required=True, metavar="MBPS")
-    dyn.add_argument("--rtt", type=float, required=True, metavar="MS")
+    dyn.add_argument(
+        "--bandwidth", required=True, metavar="MBPS", help="Mbps, or with a unit: 1.5Gbps"
+    )
+    dyn.add_argument("--rtt", required=True, metavar="MS", help="ms, or with a unit: 0.02s")
     dyn.add_argument("--windows", type=_windows, default=(10, 20, 30, 50), metavar="N,N,...")
     dyn.add_argument("-o", "--output", help="plot (PNG/PDF/SVG) as the paper's Figure 10")
     dyn.set_defaults(func=_dynamic)
@@ -271,34 +292,41 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _kept(args: argparse.Namespace | None, written: Written | None) -> str:
+    """What an interrupted command leaves: outputs written in full (each atomically, at the
+    end), and the finished shards of `run`'s work folder, which the same command reuses."""
+    said = "nothing was written" if written is None else written.sentence()
+    if args is None or args.command != "run" or args.shard:
+        return said
+    folder = work_folder(args)
+    shards = sorted(folder.glob("shard-*-of-*")) if folder.is_dir() else []
+    if not shards:
+        return said
+    return (
+        f"{said}; {len(shards)} finished shards are kept in {folder}, which the same command reuses"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args_in = list(sys.argv[1:] if argv is None else argv)
     if args_in and args_in[0] not in (*COMMANDS, "-h", "--help"):
         args_in = ["run", *args_in]  # `turbo-eval --dataset ...` is `turbo-eval run ...`
-    args = build_parser().parse_args(args_in)
-    try:
+    parsed: dict[str, Any] = {}
+
+    def body() -> int:
+        args = parsed["args"] = build_parser().parse_args(args_in)
+        parsed["written"] = Written(outputs(args))
         for extra in COMMAND_EXTRAS.get(args.command, ()):
             require(extra, f"{PROG} {args.command}")
         return int(args.func(args))
-    except MissingExtraError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except EvalInputError as exc:
-        print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
-    except FormatError as exc:  # an output that is an input
-        print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        print(f"{PROG}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:  # outputs are written atomically at the end; shards resume
-        print(
-            f"{PROG}: interrupted: nothing was written but finished shards of the work folder, "
-            "which the same command reuses",
-            file=sys.stderr,
-        )
-        return EXIT_INTERRUPTED
+
+    return run_command(
+        PROG,
+        body,
+        kept=lambda: _kept(parsed.get("args"), parsed.get("written")),
+        errors=(EvalInputError, CatalogError, CurvesInputError),
+        final=argv is None,
+    )
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import hashlib
 import io
 import json
 from collections import Counter
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -29,6 +29,9 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from evaluator.errors import EvalInputError
+from formats.documents import load_json
+from formats.errors import FormatError
+from formats.tables import check_name
 from profiler.frames import (
     WAYMO_CAMERA,
     WAYMO_CAMERAS,
@@ -275,17 +278,86 @@ def _finish(
 # --- COCO ---------------------------------------------------------------------------------
 
 
+def whole_numbers(values: Sequence[Any], what: str, origin: str) -> npt.NDArray[np.int64]:
+    """JSON whole numbers (ids, sizes, times) as int64: 1.5, true or "3" is refused, not
+    truncated or converted."""
+    for value in values:
+        if not (
+            (type(value) is int and -(2**63) <= value < 2**63)
+            or (type(value) is float and value.is_integer() and abs(value) < 2**53)
+        ):
+            raise EvalInputError(f"{origin}: {what} {value!r} is not a whole number")
+    return np.array(values, np.int64).reshape(-1)
+
+
+def _texts(values: Sequence[Any], what: str, origin: str) -> list[str]:
+    """JSON strings as they are: a number or null where a name belongs is refused."""
+    for value in values:
+        if type(value) is not str:
+            raise EvalInputError(f"{origin}: {what} {value!r} is not a string")
+    return list(values)
+
+
 def _coco_boxes(anns: Sequence[Mapping[str, Any]], origin: str) -> Boxes:
     try:
-        xywh = np.array([a["bbox"] for a in anns], np.float64).reshape(-1, 4)
+        bboxes = [a["bbox"] for a in anns]
+        for box in bboxes:
+            if type(box) is not list or len(box) != 4:
+                raise EvalInputError(f"{origin}: bbox {box!r} is not [x, y, width, height]")
         return Boxes(
-            np.array([a["image_id"] for a in anns], np.int64),
-            np.array([a["category_id"] for a in anns], np.int64),
-            xywh,
-            np.array([int(a.get("iscrowd", 0)) for a in anns], np.int64),
+            whole_numbers([a["image_id"] for a in anns], "annotation image_id", origin),
+            whole_numbers([a["category_id"] for a in anns], "annotation category_id", origin),
+            np.array(bboxes, np.float64).reshape(-1, 4),
+            whole_numbers([a.get("iscrowd", 0) for a in anns], "iscrowd", origin),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise EvalInputError(f"{origin}: malformed annotation ({exc})") from None
+
+
+def _coco_document(file: Path) -> tuple[bytes, dict[str, Any]]:
+    """The annotations file's bytes and its JSON object (depth-limited: formats.documents)."""
+    try:
+        raw = file.read_bytes()
+    except OSError as exc:
+        raise EvalInputError(f"{file}: cannot read ({exc.strerror or exc})") from None
+    try:
+        doc = load_json(raw, str(file))
+    except FormatError as exc:
+        raise EvalInputError(f"{exc} (not a COCO annotations file)") from None
+    if not isinstance(doc, dict):
+        raise EvalInputError(
+            f"{file}: not a COCO annotations file (a JSON {type(doc).__name__}, not an object)"
+        )
+    return raw, doc
+
+
+def _arrays(doc: Mapping[str, Any], origin: str, *keys: str) -> list[list[Any]]:
+    """The document's arrays under `keys` (`annotations` may be absent), of objects."""
+    found = []
+    for key in keys:
+        if key not in doc and key != "annotations":
+            raise EvalInputError(f"{origin}: not a COCO annotations file (no {key!r})")
+        value = doc.get(key, [])
+        if type(value) is not list or any(type(v) is not dict for v in value):
+            raise EvalInputError(f"{origin}: {key} is not an array of objects")
+        found.append(value)
+    return found
+
+
+def _image_dir(file: Path, images: str | Path | None) -> Path:
+    """Where a COCO file's `file_name`s are: `--images`, else the JSON's folder."""
+    return Path(images) if images is not None else file.parent
+
+
+def _service_names(values: Sequence[Any], origin: str) -> list[str]:
+    """Image services, each a name `turbo-curves build` accepts (formats.tables)."""
+    names = _texts(values, "service", origin)
+    for name in dict.fromkeys(names):
+        try:
+            check_name(name, "service")
+        except FormatError as exc:
+            raise EvalInputError(f"{origin}: {exc}") from None
+    return names
 
 
 def load_coco(
@@ -302,29 +374,32 @@ def load_coco(
     """
     file = Path(path)
     origin = str(file)
+    raw, doc = _coco_document(file)
+    image_dir = _image_dir(file, images)
+    entries, categories, anns = _arrays(doc, origin, "images", "categories", "annotations")
     try:
-        raw = file.read_bytes()
-        doc = json.loads(raw)
-        image_dir = Path(images) if images is not None else file.parent
-        cats = tuple(Category(int(c["id"]), str(c["name"])) for c in doc["categories"])
-        frames = [
-            FrameRef(
-                image_id=int(im["id"]),
-                service=str(im.get("service", DEFAULT_SERVICE)),
-                segment=str(im.get("segment", "")),
-                timestamp=int(im.get("timestamp", im["id"])),
-                label=str(im["file_name"]),
-                width=int(im["width"]),
-                height=int(im["height"]),
-                source=str(image_dir / im["file_name"]),
-            )
-            for im in doc["images"]
+        cat_ids = whole_numbers([c["id"] for c in categories], "category id", origin).tolist()
+        names = _texts([c["name"] for c in categories], "category name", origin)
+        columns = [
+            whole_numbers([im["id"] for im in entries], "image id", origin).tolist(),
+            _service_names([im.get("service", DEFAULT_SERVICE) for im in entries], origin),
+            _texts([im.get("segment", "") for im in entries], "segment", origin),
+            whole_numbers(
+                [im.get("timestamp", im["id"]) for im in entries], "timestamp", origin
+            ).tolist(),
+            _texts([im["file_name"] for im in entries], "file_name", origin),
+            whole_numbers([im["width"] for im in entries], "width", origin).tolist(),
+            whole_numbers([im["height"] for im in entries], "height", origin).tolist(),
         ]
-        anns = doc.get("annotations", [])
-    except OSError as exc:
-        raise EvalInputError(f"{origin}: cannot read ({exc.strerror or exc})") from None
-    except (ValueError, KeyError, TypeError) as exc:
-        raise EvalInputError(f"{origin}: not a COCO annotations file ({exc!r})") from None
+    except KeyError as exc:
+        raise EvalInputError(f"{origin}: not a COCO annotations file (no {exc})") from None
+    if twice := [i for i, n in Counter(cat_ids).items() if n > 1]:
+        raise EvalInputError(f"{origin}: category id {twice[0]} given twice")
+    cats = tuple(Category(i, n) for i, n in zip(cat_ids, names, strict=True))
+    frames = [
+        FrameRef(i, service, segment, t, name, w, h, str(image_dir / name))
+        for i, service, segment, t, name, w, h in zip(*columns, strict=True)
+    ]
     ids = Counter(f.image_id for f in frames)
     if twice := [i for i, n in ids.items() if n > 1]:
         raise EvalInputError(f"{origin}: image id {twice[0]} given twice")
@@ -359,15 +434,39 @@ def _parquets(folder: Path, component: str) -> list[Path]:
     return files
 
 
-def _read(path: Path, columns: Sequence[str]) -> pa.Table:
+_WAYMO_KINDS: Mapping[str, Callable[[pa.DataType], bool]] = {
+    WAYMO_SEGMENT: lambda t: pa.types.is_string(t) or pa.types.is_large_string(t),
+    WAYMO_TIMESTAMP: pa.types.is_integer,
+    WAYMO_CAMERA: pa.types.is_integer,
+    WAYMO_IMAGE: lambda t: pa.types.is_binary(t) or pa.types.is_large_binary(t),
+    WAYMO_BOX_TYPE: pa.types.is_integer,
+    **dict.fromkeys(
+        (WAYMO_BOX_CX, WAYMO_BOX_CY, WAYMO_BOX_W, WAYMO_BOX_H),
+        lambda t: pa.types.is_integer(t) or pa.types.is_floating(t),
+    ),
+}
+"""The Arrow type each Waymo v2 column the reader uses must have (a timestamp stored as a
+float or text would otherwise be truncated or crash the reader)."""
+
+
+def _read(path: Path, columns: Sequence[str], also: Sequence[str] = ()) -> pa.Table:
+    """The `columns` of a Waymo component file, each of its type and without nulls; `also`
+    are columns read later (the images), checked to be there and of their type now."""
     try:
         schema = pq.read_schema(path)
-        missing = [c for c in columns if c not in schema.names]
+        missing = [c for c in (*columns, *also) if c not in schema.names]
         if missing:
             raise EvalInputError(f"{path}: missing columns {', '.join(missing)}")
-        return pq.read_table(path, columns=list(columns))
+        if wrong := [c for c in (*columns, *also) if not _WAYMO_KINDS[c](schema.field(c).type)]:
+            raise EvalInputError(
+                f"{path}: column {wrong[0]} is of type {schema.field(wrong[0]).type}"
+            )
+        table = pq.read_table(path, columns=list(columns))
     except (OSError, pa.ArrowException) as exc:
         raise EvalInputError(f"{path}: not a readable Parquet file ({exc})") from None
+    if nulls := [c for c in columns if table.column(c).null_count]:
+        raise EvalInputError(f"{path}: missing values in {', '.join(nulls)}")
+    return table
 
 
 def _image_bytes(frames: Sequence[FrameRef]) -> Iterator[tuple[FrameRef, bytes]]:
@@ -376,17 +475,24 @@ def _image_bytes(frames: Sequence[FrameRef]) -> Iterator[tuple[FrameRef, bytes]]
     for frame in frames:
         by_file.setdefault(frame.source, []).append(frame)
     for source, wanted in by_file.items():
-        parquet = pq.ParquetFile(source)
         pending = sorted(wanted, key=lambda f: f.row)
+        try:
+            parquet = pq.ParquetFile(source)
+            groups = [parquet.metadata.row_group(g).num_rows for g in range(parquet.num_row_groups)]
+        except (OSError, pa.ArrowException) as exc:
+            raise EvalInputError(f"{source}: not a readable Parquet file ({exc})") from None
         start = 0
-        for group in range(parquet.metadata.num_row_groups):
-            stop = start + parquet.metadata.row_group(group).num_rows
+        for group, rows in enumerate(groups):
+            stop = start + rows
             here = [f for f in pending if f.row < stop]
             if here:
-                column = parquet.read_row_group(group, columns=[WAYMO_IMAGE]).column(WAYMO_IMAGE)
+                try:
+                    column = parquet.read_row_group(group, columns=[WAYMO_IMAGE])[WAYMO_IMAGE]
+                except (OSError, pa.ArrowException, KeyError) as exc:
+                    raise EvalInputError(f"{source}: unreadable images ({exc})") from None
                 for frame in here:
                     value = column[frame.row - start].as_py()
-                    if value is None:
+                    if not isinstance(value, bytes):
                         raise EvalInputError(f"{source}: row {frame.row} has no image bytes")
                     yield frame, value
                 pending = pending[len(here) :]
@@ -410,7 +516,7 @@ def load_waymo(
     digest = hashlib.sha256()
     found: list[tuple[str, int, int, str, int]] = []
     for file in _parquets(folder, "camera_image"):
-        table = _read(file, keys)
+        table = _read(file, keys, also=[WAYMO_IMAGE])
         digest.update(file.name.encode() + b"\0")
         for row, (seg, ts, cam) in enumerate(
             zip(*(table.column(k).to_pylist() for k in keys), strict=True)
@@ -493,21 +599,42 @@ def load_dataset(
     return load_coco(p, images, max_frames=max_frames, shard=shard)
 
 
-def list_services(path: str | Path) -> tuple[str, ...]:
-    """The services a dataset has frames for, without reading boxes or pixels."""
+@dataclass(frozen=True)
+class Survey:
+    """What a dataset holds before any box or pixel is read: its services, and every file
+    it reads (the COCO JSON and its images; the Waymo folder), which no output may be."""
+
+    services: tuple[str, ...]
+    files: tuple[str, ...]
+
+
+def survey(path: str | Path, images: str | Path | None = None) -> Survey:
+    """The services and input files of a COCO JSON file or a Waymo v2 folder."""
     p = Path(path)
     if p.is_dir():
         cameras = set()
-        for file in _parquets(p, "camera_image"):
+        images = _parquets(p, "camera_image")
+        for file in images:
             cameras |= set(_read(file, [WAYMO_CAMERA]).column(WAYMO_CAMERA).to_pylist())
-        return tuple(s for cam, s in WAYMO_CAMERAS.items() if cam in cameras)
+        services = tuple(s for cam, s in WAYMO_CAMERAS.items() if cam in cameras)
+        boxes = sorted((p / "camera_box").glob("*.parquet"))
+        return Survey(services, tuple(str(f) for f in (p, *images, *boxes)))
+    if not p.is_file():
+        raise EvalInputError(f"{p}: no such file or folder")
+    _, doc = _coco_document(p)
+    (entries,) = _arrays(doc, str(p), "images")
+    found = _service_names([im.get("service", DEFAULT_SERVICE) for im in entries], str(p))
     try:
-        images = json.loads(p.read_bytes())["images"]
-        return tuple(dict.fromkeys(str(im.get("service", DEFAULT_SERVICE)) for im in images))
-    except OSError as exc:
-        raise EvalInputError(f"{p}: cannot read ({exc.strerror or exc})") from None
-    except (ValueError, KeyError, TypeError, AttributeError) as exc:
-        raise EvalInputError(f"{p}: not a COCO annotations file ({exc!r})") from None
+        names = _texts([im["file_name"] for im in entries], "file_name", str(p))
+    except KeyError as exc:
+        raise EvalInputError(f"{p}: not a COCO annotations file (no {exc})") from None
+    folder = _image_dir(p, images)
+    return Survey(tuple(dict.fromkeys(found)), (str(p), *(str(folder / n) for n in names)))
+
+
+def list_services(path: str | Path) -> tuple[str, ...]:
+    """The services a dataset has frames for, without reading boxes or pixels."""
+    return survey(path).services
 
 
 def iter_pixels(frames: Sequence[FrameRef]) -> Iterator[tuple[FrameRef, Frame]]:

@@ -17,9 +17,8 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
-from evaluator.datasets import Boxes, Category, Dataset, FrameRef, Skipped
+from evaluator.datasets import Boxes, Category, Dataset, FrameRef, Shard, Skipped
 from evaluator.errors import EvalInputError
 from evaluator.scoring import DET_COLUMNS, FRAME_METRIC, METRIC, Detections, Scorer, library
 from evaluator.storage import (
@@ -29,7 +28,8 @@ from evaluator.storage import (
     read_meta,
     write_parquet,
 )
-from formats.columns import read_table
+from formats.columns import check_types, read_table
+from formats.documents import Each, Maybe, OrNull, Shape, check_shape
 from formats.errors import FormatError
 
 SHARD_KIND = "eval-shard"
@@ -158,16 +158,89 @@ def write_shard(folder: Path, data: ShardData) -> None:
         write_parquet(folder / name, table, SHARD_KIND, data.meta)
 
 
+SHARD_META: Shape = {
+    "fingerprint": str,
+    "dataset": {"dataset": str},
+    "dataset_kind": str,
+    "dataset_digest": str,
+    "categories": [{"id": int, "name": str}],
+    "shard_index": int,
+    "shard_count": int,
+    "skipped": {"count": int, "of_boxes": int, "reasons": Each(int)},
+    "inherits": Each(str),
+}
+"""What the merge reads from a shard's metadata (docs/accuracy-format.md)."""
+
+
+def shard_files(folder: str | Path) -> list[Path]:
+    """The files of a shard folder (what `merge` reads, so no output may be one)."""
+    return [Path(folder), *(Path(folder) / n for n in _FILES)]
+
+
+def checked_table(
+    path: str | Path, table: pa.Table, schema: pa.Schema, nullable: Sequence[str] = ()
+) -> pa.Table:
+    """`table` with exactly `schema`'s columns, cast, checked: no column missing or of
+    another kind, no null (but in `nullable`), every float finite (NaN allowed where
+    nullable: a frame without ground truth has no accuracy). EvalInputError names the
+    first problem."""
+    missing = [n for n in schema.names if n not in table.column_names]
+    if missing:
+        raise EvalInputError(f"{path}: missing columns {', '.join(missing)}")
+    try:
+        check_types(path, table, schema)
+        table = table.select(schema.names).cast(schema)
+    except FormatError as exc:
+        raise EvalInputError(str(exc)) from None
+    except (pa.ArrowException, ValueError) as exc:  # 1.5 as an id: truncation refused
+        raise EvalInputError(f"{path}: a column of the wrong type ({exc})") from None
+    if nulls := [c for c in schema.names if c not in nullable and table.column(c).null_count]:
+        raise EvalInputError(f"{path}: missing values in {', '.join(nulls)}")
+    for f in schema:
+        if pa.types.is_floating(f.type):
+            values = table.column(f.name).to_numpy(zero_copy_only=False).astype(np.float64)
+            bad = ~np.isfinite(values)
+            if f.name in nullable:
+                bad &= ~np.isnan(values)
+            if bad.any():
+                raise EvalInputError(f"{path}: column {f.name} holds NaN or infinite values")
+    return table
+
+
+def _check_accuracies(path: str | Path, frames: pa.Table) -> None:
+    """Per-frame accuracies are fractions (NaN or null: no ground truth on the frame)."""
+    values = frames.column("accuracy").to_numpy(zero_copy_only=False).astype(np.float64)
+    known = values[~np.isnan(values)]
+    if ((known < 0) | (known > 1)).any():
+        bad = known[(known < 0) | (known > 1)][0]
+        raise EvalInputError(f"{path}: accuracy {bad:g} is not a fraction in [0, 1]")
+
+
 def read_shard(folder: str | Path) -> ShardData:
+    """A shard folder, every file checked as any input: the metadata the merge reads, and
+    each table's columns, types, nulls and values (NaN detections would score as perfect)."""
     path = Path(folder)
     if not path.is_dir() or any(not (path / n).is_file() for n in _FILES):
         raise EvalInputError(f"{path}: not a turbo-eval shard folder ({', '.join(_FILES)})")
     meta = read_meta(path / _FILES[0], SHARD_KIND)
     try:
-        tables = [pq.read_table(path / n) for n in _FILES]
-    except (OSError, pa.ArrowException) as exc:
-        raise EvalInputError(f"{path}: unreadable shard ({exc})") from None
-    return ShardData(meta, *tables)
+        check_shape(meta, SHARD_META, f"{path / _FILES[0]}: 'turbo' metadata")
+        tables = [read_table(path / n) for n in _FILES]
+    except FormatError as exc:
+        raise EvalInputError(str(exc)) from None
+    Shard(meta["shard_index"], meta["shard_count"])  # 0 <= index < count
+    frames, detections, boxes = (
+        checked_table(path / name, table, schema, nullable)
+        for name, table, schema, nullable in zip(
+            _FILES,
+            tables,
+            (PERFRAME_SCHEMA, DETECTION_SCHEMA, BOX_SCHEMA),
+            (("accuracy",), (), ()),
+            strict=True,
+        )
+    )
+    _check_accuracies(path / _FILES[0], frames)
+    return ShardData(meta, frames, detections, boxes)
 
 
 _SAME = ("fingerprint", "dataset_digest", "shard_count", "categories", "dataset_kind")
@@ -333,13 +406,18 @@ def write_outputs(data: ShardData, accuracy_path: str | Path, perframe_path: str
     )
 
 
+PERFRAME_META: Shape = {"dataset": Maybe(dict), "frame_metric": Maybe(OrNull(str))}
+"""What `dynamic` and `windows` read from a per-frame table's metadata."""
+
+
 def read_perframe(path: str | Path) -> tuple[pa.Table, dict[str, Any]]:
+    """A per-frame accuracy table, checked as a shard's frames (docs/accuracy-format.md)."""
     meta = read_meta(path, PERFRAME_KIND)
     try:
+        check_shape(meta, PERFRAME_META, f"{path}: 'turbo' metadata")
         table = read_table(path)
     except FormatError as exc:
         raise EvalInputError(str(exc)) from None
-    missing = [n for n in PERFRAME_SCHEMA.names if n not in table.column_names]
-    if missing:
-        raise EvalInputError(f"{path}: missing columns {', '.join(missing)}")
+    table = checked_table(path, table, PERFRAME_SCHEMA, ("accuracy",))
+    _check_accuracies(path, table)
     return table, meta

@@ -19,6 +19,7 @@ import numpy.typing as npt
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
+from evaluator.datasets import whole_numbers
 from evaluator.errors import EvalInputError
 
 Detections = npt.NDArray[np.float64]
@@ -170,15 +171,28 @@ def from_boxes(
     return out
 
 
+def _numbers(*values: Any) -> bool:
+    """JSON numbers (not true, not "0.5", which numpy would turn into 1.0 and 0.5)."""
+    return all(type(v) in (int, float) for v in values)
+
+
 def read_results_json(path: str, data: Any) -> Detections:
     """A COCO results JSON (a list of {image_id, category_id, bbox, score}) as detections."""
-    if not isinstance(data, list):
+    if not isinstance(data, list) or any(type(d) is not dict for d in data):
         raise EvalInputError(f"{path}: a COCO results file is a JSON list of detections")
     try:
-        rows = [[d["image_id"], *d["bbox"], d["score"], d["category_id"]] for d in data]
+        for d in data:
+            box = d["bbox"]
+            if type(box) is not list or len(box) != 4 or not _numbers(*box, d["score"]):
+                raise EvalInputError(
+                    f"{path}: detection {d!r} needs bbox [x, y, width, height] and a score, numbers"
+                )
+        ids = [whole_numbers([d[k] for d in data], k, path) for k in ("image_id", "category_id")]
+        rows = [[0, *d["bbox"], d["score"], 0] for d in data]
         dets = np.array(rows, np.float64).reshape(-1, len(DET_COLUMNS))
     except (KeyError, TypeError, ValueError) as exc:
         raise EvalInputError(f"{path}: malformed detection ({exc!r})") from None
+    dets[:, 0], dets[:, 6] = ids
     if not np.isfinite(dets).all():
         raise EvalInputError(f"{path}: detections hold NaN or infinite values")
     return dets

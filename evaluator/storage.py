@@ -68,14 +68,13 @@ def read_meta(path: str | Path, kind: str) -> dict[str, Any]:
 @contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
     """Yield a temporary folder beside `path`; on success rename it into place, so a reader
-    sees either no folder or a complete one (an interrupted shard leaves nothing)."""
+    sees either no folder or a complete one (an interrupted shard leaves nothing). What
+    appeared at `path` meanwhile is never deleted: the rename then fails (not empty)."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     try:
         yield tmp
-        if target.exists():
-            shutil.rmtree(target)
         os.replace(tmp, target)
     finally:
         if tmp.exists():

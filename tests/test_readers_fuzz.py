@@ -1,6 +1,8 @@
-"""The readers of profiles, configuration and accuracy tables and bundles, fed random
-truncations, bit flips and type substitutions of valid files: every outcome is a valid
-object or the project's error (FormatError, BundleError), never another exception."""
+"""The readers of profiles, configuration and accuracy tables, bundles, catalogs, and the
+evaluator's COCO datasets, detections, shards and per-frame tables, fed random truncations,
+bit flips, type substitutions and deep nesting of valid files: every outcome is a valid
+object or the project's error (FormatError, BundleError, EvalInputError, CatalogError),
+never another exception."""
 
 from __future__ import annotations
 
@@ -22,13 +24,20 @@ from test_compile import CLOUD_ROWS, CONFIGURATIONS, VEHICLE_ROWS, write_synthet
 
 from curves.bundle import Bundle
 from curves.errors import BundleError
+from evaluator.datasets import load_coco
+from evaluator.errors import EvalInputError
+from evaluator.results import read_perframe, read_shard
+from evaluator.scoring import read_results_json
+from formats.documents import load_json
 from formats.errors import FormatError
 from formats.metadata import METADATA_KEY
 from formats.profile import read_profile
 from formats.tables import read_accuracy_table, read_config_table
+from models.catalog import CatalogError, load_catalog
 
 REFERENCE = Path(__file__).resolve().parents[1] / "artifacts" / "reference"
-PROJECT_ERRORS = (FormatError, BundleError)
+TINY_CATALOG = Path(__file__).parent / "data" / "tiny_catalog.toml"
+PROJECT_ERRORS = (FormatError, BundleError, EvalInputError, CatalogError)
 FUZZ = settings(
     max_examples=60,
     deadline=None,
@@ -51,9 +60,17 @@ def _read_profile_fully(path: Path) -> object:
 
 
 def _read_bundle(path: Path) -> object:
+    """Load and verify, then read what every command reads of the manifest (`show`'s
+    provenance and late floors too): what loads must not raise later."""
     bundle = Bundle.load(path)
     bundle.verify()
+    bundle.show(20.0)
+    bundle.accuracy_provenance()
     return bundle.allocate(100.0, 20.0)
+
+
+def _read_detections(path: Path) -> object:
+    return read_results_json(str(path), load_json(path.read_bytes(), str(path)))
 
 
 READERS: dict[str, tuple[str, Callable[[Path], object]]] = {
@@ -62,7 +79,13 @@ READERS: dict[str, tuple[str, Callable[[Path], object]]] = {
     "accuracy-csv": ("reference-accuracy.csv", read_accuracy_table),
     "accuracy-parquet": ("accuracy.parquet", read_accuracy_table),
     "bundle": ("b.zip", _read_bundle),
+    "catalog": ("tiny_catalog.toml", load_catalog),
+    "coco": ("annotations.json", load_coco),
+    "detections": ("dets.json", _read_detections),
+    "shard": ("shard/frames.parquet", lambda p: read_shard(p.parent)),
+    "per-frame": ("acc.frames.parquet", read_perframe),
 }
+JSON_FILES = ("coco", "detections")
 
 
 @pytest.fixture(scope="module")
@@ -87,9 +110,26 @@ def originals(tmp_path_factory: pytest.TempPathFactory) -> Path:
         str(folder / "b.zip"),
     ]
     assert main(argv) == 0
+    shutil.copy(TINY_CATALOG, folder)
+    _evaluated(folder)
     for _, (name, read) in READERS.items():
         read(folder / name)  # valid as made
     return folder
+
+
+def _evaluated(folder: Path) -> None:
+    """A COCO dataset, its ground truth as detections, a shard and a per-frame table."""
+    from eval_fakes import results_json, simple_boxes, truth_results, write_coco
+
+    from evaluator.cli import main
+
+    ann = write_coco(folder, simple_boxes(2))
+    results_json(folder / "dets.json", truth_results(ann))
+    run = ["--dataset", str(ann), "--detections", f"ed4-input-jpeg90={folder / 'dets.json'}"]
+    assert main([*run, "-o", str(folder / "acc.parquet")]) == 0
+    assert main([*run, "--shard", "0/1", "-o", str(folder / "shards")]) == 0
+    (folder / "shards" / "shard-00000-of-00001").rename(folder / "shard")
+    (folder / "shards").rmdir()
 
 
 def _outcome(read: Callable[[Path], object], path: Path) -> None:
@@ -98,8 +138,7 @@ def _outcome(read: Callable[[Path], object], path: Path) -> None:
 
 
 def _copy(originals: Path, folder: Path) -> None:
-    for item in originals.iterdir():
-        shutil.copy(item, folder / item.name)
+    shutil.copytree(originals, folder, dirs_exist_ok=True)
 
 
 @pytest.mark.parametrize("kind", list(READERS))
@@ -195,6 +234,17 @@ def _substituted_manifest(path: Path, pick: int, value: Any) -> None:
     path.with_name("edited.zip").replace(path)
 
 
+def _substituted_toml(path: Path, pick: int, value: Any) -> None:
+    """A catalog line's value replaced by `value` in TOML (null, which TOML lacks, drops the
+    line's value altogether)."""
+    lines = path.read_text().splitlines()
+    settings = [i for i, line in enumerate(lines) if " = " in line]
+    i = settings[pick % len(settings)]
+    text = "" if value is None else json.dumps(value)
+    lines[i] = f"{lines[i].split(' = ')[0]} = {text}"
+    path.write_text("\n".join(lines) + "\n")
+
+
 @pytest.mark.parametrize("kind", list(READERS))
 @FUZZ
 @given(
@@ -222,6 +272,13 @@ def test_type_substitutions(
         with zipfile.ZipFile(path) as archive:
             assert "manifest.json" in archive.namelist()
         _substituted_manifest(path, pick, value)
+    elif kind in JSON_FILES:
+        doc = json.loads(path.read_text())
+        paths = _paths(doc)
+        _substitute(doc, paths[pick % len(paths)], value)
+        path.write_text(json.dumps(doc))
+    elif kind == "catalog":
+        _substituted_toml(path, pick, value)
     elif kind == "accuracy-csv":
         table = pa.csv.read_csv(path)
         i = pick % table.num_columns
@@ -233,3 +290,42 @@ def test_type_substitutions(
     else:
         _substituted_metadata(path, pick, value)
     _outcome(read, path)
+
+
+DEEP = "[" * 100_000 + "]" * 100_000
+
+
+def _nested(kind: str, path: Path) -> None:
+    """The file's JSON or TOML (for Parquet its `turbo` metadata, for a bundle its manifest)
+    nested 100,000 deep."""
+    if kind == "bundle":
+
+        def change(members: dict[str, bytes]) -> None:
+            members["manifest.json"] = DEEP.encode()
+
+        rewrite(path, path.with_name("edited.zip"), change)
+        path.with_name("edited.zip").replace(path)
+    elif kind == "catalog":
+        path.write_text(path.read_text() + f"\n[extra]\nx = {DEEP}\n")
+    elif kind in JSON_FILES:
+        path.write_text(DEEP)
+    elif kind == "accuracy-csv":
+        path.write_text(f"service,config,accuracy,source\nfront,ed1,{DEEP},published\n")
+    else:
+        table = pq.read_table(path)
+        pq.write_table(table.replace_schema_metadata({METADATA_KEY: DEEP}), path)
+
+
+@pytest.mark.parametrize("kind", list(READERS))
+def test_deep_nesting_is_refused_in_one_line(kind: str, originals: Path, tmp_path: Path) -> None:
+    """JSON or TOML nested 100,000 deep is one error naming the file (formats.documents), not
+    a RecursionError in the parser or later in whatever walks what it parsed."""
+    _copy(originals, tmp_path)
+    name, read = READERS[kind]
+    _nested(kind, tmp_path / name)
+    with pytest.raises(PROJECT_ERRORS) as error:
+        read(tmp_path / name)
+    message = str(error.value)
+    assert "\n" not in message and str(tmp_path) in message
+    if kind != "accuracy-csv":  # a CSV cell is text, not nested
+        assert "nested deeper than 64 arrays or objects" in message
