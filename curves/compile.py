@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -159,6 +160,14 @@ class Resolution:
     late: tuple[LateFloor, ...] = ()
     """Services whose on-vehicle floor misses the SLO (`curves.utility.vehicle_floor`)."""
 
+    @cached_property
+    def by_service(self) -> Mapping[str, tuple[ServiceConfig, ...]]:
+        """The configurations of each service, in order, grouped once."""
+        grouped: dict[str, list[ServiceConfig]] = {}
+        for c in self.configurations:
+            grouped.setdefault(c.service, []).append(c)
+        return {service: tuple(configs) for service, configs in grouped.items()}
+
 
 @dataclass(frozen=True, eq=False)
 class Compilation:
@@ -174,12 +183,10 @@ def _model_accuracy(
     service: str, model: str, rows: Sequence[ConfigRow], given: Mapping[str, AccuracyRow]
 ) -> AccuracyRow | None:
     """The accuracy lossless configurations of `model` inherit: a row for the model key, else
-    the one value the service's explicit lossless rows of that model agree on."""
+    the one value the service's explicit lossless rows of that model (`rows`) agree on."""
     if model in given:
         return given[model]
-    explicit = [
-        given[r.config] for r in rows if r.model == model and r.lossless and r.config in given
-    ]
+    explicit = [given[r.config] for r in rows if r.lossless and r.config in given]
     values = {a.accuracy for a in explicit}
     if len(values) > 1:
         names = ", ".join(f"{a.config}={a.accuracy:g}" for a in explicit)
@@ -190,19 +197,47 @@ def _model_accuracy(
     return explicit[0] if explicit else None
 
 
-def _service_rows(service: str, rows: Sequence[ConfigRow], named: set[str]) -> list[ConfigRow]:
+@dataclass(frozen=True)
+class _Rows:
+    """Configuration rows indexed once (by their position, to keep the input order): each
+    service's own, and the service-less ones by configuration and by model, so resolving S
+    services reads each row a bounded number of times, not S times."""
+
+    own: Mapping[str, list[int]]
+    shared_by_config: Mapping[str, list[int]]
+    shared_by_model: Mapping[str, list[int]]
+
+    @classmethod
+    def index(cls, rows: Sequence[ConfigRow]) -> _Rows:
+        own: dict[str, list[int]] = {}
+        by_config: dict[str, list[int]] = {}
+        by_model: dict[str, list[int]] = {}
+        for i, r in enumerate(rows):
+            if r.service is not None:
+                own.setdefault(r.service, []).append(i)
+            else:
+                by_config.setdefault(r.config, []).append(i)
+                by_model.setdefault(r.model, []).append(i)
+        return cls(own, by_config, by_model)
+
+
+def _service_rows(
+    service: str, rows: Sequence[ConfigRow], index: _Rows, named: set[str]
+) -> list[ConfigRow]:
     """Rows for the service, and rows without a service whose model the service's accuracy
     rows name, directly or through one of the model's configurations. A row for the service
     replaces a service-less row of the same configuration (e.g. a measured profile row over a
     published table row)."""
-    models = named | {r.model for r in rows if r.service is None and r.config in named}
-    specific = {r.config for r in rows if r.service == service}
-    return [
-        r
-        for r in rows
-        if r.service == service
-        or (r.service is None and r.model in models and r.config not in specific)
+    models = named | {rows[i].model for c in named for i in index.shared_by_config.get(c, ())}
+    own = index.own.get(service, [])
+    specific = {rows[i].config for i in own}
+    shared = [
+        i
+        for m in models
+        for i in index.shared_by_model.get(m, ())
+        if rows[i].config not in specific
     ]
+    return [rows[i] for i in sorted({*own, *shared})]
 
 
 def resolve(
@@ -242,8 +277,9 @@ def resolve(
         warnings.append(
             f"services measured but not in the accuracy table, left out: {', '.join(unrated)}"
         )
+    index = _Rows.index(rows)
     for service, given in by_service.items():
-        service_rows = _service_rows(service, rows, set(given))
+        service_rows = _service_rows(service, rows, index, set(given))
         if not service_rows:
             missing = f"service {service}: no configuration rows match its accuracy rows"
             if settings.strict:
@@ -263,14 +299,19 @@ def resolve(
                 settings.weights.get(service, AffineWeight()),
             )
         )
+        start = len(configurations)
+        of_model: dict[str, list[ConfigRow]] = {}
+        for row in service_rows:
+            of_model.setdefault(row.model, []).append(row)
+        inherited: dict[str, AccuracyRow | None] = {}  # per model, when a row needs it
         for row in service_rows:
             used.update({(service, row.config), (service, row.model)})
             explicit = given.get(row.config)
-            inherit = (
-                None
-                if explicit or not row.lossless
-                else _model_accuracy(service, row.model, service_rows, given)
-            )
+            if explicit is None and row.lossless and row.model not in inherited:
+                inherited[row.model] = _model_accuracy(
+                    service, row.model, of_model[row.model], given
+                )
+            inherit = None if explicit or not row.lossless else inherited[row.model]
             if explicit is not None:
                 configurations.append(
                     ServiceConfig(service, row, explicit.accuracy, explicit.source, explicit.note)
@@ -284,7 +325,7 @@ def resolve(
             else:
                 reason = "lossy, no accuracy" if not row.lossless else "no accuracy for its model"
                 excluded.append(Excluded(service, row.config, reason))
-        on_vehicle = [c for c in configurations if c.service == service and c.row.side == "vehicle"]
+        on_vehicle = [c for c in configurations[start:] if c.row.side == "vehicle"]
         if not on_vehicle:
             raise CurvesInputError(
                 f"service {service}: no on-vehicle configuration with an accuracy (the floor)"
@@ -301,9 +342,9 @@ def resolve(
     if not specs:
         raise CurvesInputError("no service has both configuration and accuracy rows")
     if late:
+        task = {s.name: s.task for s in specs}
         slow = ", ".join(
-            f"{f.service}/{f.config} ({f.t_exec_ms:g} ms > "
-            f"{next(s.task for s in specs if s.name == f.service)} SLO {f.slo_ms:g} ms)"
+            f"{f.service}/{f.config} ({f.t_exec_ms:g} ms > {task[f.service]} SLO {f.slo_ms:g} ms)"
             for f in late
         )
         text = f"on-vehicle configurations slower than their SLO: {slow}"
@@ -356,9 +397,7 @@ def service_candidates(
     """A service's resolved configurations as the curve math's candidates (utility = f_s),
     their sizes with the download where `charge_download`."""
     return tuple(
-        _candidate(c, spec, charge_download)
-        for c in resolution.configurations
-        if c.service == spec.name
+        _candidate(c, spec, charge_download) for c in resolution.by_service.get(spec.name, ())
     )
 
 

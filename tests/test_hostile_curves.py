@@ -7,13 +7,17 @@ import json
 import math
 import os
 import shutil
+import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from hostile import assert_refused, digests, interrupt, run_main
+from bundle_files import rewrite
+from hostile import assert_refused, digests, interrupt, run_main, terminate
 from test_compile import CLOUD_ROWS, CONFIGURATIONS, VEHICLE_ROWS, write_synthetic
 
 import curves.cli
@@ -95,6 +99,38 @@ def _times_as_strings(w: Path) -> None:
     pq.write_table(table, path)
 
 
+AUTHORS_HEADER = "Model,Network Transport Size [Mb],Runtime [ms]"
+
+
+def _manifest(w: Path, edit: Callable[[dict], object]) -> None:  # type: ignore[type-arg]
+    def change(members: dict[str, bytes]) -> None:
+        manifest = json.loads(members["manifest.json"])
+        edit(manifest)
+        members["manifest.json"] = json.dumps(manifest).encode()
+
+    rewrite(w / "b.zip", w / "edited.zip", change)
+    (w / "edited.zip").replace(w / "b.zip")
+
+
+def _p42(w: Path) -> None:
+    path = w / "motion-configs.parquet"
+    table = pq.read_table(path)
+    i = table.schema.get_field_index("statistic")
+    column = pa.array(["p42"] * table.num_rows, pa.string())
+    pq.write_table(
+        table.set_column(i, "statistic", column).replace_schema_metadata(table.schema.metadata),
+        path,
+    )
+
+
+def _edit_stage(w: Path, column: str, value: object) -> None:
+    path = w / "vehicle.parquet"
+    table = pq.read_table(path)
+    i = table.schema.get_field_index(column)
+    values = pa.array([value] * table.num_rows, table.schema.field(column).type)
+    pq.write_table(table.set_column(i, column, values), path)
+
+
 def _accuracy(w: Path, value: str) -> None:
     (w / "acc.csv").write_text(
         f"service,config,accuracy,source\nfront,ed1,{value},published\n"
@@ -140,16 +176,21 @@ CASES: dict[str, tuple[Callable[[Path], object], Callable[[Path], list[str]], st
         lambda w: ["import-turbo-csv", str(w / "authors.csv"), "-o", str(w / "authors.csv")],
         "this output is the input",
     ),
+    "plot -o its bundle": (
+        lambda w: os.link(w / "b.zip", w / "b.png"),
+        lambda w: ["plot", str(w / "b.zip"), "--rtt", "20", "-o", str(w / "b.png")],
+        "this output is the input",
+    ),
     "simulate -o its bundle (hard link)": (
-        lambda w: _link(w, "hard", "b.zip"),
-        lambda w: ["simulate", str(w / "b.zip"), "--bandwidth", "10", "-o", str(w / "hard-link")],
-        "hard-link",  # refused, whichever rule speaks first (figure format or overwrite)
+        lambda w: os.link(w / "b.zip", w / "b.png"),
+        lambda w: ["simulate", str(w / "b.zip"), "--bandwidth", "10", "-o", str(w / "b.png")],
+        "this output is the input",
     ),
     # 2. malformed `turbo` metadata of a profile
     "profile metadata not JSON": (
         lambda w: _edit_profile_meta(w, lambda m: b"{not json"),
         lambda w: ["build", *_profiles(w), "-o", str(w / "out.zip")],
-        "'turbo' metadata is not JSON",
+        "'turbo' metadata: not JSON",
     ),
     "profile metadata a list": (
         lambda w: _edit_profile_meta(w, lambda m: [m]),
@@ -193,6 +234,83 @@ CASES: dict[str, tuple[Callable[[Path], object], Callable[[Path], list[str]], st
         "--slo names unknown task detektion",
     ),
     # 6. interface
+    # 3. values a command would read and trip on, or write and then refuse
+    "show late_on_vehicle of numbers": (
+        lambda w: _manifest(w, lambda m: m.update(late_on_vehicle=[1])),
+        lambda w: ["show", str(w / "b.zip"), "--rtt", "20"],
+        "manifest late_on_vehicle[0] is not an object",
+    ),
+    "show late_on_vehicle t_exec_ms as text": (
+        lambda w: _manifest(
+            w,
+            lambda m: m.update(
+                late_on_vehicle=[
+                    {"service": "front", "config": "ed1-vehicle", "t_exec_ms": "x", "slo_ms": 1}
+                ]
+            ),
+        ),
+        lambda w: ["show", str(w / "b.zip"), "--rtt", "20"],
+        "late_on_vehicle[0].t_exec_ms is not a finite number",
+    ),
+    "show accuracy_provenance random_weights a number": (
+        lambda w: _manifest(
+            w, lambda m: m.update(accuracy_provenance={"dataset": {"random_weights": 5}})
+        ),
+        lambda w: ["show", str(w / "b.zip"), "--rtt", "20"],
+        "accuracy_provenance.dataset.random_weights is not an array",
+    ),
+    "allocate rtt_ms as strings": (
+        lambda w: _manifest(w, lambda m: m.update(rtt_ms=[str(r) for r in m["rtt_ms"]])),
+        lambda w: ["allocate", str(w / "b.zip"), "--bandwidth", "100", "--rtt", "20"],
+        "manifest rtt_ms[0] is not a finite number",
+    ),
+    "allocate rtt_ms as booleans": (
+        lambda w: _manifest(w, lambda m: m.update(rtt_ms=[False, True])),
+        lambda w: ["allocate", str(w / "b.zip"), "--bandwidth", "100", "--rtt", "20"],
+        "manifest rtt_ms[0] is not a finite number",
+    ),
+    "import-turbo-csv a 1e308 Mb size": (
+        lambda w: (w / "authors.csv").write_text(
+            f"{AUTHORS_HEADER}\nedd2-imgcompNone-inpcompNone,1e308,35.1\n"
+        ),
+        lambda w: ["import-turbo-csv", str(w / "authors.csv"), "-o", str(w / "a.parquet")],
+        "bad row",
+    ),
+    "import-turbo-csv a 5 Mb ed1 row": (
+        lambda w: (w / "authors.csv").write_text(
+            f"{AUTHORS_HEADER}\nedd1-imgcompNone-inpcompNone,5.00,135.6\n"
+        ),
+        lambda w: ["import-turbo-csv", str(w / "authors.csv"), "-o", str(w / "a.parquet")],
+        "one uncompressed row that sends bits",
+    ),
+    "build from a table at statistic p42": (
+        lambda w: _p42(w),
+        lambda w: [
+            "build",
+            *_flags(w, ("--config-table", "motion-configs.parquet")),
+            *_flags(w, ("--accuracy", "reference-accuracy.csv")),
+            "-o",
+            str(w / "o.zip"),
+        ],
+        "statistic 'p42' is not one the toolkit computes",
+    ),
+    "build a service name holding a newline": (
+        lambda w: (w / "reference-accuracy.csv").write_text(
+            'service,config,accuracy,source\n"fr\nont",ed2,0.4,published\n'
+        ),
+        lambda w: ["build", *_tables(w), "-o", str(w / "o.zip")],
+        "is not a name",
+    ),
+    "build a profile whose n is -3": (
+        lambda w: _edit_stage(w, "n", -3),
+        lambda w: ["build", *_profiles(w), "-o", str(w / "o.zip")],
+        "n is -3, not a count",
+    ),
+    "build --weight inf": (
+        lambda w: None,
+        lambda w: ["build", *_tables(w), "--weight", "front=inf", "-o", str(w / "o.zip")],
+        "finite",
+    ),
     "argument error": (
         lambda w: None,
         lambda w: ["build", "--rtt"],
@@ -225,6 +343,18 @@ def test_a_second_writer_is_refused(work: Path, capsys: pytest.CaptureFixture[st
         )
     assert main(["build", *_tables(work), "--rtt", "0:10:10", "-o", str(out)]) == 0
     assert sorted(p.name for p in work.iterdir() if p.name.startswith(".")) == []
+
+
+def test_sigterm_exits_143_and_writes_nothing(
+    work: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(curves.cli, "build", terminate)
+    before = digests(work)
+    code, err = run_main(main, ["build", *_tables(work), "-o", str(work / "o.zip")], capsys)
+    assert_refused(
+        code, err, prog=f"{PROG}: interrupted", needle="nothing was written", folder=work,
+        before=before, expected_code=143,
+    )  # fmt: skip
 
 
 def test_ctrl_c_exits_130_and_writes_nothing(
@@ -289,3 +419,49 @@ def test_a_finite_huge_bandwidth_is_not_taken_for_infinite(reference_bundle_file
     huge = bundle.allocate(1e308, 20.0)
     assert huge.fallback is None and math.isfinite(huge.bandwidth_bps)
     assert huge.utility == bundle.allocate(1e9, 20.0).utility
+
+
+def _compile_lines(services: int) -> int:
+    """Lines of curves/compile.py run to compile `services` services of two configurations
+    each (one RTT): a count of the work, which no machine's load changes."""
+    from curves.compile import Settings, compile_rows
+    from formats.tables import AccuracyRow, ConfigRow
+
+    rows, accuracies = [], []
+    for i in range(services):
+        name = f"s{i}"
+        rows += [
+            ConfigRow("detection", "ed1-vehicle", "ed1", "vehicle", 0.0, 100.0, "p99", service=name,
+                      source="test"),
+            ConfigRow("detection", "ed4-input-png", "ed4", "cloud", 1e6, 50.0, "p99", service=name,
+                      placement="input", codec="png", source="test"),
+        ]  # fmt: skip
+        accuracies += [
+            AccuracyRow(name, "ed1", 0.3, "assumed"),
+            AccuracyRow(name, "ed4", 0.5, "assumed"),
+        ]
+    compile_file = sys.modules["curves.compile"].__file__
+    count = 0
+
+    def tracer(frame: Any, event: str, arg: Any) -> Any:
+        nonlocal count
+        if frame.f_code.co_filename != compile_file:
+            return None
+        if event == "line":
+            count += 1
+        return tracer
+
+    sys.settrace(tracer)
+    try:
+        compile_rows(rows, accuracies, Settings(rtt_ms=(0.0,)))
+    finally:
+        sys.settrace(None)
+    return count
+
+
+def test_build_work_grows_linearly_with_the_configurations() -> None:
+    """A profile listing 28,000 configurations took 103 s to build: the compiler matched every
+    service against every row. Twice the services (and rows) now cost twice the work, counted
+    in lines run, not timed."""
+    small, large = _compile_lines(150), _compile_lines(300)
+    assert large < 2.2 * small, (small, large)
