@@ -300,6 +300,12 @@ def load_scene(path: str | Path, max_agents: int = MAX_AGENTS) -> Scene:
     return Scene(tracks, future, road_map, types, centres)
 
 
+def _finite(values: np.ndarray) -> np.ndarray:
+    """Where values are finite as the models take them (float32: 1e300 m is infinite there)."""
+    with np.errstate(over="ignore"):
+        return np.isfinite(values.astype(np.float32))
+
+
 def _ints(where: str, values: np.ndarray, name: str) -> np.ndarray:
     if values.dtype == object or np.isnan(values.astype(np.float64)).any():
         raise SceneError(f"scene {where}: column {name} has nulls")
@@ -317,8 +323,9 @@ def _agents(
     if n > max_agents:
         raise SceneError(f"scene {where} has {n} agents, more than the maximum {max_agents}")
     xy = np.stack([rows["x"], rows["y"]], axis=1).astype(np.float64)
-    if np.isnan(xy).any():
-        raise SceneError(f"scene {where}: {int(np.isnan(xy).any(1).sum())} agent rows have NaN x/y")
+    if not _finite(xy).all():
+        bad = int((~_finite(xy)).any(1).sum())
+        raise SceneError(f"scene {where}: {bad} agent rows have NaN or infinite x/y")
     agent = np.searchsorted(ids, rows["agent_id"].astype(np.int64))
     step = _ints(where, rows["step"], "step")
     steps = HISTORY_STEPS + FUTURE_STEPS
@@ -335,7 +342,10 @@ def _agents(
         raise SceneError(f"scene {where}: future steps must be given for all agents or none")
     full = np.zeros((n, steps, len(TRACK_ATTRIBUTES)), np.float32)
     for i, name in enumerate(_FLOATS):
-        full[agent, step, i] = np.nan_to_num(rows[name].astype(np.float64))
+        values = rows[name].astype(np.float64)
+        if np.isinf(values).any() or not _finite(values[~np.isnan(values)]).all():
+            raise SceneError(f"scene {where}: column {name} holds infinite values")
+        full[agent, step, i] = np.nan_to_num(values)  # NaN: not measured, 0
     full[agent, step, VALID] = np.asarray(rows["valid"], dtype=bool)
     now = step == HISTORY_STEPS - 1
     types = np.zeros(n, np.int8)
@@ -357,8 +367,8 @@ def _road_map(where: str, rows: dict[str, np.ndarray]) -> RoadMap:
     poly = _ints(where, rows["polyline_id"], "polyline_id")
     point = _ints(where, rows["point"], "point")
     xyz = np.stack([rows["x"], rows["y"], rows["z"]], axis=1).astype(np.float64)
-    if np.isnan(xyz).any():
-        raise SceneError(f"scene {where}: map rows have NaN coordinates")
+    if not _finite(xyz).all():
+        raise SceneError(f"scene {where}: map rows have NaN or infinite coordinates")
     order = np.lexsort((point, poly))
     poly, xyz = poly[order], xyz[order]
     _, starts = np.unique(poly, return_index=True)

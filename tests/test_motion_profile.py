@@ -198,7 +198,7 @@ def _bad_scenes(tmp_path: Path) -> dict[str, tuple[pa.Table, str]]:
         "missing": (table.drop_columns(["vx"]), "lacks columns: vx"),
         "nan": (
             table.set_column(table.schema.get_field_index("x"), "x", pa.array(x, pa.float32())),
-            "NaN x/y",
+            "NaN or infinite x/y",
         ),
         "empty": (table.filter(pc.equal(table["kind"], "map")), "has no agents"),
         "crowded": (crowded, "60 agents, more than the maximum 48"),

@@ -103,7 +103,7 @@ def test_parquet_refusals(tmp_path: Path) -> None:
     x = table["x"].to_numpy(zero_copy_only=False).copy()
     x[3] = np.nan
     nan_x = table.set_column(table.schema.get_field_index("x"), "x", pa.array(x, pa.float32()))
-    refusal(tmp_path, nan_x, "1 agent rows have NaN x/y")
+    refusal(tmp_path, nan_x, "1 agent rows have NaN or infinite x/y")
     refusal(tmp_path, table.filter(pc.equal(table["kind"], "map")), "has no agents")
     crowded = replace(
         scene,
