@@ -104,6 +104,18 @@ def test_parquet_refusals(tmp_path: Path) -> None:
     x[3] = np.nan
     nan_x = table.set_column(table.schema.get_field_index("x"), "x", pa.array(x, pa.float32()))
     refusal(tmp_path, nan_x, "1 agent rows have NaN or infinite x/y")
+    is_map = (table["kind"].to_numpy(zero_copy_only=False) == "map").nonzero()[0]
+    for column, row, value, match in (
+        ("x", 3, np.inf, "1 agent rows have NaN or infinite x/y"),
+        ("x", 3, 1e300, "1 agent rows have NaN or infinite x/y"),  # infinite in float32
+        ("vx", 3, -np.inf, "column vx holds infinite values"),
+        ("z", int(is_map[0]), np.inf, "map rows have NaN or infinite coordinates"),
+    ):
+        values = table[column].to_numpy(zero_copy_only=False).astype(np.float64)
+        values[row] = value
+        edited = pa.array(values, table.schema.field(column).type, from_pandas=True)
+        at = table.schema.get_field_index(column)
+        refusal(tmp_path, table.set_column(at, column, edited), match)
     refusal(tmp_path, table.filter(pc.equal(table["kind"], "map")), "has no agents")
     crowded = replace(
         scene,
