@@ -12,12 +12,12 @@ configurations: detections, trajectories).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
 from curves.errors import CurvesInputError
+from formats.documents import load_json
 from formats.profile import Profile
 from formats.tables import ConfigRow, ConfigTable, codec_is_lossless
 
@@ -108,7 +108,7 @@ def _codec_format(payload: Mapping[str, Any] | None, codec: str | None) -> str |
     """The payload stage's codec format (its params), else the codec key itself."""
     if codec is None:
         return None
-    params = json.loads(payload.get("params") or "{}") if payload else {}
+    params = load_json(payload.get("params") or "{}", "params") if payload else {}
     return str(params.get("format") or params.get("codec") or codec)
 
 

@@ -602,7 +602,8 @@ def load_dataset(
 @dataclass(frozen=True)
 class Survey:
     """What a dataset holds before any box or pixel is read: its services, and every file
-    it reads (the COCO JSON and its images; the Waymo folder), which no output may be."""
+    it reads (the COCO JSON and its images; the Waymo folder's component files), which no
+    output may be."""
 
     services: tuple[str, ...]
     files: tuple[str, ...]
@@ -613,12 +614,12 @@ def survey(path: str | Path, images: str | Path | None = None) -> Survey:
     p = Path(path)
     if p.is_dir():
         cameras = set()
-        images = _parquets(p, "camera_image")
-        for file in images:
+        frames = _parquets(p, "camera_image")
+        for file in frames:
             cameras |= set(_read(file, [WAYMO_CAMERA]).column(WAYMO_CAMERA).to_pylist())
         services = tuple(s for cam, s in WAYMO_CAMERAS.items() if cam in cameras)
         boxes = sorted((p / "camera_box").glob("*.parquet"))
-        return Survey(services, tuple(str(f) for f in (p, *images, *boxes)))
+        return Survey(services, tuple(str(f) for f in (*frames, *boxes)))
     if not p.is_file():
         raise EvalInputError(f"{p}: no such file or folder")
     _, doc = _coco_document(p)

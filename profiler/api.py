@@ -126,7 +126,8 @@ class ProfileRequest:
             given += [item, item.partition("=")[2] or None]
         try:
             given += [str(f) for f in scene_files(scenes)] if scenes is not None else []
-            refuse_overwriting_inputs([*profile_outputs(target), *sidecar_files(target)], given)
+            outputs = dict.fromkeys([*profile_outputs(target), *sidecar_files(target)])  # once
+            refuse_overwriting_inputs(outputs, given)
         except SceneError as exc:
             raise UsageError(str(exc)) from None
         except FormatError as exc:

@@ -63,3 +63,29 @@ def terminate(*args: object, **kwargs: object) -> None:
     os.kill(os.getpid(), signal.SIGTERM)
     time.sleep(30)  # the handler raises first
     raise AssertionError("SIGTERM was not handled")
+
+
+STOPS = pytest.mark.parametrize(
+    ("stop", "code"), [(interrupt, 130), (terminate, 143)], ids=["ctrl-c", "sigterm"]
+)
+"""A command's work stopped by Ctrl-C (exit 130) or SIGTERM (exit 143)."""
+
+
+def assert_stopped(  # type: ignore[no-untyped-def]
+    main,
+    argv: list[str],
+    capsys: pytest.CaptureFixture[str],
+    *,
+    prog: str,
+    needle: str,
+    folder: Path,
+    code: int,
+) -> None:
+    """Run a command whose work is stopped (`STOPS`): its exit code, the one line saying what
+    was kept, and no file of `folder` changed."""
+    before = digests(folder)
+    exit_code, err = run_main(main, argv, capsys)
+    assert_refused(
+        exit_code, err, prog=f"{prog}: interrupted", needle=needle, folder=folder,
+        before=before, expected_code=code,
+    )  # fmt: skip

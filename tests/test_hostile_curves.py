@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from bundle_files import rewrite
-from hostile import assert_refused, digests, interrupt, run_main, terminate
+from hostile import STOPS, assert_refused, assert_stopped, digests, run_main
 from test_compile import CLOUD_ROWS, CONFIGURATIONS, VEHICLE_ROWS, write_synthetic
 
 import curves.cli
@@ -345,32 +345,18 @@ def test_a_second_writer_is_refused(work: Path, capsys: pytest.CaptureFixture[st
     assert sorted(p.name for p in work.iterdir() if p.name.startswith(".")) == []
 
 
-def test_sigterm_exits_143_and_writes_nothing(
-    work: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+@STOPS
+def test_ctrl_c_and_sigterm_write_nothing(
+    work: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    stop: Callable[..., None],
+    code: int,
 ) -> None:
-    monkeypatch.setattr(curves.cli, "build", terminate)
-    before = digests(work)
-    code, err = run_main(main, ["build", *_tables(work), "-o", str(work / "o.zip")], capsys)
-    assert_refused(
-        code, err, prog=f"{PROG}: interrupted", needle="nothing was written", folder=work,
-        before=before, expected_code=143,
-    )  # fmt: skip
-
-
-def test_ctrl_c_exits_130_and_writes_nothing(
-    work: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.setattr(curves.cli, "build", interrupt)
-    before = digests(work)
-    code, err = run_main(main, ["build", *_tables(work), "-o", str(work / "o.zip")], capsys)
-    assert_refused(
-        code,
-        err,
-        prog=f"{PROG}: interrupted",
-        needle="nothing was written",
-        folder=work,
-        before=before,
-        expected_code=130,
+    monkeypatch.setattr(curves.cli, "build", stop)
+    argv = ["build", *_tables(work), "-o", str(work / "o.zip")]
+    assert_stopped(
+        main, argv, capsys, prog=PROG, needle="nothing was written", folder=work, code=code
     )
 
 

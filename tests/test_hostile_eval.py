@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 from bundle_files import rewrite
 from eval_fakes import results_json, simple_boxes, truth_results, write_coco
-from hostile import assert_refused, digests, interrupt, run_main, terminate
+from hostile import STOPS, assert_refused, assert_stopped, digests, run_main
 from test_eval_dynamic import _bundle, _table
 from test_eval_waymo import write_waymo
 
@@ -440,28 +440,19 @@ def test_a_work_folder_the_run_made_goes_when_the_run_succeeds(
     assert mine.is_dir()
 
 
-def test_ctrl_c_exits_130_and_writes_nothing(
-    work: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+@STOPS
+def test_ctrl_c_and_sigterm_write_nothing(
+    work: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    stop: Callable[..., None],
+    code: int,
 ) -> None:
-    monkeypatch.setattr(evaluator.api, "evaluate", interrupt)
-    before = digests(work)
-    code, err = run_main(main, _run(work, "-o", str(work / "new.parquet")), capsys)
-    assert_refused(
-        code, err, prog=f"{PROG}: interrupted", needle="nothing was written", folder=work,
-        before=before, expected_code=130,
-    )  # fmt: skip
-
-
-def test_sigterm_exits_143_and_writes_nothing(
-    work: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.setattr(evaluator.api, "evaluate", terminate)
-    before = digests(work)
-    code, err = run_main(main, _run(work, "-o", str(work / "new.parquet")), capsys)
-    assert_refused(
-        code, err, prog=f"{PROG}: interrupted", needle="nothing was written", folder=work,
-        before=before, expected_code=143,
-    )  # fmt: skip
+    monkeypatch.setattr(evaluator.api, "evaluate", stop)
+    argv = _run(work, "-o", str(work / "new.parquet"))
+    assert_stopped(
+        main, argv, capsys, prog=PROG, needle="nothing was written", folder=work, code=code
+    )
 
 
 def test_an_interrupt_after_the_outputs_are_written_says_so(

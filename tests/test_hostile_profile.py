@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from hostile import assert_refused, digests, interrupt, run_main, terminate
+from hostile import STOPS, assert_refused, assert_stopped, digests, run_main
 
 import profiler.api
 from formats.metadata import read_metadata, with_metadata
@@ -258,42 +258,25 @@ def test_a_second_writer_is_refused(
         )  # fmt: skip
 
 
-def test_sigterm_exits_143_saying_what_was_kept(
-    tmp_path: Path,
-    frames: Path,
-    capsys: pytest.CaptureFixture[str],
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    out = tmp_path / "p.parquet"
-    monkeypatch.setattr(profiler.api, "profile", terminate)
-    before = digests(tmp_path)
-    code, err = run_main(main, _args(frames, out), capsys)
-    assert_refused(
-        code, err, prog=f"{PROG}: interrupted", needle="nothing was written", folder=tmp_path,
-        before=before, expected_code=143,
-    )  # fmt: skip
-
-
+@STOPS
 @pytest.mark.parametrize("kept", [False, True])
-def test_ctrl_c_says_what_was_kept(
+def test_ctrl_c_and_sigterm_say_what_was_kept(
     kept: bool,
     tmp_path: Path,
     frames: Path,
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
+    stop: Callable[..., None],
+    code: int,
 ) -> None:
     out = tmp_path / "p.parquet"
     if kept:
         checkpoint_path(out).write_bytes(b"a checkpoint")
 
-    monkeypatch.setattr(profiler.api, "profile", interrupt)
-    before = digests(tmp_path)
-    code, err = run_main(main, [*_args(frames, out), "--resume"], capsys)
+    monkeypatch.setattr(profiler.api, "profile", stop)
     needle = "run the same command with --resume" if kept else "nothing was written"
-    assert_refused(
-        code, err, prog=f"{PROG}: interrupted", needle=needle, folder=tmp_path, before=before,
-        expected_code=130,
-    )  # fmt: skip
+    argv = [*_args(frames, out), "--resume"]
+    assert_stopped(main, argv, capsys, prog=PROG, needle=needle, folder=tmp_path, code=code)
 
 
 # --- a writer killed at each rename -----------------------------------------------------
