@@ -290,6 +290,11 @@ def whole_numbers(values: Sequence[Any], what: str, origin: str) -> npt.NDArray[
     return np.array(values, np.int64).reshape(-1)
 
 
+def numbers(*values: Any) -> bool:
+    """Whether all are JSON numbers (not true, not "0.5": numpy would make 1.0 and 0.5)."""
+    return all(type(v) in (int, float) for v in values)
+
+
 def _texts(values: Sequence[Any], what: str, origin: str) -> list[str]:
     """JSON strings as they are: a number or null where a name belongs is refused."""
     for value in values:
@@ -302,7 +307,7 @@ def _coco_boxes(anns: Sequence[Mapping[str, Any]], origin: str) -> Boxes:
     try:
         bboxes = [a["bbox"] for a in anns]
         for box in bboxes:
-            if type(box) is not list or len(box) != 4:
+            if type(box) is not list or len(box) != 4 or not numbers(*box):
                 raise EvalInputError(f"{origin}: bbox {box!r} is not [x, y, width, height]")
         return Boxes(
             whole_numbers([a["image_id"] for a in anns], "annotation image_id", origin),

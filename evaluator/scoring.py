@@ -19,7 +19,7 @@ import numpy.typing as npt
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
-from evaluator.datasets import whole_numbers
+from evaluator.datasets import numbers, whole_numbers
 from evaluator.errors import EvalInputError
 
 Detections = npt.NDArray[np.float64]
@@ -171,11 +171,6 @@ def from_boxes(
     return out
 
 
-def _numbers(*values: Any) -> bool:
-    """JSON numbers (not true, not "0.5", which numpy would turn into 1.0 and 0.5)."""
-    return all(type(v) in (int, float) for v in values)
-
-
 def read_results_json(path: str, data: Any) -> Detections:
     """A COCO results JSON (a list of {image_id, category_id, bbox, score}) as detections."""
     if not isinstance(data, list) or any(type(d) is not dict for d in data):
@@ -183,7 +178,7 @@ def read_results_json(path: str, data: Any) -> Detections:
     try:
         for d in data:
             box = d["bbox"]
-            if type(box) is not list or len(box) != 4 or not _numbers(*box, d["score"]):
+            if type(box) is not list or len(box) != 4 or not numbers(*box, d["score"]):
                 raise EvalInputError(
                     f"{path}: detection {d!r} needs bbox [x, y, width, height] and a score, numbers"
                 )

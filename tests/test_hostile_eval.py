@@ -272,6 +272,15 @@ CASES: dict[str, tuple[Callable[[Path], list[str]], str]] = {
         ),
         "is not [x, y, width, height]",
     ),
+    "run a COCO bbox holding text": (
+        lambda w: _run(
+            w,
+            "-o",
+            str(w / "n.pq"),
+            dataset=_coco(w, lambda d: d["annotations"][0].update(bbox=["1", 2, 3, 4])),
+        ),
+        "is not [x, y, width, height]",
+    ),
     "run detection image ids 1.5 and 1.7": (
         lambda w: _dets(w, lambda d: (d[0].update(image_id=1.5), d[1].update(image_id=1.7))),
         "image_id 1.5 is not a whole number",
