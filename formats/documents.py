@@ -18,7 +18,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from formats import toml
 from formats.errors import FormatError
 
 MAX_DEPTH = 64
@@ -106,6 +105,8 @@ def load_json(data: str | bytes, origin: str) -> Any:
 def load_toml(text: str, origin: str) -> dict[str, Any]:
     """Parse a TOML document; FormatError (naming `origin`) if it is not TOML or nests
     deeper than MAX_DEPTH."""
+    from formats import toml  # here: the vehicle's `from curves import Bundle` reads no TOML
+
     try:
         value = toml.loads(text)
     except RecursionError:
