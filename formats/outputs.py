@@ -24,13 +24,18 @@ def same_file(a: str | Path, b: str | Path) -> bool:
     return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
 
 
-def _identity(path: str | Path) -> tuple[int, int] | None:
-    """(device, inode) of the file `path` names (through symlinks); None if there is none."""
+def _stat(path: str | Path) -> os.stat_result | None:
+    """The file `path` names (through symlinks); None if there is none."""
     try:
-        st = os.stat(path)
+        return os.stat(path)
     except (OSError, ValueError):  # ValueError: a NUL in the name
         return None
-    return st.st_dev, st.st_ino
+
+
+def _identity(path: str | Path) -> tuple[int, int] | None:
+    """(device, inode) of the file `path` names; None if there is none."""
+    st = _stat(path)
+    return None if st is None else (st.st_dev, st.st_ino)
 
 
 def refuse_overwriting_inputs(
@@ -49,9 +54,7 @@ def refuse_overwriting_inputs(
                 )
     # `new/../x` names x once written (the writer makes `new`), though the kernel says no
     # such file yet: the resolved path tells.
-    existing = {
-        key: out for out in outs if (key := _identity(out) or _identity(out.resolve()))
-    }
+    existing = {key: out for out in outs if (key := _identity(out) or _identity(out.resolve()))}
     if not existing:  # a path with no file yet is no input's (an input is there to be read)
         return
     for source in inputs:
@@ -62,11 +65,9 @@ def refuse_overwriting_inputs(
 
 
 def _state(path: Path) -> tuple[int, int, int, int] | None:
-    try:
-        st = os.stat(path)
-    except OSError:
-        return None
-    return st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size
+    """The file at `path` and its version (another file, or rewritten, differs)."""
+    st = _stat(path)
+    return None if st is None else (st.st_dev, st.st_ino, st.st_mtime_ns, st.st_size)
 
 
 class Written:
