@@ -158,11 +158,13 @@ MANIFEST_TYPES: Mapping[str, Shape] = {
     "accuracy_provenance": ACCURACY_PROVENANCE,
     "windows": WINDOWS_ENTRY,
     "units": Each(str),
+    "device_classes": Each(str),
 }
 """The shape (formats.documents) of each manifest key a command reads, down to the values
 it reads (docs/bundle-format.md): `services` and `rtt_ms` are required, the others may be
-absent (older minors) but not of another shape, so what loads, `show`, `plot`, `verify` and
-the vehicle can read."""
+absent (older minors) but not of another shape, so what loads, `show`, `plot`, `verify`,
+`publish` (`device_classes`, side -> class, where a manifest records them) and the vehicle
+can read."""
 REQUIRED_MANIFEST_KEYS = ("services", "rtt_ms")
 
 
