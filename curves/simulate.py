@@ -23,7 +23,14 @@ import numpy.typing as npt
 
 from curves.compile import late_utility, service_candidates
 from curves.frontier import application_frontier
-from curves.utility import Candidate, ServiceCurve, between_grid_points, grid_point, service_curve
+from curves.utility import (
+    Candidate,
+    ServiceCurve,
+    UtilityStep,
+    between_grid_points,
+    grid_point,
+    service_curve,
+)
 
 if TYPE_CHECKING:  # the vehicle imports curves.bundle; only simulations need this module
     from curves.bundle import Bundle
@@ -214,7 +221,9 @@ def factor_policies(compressed: Callable[[str], bool] = is_compressed) -> tuple[
     )
 
 
-def _curves(services: Sequence[Service], policy: Policy, rtt_ms: float) -> list[ServiceCurve]:
+def policy_curves(services: Sequence[Service], policy: Policy, rtt_ms: float) -> list[ServiceCurve]:
+    """Each service's curve at `rtt_ms` over the candidates `policy` admits (its on-vehicle
+    ones always)."""
     return [
         service_curve(
             service.name,
@@ -258,6 +267,17 @@ def _shares(curves: Sequence[ServiceCurve], budget_bps: float, split: str) -> li
     return [budget_bps / len(curves)] * len(curves)
 
 
+def shared_steps(
+    curves: Sequence[ServiceCurve], budget_bps: float, split: str = "equal"
+) -> list[tuple[UtilityStep, float]]:
+    """A non-optimal policy's answer (B1, B2, D1): each service's share of the budget by
+    `split` and the best step that share buys (`ServiceCurve.step_at`)."""
+    return [
+        (curve.step_at(share), share)
+        for curve, share in zip(curves, _shares(curves, budget_bps, split), strict=True)
+    ]
+
+
 def _mean_accuracy(
     curves: Sequence[ServiceCurve],
     optimal: bool,
@@ -266,14 +286,7 @@ def _mean_accuracy(
 ) -> list[float]:
     if not optimal:
         return [
-            float(
-                np.mean(
-                    [
-                        curve.step_at(share).accuracy
-                        for curve, share in zip(curves, _shares(curves, b, split), strict=True)
-                    ]
-                )
-            )
+            float(np.mean([step.accuracy for step, _ in shared_steps(curves, b, split)]))
             for b in bandwidths_bps
         ]
     frontier = application_frontier(curves)
@@ -288,7 +301,7 @@ def _mean_accuracy(
 
 
 @dataclass(frozen=True)
-class _RttUse:
+class RttUse:
     """Which curves a simulated RTT uses: those at `curves_rtt_ms`, or on-vehicle only."""
 
     curves_rtt_ms: float
@@ -298,13 +311,13 @@ class _RttUse:
     grid_rtt_s: float | None = None
 
 
-def _rtt_use(rtt_s: float, grid_ms: Sequence[float] | None) -> _RttUse:
+def rtt_use(rtt_s: float, grid_ms: Sequence[float] | None) -> RttUse:
     """The vehicle's rule (`curves.utility.grid_point`, as `Bundle.allocate` applies it);
     the curves are computed at the grid's own milliseconds, as the bundle's were."""
     if not (math.isfinite(rtt_s) and rtt_s >= 0.0):
         raise ValueError(f"RTT must be finite and >= 0 s, got {rtt_s}")
     if grid_ms is None:
-        return _RttUse(rtt_s * 1e3)
+        return RttUse(rtt_s * 1e3)
     grid_s = [g / 1e3 for g in grid_ms]
     i, on_grid = grid_point(grid_s, rtt_s)
     if i == len(grid_s):
@@ -312,11 +325,11 @@ def _rtt_use(rtt_s: float, grid_ms: Sequence[float] | None) -> _RttUse:
             f"RTT {rtt_s * 1e3:g} ms exceeds the bundle's grid (up to {grid_ms[-1]:g} ms): "
             "on-vehicle configurations"
         )
-        return _RttUse(grid_ms[-1], on_vehicle=True, fallback=fallback)
+        return RttUse(grid_ms[-1], on_vehicle=True, fallback=fallback)
     if on_grid:
-        return _RttUse(grid_ms[i])
+        return RttUse(grid_ms[i])
     note = between_grid_points(rtt_s * 1e3, grid_ms[i])
-    return _RttUse(grid_ms[i], note=note, grid_rtt_s=grid_s[i])
+    return RttUse(grid_ms[i], note=note, grid_rtt_s=grid_s[i])
 
 
 def simulate(
@@ -342,11 +355,11 @@ def simulate(
         raise ValueError(f"unknown split {split!r}: use one of {', '.join(SPLITS)}")
     bandwidths = np.asarray(bandwidths_bps, dtype=np.float64).reshape(-1).tolist()
     rtts = np.asarray(rtts_s, dtype=np.float64).reshape(-1).tolist()
-    uses = [_rtt_use(rtt, grid_ms) for rtt in rtts]
+    uses = [rtt_use(rtt, grid_ms) for rtt in rtts]
     rows: list[SimulationRow] = []
     for policy in policies:
         for rtt, use in zip(rtts, uses, strict=True):
-            curves = _curves(services, policy, use.curves_rtt_ms)
+            curves = policy_curves(services, policy, use.curves_rtt_ms)
             if use.on_vehicle:
                 floor = float(np.mean([curve.steps[0].accuracy for curve in curves]))
                 accuracy = [floor] * len(bandwidths)

@@ -1,11 +1,13 @@
-"""Reading Parquet tables fully checked, and column kinds: a reader refuses a column of
+"""Reading Parquet and CSV tables fully checked, and column kinds: a reader refuses a column of
 another kind than its schema's (numbers stored as strings), whatever the type's width."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import pyarrow as pa
+import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from formats.errors import FormatError
@@ -44,4 +46,15 @@ def read_table(path: str | Path) -> pa.Table:
         table.validate(full=True)
     except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:  # names not UTF-8 too
         raise FormatError(f"{path}: not a readable Parquet file ({exc})") from None
+    return table
+
+
+def read_csv(path: str | Path, types: Mapping[str, pa.DataType]) -> pa.Table:
+    """A CSV file's table with `types` for the named columns, its text checked to be UTF-8
+    (the CSV reader does not); FormatError naming the file if it cannot be read."""
+    try:
+        table = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types=types))
+        table.validate(full=True)
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:  # a header not UTF-8
+        raise FormatError(f"{path}: not a readable CSV table ({exc})") from None
     return table

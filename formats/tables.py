@@ -19,11 +19,10 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from formats.atomic import atomic_output
-from formats.columns import check_types, read_table
+from formats.columns import check_types, read_csv, read_table
 from formats.digest import file_sha256
 from formats.errors import FormatError
 from formats.header import header
@@ -307,16 +306,6 @@ def _authors_config(
     )
 
 
-def _read_csv(path: Path, types: Mapping[str, pa.DataType]) -> pa.Table:
-    """The CSV as a table, its text checked to be UTF-8 (the CSV reader does not)."""
-    try:
-        table = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types=types))
-        table.validate(full=True)
-        return table
-    except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:  # a header not UTF-8
-        raise FormatError(f"{path}: not a readable CSV table ({exc})") from None
-
-
 def import_turbo_csv(path: str | Path) -> ConfigTable:
     """The authors' per-configuration table as a configuration table under our ids.
 
@@ -327,7 +316,7 @@ def import_turbo_csv(path: str | Path) -> ConfigTable:
     file = Path(path)
     _require_file(file)
     size_col, time_col = _AUTHORS_COLUMNS[1:]
-    arrow = _read_csv(file, {"Model": pa.string(), size_col: pa.float64(), time_col: pa.float64()})
+    arrow = read_csv(file, {"Model": pa.string(), size_col: pa.float64(), time_col: pa.float64()})
     _check_columns(file, arrow.column_names, _AUTHORS_COLUMNS)
     raw_rows: dict[str, list[tuple[int, float]]] = {}
     rows = []
@@ -421,7 +410,7 @@ def read_accuracy_table(path: str | Path) -> tuple[AccuracyRow, ...]:
         check_types(file, arrow, ACCURACY_SCHEMA)
     else:
         types = {c: pa.string() for c in ("service", "config", "source", "note")}
-        arrow = _read_csv(file, {**types, "accuracy": pa.float64()})
+        arrow = read_csv(file, {**types, "accuracy": pa.float64()})
     _check_columns(file, arrow.column_names, ACCURACY_COLUMNS)
     low, high = accuracy_range(file, meta)
     rows = []
