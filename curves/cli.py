@@ -10,6 +10,7 @@ exits 1.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -588,12 +589,235 @@ def _add_simulate(sub: Any) -> None:
     p.set_defaults(func=cmd_simulate)
 
 
+# --- replay ---------------------------------------------------------------------------------
+
+
+def parse_fps(items: Sequence[str]) -> dict[str, float]:
+    """SERVICE=HZ items -> frame rate per service."""
+    fps = {}
+    for item in items:
+        service, value = _key_value(item, "--fps")
+        try:
+            fps[service] = float(value)
+        except ValueError:
+            raise CurvesInputError(f"--fps {item!r}: {value!r} is not a number of Hz") from None
+    return fps
+
+
+def _replay_settings(args: argparse.Namespace, bundle: Bundle) -> Any:
+    from curves.replay.harness import ReplaySettings
+    from curves.replay.estimators import parse_estimator
+    from curves.replay.policies import Baselines
+    from curves.simulate import bundle_services
+
+    services = bundle_services(bundle)
+    policies = [p for p in args.policy.split(",") if p] + list(args.allocator)
+    duration = args.duration and parse_reading(args.duration, parse_duration_ms, "--duration", "ms")
+    window = args.window_s and parse_reading(args.window_s, parse_duration_ms, "--window-s", "ms")
+    return ReplaySettings(
+        period_s=parse_reading(args.period, parse_duration_ms, "--period", "ms") / 1e3,
+        estimator=parse_estimator(args.estimator),
+        headroom=args.headroom,
+        policies=tuple(policies),
+        baselines=Baselines(
+            _cloud_config_option(args.b1_config, "ed4-image-raw", "--b1-config", services),
+            _cloud_config_option(args.b2_config, "ed4-input-jpeg90", "--b2-config", services),
+            args.split,
+        ),
+        fps=parse_fps(args.fps),
+        rtt_ms=None
+        if args.rtt is None
+        else parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms"),
+        scale=args.scale,
+        duration_s=None if duration is None else duration / 1e3,
+        windows=args.windows,
+        window_s=None if window is None else window / 1e3,
+    )
+
+
+def _print_replay(summary: Mapping[str, Any]) -> None:
+    """Per trace (and pooled, with several), one line per policy; then the findings."""
+
+    def table(policies: Mapping[str, Any]) -> None:
+        width = max(len("policy"), *map(len, policies))
+        print(
+            f"  {'policy':<{width}}  {'accuracy [%]':>12}  {'late [%]':>8}  "
+            f"{'offloaded [%]':>13}  {'gain [pt]':>9}  {'frames':>8}"
+        )
+        for name, m in policies.items():
+            gain = "" if m["gain_over_b0"] is None else f"{m['gain_over_b0']:.3f}"
+            print(
+                f"  {name:<{width}}  {100 * m['mean_accuracy']:>12.3f}  "
+                f"{100 * m['late_fraction']:>8.3f}  {100 * m['offloaded_fraction']:>13.3f}  "
+                f"{gain:>9}  {m['frames']:>8}"
+            )
+
+    for trace in summary["traces"]:
+        print(f"{trace['name']}: {trace['duration_s']:g} s, mean {trace['mean_mbps']:.3f} Mbps")
+        table(trace["policies"])
+    if len(summary["traces"]) > 1:
+        print("all traces:")
+        table(summary["policies"])
+    for name, m in summary["policies"].items():
+        for f in m["sustained_over_rate"]:
+            print(
+                f"note: {name} offloaded {f['service']}/{f['config']} at "
+                f"{f['rate_mbps'][0]:.3f}-{f['rate_mbps'][1]:.3f} Mbps, below its sustained "
+                f"{f['sustained_mbps']:.3f} Mbps (S x fps: b_c counts one frame at a time); "
+                f"{100 * f['late_fraction']:.1f}% of those {f['frames']} frames late"
+            )
+        if m["fallback_periods"]:
+            print(f"note: {name} fell back to the vehicle in {m['fallback_periods']} periods")
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from curves.replay.api import read_traces, run
+    from formats.traces import read_trace
+
+    if args.backend == "ray":
+        require("eval", f"{PROG} replay --backend ray")
+    outputs = [p for p in (args.output, args.plot) if p is not None]
+    if args.plot is not None:
+        figure_format(args.plot)
+    refuse_overwriting_inputs(outputs, [args.bundle, *args.trace, args.rtt_trace])
+    bundle = _verified(args.bundle)
+    settings = _replay_settings(args, bundle)
+    traces = read_traces(args.trace, args.trace_format)
+    rtt = None if args.rtt_trace is None else read_trace(args.rtt_trace, uplink=False)
+    with contextlib.ExitStack() as locks:
+        if args.output is not None:
+            locks.enter_context(output_lock(args.output))
+        result = run(bundle, traces, settings, rtt, args.jobs, args.backend)
+        wrote = sys.stderr if args.json else sys.stdout
+        if args.output is not None:
+            result.write(args.output)
+            print(f"wrote {args.output}", file=wrote)
+    if args.plot is not None:
+        from curves.plot import plot_replay
+
+        plot_replay(result.frames, result.periods, args.plot, bundle.accuracy_provenance())
+        print(f"wrote {args.plot}", file=wrote)
+    if args.json:
+        print(json.dumps(result.summary, allow_nan=False))
+    else:
+        _print_replay(result.summary)
+    return 0
+
+
+def _add_replay(sub: Any) -> None:
+    from curves.replay.estimators import SPEC
+    from curves.replay.jobs import BACKENDS
+    from curves.replay.policies import BUILT_IN
+    from formats.traces import TRACE_FORMATS
+
+    p = sub.add_parser("replay", help="replay allocators over network traces (fluid link)")
+    p.add_argument("bundle", type=Path)
+    p.add_argument(
+        "--trace",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="FILE",
+        help="capacity trace: Mahimahi, or CSV/Parquet with time_s, uplink_mbps[, rtt_ms] "
+        "(repeatable; docs/trace-format.md)",
+    )
+    p.add_argument(
+        "--trace-format", choices=TRACE_FORMATS, help="force the format (default: from content)"
+    )
+    rtt = p.add_mutually_exclusive_group()
+    rtt.add_argument("--rtt", help="a constant RTT (ms, or with a unit) instead of the trace's")
+    rtt.add_argument(
+        "--rtt-trace", type=Path, metavar="FILE", help="RTT over time: a table with time_s, rtt_ms"
+    )
+    p.add_argument(
+        "--scale", type=float, default=1.0, metavar="F", help="multiply the capacity by F"
+    )
+    p.add_argument(
+        "--duration", help="replay this long (default: the trace once; longer repeats it)"
+    )
+    p.add_argument(
+        "--period", default="500ms", help="allocation period (default 500ms, the paper's)"
+    )
+    p.add_argument(
+        "--estimator",
+        default="last",
+        metavar=SPEC,
+        help="bandwidth estimate from past periods (default last: the last period's mean)",
+    )
+    p.add_argument(
+        "--headroom",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="policies allocate F x the estimate (default 1)",
+    )
+    p.add_argument(
+        "--policy",
+        default=",".join(BUILT_IN),
+        metavar="LIST",
+        help=f"comma-separated built-in policies (default {','.join(BUILT_IN)})",
+    )
+    p.add_argument(
+        "--allocator",
+        action="append",
+        default=[],
+        metavar="MODULE:FUNCTION",
+        help="also replay this allocator (a module or a .py file; request and response in "
+        "docs/replay-format.md); repeatable",
+    )
+    p.add_argument(
+        "--split",
+        choices=SPLITS,
+        default="equal",
+        help="how b1 and b2 share the estimate, as in simulate (default equal)",
+    )
+    for name, default in (("b1", "ed4-image-raw"), ("b2", "ed4-input-jpeg90")):
+        p.add_argument(
+            f"--{name}-config",
+            action="append",
+            default=[],
+            metavar="[SERVICE=]CONFIG",
+            help=f"{name}'s cloud configuration, as in simulate (default {default})",
+        )
+    p.add_argument(
+        "--fps",
+        action="append",
+        default=[],
+        metavar="SERVICE=HZ",
+        help="a service's frame rate (default 10 Hz each); repeatable",
+    )
+    p.add_argument(
+        "--windows",
+        action="store_true",
+        help="use the bundle's per-window accuracies: window i covers [i w, (i + 1) w)",
+    )
+    p.add_argument(
+        "--window-s",
+        metavar="DURATION",
+        help="w (default: the bundle's window size x 100 ms, Waymo's 10 Hz moments)",
+    )
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="replays in parallel")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="local",
+        help="local processes (default) or ray (a local Ray instance of N CPUs)",
+    )
+    p.add_argument(
+        "-o", "--output", type=Path, metavar="OUT.parquet", help="per-frame and per-period log"
+    )
+    p.add_argument("--plot", type=Path, metavar="FIGURE.png", help="time series and accuracy CDF")
+    p.add_argument("--json", action="store_true", help="the summary as JSON on stdout")
+    p.set_defaults(func=cmd_replay)
+
+
 SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_build,
     _add_import,
     _add_inspect,
     _add_allocate,
     _add_simulate,
+    _add_replay,
     add_shipping_commands,
 ]
 """Each adds its parsers to the subparsers object; append to add a subcommand."""
@@ -607,7 +831,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_EXTRAS = {"build": "compile", "plot": "compile", "simulate": "compile"}
+COMMAND_EXTRAS = {
+    "build": "compile",
+    "plot": "compile",
+    "simulate": "compile",
+    "replay": "compile",
+}
 """What each command needs beyond the vehicle runtime (the base install): the fleet's build
 machines install the `compile` extra; `allocate` needs one only for an ILP named by
 `--solver` (`curves.solvers.ILP_IMPORTS`: `ilp` for highs, `compile` for pulp)."""

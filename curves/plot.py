@@ -1,6 +1,7 @@
 """Every figure of the toolkit: a bundle's service utility curves at one RTT, drawn like the
 paper's utility-curve figures (`turbo-curves plot`), and the simulation figures of
-`curves.simulate` (`turbo-curves simulate --output`). matplotlib is imported here only, on
+`curves.simulate` (`turbo-curves simulate --output`) and of replay (`turbo-curves replay
+--plot`). matplotlib is imported here only, on
 first use, so importing this module (as the CLI does) stays cheap; the vehicle's
 `curves.bundle` needs neither."""
 
@@ -17,6 +18,7 @@ from curves.simulate import SimulationRow, gain_over_b0, rtt_mapping
 from formats.atomic import atomic_output
 
 if TYPE_CHECKING:
+    import pyarrow as pa
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
@@ -183,3 +185,116 @@ def _save(figure: Figure, path: str | os.PathLike[str], fmt: str, dpi: float | N
     rename, folder fsync; the parent folder is created): never a partial figure."""
     with atomic_output(Path(path)) as tmp:
         figure.savefig(tmp, format=fmt, dpi=dpi, bbox_inches="tight")
+
+
+def plot_replay(
+    frames: pa.Table,
+    periods: pa.Table,
+    path: str | os.PathLike[str],
+    provenance: str | None = None,
+) -> None:
+    """`turbo-curves replay --plot`: for the first trace and `turbo` (else the first policy),
+    a time series like the paper's live-drive figure (the link's capacity and the policy's
+    estimate over the stacked per-service allocated rates; each service's delivered accuracy
+    with its late frames marked), and below it the CDF of per-frame accuracy of every policy
+    over all traces."""
+    fmt = figure_format(path)
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    from matplotlib.figure import Figure
+
+    trace = periods.column("trace")[0].as_py()
+    policies = list(dict.fromkeys(frames.column("policy").cast(pa.string()).to_pylist()))
+    shown = "turbo" if "turbo" in policies else policies[0]
+
+    def one(table: pa.Table) -> pa.Table:
+        mask = pc.and_(
+            pc.equal(table.column("trace").cast(pa.string()), trace),
+            pc.equal(table.column("policy").cast(pa.string()), shown),
+        )
+        return table.filter(mask)
+
+    mine, log = one(periods), one(frames)
+    services = list(dict.fromkeys(mine.column("service").cast(pa.string()).to_pylist()))
+    figure = Figure(figsize=(7.5, 8.5), layout="constrained")
+    link, delivered, cdf = figure.subplots(3, 1, gridspec_kw={"height_ratios": [3, 3, 2]})
+    first = pc.equal(mine.column("service").cast(pa.string()), services[0])
+    per_period = mine.filter(first)
+    start = per_period.column("start_s").to_numpy()
+    end = per_period.column("end_s").to_numpy()
+    x = np.append(start, end[-1])
+    rates = np.array(
+        [
+            mine.filter(pc.equal(mine.column("service").cast(pa.string()), s))
+            .column("rate_bps")
+            .to_numpy()
+            for s in services
+        ]
+    )
+    stacked = np.vstack([np.zeros(len(start)), np.cumsum(rates, axis=0)]) / 1e6
+    for k, service in enumerate(services):
+        link.fill_between(
+            x,
+            np.append(stacked[k], stacked[k][-1]),
+            np.append(stacked[k + 1], stacked[k + 1][-1]),
+            step="post",
+            alpha=0.6,
+            label=f"allocated to {service}",
+        )
+    for column, style, label in (
+        ("capacity_bps", "-", "capacity (trace, mean per period)"),
+        ("estimate_bps", "--", "estimate given to the policy (x headroom)"),
+    ):
+        y = per_period.column(column).to_numpy() / 1e6
+        link.step(
+            x,
+            np.append(y, y[-1]),
+            where="post",
+            color="black",
+            linestyle=style,
+            linewidth=0.9,
+            label=label,
+        )
+    link.set_ylabel("Mbps")
+    link.set_xlim(x[0], x[-1])
+    link.legend(fontsize="x-small", ncol=2, loc="upper right")
+    link.grid(alpha=0.3)
+    for service in services:
+        rows = log.filter(pc.equal(log.column("service").cast(pa.string()), service))
+        t = rows.column("capture_s").to_numpy()
+        accuracy = rows.column("accuracy").to_numpy()
+        late = rows.column("late").to_numpy(zero_copy_only=False)
+        (line,) = delivered.plot(t, accuracy, drawstyle="steps-post", linewidth=0.8, label=service)
+        delivered.plot(t[late], accuracy[late], "x", color=line.get_color(), markersize=3)
+    delivered.plot([], [], "x", color="grey", label="late frame: the on-vehicle result is used")
+    delivered.set_xlim(x[0], x[-1])
+    delivered.set_xlabel("time in the trace (s)")
+    delivered.set_ylabel("delivered accuracy")
+    delivered.legend(fontsize="x-small", ncol=3, loc="lower right")
+    delivered.grid(alpha=0.3)
+    for policy in policies:
+        values = np.sort(
+            frames.filter(pc.equal(frames.column("policy").cast(pa.string()), policy))
+            .column("accuracy")
+            .to_numpy()
+        )
+        fraction = np.arange(1, len(values) + 1) / len(values)
+        cdf.step(
+            values, fraction, where="post", label=f"{policy} (mean {100 * values.mean():.2f}%)"
+        )
+    cdf.set_xlabel("per-frame delivered accuracy (all services, all traces)")
+    cdf.set_ylabel("fraction of frames <= x")
+    cdf.legend(fontsize="x-small", loc="upper left")
+    cdf.grid(alpha=0.3)
+    late = log.column("late").to_numpy(zero_copy_only=False)
+    set_title_with_provenance(
+        link,
+        f"Replay of {shown} over {Path(trace).name}",
+        provenance,
+        (
+            f"Top: the link and what {shown} allocated each period; middle: what each frame "
+            f"delivered ({int(late.sum())} of {len(late)} frames late); bottom: every policy.",
+        ),
+    )
+    _save(figure, path, fmt, dpi=150)
