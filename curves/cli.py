@@ -605,8 +605,8 @@ def parse_fps(items: Sequence[str]) -> dict[str, float]:
 
 
 def _replay_settings(args: argparse.Namespace, bundle: Bundle) -> Any:
-    from curves.replay.harness import ReplaySettings
     from curves.replay.estimators import parse_estimator
+    from curves.replay.harness import ReplaySettings
     from curves.replay.policies import Baselines
     from curves.simulate import bundle_services
 

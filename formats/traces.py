@@ -98,6 +98,7 @@ def read_trace(path: str | Path, trace_format: str | None = None, *, uplink: boo
             f"{file}: {size:,} bytes, more than the {MAX_TRACE_BYTES:,} a trace may have"
         )
     fmt = trace_format or detect_format(file)
+    capacity: npt.NDArray[np.float64] | None
     if fmt == "mahimahi":
         if not uplink:
             raise FormatError(f"{file}: a Mahimahi trace has no RTT; give a table with {RTT}")

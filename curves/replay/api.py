@@ -67,9 +67,9 @@ def _check(
     for name in settings.policies:
         if name in ("b1", "b2"):
             wanted = settings.baselines.b1_config if name == "b1" else settings.baselines.b2_config
-            for service in bundle_services(bundle):
+            for spec in bundle_services(bundle):
                 try:
-                    single_cloud_config(service, wanted)
+                    single_cloud_config(spec, wanted)
                 except ValueError as exc:
                     raise CurvesInputError(f"{name}: {exc}") from None
         elif ":" in name:

@@ -146,8 +146,8 @@ def catalog(
         for c in service.candidates:
             index[-1][c.config] = len(rows)
             is_floor = c.config == curve.steps[0].config
-            accuracy = curve.steps[0].accuracy if is_floor else c.accuracy
-            late.append(is_floor and accuracy != c.accuracy)
+            delivers = curve.steps[0].accuracy if is_floor else c.accuracy
+            late.append(is_floor and delivers != c.accuracy)
             rows.append(
                 (
                     c.config,
@@ -155,7 +155,7 @@ def catalog(
                     c.t_exec_ms,
                     vehicle_ms.get((service.name, c.config), 0.0),
                     c.on_vehicle,
-                    accuracy,
+                    delivers,
                 )
             )
         floor.append(index[-1][curve.steps[0].config])
@@ -229,7 +229,7 @@ def replay(
     period = settings.period_s
     duration = replay_duration(trace, settings)
     n_periods = max(1, math.ceil(duration / period * (1.0 - 1e-12)))
-    starts = np.arange(n_periods) * period
+    starts = np.arange(n_periods, dtype=np.float64) * period
     horizon = duration + float(info.slo_ms.max()) / 1e3  # every frame's deadline is before it
     bounds = np.append(starts, horizon)
     edges, capacity = repeated(trace.edges_s, trace.uplink_bps * settings.scale, horizon)
@@ -238,7 +238,10 @@ def replay(
     window_at = _windows(bundle, settings)
 
     # The clock: one decision per period, from the past only.
-    estimate = estimates(settings.estimator, link.mean, float(capacity[0])) * settings.headroom
+    estimate = np.asarray(
+        estimates(settings.estimator, link.mean, float(capacity[0])) * settings.headroom,
+        dtype=np.float64,
+    )
     period_rtt = rtt_at(starts)
     period_window = window_at(starts)
     policy = make_policy(policy_name, bundle, services, settings.baselines)
@@ -251,8 +254,8 @@ def replay(
         decision = policy(
             Observation(j, float(starts[j]), estimate[j] / 1e6, float(period_rtt[j]), window)
         )
-        for s, config in enumerate(decision.configs):
-            chosen[j, s] = info.index[s][config]
+        for s, picked in enumerate(decision.configs):
+            chosen[j, s] = info.index[s][picked]
         rates[j] = decision.rates_bps
         fallback.append(decision.fallback)
         note.append(decision.note)

@@ -30,7 +30,7 @@ def _pylist(table: pa.Table, name: str) -> list[Any]:
     return table.column(name).cast(pa.string()).to_pylist()
 
 
-def _service_totals(frames: pa.Table, by: Sequence[str]) -> dict[tuple[str, ...], np.ndarray]:
+def _service_totals(frames: pa.Table, by: Sequence[str]) -> dict[tuple[Any, ...], np.ndarray]:
     """(group) -> [frames, sum of accuracy, late, offloaded] per group of `by`."""
     grouped = (
         frames.select([*by, "accuracy", "late", "offloaded"])
@@ -72,7 +72,7 @@ def _metrics(per_service: Mapping[str, np.ndarray]) -> dict[str, Any]:
     }
 
 
-def _policies(totals: Mapping[tuple[str, ...], np.ndarray]) -> dict[str, dict[str, Any]]:
+def _policies(totals: Mapping[tuple[str, str], np.ndarray]) -> dict[str, dict[str, Any]]:
     """Per policy (in first-seen order) its metrics, with the gain over b0 where b0 ran."""
     grouped: dict[str, dict[str, np.ndarray]] = {}
     for (policy, service), t in totals.items():

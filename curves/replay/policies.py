@@ -160,7 +160,7 @@ def load_allocator(spec: str) -> Allocator:
         ) from None
     if not callable(found):
         raise CurvesInputError(f"--allocator {spec!r} is not callable")
-    return found  # type: ignore[no-any-return]
+    return found
 
 
 def staircases(curves: Sequence[ServiceCurve]) -> list[dict[str, Any]]:
@@ -216,7 +216,8 @@ def allocator(bundle: Bundle, spec: str, function: Allocator) -> Policy:
             answer = function(request)
             problem, rates = _check_answer(answer, curves, o.bandwidth_mbps * 1e6)
             if problem is None:
-                configs = tuple(str(answer[c.service]) for c in curves)  # type: ignore[index]
+                assert isinstance(answer, Mapping)
+                configs = tuple(str(answer[c.service]) for c in curves)
                 return Decision(configs, rates)
         except Exception as exc:
             problem = f"raised {type(exc).__name__}: {exc}"
