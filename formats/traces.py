@@ -42,7 +42,7 @@ TIME, UPLINK, RTT = "time_s", "uplink_mbps", "rtt_ms"
 TABLE_SCHEMA = pa.schema([(TIME, pa.float64()), (UPLINK, pa.float64()), (RTT, pa.float64())])
 """The table columns a trace reader uses; any other column is ignored."""
 _PARQUET_MAGIC = b"PAR1"
-_DIGITS = re.compile(rb"\s*\d+\s*")
+_DIGITS = re.compile(rb"\s*[-+]?\d+\s*")
 
 
 @dataclass(frozen=True, eq=False)
@@ -171,7 +171,7 @@ def _table(
             continue
         column = table.column(name)
         if column.null_count:
-            raise FormatError(f"{file}: missing values in {name}")
+            raise FormatError(f"{file}: missing or NaN values in {name}")
         try:
             values[name] = column.cast(pa.float64()).to_numpy()
         except (pa.ArrowException, ValueError) as exc:  # e.g. a dictionary of strings

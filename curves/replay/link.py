@@ -55,7 +55,9 @@ def cut(edges: Array, values: Array, bounds_s: Array) -> PeriodCut:
     inner = edges[(edges > bounds_s[0]) & (edges < bounds_s[-1])]
     points = np.union1d(inner, bounds_s)
     piece_start, length = points[:-1], np.diff(points)
-    piece_value = values[np.clip(np.searchsorted(edges, piece_start, "right") - 1, 0, None)]
+    # past the last edge only by rounding: the last segment's value
+    at = np.searchsorted(edges, piece_start, "right") - 1
+    piece_value = values[np.clip(at, 0, len(values) - 1)]
     period = np.searchsorted(bounds_s, piece_start, "right") - 1
     first = np.searchsorted(period, np.arange(len(bounds_s)))
     total = np.add.reduceat(piece_value * length, first[:-1])
