@@ -687,7 +687,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as locks:
         if args.output is not None:
             locks.enter_context(output_lock(args.output))
-        result = run(bundle, traces, settings, rtt, args.jobs, args.backend)
+        result = run(bundle, traces, settings, rtt=rtt, workers=args.jobs, backend=args.backend)
         wrote = sys.stderr if args.json else sys.stdout
         if args.output is not None:
             result.write(args.output)

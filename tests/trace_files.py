@@ -39,7 +39,7 @@ def on_off(on_mbps: float, on_s: float, off_s: float, seconds: float) -> Steps:
 def random_walk(seed: int, mean_mbps: float, step_s: float, seconds: float) -> Steps:
     """A reflected random walk around `mean_mbps` (steps of 10% of it), never below 0."""
     rng = np.random.default_rng(seed)
-    n = int(round(seconds / step_s))
+    n = round(seconds / step_s)
     walk = mean_mbps + np.cumsum(rng.normal(0.0, 0.1 * mean_mbps, n))
     return np.arange(n + 1) * step_s, np.abs(walk)
 
@@ -66,15 +66,13 @@ def write_mahimahi(path: Path, trace: Steps) -> Path:
     is its last timestamp, an opportunity of the next repetition's millisecond 0: one of
     millisecond 0's moves there (a trace without one at 0 gains one packet there)."""
     edges, mbps = trace
-    ms = int(round(edges[-1] * 1e3))
+    ms = round(edges[-1] * 1e3)
     start = np.arange(ms) / 1e3
     rate = mbps[np.searchsorted(edges, start, side="right") - 1]
     total = np.floor(np.cumsum(rate / PACKET_MBPS) + 1e-9)
     counts = np.diff(np.concatenate([[0.0], total])).astype(int)
     stamps = np.repeat(np.arange(ms), counts)
-    if counts[0]:  # Mahimahi's period is the last timestamp: move one of ms 0's to the end
-        stamps = np.append(stamps[1:], ms)
-    else:
-        stamps = np.append(stamps, ms)  # an empty last ms would shorten the trace
+    # Mahimahi's period is the last timestamp: one of ms 0's moves there
+    stamps = np.append(stamps[1:] if counts[0] else stamps, ms)
     path.write_text("".join(f"{s}\n" for s in stamps))
     return path

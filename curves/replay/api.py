@@ -109,6 +109,7 @@ def run(
     bundle: Bundle,
     traces: Sequence[Trace],
     settings: ReplaySettings,
+    *,
     rtt: Trace | None = None,
     workers: int = 1,
     backend: str = "local",
@@ -124,7 +125,7 @@ def run(
     described = [_described(t, settings) for t in traces]
     info = catalog(bundle, settings.fps)
     fps = dict(zip(info.services, info.fps.tolist(), strict=True))
-    result = summary(frames, periods, described, fps)
+    result = summary(frames, periods, described, settings.policies, fps)
     meta = {
         "bundle": {"id": bundle.bundle_id, "path": bundle.path},
         "traces": [

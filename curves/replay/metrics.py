@@ -30,23 +30,40 @@ def _pylist(table: pa.Table, name: str) -> list[Any]:
     return table.column(name).cast(pa.string()).to_pylist()
 
 
+def _codes(table: pa.Table, name: str) -> tuple[list[str], np.ndarray]:
+    """A dictionary column's distinct values and each row's index into them."""
+    column = table.column(name).combine_chunks()
+    if not pa.types.is_dictionary(column.type):
+        column = column.dictionary_encode()
+    return column.dictionary.to_pylist(), column.indices.to_numpy(zero_copy_only=False)
+
+
 def _service_totals(frames: pa.Table, by: Sequence[str]) -> dict[tuple[Any, ...], np.ndarray]:
-    """(group) -> [frames, sum of accuracy, late, offloaded] per group of `by`."""
-    grouped = (
-        frames.select([*by, "accuracy", "late", "offloaded"])
-        .group_by(list(by))
-        .aggregate(
-            [("accuracy", "count"), ("accuracy", "sum"), ("late", "sum"), ("offloaded", "sum")]
-        )
-    )
-    keys = list(zip(*(_pylist(grouped, b) for b in by), strict=True))
-    values = np.column_stack(
-        [
-            grouped.column(c).to_numpy().astype(np.float64)
-            for c in ("accuracy_count", "accuracy_sum", "late_sum", "offloaded_sum")
-        ]
-    )
-    return dict(zip(keys, values, strict=True))
+    """(group) -> [frames, sum of accuracy, late, offloaded] per group of `by`, summed in row
+    order (numpy's bincount), so the same log gives the same figures bit for bit however its
+    replays ran."""
+    group = np.zeros(frames.num_rows, dtype=np.int64)
+    names = []
+    for column in by:
+        values, index = _codes(frames, column)
+        group = group * len(values) + index
+        names.append(values)
+    found, row_group = np.unique(group, return_inverse=True)
+    weights = [
+        np.ones(frames.num_rows),
+        frames.column("accuracy").to_numpy(),
+        frames.column("late").to_numpy(zero_copy_only=False).astype(np.float64),
+        frames.column("offloaded").to_numpy(zero_copy_only=False).astype(np.float64),
+    ]
+    totals = np.column_stack([np.bincount(row_group, w, len(found)) for w in weights])
+    keys = []
+    for code in found.tolist():
+        key = []
+        for values in reversed(names):
+            code, k = divmod(code, len(values))
+            key.append(values[k])
+        keys.append(tuple(reversed(key)))
+    return dict(zip(keys, totals, strict=True))
 
 
 def _metrics(per_service: Mapping[str, np.ndarray]) -> dict[str, Any]:
@@ -72,12 +89,16 @@ def _metrics(per_service: Mapping[str, np.ndarray]) -> dict[str, Any]:
     }
 
 
-def _policies(totals: Mapping[tuple[str, str], np.ndarray]) -> dict[str, dict[str, Any]]:
-    """Per policy (in first-seen order) its metrics, with the gain over b0 where b0 ran."""
-    grouped: dict[str, dict[str, np.ndarray]] = {}
-    for (policy, service), t in totals.items():
-        grouped.setdefault(policy, {})[service] = t
-    policies = {p: _metrics(s) for p, s in grouped.items()}
+def _policies(
+    totals: Mapping[tuple[str, str], np.ndarray], order: Sequence[str], services: Sequence[str]
+) -> dict[str, dict[str, Any]]:
+    """Per policy (in `order`) its metrics, services in `services` order, with the gain over
+    b0 where b0 ran."""
+    policies = {
+        p: _metrics({s: totals[p, s] for s in services if (p, s) in totals})
+        for p in order
+        if any((p, s) in totals for s in services)
+    }
     base = policies.get("b0")
     if base is not None:
         for m in policies.values():
@@ -93,9 +114,8 @@ def sustained_over_rate(frames: pa.Table, fps: Mapping[str, float]) -> dict[str,
     """Per policy, the offloaded configurations whose sustained rate S x fps exceeds the rate
     they were allocated (beyond the allocator's tolerance): the frames that follow queue
     behind one another, whatever b_c promises for one frame alone."""
-    service = frames.column("service").combine_chunks()
-    per_name = np.array([fps[s] for s in service.dictionary.to_pylist()] or [0.0])
-    rate_hz = per_name[service.indices.to_numpy(zero_copy_only=False)]
+    names, index = _codes(frames, "service")
+    rate_hz = np.array([fps[s] for s in names] or [0.0])[index]
     need = frames.column("size_bits").to_numpy() * rate_hz
     over = frames.column("offloaded").to_numpy(zero_copy_only=False) & (
         need > budget_limit(frames.column("rate_bps").to_numpy())
@@ -131,13 +151,16 @@ def summary(
     frames: pa.Table,
     periods: pa.Table,
     traces: Sequence[Mapping[str, Any]],
+    policies_order: Sequence[str],
     fps: Mapping[str, float],
 ) -> dict[str, Any]:
     """The summary of a replay's log. `traces` lists {"name", "duration_s", "mean_mbps"} per
-    trace (properties of the traces, in order); `fps` each service's frame rate."""
+    trace (properties of the traces, in order), `policies_order` the policies in the order
+    they are reported, `fps` each service's frame rate (in the bundle's service order)."""
+    services = list(fps)
     per_trace = _service_totals(frames, GROUPS)
     pooled = _service_totals(frames, GROUPS[1:])
-    policies = _policies(pooled)
+    policies = _policies(pooled, policies_order, services)
     findings = sustained_over_rate(frames, fps)
     fell_back = pc.is_valid(periods.column("fallback"))
     first = pc.equal(periods.column("service").cast(pa.string()), periods.column("service")[0])
@@ -151,5 +174,5 @@ def summary(
     entries = []
     for trace in traces:
         mine = {(p, s): t for (n, p, s), t in per_trace.items() if n == trace["name"]}
-        entries.append({**trace, "policies": _policies(mine)})
+        entries.append({**trace, "policies": _policies(mine, policies_order, services)})
     return {"traces": entries, "policies": policies}
