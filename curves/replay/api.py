@@ -25,12 +25,13 @@ from curves.replay.harness import (
     frame_count,
     replay_duration,
     rtt_source,
+    services_of,
 )
 from curves.replay.jobs import Job, run_jobs
 from curves.replay.link import cut, repeated
 from curves.replay.metrics import summary
 from curves.replay.policies import BUILT_IN, load_allocator
-from curves.simulate import bundle_services, single_cloud_config
+from curves.simulate import single_cloud_config
 from formats.replay import write_replay
 from formats.traces import Trace, read_trace
 
@@ -67,7 +68,7 @@ def _check(
     for name in settings.policies:
         if name in ("b1", "b2"):
             wanted = settings.baselines.b1_config if name == "b1" else settings.baselines.b2_config
-            for spec in bundle_services(bundle):
+            for spec in services_of(bundle):
                 try:
                     single_cloud_config(spec, wanted)
                 except ValueError as exc:

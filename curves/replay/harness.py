@@ -10,6 +10,7 @@ harness writes the per-frame and per-period log. Metrics are computed from that 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -126,6 +127,12 @@ class Catalog:
     """Floors slower than their SLO whose step the late-floor rule set to accuracy 0."""
 
 
+@functools.lru_cache(maxsize=4)
+def services_of(bundle: Bundle) -> tuple[Service, ...]:
+    """`curves.simulate.bundle_services`, read once per bundle (a process replays many)."""
+    return bundle_services(bundle)
+
+
 def catalog(
     bundle: Bundle, fps: Mapping[str, float], services: Sequence[Service] | None = None
 ) -> Catalog:
@@ -134,7 +141,7 @@ def catalog(
     unknown = sorted(set(fps) - set(bundle.services))
     if unknown:
         raise CurvesInputError(f"--fps names services the bundle lacks: {', '.join(unknown)}")
-    services = bundle_services(bundle) if services is None else services
+    services = services_of(bundle) if services is None else services
     split = bundle.configurations.select(["service", "config", "t_vehicle_ms"]).to_pylist()
     vehicle_ms = {(r["service"], r["config"]): r["t_vehicle_ms"] or 0.0 for r in split}
     index: list[dict[str, int]] = []
@@ -223,7 +230,7 @@ def replay(
     trace's own column; CurvesInputError without one)."""
     assert trace.uplink_bps is not None
     name = name or trace.path
-    services = bundle_services(bundle)
+    services = services_of(bundle)
     info = catalog(bundle, settings.fps, services)
     n_services = len(info.services)
     period = settings.period_s
@@ -245,20 +252,21 @@ def replay(
     period_rtt = rtt_at(starts)
     period_window = window_at(starts)
     policy = make_policy(policy_name, bundle, services, settings.baselines)
-    chosen = np.empty((n_periods, n_services), dtype=np.int64)
-    rates = np.empty((n_periods, n_services))
+    picked: list[list[int]] = []
+    allocated: list[tuple[float, ...]] = []
     fallback: list[str | None] = []
     note: list[str | None] = []
-    for j in range(n_periods):
-        window = None if period_window is None else int(period_window[j])
-        decision = policy(
-            Observation(j, float(starts[j]), estimate[j] / 1e6, float(period_rtt[j]), window)
-        )
-        for s, picked in enumerate(decision.configs):
-            chosen[j, s] = info.index[s][picked]
-        rates[j] = decision.rates_bps
+    windows = [None] * n_periods if period_window is None else period_window.tolist()
+    for j, (t, mbps, rtt_ms, window) in enumerate(
+        zip(starts.tolist(), (estimate / 1e6).tolist(), period_rtt.tolist(), windows, strict=True)
+    ):
+        decision = policy(Observation(j, t, mbps, rtt_ms, window))
+        picked.append([index[c] for index, c in zip(info.index, decision.configs, strict=True)])
+        allocated.append(decision.rates_bps)
         fallback.append(decision.fallback)
         note.append(decision.note)
+    chosen = np.array(picked, dtype=np.int64).reshape(n_periods, n_services)
+    rates = np.array(allocated, dtype=np.float64).reshape(n_periods, n_services)
 
     # The frames: captured at each service's rate with a fixed phase.
     service, frame, capture = _captures(info.fps, duration)

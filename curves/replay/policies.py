@@ -23,6 +23,7 @@ from typing import Any
 from curves.bundle import Bundle
 from curves.errors import CurvesInputError
 from curves.simulate import (
+    RttUse,
     Service,
     baseline_policies,
     policy_curves,
@@ -115,9 +116,12 @@ def shared(bundle: Bundle, services: Sequence[Service], name: str, setup: Baseli
     rule = baseline_policies(setup.b1_config, setup.b2_config)[policy]
     on_vehicle = _on_vehicle(bundle)
     cache: dict[float, list[ServiceCurve]] = {}
+    uses: dict[float, RttUse] = {}  # an RTT trace has few values; a constant RTT one
 
     def decide(o: Observation) -> Decision:
-        use = rtt_use(o.rtt_ms / 1e3, bundle.rtt_grid_ms)
+        if o.rtt_ms not in uses:
+            uses[o.rtt_ms] = rtt_use(o.rtt_ms / 1e3, bundle.rtt_grid_ms)
+        use = uses[o.rtt_ms]
         if use.on_vehicle:
             return on_vehicle(use.fallback, None)
         if use.curves_rtt_ms not in cache:
@@ -163,23 +167,25 @@ def load_allocator(spec: str) -> Allocator:
     return found
 
 
-def staircases(curves: Sequence[ServiceCurve]) -> list[dict[str, Any]]:
-    """The services' steps as the allocator request gives them: `turbo-curves show --json`'s
-    shape, with each step's accuracy."""
+STEP_KEYS = ("config", "bandwidth_mbps", "utility", "accuracy")
+
+
+def staircases(curves: Sequence[ServiceCurve]) -> list[tuple[str, list[tuple[Any, ...]]]]:
+    """The services' steps as the allocator request gives them (`request`): `turbo-curves
+    show --json`'s shape, with each step's accuracy."""
     return [
-        {
-            "service": curve.service,
-            "steps": [
-                {
-                    "config": s.config,
-                    "bandwidth_mbps": s.bandwidth_mbps,
-                    "utility": s.utility,
-                    "accuracy": s.accuracy,
-                }
-                for s in curve.steps
-            ],
-        }
-        for curve in curves
+        (c.service, [(s.config, s.bandwidth_mbps, s.utility, s.accuracy) for s in c.steps])
+        for c in curves
+    ]
+
+
+def request_services(
+    steps: Sequence[tuple[str, Sequence[tuple[Any, ...]]]],
+) -> list[dict[str, Any]]:
+    """New objects each time, from `staircases`: an allocator may change its request."""
+    return [
+        {"service": name, "steps": [dict(zip(STEP_KEYS, t, strict=True)) for t in rows]}
+        for name, rows in steps
     ]
 
 
@@ -193,6 +199,8 @@ def allocator(bundle: Bundle, spec: str, function: Allocator) -> Policy:
         ServiceCurve(c.service, c.rtt_s, c.steps[:1]) for c in floor_curves
     ]  # above the grid
 
+    cache: dict[tuple[int, int | None], Any] = {}  # staircases per (grid RTT, window)
+
     def decide(o: Observation) -> Decision:
         at = bundle.grid_index(o.rtt_ms)
         above = at >= len(bundle.rtt_grid_ms)
@@ -202,6 +210,8 @@ def allocator(bundle: Bundle, spec: str, function: Allocator) -> Policy:
             curves = bundle.window_curves(o.window, o.rtt_ms)
         else:
             curves = bundle.curves(o.rtt_ms)
+        if (at, o.window) not in cache:
+            cache[at, o.window] = staircases(curves)
         request = {
             "bundle_id": bundle.bundle_id,
             "period": o.period,
@@ -210,7 +220,7 @@ def allocator(bundle: Bundle, spec: str, function: Allocator) -> Policy:
             "rtt_ms": o.rtt_ms,
             "grid_rtt_ms": None if above else bundle.rtt_grid_ms[at],
             "window": o.window,
-            "services": staircases(curves),
+            "services": request_services(cache[at, o.window]),
         }
         try:  # the allocator's code, and its answer's own methods: a failure is recorded
             answer = function(request)
