@@ -431,6 +431,11 @@ def cmd_allocate(args: argparse.Namespace) -> int:
     return 0
 
 
+BASELINE_DEFAULTS = {"b1": "ed4-image-raw", "b2": "ed4-input-jpeg90"}
+"""B1's and B2's cloud configuration unless --b1-config / --b2-config say otherwise (the
+defaults of `curves.simulate.baseline_policies`)."""
+
+
 def _cloud_config_option(
     items: Sequence[str], default: str, what: str, services: Sequence[Any]
 ) -> dict[str, str]:
@@ -495,10 +500,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         policies = (
             sim.factor_policies(sim.bundle_compressed(bundle))
             if args.factors
-            else sim.baseline_policies(
-                _cloud_config_option(args.b1_config, "ed4-image-raw", "--b1-config", services),
-                _cloud_config_option(args.b2_config, "ed4-input-jpeg90", "--b2-config", services),
-            )
+            else sim.baseline_policies(*baseline_configs(args, services))
         )
         rows = sim.simulate(services, policies, bandwidths_bps, rtts_s, grid_ms, args.split)
     mapping = sim.rtt_mapping(rows)
@@ -541,6 +543,38 @@ def _add_allocate(sub: Any) -> None:
     p.set_defaults(func=cmd_allocate)
 
 
+def _add_baseline_options(p: argparse.ArgumentParser) -> None:
+    """B1's and B2's cloud configurations and how the baselines share the bandwidth, as
+    `simulate` and `replay` take them (`baseline_configs` reads them)."""
+    for name, default in BASELINE_DEFAULTS.items():
+        p.add_argument(
+            f"--{name}-config",
+            action="append",
+            default=[],
+            metavar="[SERVICE=]CONFIG",
+            help=f"{name.upper()}'s cloud configuration (default {default}; a service with one "
+            "cloud configuration uses it); repeatable",
+        )
+    p.add_argument(
+        "--split",
+        choices=SPLITS,
+        default="equal",
+        help="how B1, B2 and D1 share the bandwidth: equal (B/n each, the paper's, default) or "
+        "maxmin (max-min fair, as TCP: a service needing less leaves the rest to the others)",
+    )
+
+
+def baseline_configs(
+    args: argparse.Namespace, services: Sequence[Any]
+) -> tuple[dict[str, str], dict[str, str]]:
+    """B1's and B2's configuration per service from --b1-config and --b2-config."""
+    b1, b2 = (
+        _cloud_config_option(getattr(args, f"{name}_config"), default, f"--{name}-config", services)
+        for name, default in BASELINE_DEFAULTS.items()
+    )
+    return b1, b2
+
+
 def _add_simulate(sub: Any) -> None:
     p = sub.add_parser("simulate", help="the paper's policy comparison, heatmap, factors")
     p.add_argument("bundle", type=Path)
@@ -560,22 +594,7 @@ def _add_simulate(sub: Any) -> None:
         "--heatmap", action="store_true", help="TURBO's gain over B0 over bandwidth x RTT"
     )
     what.add_argument("--factors", action="store_true", help="factor analysis D1, D2, D3")
-    for name, default in (("b1", "ed4-image-raw"), ("b2", "ed4-input-jpeg90")):
-        p.add_argument(
-            f"--{name}-config",
-            action="append",
-            default=[],
-            metavar="[SERVICE=]CONFIG",
-            help=f"{name.upper()}'s cloud configuration (default {default}; a service with one "
-            "cloud configuration uses it); repeatable",
-        )
-    p.add_argument(
-        "--split",
-        choices=SPLITS,
-        default="equal",
-        help="how B1, B2 and D1 share the bandwidth: equal (B/n each, the paper's, default) or "
-        "maxmin (max-min fair, as TCP: a service needing less leaves the rest to the others)",
-    )
+    _add_baseline_options(p)
     p.add_argument(
         "--exact-rtt",
         action="store_true",
@@ -619,11 +638,7 @@ def _replay_settings(args: argparse.Namespace, bundle: Bundle) -> Any:
         estimator=parse_estimator(args.estimator),
         headroom=args.headroom,
         policies=tuple(policies),
-        baselines=Baselines(
-            _cloud_config_option(args.b1_config, "ed4-image-raw", "--b1-config", services),
-            _cloud_config_option(args.b2_config, "ed4-input-jpeg90", "--b2-config", services),
-            args.split,
-        ),
+        baselines=Baselines(*baseline_configs(args, services), args.split),
         fps=parse_fps(args.fps),
         rtt_ms=None
         if args.rtt is None
@@ -733,10 +748,14 @@ def _add_replay(sub: Any) -> None:
         "--scale", type=float, default=1.0, metavar="F", help="multiply the capacity by F"
     )
     p.add_argument(
-        "--duration", help="replay this long (default: the trace once; longer repeats it)"
+        "--duration",
+        help="replay this long (ms, or with a unit: 90s; default: the trace once, longer "
+        "repeats it)",
     )
     p.add_argument(
-        "--period", default="500ms", help="allocation period (default 500ms, the paper's)"
+        "--period",
+        default="500ms",
+        help="allocation period (ms, or with a unit; default 500ms, the paper's)",
     )
     p.add_argument(
         "--estimator",
@@ -765,20 +784,7 @@ def _add_replay(sub: Any) -> None:
         help="also replay this allocator (a module or a .py file; request and response in "
         "docs/replay-format.md); repeatable",
     )
-    p.add_argument(
-        "--split",
-        choices=SPLITS,
-        default="equal",
-        help="how b1 and b2 share the estimate, as in simulate (default equal)",
-    )
-    for name, default in (("b1", "ed4-image-raw"), ("b2", "ed4-input-jpeg90")):
-        p.add_argument(
-            f"--{name}-config",
-            action="append",
-            default=[],
-            metavar="[SERVICE=]CONFIG",
-            help=f"{name}'s cloud configuration, as in simulate (default {default})",
-        )
+    _add_baseline_options(p)
     p.add_argument(
         "--fps",
         action="append",

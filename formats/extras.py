@@ -15,7 +15,7 @@ DISTRIBUTION = "turbo-toolkit"
 # distributions of each extra).
 EXTRAS: dict[str, tuple[str, ...]] = {
     "profile": ("torch", "torchvision", "effdet", "timm", "cv2", "PIL", "skimage", "tqdm"),
-    "compile": ("pulp", "scipy", "matplotlib", "pandas"),
+    "compile": ("pulp", "scipy", "matplotlib", "pandas", "tqdm"),
     "ilp": ("scipy",),
     "eval": ("pycocotools", "ray"),
 }
