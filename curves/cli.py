@@ -42,7 +42,7 @@ from formats.atomic import atomic_output
 from formats.cli import EXIT_INTERRUPTED, OneLineParser
 from formats.errors import FormatError
 from formats.extras import MissingExtraError, require
-from formats.outputs import output_lock, refuse_overwriting_inputs
+from formats.outputs import output_lock, refuse_overwriting_inputs, same_file
 from formats.tables import import_turbo_csv, write_config_table
 from shipping.cli import add_shipping_commands
 
@@ -694,7 +694,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
     outputs = [p for p in (args.output, args.plot) if p is not None]
     if args.plot is not None:
         figure_format(args.plot)
-    refuse_overwriting_inputs(outputs, [args.bundle, *args.trace, args.rtt_trace])
+        if args.output is not None and same_file(args.output, args.plot):
+            raise CurvesInputError("-o and --plot name the same file")
+    modules = [Path(a.rpartition(":")[0]) for a in args.allocator if ".py:" in a]
+    refuse_overwriting_inputs(outputs, [args.bundle, *args.trace, args.rtt_trace, *modules])
     bundle = _verified(args.bundle)
     settings = _replay_settings(args, bundle)
     traces = read_traces(args.trace, args.trace_format)

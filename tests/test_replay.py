@@ -521,7 +521,28 @@ def test_outputs_never_overwrite_inputs(
     reference_bundle_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     trace = tf.write_table(tmp_path / "c.parquet", tf.constant(100.0, 2.0))
-    before = trace.read_bytes()
+    module = tmp_path / "mine.py"
+    module.write_text((TESTS / "replay_allocators.py").read_text())
+    before = trace.read_bytes(), module.read_bytes()
+    base = ["replay", str(reference_bundle_path), "--trace", str(trace), "--rtt", "20"]
+    for more, why in (
+        (["-o", str(trace)], "refusing to overwrite it"),
+        (["--allocator", f"{module}:recorder", "--plot", str(module)], "unknown image format"),
+        (["--allocator", f"{module}:recorder", "-o", str(module)], "refusing to overwrite it"),
+        (["-o", str(tmp_path / "x.png"), "--plot", str(tmp_path / "x.png")], "the same file"),
+    ):
+        code, _, err = run(capsys, *base, *more)
+        assert code == 2 and why in err, err
+    assert (trace.read_bytes(), module.read_bytes()) == before
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_a_bad_trace_is_one_line_and_exit_2(
+    reference_bundle_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    trace = tmp_path / "bad.csv"
+    trace.write_text("time_s,uplink_mbps\n0,10\n2,10\n1,10\n")
+    out = tmp_path / "r.parquet"
     code, _, err = run(
         capsys,
         "replay",
@@ -531,9 +552,10 @@ def test_outputs_never_overwrite_inputs(
         "--rtt",
         "20",
         "-o",
-        str(trace),
+        str(out),
     )
-    assert code == 2 and "refusing to overwrite it" in err and trace.read_bytes() == before
+    assert code == 2 and not out.exists()
+    assert err == f"turbo-curves: error: {trace}: time_s must increase from row to row\n"
 
 
 def _log(result: ReplayResult) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:

@@ -270,7 +270,7 @@ def replay(
 
     # The frames: captured at each service's rate with a fixed phase.
     service, frame, capture = _captures(info.fps, duration)
-    captured_in = np.minimum((capture // period).astype(np.int64), n_periods - 1)
+    captured_in = np.searchsorted(starts, capture, side="right") - 1
     config = chosen[captured_in, service]
     frame_rtt = rtt_at(capture)
     offloaded = ~info.on_vehicle[config]
@@ -431,11 +431,11 @@ def _accuracy(
         return info.accuracy[config]
     assert bundle.window_table is not None
     per_window = np.tile(info.accuracy, (bundle.window_count, 1))
-    owner = np.repeat(np.arange(len(info.services)), [len(i) for i in info.index])
+    position = {name: s for s, name in enumerate(info.services)}
     for w in range(bundle.window_count):
         for (service, config_id), value in window_accuracies(bundle.window_table, w).items():
-            s = info.services.index(service) if service in info.services else -1
-            flat = info.index[s].get(config_id) if s >= 0 else None
-            if flat is not None and owner[flat] == s and not info.late_floor[flat]:
+            s = position.get(service)
+            flat = None if s is None else info.index[s].get(config_id)
+            if flat is not None and not info.late_floor[flat]:
                 per_window[w, flat] = value
     return per_window[window, config]
