@@ -3,6 +3,8 @@ drop and stall rules, and conservation over random links (hypothesis)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -16,9 +18,11 @@ def _run(
     periods: list[tuple[float, list[tuple[float, float]]]],
     rates: list[list[float]],
     frames: list[tuple[int, int, float, float, float]],
+    event_by_event: bool = False,
 ):
     """Periods as (length, [(local start, Mbps), ...]); frames (service, period, offset,
-    window, megabits)."""
+    window, megabits). `event_by_event` hides the periods' lowest capacities, so no period
+    takes the fast path."""
     lengths = [length for length, _ in periods]
     starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
     edges = np.concatenate(
@@ -27,6 +31,8 @@ def _run(
     )
     values = np.array([mbps * 1e6 for _, pieces in periods for _, mbps in pieces])
     link = cut(edges, values, np.append(starts, starts[-1] + lengths[-1]))
+    if event_by_event:
+        link = replace(link, low=np.full(len(lengths), -1.0))
     service, period, offset, window, mb = (np.array(c) for c in zip(*frames, strict=True))
     sends = Sends(service.astype(np.int64), period.astype(np.int64), offset, window, mb * 1e6)
     return fluid(starts.tolist(), lengths, link, np.array(rates) * 1e6, sends)
@@ -128,3 +134,17 @@ def test_conservation(case) -> None:
     delivered = np.where(log.on_time, bits * (1 - DELIVERY_RTOL), log.delivered_bits)
     assert log.sent_bits.sum() == pytest.approx(delivered.sum(), rel=1e-9, abs=1e-6)
     assert (log.on_time <= ~log.dropped).all()
+
+
+@settings(max_examples=200, deadline=None)
+@given(links())
+def test_periods_that_cannot_saturate_take_the_fast_path_to_the_same_result(case) -> None:
+    """`_Flight.alone` (theta = 1: each service alone) and the event-by-event path agree
+    wherever the first applies; forcing every period through the second changes nothing."""
+    periods, rates, frames = case
+    fast = _run(periods, rates, frames)
+    slow = _run(periods, rates, frames, event_by_event=True)
+    np.testing.assert_allclose(fast.delivered_bits, slow.delivered_bits, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(fast.sent_bits, slow.sent_bits, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(fast.done_s, slow.done_s, rtol=1e-9, atol=1e-12)
+    assert (fast.on_time == slow.on_time).all() and (fast.dropped == slow.dropped).all()
