@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 import pytest
 import replay_allocators
 import trace_files as tf
@@ -31,6 +32,7 @@ from curves.replay.harness import ReplaySettings
 from curves.simulate import baseline_policies, bundle_services, simulate
 from curves.utility import critical_bandwidth
 from formats.digest import file_sha256
+from formats.errors import FormatError
 from formats.replay import FRAME_SCHEMA, PERIOD_SCHEMA, read_replay
 from formats.tables import AccuracyRow, ConfigRow
 from formats.traces import read_trace
@@ -624,3 +626,70 @@ def test_windows_change_what_frames_deliver_and_what_turbo_chooses(tmp_path: Pat
     np.testing.assert_allclose(b2.column("accuracy").to_numpy(), np.where(window, 0.9, 0.1))
     shorter = _replay(bundle, [trace], windows=True, window_s=0.25, policies=("turbo",))
     assert _frames(shorter, "turbo").column("window").to_pylist()[:6] == [0, 0, 0, 1, 1, 0]
+
+
+# --- the output file's reader, fed what an attacker would ------------------------------------
+
+REPLAY_FUZZ = settings(
+    max_examples=40,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+
+
+@pytest.fixture(scope="module")
+def replay_file(small: Bundle, tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    folder = tmp_path_factory.mktemp("out")
+    trace = tf.write_table(folder / "c.csv", tf.step(24.0, 12.0, 0.52, 2.0))
+    _replay(small, [trace], policies=("turbo", "b0")).write(folder / "r.parquet")
+    read_replay(folder / "r.parquet")
+    return (folder / "r.parquet").read_bytes()
+
+
+def _read_or_refuse(path: Path) -> None:
+    try:
+        frames, periods, meta = read_replay(path)
+    except FormatError:
+        return
+    assert frames.schema.names == FRAME_SCHEMA.names and isinstance(meta, dict)
+    assert periods.schema.names == PERIOD_SCHEMA.names
+
+
+@REPLAY_FUZZ
+@given(cut_at=st.floats(0.0, 1.0), flips=st.lists(st.integers(0, 10**9), max_size=4))
+def test_the_replay_reader_refuses_damaged_files(
+    replay_file: bytes, tmp_path_factory: pytest.TempPathFactory, cut_at: float, flips: list[int]
+) -> None:
+    data = bytearray(replay_file[: max(1, int(len(replay_file) * cut_at))])
+    for flip in flips:
+        data[flip % len(data)] ^= 1 << (flip % 8)
+    path = tmp_path_factory.mktemp("damaged") / "r.parquet"
+    path.write_bytes(bytes(data))
+    _read_or_refuse(path)
+
+
+@REPLAY_FUZZ
+@given(
+    column=st.sampled_from(["record", "policy", "period", "accuracy", "late", "fallback"]),
+    to=st.sampled_from([pa.string(), pa.bool_(), pa.int8(), pa.float32(), pa.null()]),
+    metadata=st.one_of(st.none(), st.text(max_size=8), st.integers()),
+)
+def test_the_replay_reader_refuses_substituted_columns_and_metadata(
+    replay_file: bytes,
+    tmp_path_factory: pytest.TempPathFactory,
+    column: str,
+    to: pa.DataType,
+    metadata: object,
+) -> None:
+    path = tmp_path_factory.mktemp("sub") / "r.parquet"
+    path.write_bytes(replay_file)
+    table = pq.read_table(path)
+    try:
+        changed = table[column].cast(to)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        changed = pa.nulls(table.num_rows, to)
+    table = table.set_column(table.column_names.index(column), column, changed)
+    if metadata is not None:
+        table = table.replace_schema_metadata({b"turbo": json.dumps(metadata)})
+    pq.write_table(table, path)
+    _read_or_refuse(path)
