@@ -33,7 +33,8 @@ MAHIMAHI_BIN_S = 1e-3
 """Mahimahi's timestamps are milliseconds: each opportunity is spread over its millisecond."""
 MAX_TRACE_BYTES = 256 * 2**20
 """The largest trace file read (a Mahimahi trace of an hour at 70 Mbps is about 200 MB; a
-table at 10 ms is a few MB): a crafted file cannot make the reader take gigabytes."""
+table at 10 ms is a few MB): a crafted file cannot make the reader take gigabytes (a 247 MB
+Mahimahi file, 35.6 million lines, peaks at 0.6 GB resident)."""
 MAX_TRACE_ROWS = 20_000_000
 """The most rows a Parquet trace may hold (read from its footer before the data)."""
 MAX_TRACE_S = 7 * 86_400.0
@@ -119,27 +120,42 @@ def _mahimahi(file: Path) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float
             file,
             read_options=pacsv.ReadOptions(column_names=["ms"]),
             parse_options=pacsv.ParseOptions(ignore_empty_lines=False),
-            convert_options=pacsv.ConvertOptions(column_types={"ms": pa.int64()}),
+            # int32 halves the memory: MAX_TRACE_S is far below 2**31 ms (24 days)
+            convert_options=pacsv.ConvertOptions(column_types={"ms": pa.int32()}),
         )
     except (OSError, pa.ArrowException) as exc:
         raise FormatError(f"{file}: not a Mahimahi trace ({' '.join(str(exc).split())})") from None
-    column = table.column("ms")
-    if column.null_count:
+    if table.column("ms").null_count:
         raise FormatError(f"{file}: an empty line (Mahimahi refuses them)")
-    ms = column.to_numpy()
-    if (ms < 0).any():
-        raise FormatError(f"{file}: a negative timestamp")
-    if (np.diff(ms) < 0).any():
+    ms = table.column("ms").to_numpy()
+    del table
+    step = np.diff(ms)
+    if (step < 0).any():
         raise FormatError(f"{file}: timestamps are not sorted (they must never decrease)")
+    if ms[0] < 0:
+        raise FormatError(f"{file}: a negative timestamp")
     period = int(ms[-1])
     if period == 0:
         raise FormatError(f"{file}: the trace must last more than 0 ms (its last timestamp)")
-    bins, counts = np.unique(np.where(ms == period, 0, ms), return_counts=True)
-    # Each occupied millisecond is a segment [m, m + 1); the gaps between them carry nothing.
-    starts = np.union1d(np.union1d(bins, bins + 1), [0])
-    starts = starts[starts < period]
+    # Runs of equal timestamps (sorted: no sort needed); the last timestamp's run is
+    # millisecond 0 of the next repetition.
+    first = np.concatenate([[0], np.flatnonzero(step) + 1])
+    del step
+    bins, counts = ms[first], np.diff(np.append(first, len(ms)))
+    bins, counts, wrapped = bins[:-1], counts[:-1], counts[-1]
+    if bins.size and bins[0] == 0:
+        counts[0] += wrapped
+    else:
+        bins, counts = np.insert(bins, 0, 0), np.insert(counts, 0, wrapped)
+    # Each occupied millisecond is a segment [m, m + 1), followed by a segment carrying
+    # nothing up to the next occupied one where there is a gap (bins[0] is 0).
+    gap = np.append(bins[1:], period) > bins + 1
+    width = 1 + gap.astype(np.int64)
+    at = np.cumsum(width) - width
+    starts = np.empty(int(width.sum()), dtype=np.int64)
     rate = np.zeros(len(starts))
-    rate[np.searchsorted(starts, bins)] = counts * (PACKET_BITS / MAHIMAHI_BIN_S)
+    starts[at], rate[at] = bins, counts * (PACKET_BITS / MAHIMAHI_BIN_S)
+    starts[at[gap] + 1] = bins[gap] + 1
     keep = np.concatenate([[True], np.diff(rate) != 0.0])  # merge equal neighbours
     edges = np.append(starts[keep], period) * MAHIMAHI_BIN_S
     return edges, rate[keep]

@@ -167,8 +167,11 @@ def test_limits_keep_memory_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     with pytest.raises(FormatError, match="50 rows, more than 10"):
         read_trace(table)
     long = tmp_path / "long.up"
-    long.write_text("0\n999999999999\n")  # 31 years in two lines: refused, not allocated
-    with pytest.raises(FormatError, match="lasts 1,000,000,000 s, more than"):
+    long.write_text("0\n700000000\n")  # 8 days in two lines: refused, not allocated
+    with pytest.raises(FormatError, match="lasts 700,000 s, more than 604,800 s"):
+        read_trace(long)
+    long.write_text("0\n999999999999\n")  # past 2**31 ms: not even read as a number
+    with pytest.raises(FormatError, match="not a Mahimahi trace .* invalid value"):
         read_trace(long)
 
 
