@@ -35,8 +35,12 @@ MAX_TRACE_BYTES = 256 * 2**20
 """The largest trace file read (a Mahimahi trace of an hour at 70 Mbps is about 200 MB; a
 table at 10 ms is a few MB): a crafted file cannot make the reader take gigabytes (a 247 MB
 Mahimahi file, 35.6 million lines, peaks at 0.6 GB resident)."""
-MAX_TRACE_ROWS = 20_000_000
-"""The most rows a Parquet trace may hold (read from its footer before the data)."""
+MAX_TABLE_BYTES = 64 * 2**20
+MAX_TRACE_ROWS = 5_000_000
+"""The largest table trace and the most rows it may hold (a Parquet file's from its footer,
+before the data): a table costs about 40 bytes a row while read (a crafted 256 MB CSV of 25
+million short rows peaked at 1.6 GB), Mahimahi about 17 bytes a line. An hour at 1 ms is 3.6
+million rows: 46 MB of Parquet."""
 MAX_TRACE_S = 7 * 86_400.0
 """The longest trace read (a week); a replay is bounded separately (curves.replay)."""
 TIME, UPLINK, RTT = "time_s", "uplink_mbps", "rtt_ms"
@@ -99,6 +103,10 @@ def read_trace(path: str | Path, trace_format: str | None = None, *, uplink: boo
             f"{file}: {size:,} bytes, more than the {MAX_TRACE_BYTES:,} a trace may have"
         )
     fmt = trace_format or detect_format(file)
+    if fmt != "mahimahi" and size > MAX_TABLE_BYTES:
+        raise FormatError(
+            f"{file}: {size:,} bytes, more than the {MAX_TABLE_BYTES:,} a trace table may have"
+        )
     capacity: npt.NDArray[np.float64] | None
     if fmt == "mahimahi":
         if not uplink:
@@ -177,6 +185,8 @@ def _table(
         check_types(file, table, TABLE_SCHEMA)
     else:
         table = read_csv(file, {field.name: field.type for field in TABLE_SCHEMA})
+        if table.num_rows > MAX_TRACE_ROWS:
+            raise FormatError(f"{file}: {table.num_rows:,} rows, more than {MAX_TRACE_ROWS:,}")
     wanted = (TIME, UPLINK) if uplink else (TIME, RTT)
     missing = [c for c in wanted if c not in table.column_names]
     if missing:

@@ -496,7 +496,7 @@ def test_text_summary(
         (["--rtt", "20", "--scale", "-1"], "--scale must be a positive number"),
         (["--rtt", "20", "--headroom", "0"], "headroom must be a positive number"),
         (["--rtt", "20", "--jobs", "0"], "--jobs must be at least 1"),
-        (["--rtt", "20", "--duration", "400000s"], "more than 20,000,000"),
+        (["--rtt", "20", "--duration", "400000s"], "more than 5,000,000"),
         (["--rtt", "20", "--b1-config", "front=nope"], "offers no cloud configuration 'nope'"),
         (["--rtt", "20", "--windows"], "the bundle has no window accuracies"),
         (["--rtt", "20", "--plot", "x.figure"], "unknown image format 'figure'"),

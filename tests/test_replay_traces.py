@@ -161,6 +161,16 @@ def test_limits_keep_memory_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     with pytest.raises(FormatError, match="more than the 100 a trace may have"):
         read_trace(path)
     monkeypatch.undo()
+    csv = tmp_path / "rows.csv"
+    csv.write_text("time_s,uplink_mbps\n" + "".join(f"{i},1\n" for i in range(40)))
+    monkeypatch.setattr(traces, "MAX_TABLE_BYTES", 100)  # tables cost more memory a byte
+    with pytest.raises(FormatError, match="more than the 100 a trace table may have"):
+        read_trace(csv)
+    monkeypatch.undo()
+    monkeypatch.setattr(traces, "MAX_TRACE_ROWS", 10)
+    with pytest.raises(FormatError, match="40 rows, more than 10"):
+        read_trace(csv)
+    monkeypatch.undo()
     table = tmp_path / "rows.parquet"
     pq.write_table(pa.table({"time_s": np.arange(50.0), "uplink_mbps": np.ones(50)}), table)
     monkeypatch.setattr(traces, "MAX_TRACE_ROWS", 10)

@@ -37,9 +37,11 @@ DEFAULT_FPS = 10.0
 WINDOW_MOMENT_S = 0.1
 """The default length of a window's moment (an assumption: the Waymo Open Dataset's 10 Hz
 frames, the moments `turbo-eval windows` counts), for `window_s`."""
-MAX_FRAMES = 20_000_000
-"""The most frame rows one command may log (about 2 GB of log in memory): the product of
-traces, policies, duration and frame rates is checked before anything runs."""
+MAX_FRAMES = 5_000_000
+"""The most frame rows one command may log: the product of traces, policies, duration and
+frame rates is checked before anything runs. An hour of six services at 10 Hz and five
+policies (1.08 million frames) peaked at 0.49 GB resident, output written: the limit keeps a
+command near 2 GB."""
 
 
 @dataclass(frozen=True)
