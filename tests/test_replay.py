@@ -50,6 +50,13 @@ def _replay(bundle: Bundle, paths: Sequence[Path], **given: Any) -> ReplayResult
     )
 
 
+def _cli(
+    capsys: pytest.CaptureFixture[str], bundle: Path, trace: Path, *more: str
+) -> tuple[int, str, str]:
+    """`turbo-curves replay BUNDLE --trace TRACE MORE...` in this process."""
+    return run(capsys, "replay", str(bundle), "--trace", str(trace), *more)
+
+
 def _frames(result: ReplayResult, policy: str, service: str | None = None) -> pa.Table:
     mask = pc.equal(result.frames.column("policy").cast(pa.string()), policy)
     if service is not None:
@@ -215,12 +222,10 @@ def test_reference_bundle_over_generated_traces_in_every_format(
         tf.write_table(tmp_path / "t.csv", made),
         tf.write_table(tmp_path / "t.parquet", made),
     ):
-        code, out, err = run(
+        code, out, err = _cli(
             capsys,
-            "replay",
-            str(reference_bundle_path),
-            "--trace",
-            str(path),
+            reference_bundle_path,
+            path,
             "--rtt",
             "20",
             "--fps",
@@ -401,12 +406,10 @@ def test_allocators_load_from_a_file_and_bad_ones_are_refused(
         (f"{tmp_path / 'none.py'}:f", "cannot be loaded"),
     ):
         out = tmp_path / "r.parquet"
-        code, _, err = run(
+        code, _, err = _cli(
             capsys,
-            "replay",
-            str(reference_bundle_path),
-            "--trace",
-            str(path),
+            reference_bundle_path,
+            path,
             "--rtt",
             "20",
             "--allocator",
@@ -425,12 +428,10 @@ def test_output_file_holds_both_logs_and_the_summary(
 ) -> None:
     trace = tf.write_table(tmp_path / "w.csv", tf.random_walk(5, 80.0, 0.2, 2.0), [30.0] * 10)
     out, figure = tmp_path / "r.parquet", tmp_path / "r.png"
-    code, stdout, err = run(
+    code, stdout, err = _cli(
         capsys,
-        "replay",
-        str(reference_bundle_path),
-        "--trace",
-        str(trace),
+        reference_bundle_path,
+        trace,
         "--estimator",
         "ewma:0.5",
         "--policy",
@@ -466,12 +467,10 @@ def test_text_summary(
     traces = [
         tf.write_table(tmp_path / f"{i}.csv", tf.constant(b, 1.0)) for i, b in enumerate([50, 300])
     ]
-    code, out, _ = run(
+    code, out, _ = _cli(
         capsys,
-        "replay",
-        str(reference_bundle_path),
-        "--trace",
-        str(traces[0]),
+        reference_bundle_path,
+        traces[0],
         "--trace",
         str(traces[1]),
         "--rtt",
@@ -512,9 +511,7 @@ def test_bad_input_is_one_line_and_writes_nothing(
 ) -> None:
     trace = tf.write_table(tmp_path / "c.csv", tf.constant(100.0, 2.0))
     out = tmp_path / "r.parquet"
-    code, stdout, err = run(
-        capsys, "replay", str(reference_bundle_path), "--trace", str(trace), *extra, "-o", str(out)
-    )
+    code, stdout, err = _cli(capsys, reference_bundle_path, trace, *extra, "-o", str(out))
     assert code == 2 and why in err and len(err.splitlines()) == 1, err
     assert not out.exists() and stdout == ""
 
@@ -545,12 +542,10 @@ def test_a_bad_trace_is_one_line_and_exit_2(
     trace = tmp_path / "bad.csv"
     trace.write_text("time_s,uplink_mbps\n0,10\n2,10\n1,10\n")
     out = tmp_path / "r.parquet"
-    code, _, err = run(
+    code, _, err = _cli(
         capsys,
-        "replay",
-        str(reference_bundle_path),
-        "--trace",
-        str(trace),
+        reference_bundle_path,
+        trace,
         "--rtt",
         "20",
         "-o",

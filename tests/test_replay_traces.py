@@ -181,7 +181,7 @@ def test_limits_keep_memory_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     with pytest.raises(FormatError, match="lasts 700,000 s, more than 604,800 s"):
         read_trace(long)
     long.write_text("0\n999999999999\n")  # past 2**31 ms: not even read as a number
-    with pytest.raises(FormatError, match="not a Mahimahi trace .* invalid value"):
+    with pytest.raises(FormatError, match=r"not a Mahimahi trace .* invalid value"):
         read_trace(long)
 
 
