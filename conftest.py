@@ -1,19 +1,31 @@
 """The one fixture set of tests/ and benchmarks/: the shipped reference tables
 (artifacts/reference/), their compilation at the default settings, the compiled reference
-bundle, an isolated model registry, and a quiet host for the profiles tests make."""
+bundle, fleets of jittered camera services, an isolated model registry, and a quiet host for
+the profiles tests make."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from curves.build import write_bundle
 from curves.bundle import Bundle
-from curves.compile import Compilation, Settings, compile_rows
+from curves.compile import (
+    Compilation,
+    Resolution,
+    ServiceConfig,
+    ServiceSpec,
+    Settings,
+    compile_rows,
+)
+from curves.utility import AffineWeight
 from formats.tables import AccuracyRow, ConfigRow, read_accuracy_table, read_config_table
 
 REFERENCE = Path(__file__).resolve().parent / "artifacts" / "reference"
@@ -60,6 +72,48 @@ def reference_bundle(reference_bundle_path: Path) -> Bundle:
     bundle = Bundle.load(reference_bundle_path)
     assert len(bundle.services) == 6
     return bundle
+
+
+def jittered(front: tuple[ServiceConfig, ...], k: int, seed: int = 13) -> Resolution:
+    """K detection services, each the reference `front` service's configurations with
+    payloads x U(0.9, 1.1), execution times x U(0.95, 1.05) and accuracies + U(-0.01, 0.01),
+    drawn per service and configuration from one seeded generator; the accuracies are recorded
+    as assumed (issue 13's scale instances)."""
+    rng = np.random.default_rng(seed)
+    specs, configs = [], []
+    for s in range(k):
+        name = f"cam{s:02d}"
+        specs.append(ServiceSpec(name, "detection", 150.0, AffineWeight()))
+        for c in front:
+            time = float(rng.uniform(0.95, 1.05))
+            row = dataclasses.replace(
+                c.row,
+                size_bits=c.row.size_bits * float(rng.uniform(0.9, 1.1)),
+                t_exec_ms=c.row.t_exec_ms * time,
+                t_vehicle_ms=None if c.row.t_vehicle_ms is None else c.row.t_vehicle_ms * time,
+                t_cloud_ms=None if c.row.t_cloud_ms is None else c.row.t_cloud_ms * time,
+            )
+            accuracy = c.accuracy + float(rng.uniform(-0.01, 0.01))
+            configs.append(
+                dataclasses.replace(
+                    c,
+                    service=name,
+                    row=row,
+                    accuracy=accuracy,
+                    accuracy_source="assumed",
+                    accuracy_note=f"{c.accuracy_source} {c.accuracy:.4f} jittered (seed {seed})",
+                )
+            )
+    return Resolution(tuple(specs), tuple(configs), (), ())
+
+
+@pytest.fixture(scope="session")
+def fleet(reference_compilation: Compilation) -> Callable[[int], Resolution]:
+    """K jittered copies of the reference front camera (`jittered`), built once per K."""
+    front = tuple(
+        c for c in reference_compilation.resolution.configurations if c.service == "front"
+    )
+    return functools.cache(lambda k: jittered(front, k))
 
 
 @pytest.fixture()

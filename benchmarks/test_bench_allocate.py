@@ -1,6 +1,7 @@
 """Allocation speed through the public API, `Bundle.load(path).allocate(...)`, on the
 six-service reference bundle (benchmarks/conftest.py): the frontier lookup against the
-paper's ILP in PuLP/CBC and in HiGHS, at 150 Mbps and RTT 20 ms (a grid point) and 19.5 ms
+branch and bound (what the vehicle solves where no frontier is stored) and the paper's ILP in
+PuLP/CBC and in HiGHS, at 150 Mbps and RTT 20 ms (a grid point) and 19.5 ms
 (between grid points: the 20 ms curves, with a note), in one run.
 
     .venv/bin/pytest benchmarks/test_bench_allocate.py
@@ -17,7 +18,7 @@ import pytest
 
 from curves.bundle import Bundle
 
-SOLVERS = ("frontier", "pulp", "highs")
+SOLVERS = ("frontier", "bnb", "pulp", "highs")
 BANDWIDTH_MBPS = 150.0
 RTTS_MS = (20.0, 19.5)
 """A grid point, and an RTT between grid points (the lookup maps it to 20 ms and notes it)."""
@@ -36,7 +37,7 @@ def medians(summary: list[str]) -> Iterator[dict[tuple[float, str], float]]:
         frontier = found[rtt, "frontier"]
         parts = [f"frontier {frontier * 1e6:.2f} us"]
         parts += [
-            f"{s} {found[rtt, s] * 1e3:.2f} ms ({found[rtt, s] / frontier:,.0f}x the frontier)"
+            f"{s} {found[rtt, s] * 1e3:.3f} ms ({found[rtt, s] / frontier:,.0f}x the frontier)"
             for s in SOLVERS[1:]
             if (rtt, s) in found
         ]

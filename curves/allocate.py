@@ -1,12 +1,13 @@
 """Runtime bandwidth allocation (paper section 3.4): one step per service within a budget.
 
-Every solver gives the same optimum: a lookup on the precompiled application frontier (the
-vehicle's microsecond path, here) and the paper's ILP in PuLP/CBC or HiGHS (`curves.solvers`,
-imported only when one is asked for). All use the same rules, checked exactly in Python
-whatever a solver's tolerances:
+Every solver gives the same optimum: a lookup on a precompiled application frontier (the
+vehicle's microsecond path, where a bundle stores one), the exact branch and bound
+(`curves.knapsack`, numpy alone, milliseconds at any fleet size) and the paper's ILP in
+PuLP/CBC or HiGHS (`curves.solvers`, imported only when one is asked for: the independent
+references). All use the same rules, checked exactly in Python whatever a solver's tolerances:
 
-- feasible: the total bandwidth, summed in service order, is <= `budget_limit(B)`
-  (B * (1 + RTOL));
+- feasible: the total bandwidth is <= B, exactly (steps are whole bits/s, so the sum is exact:
+  `curves.utility.MAX_SERVICES`);
 - better: more utility by more than `curves.utility.UTILITY_TOL`; of the optima that differ
   by less, the cheapest is returned.
 """
@@ -21,14 +22,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from curves.frontier import ApplicationFrontier, application_frontier, check_curves, sums_mismatch
-from curves.utility import SLACK, ServiceCurve, UtilityStep, rtt_fits, same_rtt
+from curves.knapsack import NODE_LIMIT, Knapsack, Solution
+from curves.utility import ServiceCurve, UtilityStep, rtt_fits, same_rtt
 
-SOLVERS = ("frontier", "pulp", "highs")
-"""Names `allocate` accepts; "pulp" is the paper's PuLP/CBC, "highs" the same ILP in HiGHS
-(both in `curves.solvers`, imported only when asked for)."""
+SOLVERS = ("frontier", "bnb", "pulp", "highs")
+"""Names `allocate` accepts: the frontier lookup, the branch and bound (`curves.knapsack`),
+the paper's ILP in PuLP/CBC ("pulp") or HiGHS ("highs"; both in `curves.solvers`, imported only
+when asked for)."""
 AUTO = "auto"
-"""`Bundle.allocate`'s default: the frontier lookup, and an installed ILP at an RTT whose
-frontier the bundle records as capped (`curves.bundle.Bundle.allocate`)."""
+"""`Bundle.allocate`'s default: the lookup where the bundle stores an exact frontier for the
+RTT, the branch and bound elsewhere (`curves.bundle.Bundle.allocate`)."""
 
 
 @dataclass(frozen=True)
@@ -52,7 +55,9 @@ class Allocation:
 
     `utility` is the objective sum of f_s(U_s). `fallback` says why the on-vehicle
     allocation was returned instead of an optimum; `note` carries caveats from the caller
-    (e.g. which RTT grid point was used).
+    (e.g. which RTT grid point was used). `bound` is set when the answer is not proven
+    optimal: a proven upper bound on the optimum's utility (an approximate frontier's lookup,
+    or a branch and bound that reached its work limit).
     """
 
     bandwidth_bps: float
@@ -62,6 +67,7 @@ class Allocation:
     services: tuple[ServiceChoice, ...]
     fallback: str | None = None
     note: str | None = None
+    bound: float | None = None
 
     @property
     def bandwidth_mbps(self) -> float:
@@ -75,7 +81,7 @@ class Allocation:
     def to_dict(self) -> dict[str, object]:
         """The JSON shape of the allocate command; non-finite readings become null.
 
-        `fallback` and `note` appear only when set.
+        `fallback`, `note` and `bound` appear only when set.
         """
         shape: dict[str, object] = {
             "bandwidth_mbps": _finite_or_none(self.bandwidth_mbps),
@@ -96,6 +102,8 @@ class Allocation:
             shape["fallback"] = self.fallback
         if self.note is not None:
             shape["note"] = self.note
+        if self.bound is not None:
+            shape["bound"] = self.bound
         return shape
 
 
@@ -155,8 +163,13 @@ class FrontierPoints:
 
     def best(self, budget_bps: float) -> _Point:
         """(utility, choices) of the best point within a valid budget (>= 0, not NaN): the
-        last with bandwidth <= budget_limit(budget), as ApplicationFrontier.best_within."""
-        return self._points[bisect_right(self._bandwidths, budget_bps * SLACK) - 1]
+        last with bandwidth <= budget, as ApplicationFrontier.best_within."""
+        return self._points[bisect_right(self._bandwidths, budget_bps) - 1]
+
+    def indices(self, budget_bps: float) -> list[int]:
+        """The steps chosen by the best point within the budget (a branch and bound's first
+        incumbent)."""
+        return self.frontier.choice[self.frontier.best_within(budget_bps)].tolist()
 
     @property
     def on_vehicle(self) -> _Point:
@@ -234,21 +247,27 @@ def allocate(
     curves: Sequence[ServiceCurve],
     budget_bps: object,
     rtt_s: object,
-    solver: str = "frontier",
+    solver: str = "bnb",
     frontier: ApplicationFrontier | None = None,
     note: str | None = None,
     *,
     points: FrontierPoints | None = None,
+    knapsack: Knapsack | None = None,
+    incumbent: Sequence[int] | None = None,
+    node_limit: int = NODE_LIMIT,
 ) -> Allocation:
     """Allocate a measured bandwidth at a measured RTT with curves built for an RTT >= it.
 
     Network readings are untrusted and never raise: a bandwidth or RTT that is not a number
     (`as_float`), NaN, negative or infinite (+inf bandwidth is treated as unknown, not
     unlimited), or an RTT above the curves' RTT (`curves.utility.rtt_fits`), gives the
-    on-vehicle allocation with `fallback` saying why. Pass the precompiled `frontier`, or its
-    `FrontierPoints` (the microsecond path, also for the fallback); without either "frontier"
-    builds one. Frontier and curves that do not belong together raise ValueError; an ILP that
-    fails raises SolverError.
+    on-vehicle allocation with `fallback` saying why. "frontier" looks up on the precompiled
+    `frontier`, or its `FrontierPoints` (the microsecond path, also for the fallback), building
+    one without either; "bnb" (the default) solves exactly with the branch and bound, on the
+    prepared `knapsack` for these curves if given, from the lookup on a given frontier (or
+    `incumbent`, a choice within the budget), within `node_limit` partial choices (beyond it
+    the answer carries its proven `bound`). Frontier and curves that do not belong together
+    raise ValueError; an ILP that fails raises SolverError.
     """
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}: use one of {', '.join(SOLVERS)}")
@@ -259,6 +278,10 @@ def allocate(
             raise ValueError("points were built for another frontier")
         if curves is not points.curves and tuple(curves) != points.curves:
             raise ValueError("points were built for other curves")
+    elif frontier is not None:
+        points = FrontierPoints(frontier, curves)  # checks that they belong together
+    if knapsack is not None and curves is not knapsack.curves and tuple(curves) != knapsack.curves:
+        raise ValueError("the knapsack was prepared for other curves")
     budget, rtt = as_float(budget_bps), as_float(rtt_s)
     if not (
         budget is not None
@@ -270,10 +293,33 @@ def allocate(
         return _on_vehicle(curves, budget, rtt, solver, note, points)
     if solver == "frontier":
         if points is None:
-            frontier = application_frontier(curves) if frontier is None else frontier
-            points = FrontierPoints(frontier, curves)
+            points = FrontierPoints(application_frontier(curves), curves)
         utility, services = points.best(budget)  # allocate_frontier, inline: the hot path
         return Allocation(budget, rtt, "frontier", utility, services, None, note)
+    if solver == "bnb":
+        knapsack = Knapsack(curves) if knapsack is None else knapsack
+        if incumbent is None and points is not None:
+            incumbent = points.indices(budget)  # an approximate lookup: a head start
+        solution = knapsack.solve(budget, incumbent, node_limit)
+        bound = None
+        if not solution.proved:
+            bound = solution.bound
+            note = joined_notes(note, stopped_note(solution, node_limit))
+        services = choices(curves, solution.indices)
+        return Allocation(budget, rtt, "bnb", solution.utility, services, None, note, bound)
     from curves.solvers import allocate_ilp  # PuLP and scipy.optimize: only for an ILP
 
     return allocate_ilp(curves, budget, solver, rtt_s=rtt, note=note)
+
+
+def stopped_note(solution: Solution, node_limit: int) -> str:
+    """What an allocation says when the branch and bound reached its work limit."""
+    return (
+        f"branch and bound reached its work limit of {node_limit:,} partial choices: within "
+        f"{solution.bound - solution.utility:.3g} utility of the optimum"
+    )
+
+
+def joined_notes(note: str | None, more: str | None) -> str | None:
+    """Notes in the order they were added, "; "-separated."""
+    return more if note is None else note if more is None else f"{note}; {more}"

@@ -165,16 +165,23 @@ def curve_tables(compilation: Compilation) -> tuple[pa.Table, pa.Table, pa.Table
             dropped["service"] += [curve.service] * m
             dropped["config"] += [config for config, _ in curve.dropped]
             dropped["reason"] += [reason for _, reason in curve.dropped]
-    frontiers = compilation.frontiers
+    stored = [
+        (rtt, f)
+        for rtt, f in zip(compilation.settings.rtt_ms, compilation.frontiers, strict=True)
+        if f is not None
+    ]
+    frontiers = [f for _, f in stored]
     lengths = [len(f) for f in frontiers]
     n_services = len(compilation.resolution.services)
-    choice = np.concatenate([f.choice for f in frontiers]).astype(np.int32)
+    choice = np.concatenate(
+        [np.zeros((0, n_services), np.int32), *(f.choice for f in frontiers)]
+    ).astype(np.int32)
     frontier = pa.Table.from_arrays(
         [
-            pa.array(np.repeat(compilation.settings.rtt_ms, lengths)),
-            pa.array(np.concatenate([np.arange(n, dtype=np.int32) for n in lengths])),
-            pa.array(np.concatenate([f.bandwidth_bps for f in frontiers])),
-            pa.array(np.concatenate([f.utility for f in frontiers])),
+            pa.array(np.repeat([rtt for rtt, _ in stored], lengths).astype(np.float64)),
+            pa.array(np.concatenate([np.arange(n, dtype=np.int32) for n in [0, *lengths]])),
+            pa.array(np.concatenate([np.zeros(0), *(f.bandwidth_bps for f in frontiers)])),
+            pa.array(np.concatenate([np.zeros(0), *(f.utility for f in frontiers)])),
             pa.ListArray.from_arrays(
                 pa.array(np.arange(0, choice.size + 1, n_services, dtype=np.int32)),
                 pa.array(choice.ravel()),
@@ -209,12 +216,7 @@ def _manifest_fields(
             "epsilon": settings.frontier_epsilon,
             "relative": settings.frontier_relative,
             "max_points": settings.max_points,
-            "epsilon_per_rtt": [f.epsilon for f in compilation.frontiers],
-            "capped_rtt_ms": [
-                rtt
-                for rtt, f in zip(settings.rtt_ms, compilation.frontiers, strict=True)
-                if f.capped
-            ],
+            "epsilon_per_rtt": [None if f is None else f.epsilon for f in compilation.frontiers],
         },
         "services": [
             {

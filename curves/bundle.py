@@ -12,9 +12,9 @@ import itertools
 import math
 import re
 import sys
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -23,10 +23,17 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from curves.allocate import AUTO, Allocation, FrontierPoints, allocate, as_float
-from curves.errors import BundleError, CurvesInputError, SolverError
+from curves.allocate import AUTO, Allocation, FrontierPoints, allocate, as_float, joined_notes
+from curves.errors import BundleError, CurvesInputError
 from curves.frontier import ApplicationFrontier
-from curves.utility import RttGrid, ServiceCurve, UtilityStep, between_grid_points
+from curves.knapsack import Knapsack
+from curves.utility import (
+    MAX_BANDWIDTH_BPS,
+    RttGrid,
+    ServiceCurve,
+    UtilityStep,
+    between_grid_points,
+)
 from formats.bundle import read_archive
 from formats.errors import FormatError
 from formats.windows import check_windows
@@ -82,10 +89,10 @@ def _groups(
 
 
 def _frontier_rows(
-    services: Sequence[str], at: float, table: pa.Table, record: Mapping[str, Any]
+    services: Sequence[str], at: float, table: pa.Table, epsilon: float
 ) -> ApplicationFrontier:
-    """One grid RTT's frontier from its rows (numbered 0, 1, ..., one choice per service),
-    with the epsilon and cap the manifest records for it."""
+    """One grid RTT's stored frontier from its rows (numbered 0, 1, ..., one choice per
+    service), with the epsilon the manifest records for it."""
     points = table["point"].to_numpy()
     if not np.array_equal(points, np.arange(len(points))):
         raise BundleError(f"frontier points at {at:g} ms are not numbered 0, 1, ...")
@@ -101,8 +108,7 @@ def _frontier_rows(
         choice,
         tuple(services),
         at / 1e3,
-        float(record.get("epsilon", 0.0)),
-        bool(record.get("capped", False)),
+        epsilon,
     )
 
 
@@ -117,12 +123,19 @@ def _grouped_rows(
     return [values[a - start : b - start] for a, b in groups]
 
 
-class _PerRtt:
-    """Curves, frontiers and their points, built for one grid RTT when first asked for.
+KNAPSACKS_KEPT = 32
+"""Grid RTTs whose prepared branch and bound (`curves.knapsack.Knapsack`, ~0.4 MB at 48
+services) a bundle keeps, most recently used first: a car's RTT moves within a band."""
 
-    A 1.2.0 bundle's frontier member has one row group per grid RTT, read on first use; any
-    other layout (1.1.0 bundles) is read whole, once, at load. Steps and dropped candidates are
-    read at load (their order checked) and become ServiceCurve objects per RTT on first use.
+
+class _PerRtt:
+    """Curves, stored frontiers and their points, and prepared branch and bounds, built for one
+    grid RTT when first asked for.
+
+    The frontier member has one row group per grid RTT that stores a frontier (the manifest's
+    `frontier.epsilon_per_rtt` is not null there), read on first use. Steps and dropped
+    candidates are read at load (their order checked) and become ServiceCurve objects per RTT
+    on first use.
     """
 
     def __init__(
@@ -132,10 +145,10 @@ class _PerRtt:
         steps: pa.Table,
         dropped: pa.Table,
         frontier: pq.ParquetFile,
-        records: Sequence[Mapping[str, Any]],
+        epsilons: Sequence[float | None],
     ) -> None:
         self.services, self.grid, self.frontier_file = services, grid, frontier
-        self._records = records
+        self.epsilons = epsilons
         self._step_groups = _groups(steps, services, grid)
         self._dropped_groups = _groups(dropped, services, grid)
         order = steps["step"].to_numpy()
@@ -145,47 +158,47 @@ class _PerRtt:
             group = next(g for g, (a, b) in enumerate(self._step_groups) if a <= bad < b)
             rtt, service = grid[group // len(services)], services[group % len(services)]
             raise BundleError(f"steps of {service} at {rtt:g} ms are not numbered 0, 1, ...")
+        empty = next((g for g, (a, b) in enumerate(self._step_groups) if a == b), None)
+        if empty is not None:
+            rtt, service = grid[empty // len(services)], services[empty % len(services)]
+            raise BundleError(f"{service} has no steps at {rtt:g} ms (not even its floor)")
+        for name in ("bandwidth_bps", "utility", "accuracy"):
+            if not np.isfinite(steps[name].to_numpy()).all():
+                raise BundleError(f"steps hold a {name} that is not a finite number")
+        bandwidth = steps["bandwidth_bps"].to_numpy()
+        if ((bandwidth != np.floor(bandwidth)) | (bandwidth > MAX_BANDWIDTH_BPS)).any():
+            raise BundleError(
+                f"steps hold a bandwidth that is not a whole number of bits/s up to "
+                f"{MAX_BANDWIDTH_BPS:g} (bundles before schema 2.0: rebuild)"
+            )
         self._steps, self._dropped = steps, dropped
         self._curves: dict[int, tuple[ServiceCurve, ...]] = {}
         self._frontiers: dict[int, ApplicationFrontier] = {}
         self.built: dict[int, FrontierPoints] = {}
         """Frontier points of the grid RTTs asked for so far (the lookup's fast path)."""
-        self._row_groups = self._aligned()
-        if not self._row_groups:
-            for i, frontier in enumerate(self._whole_frontier()):
-                self._frontiers[i] = frontier
-            for i in range(len(grid)):
-                self.points(i)
+        self._knapsacks: OrderedDict[int, Knapsack] = OrderedDict()
+        stored = [i for i, e in enumerate(epsilons) if e is not None]
+        self._row_group = {i: g for g, i in enumerate(stored)}
+        self._check_row_groups(stored)
 
-    def _aligned(self) -> bool:
-        """Whether row group i holds exactly the rows at grid RTT i (from the footer)."""
+    def _check_row_groups(self, stored: Sequence[int]) -> None:
+        """Row group g holds exactly the rows at the g-th grid RTT that stores a frontier
+        (from the footer)."""
         metadata = self.frontier_file.metadata
-        if metadata.num_row_groups != len(self.grid):
-            return False
-        column = self.frontier_file.schema_arrow.get_field_index("rtt_ms")
-        for i, at in enumerate(self.grid):
-            stats = metadata.row_group(i).column(column).statistics
-            if stats is None or not stats.has_min_max or not (stats.min == stats.max == at):
-                return False
-        return True
-
-    def _whole_frontier(self) -> list[ApplicationFrontier]:
-        """Every grid RTT's frontier from the whole table: rows grouped by exact grid RTT."""
-        table = self.frontier_file.read()
-        rtt = table["rtt_ms"].to_numpy()
-        grid_array = np.asarray(self.grid)
-        index = np.searchsorted(grid_array, rtt)
-        if (index >= len(self.grid)).any() or not np.array_equal(grid_array[index], rtt):
-            raise BundleError("frontier rows at an RTT that is not on the grid")
-        if (np.diff(index) < 0).any():
-            raise BundleError("frontier rows are not grouped by RTT in grid order")
-        bounds = np.searchsorted(index, np.arange(len(self.grid) + 1)).tolist()
-        return [
-            _frontier_rows(self.services, at, table.slice(a, b - a), record)
-            for at, (a, b), record in zip(
-                self.grid, itertools.pairwise(bounds), self._records, strict=True
+        if metadata.num_row_groups != len(stored):
+            raise BundleError(
+                f"frontier member has {metadata.num_row_groups} row groups, the manifest "
+                f"records frontiers at {len(stored)} grid RTTs"
             )
-        ]
+        column = self.frontier_file.schema_arrow.get_field_index("rtt_ms")
+        for g, i in enumerate(stored):
+            stats = metadata.row_group(g).column(column).statistics
+            if (
+                stats is None
+                or not stats.has_min_max
+                or not (stats.min == stats.max == self.grid[i])
+            ):
+                raise BundleError(f"frontier row group {g} is not the grid RTT {self.grid[i]:g} ms")
 
     def curves(self, i: int) -> tuple[ServiceCurve, ...]:
         if i not in self._curves:
@@ -207,17 +220,22 @@ class _PerRtt:
             )
         return self._curves[i]
 
-    def frontier(self, i: int) -> ApplicationFrontier:
+    def frontier(self, i: int) -> ApplicationFrontier | None:
+        """The stored frontier at grid RTT i, or None where the bundle stores none."""
+        epsilon = self.epsilons[i]
+        if epsilon is None:
+            return None
         if i not in self._frontiers:
-            table = self.frontier_file.read_row_group(i)
-            self._frontiers[i] = _frontier_rows(
-                self.services, self.grid[i], table, self._records[i]
-            )
+            # One thread: a pool's wake-ups cost 20x the decode on a busy machine (18 ms).
+            table = self.frontier_file.read_row_group(self._row_group[i], use_threads=False)
+            self._frontiers[i] = _frontier_rows(self.services, self.grid[i], table, epsilon)
         return self._frontiers[i]
 
-    def points(self, i: int) -> FrontierPoints:
+    def points(self, i: int) -> FrontierPoints | None:
         if i not in self.built:
             frontier, at_rtt = self.frontier(i), self.curves(i)
+            if frontier is None:
+                return None
             at = self.grid[i]
             if (frontier.choice >= [len(c.steps) for c in at_rtt]).any():
                 raise BundleError(f"frontier at {at:g} ms chooses a step that is not there")
@@ -227,34 +245,37 @@ class _PerRtt:
                 raise BundleError(f"frontier at {at:g} ms: {exc}") from None
         return self.built[i]
 
+    def knapsack(self, i: int) -> Knapsack:
+        """Grid RTT i's curves prepared for the branch and bound (KNAPSACKS_KEPT kept)."""
+        if i in self._knapsacks:
+            self._knapsacks.move_to_end(i)
+        else:
+            self._knapsacks[i] = Knapsack(self.curves(i))
+            if len(self._knapsacks) > KNAPSACKS_KEPT:
+                self._knapsacks.popitem(last=False)
+        return self._knapsacks[i]
 
-def _joined(note: str | None, more: str | None) -> str | None:
-    """Notes in the order they were added, "; "-separated."""
-    return more if note is None else note if more is None else f"{note}; {more}"
 
-
-NO_ILP = "no ILP solver installed to solve it exactly (pip install 'turbo-toolkit[ilp]')"
-"""What an "auto" allocation at a capped RTT adds to the bound when it could only look up."""
-
-
-def approximate(epsilon: float, capped: bool) -> str:
+def approximate(epsilon: float) -> str:
     """The note of a lookup on an approximate frontier: how far below the optimum it may be."""
-    why = "capped" if capped else "approximate"
-    return f"{why} frontier at this RTT: within {epsilon:.3g} utility of the optimum"
+    return f"approximate frontier at this RTT: within {epsilon:.3g} utility of the optimum"
 
 
-def frontier_records(manifest: Mapping[str, Any], n: int) -> list[Mapping[str, Any]]:
-    """Per grid RTT, what the manifest's `frontier` records (epsilon, capped); exact and
-    uncapped where it records nothing (bundles before 1.2.0)."""
-    frontier = manifest.get("frontier", {})
-    epsilons = frontier.get("epsilon_per_rtt", [0.0] * n)
-    capped = set(frontier.get("capped_rtt_ms", []))
-    grid = [float(r) for r in manifest["rtt_ms"]]
-    if len(epsilons) != n:
+def frontier_epsilons(manifest: Mapping[str, Any], n: int) -> list[float | None]:
+    """Per grid RTT, the epsilon of the frontier stored there (0: exact), or None where the
+    bundle stores none (the manifest's `frontier.epsilon_per_rtt`)."""
+    values = manifest.get("frontier", {}).get("epsilon_per_rtt")
+    if not isinstance(values, list) or len(values) != n:
         raise BundleError("frontier epsilon_per_rtt does not have one value per grid RTT")
-    return [
-        {"epsilon": float(e), "capped": at in capped} for e, at in zip(epsilons, grid, strict=True)
-    ]
+    for value in values:
+        if value is not None and not (
+            isinstance(value, (int, float))
+            and not isinstance(value, bool)
+            and math.isfinite(value)
+            and value >= 0
+        ):
+            raise BundleError(f"frontier epsilon_per_rtt holds {value!r}, not null or >= 0")
+    return [None if v is None else float(v) for v in values]
 
 
 def _windows(file: Path, table: pa.Table | None) -> pa.Table | None:
@@ -301,11 +322,9 @@ class Bundle:
     """The grid in seconds, as the curves hold their RTT (rtt_ms / 1e3)."""
     window_table: pa.Table | None = None
     """The optional per-window accuracies (formats.windows; `allocate(..., window=i)`)."""
-    _window_curves: dict[tuple[int, int], tuple[tuple[ServiceCurve, ...], FrontierPoints]] = field(
-        default_factory=dict, repr=False
-    )
-    """Per (window, grid RTT index), the window's recomputed curves and their frontier points
-    (curves.windows)."""
+    _window_curves: dict[tuple[int, int], Knapsack] = field(default_factory=dict, repr=False)
+    """Per (window, grid RTT index), the window's recomputed curves, prepared for the branch
+    and bound (curves.windows)."""
 
     @classmethod
     def load_installed(cls, state_dir: str | Path) -> Bundle:
@@ -342,7 +361,7 @@ class Bundle:
                 tables["steps.parquet"],
                 tables["dropped.parquet"],
                 archive.files["frontier.parquet"],
-                frontier_records(manifest, len(grid)),
+                frontier_epsilons(manifest, len(grid)),
             )
         except BundleError as exc:
             raise BundleError(f"{file}: {exc}") from None
@@ -374,7 +393,7 @@ class Bundle:
     @property
     def frontier_table(self) -> pa.Table:
         """The whole frontier member as one table (every RTT: `export` reads it)."""
-        return self._per_rtt.frontier_file.read()
+        return self._per_rtt.frontier_file.read(use_threads=False)
 
     @property
     def rtt_grid_s(self) -> tuple[float, ...]:
@@ -400,9 +419,15 @@ class Bundle:
         """The service curves at the grid RTT at or above `rtt_ms` (manifest service order)."""
         return self._at(self._per_rtt.curves, self._index(rtt_ms))
 
-    def frontier(self, rtt_ms: float) -> ApplicationFrontier:
-        """The application frontier at the grid RTT at or above `rtt_ms`."""
+    def frontier(self, rtt_ms: float) -> ApplicationFrontier | None:
+        """The stored application frontier at the grid RTT at or above `rtt_ms`, or None
+        where the bundle stores none (it had more than `frontier.max_points` points)."""
         return self._at(self._per_rtt.frontier, self._index(rtt_ms))
+
+    @property
+    def stored_frontiers(self) -> int:
+        """How many grid RTTs store a frontier (the lookup's fast path)."""
+        return sum(e is not None for e in self._per_rtt.epsilons)
 
     @property
     def window_count(self) -> int:
@@ -416,7 +441,7 @@ class Bundle:
         """The service curves of `window` at the grid RTT at or above `rtt_ms`: recomputed
         from the stored configurations with the window's accuracies (curves.windows: its
         cost), once per (window, grid RTT). CurvesInputError for a window not in the bundle."""
-        return self._windowed(window, self._index(rtt_ms))[0]
+        return self._windowed(window, self._index(rtt_ms)).curves
 
     @functools.cached_property
     def _stored(self) -> tuple[Settings, Resolution]:
@@ -424,21 +449,19 @@ class Bundle:
         windows)."""
         return self.resolution()
 
-    def _windowed(self, window: int, at: int) -> tuple[tuple[ServiceCurve, ...], FrontierPoints]:
+    def _windowed(self, window: int, at: int) -> Knapsack:
         if not (isinstance(window, int) and 0 <= window < self.window_count):
             raise CurvesInputError(
                 f"window {window!r} is not in the bundle (it has {self.window_count} windows)"
             )
         if (window, at) not in self._window_curves:
-            from curves.frontier import application_frontier
             from curves.windows import curves_with_accuracies
             from formats.windows import window_accuracies
 
             assert self.window_table is not None
             accuracy = window_accuracies(self.window_table, window)
             curves = curves_with_accuracies(*self._stored, accuracy, self.rtt_grid_ms[at])
-            points = FrontierPoints(application_frontier(curves), curves)
-            self._window_curves[window, at] = (curves, points)
+            self._window_curves[window, at] = Knapsack(curves)
         return self._window_curves[window, at]
 
     def allocate(
@@ -453,16 +476,16 @@ class Bundle:
         Readings are numbers as `curves.allocate.as_float` takes them (not strings). An RTT
         between grid points uses the next point above (noted); above the grid, or a reading
         that is NaN, negative, infinite or not a number, gives the on-vehicle allocation with
-        `fallback` set. `solver` "auto" (default) looks the answer up on the frontier, except
-        at an RTT whose frontier the bundle records as capped: there the first installed ILP
-        (`curves.solvers.installed_ilp`) solves it exactly, as the cap asks, or, with none
-        installed, the lookup answers within the recorded bound and `note` says so. "frontier"
-        always looks up ("pulp" and "highs" always solve). A lookup on an approximate or
-        capped frontier gives the recorded bound in `note`. Only an ILP asked for by name raises
-        when it fails (SolverError; MissingExtraError when not installed): "auto" looks up
-        instead, and says why. With `window`, the curves are that window's (`window_curves`,
-        exact frontiers; a window the bundle does not have raises CurvesInputError: it is not
-        a reading).
+        `fallback` set. `solver` "auto" (default) is exact everywhere: the lookup where the
+        bundle stores an exact frontier for the RTT, else the branch and bound
+        (`curves.knapsack`; from the stored approximate frontier's lookup where there is
+        one), which reports a proven `bound` in the rare case it reaches its work limit.
+        "frontier" looks up (within the recorded bound on an approximate frontier;
+        CurvesInputError at an RTT without one), "bnb" always solves, "pulp" and "highs" solve
+        the ILP (SolverError when it fails; MissingExtraError when not installed). With
+        `window`, the curves are that window's (`window_curves`; "auto" is the branch and
+        bound; a window the bundle does not have raises CurvesInputError: it is not a
+        reading).
         """
         bandwidth, rtt = as_float(bandwidth_mbps), as_float(rtt_ms)
         budget_bps = None if bandwidth is None else bandwidth * 1e6
@@ -486,31 +509,33 @@ class Bundle:
             used = self.rtt_grid_ms[at]
             note = between_grid_points(rtt, used)  # type: ignore[arg-type]
         if window is not None:
-            curves, window_points = self._windowed(window, at)
-            solver = "frontier" if solver == AUTO else solver
-            return allocate(curves, budget_bps, rtt_s, solver, note=note, points=window_points)
+            knapsack = self._windowed(window, at)
+            solver = "bnb" if solver == AUTO else solver
+            return allocate(
+                knapsack.curves, budget_bps, rtt_s, solver, note=note, knapsack=knapsack
+            )
         points = self._per_rtt.built.get(at) or self._at(self._per_rtt.points, at)
-        frontier = points.frontier
-        why_lookup = None  # why "auto" looked up at a capped RTT
+        epsilon = None if points is None else points.frontier.epsilon
         if solver == AUTO:
-            solver = "frontier"
-            if frontier.capped and i < n:
-                from curves.solvers import installed_ilp
-
-                ilp = installed_ilp()
-                why_lookup = NO_ILP
-                if ilp is not None:
-                    solved = f"capped frontier at this RTT: solved exactly by {ilp}"
-                    try:
-                        exact = _joined(note, solved)
-                        curves = points.curves
-                        return allocate(curves, budget_bps, rtt_s, ilp, note=exact, points=points)
-                    except SolverError as exc:  # the vehicle still gets an answer
-                        why_lookup = f"{ilp} failed ({exc}), so this is the lookup"
-        if frontier.epsilon > 0.0 and solver == "frontier" and i < n:
-            bound = approximate(frontier.epsilon, frontier.capped)
-            note = _joined(_joined(note, bound), why_lookup)
-        return allocate(points.curves, budget_bps, rtt_s, solver, note=note, points=points)
+            solver = "frontier" if epsilon == 0.0 else "bnb"
+        if solver == "frontier":
+            if points is None:
+                raise CurvesInputError(
+                    f"the bundle stores no frontier at {self.rtt_grid_ms[at]:g} ms (it had more "
+                    "than frontier.max_points points): use solver auto or bnb"
+                )
+            result = allocate(points.curves, budget_bps, rtt_s, solver, note=note, points=points)
+            if epsilon and result.fallback is None:
+                note = joined_notes(note, approximate(epsilon))
+                return replace(result, note=note, bound=result.utility + epsilon)
+            return result
+        curves = self._at(self._per_rtt.curves, at)
+        if solver != "bnb":
+            return allocate(curves, budget_bps, rtt_s, solver, note=note, points=points)
+        knapsack = self._at(self._per_rtt.knapsack, at)
+        return allocate(
+            curves, budget_bps, rtt_s, solver, note=note, points=points, knapsack=knapsack
+        )
 
     def resolution(self) -> tuple[Settings, Resolution]:
         """The settings and configurations (with their accuracies) the bundle was compiled

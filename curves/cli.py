@@ -150,15 +150,14 @@ def cmd_build(args: argparse.Namespace) -> int:
     resolution = compilation.resolution
     for late in resolution.late:
         print(f"{PROG}: note: {late.sentence(settings.late_fallback)}", file=sys.stderr)
-    capped = [
-        rtt for rtt, f in zip(settings.rtt_ms, compilation.frontiers, strict=True) if f.capped
+    unstored = [
+        rtt for rtt, f in zip(settings.rtt_ms, compilation.frontiers, strict=True) if f is None
     ]
-    if capped:
-        worst = max(f.epsilon for f in compilation.frontiers)
+    if unstored:
         print(
-            f"{PROG}: note: the frontier hit its cap of {settings.max_points} points at "
-            f"{len(capped)} RTTs ({capped[0]:g}-{capped[-1]:g} ms): allocations there lie up to "
-            f"{worst:.3g} utility below the optimum (recorded in the bundle)",
+            f"{PROG}: note: no frontier stored at {len(unstored)} of {len(settings.rtt_ms)} RTTs "
+            f"({unstored[0]:g}-{unstored[-1]:g} ms; more than {settings.max_points} points): "
+            "the vehicle allocates there exactly by branch and bound, in milliseconds",
             file=sys.stderr,
         )
     print(
@@ -352,8 +351,9 @@ def _add_build(sub: Any) -> None:
         type=int,
         default=DEFAULT_MAX_POINTS,
         metavar="N",
-        help=f"cap on frontier points per RTT; a capped RTT gets the epsilon that fits N "
-        f"(recorded; default {DEFAULT_MAX_POINTS}, 0: no cap)",
+        help=f"store each RTT's frontier (the vehicle's lookup) only where it has at most N "
+        f"points; elsewhere the vehicle solves exactly (default {DEFAULT_MAX_POINTS}, 0: store "
+        "every frontier)",
     )
     p.add_argument(
         "--charge-download",
@@ -415,6 +415,8 @@ def cmd_allocate(args: argparse.Namespace) -> int:
     for label, text in (("note", allocation.note), ("fallback", allocation.fallback)):
         if text is not None:
             print(f"{label}: {text}")
+    if allocation.bound is not None:
+        print(f"bound: the optimum's utility is at most {allocation.bound:.6g}")
     width = max(len("service"), *(len(c.service) for c in allocation.services))
     config_width = max(len("config"), *(len(c.config) for c in allocation.services))
     print(f"{'service':<{width}}  {'config':<{config_width}}  {'b_c [Mbps]':>12}  {'accuracy':>8}")
@@ -533,8 +535,9 @@ def _add_allocate(sub: Any) -> None:
         "--solver",
         choices=(AUTO, *SOLVERS),
         default=AUTO,
-        help="auto (default): the frontier lookup, and an installed ILP where the bundle's "
-        "frontier was capped; frontier: always the lookup; the paper's ILP in PuLP/CBC or HiGHS",
+        help="auto (default, exact): the stored frontier's lookup, else the branch and bound; "
+        "frontier: the lookup only; bnb: the branch and bound; pulp, highs: the paper's ILP in "
+        "PuLP/CBC or HiGHS (independent references)",
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_allocate)

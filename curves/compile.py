@@ -14,7 +14,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from curves.errors import CurvesInputError
-from curves.frontier import DEFAULT_MAX_POINTS, ApplicationFrontier, application_frontier
+from curves.frontier import (
+    DEFAULT_MAX_POINTS,
+    ApplicationFrontier,
+    application_frontier,
+    small_frontier,
+)
 from curves.units import inclusive_range
 from curves.utility import (
     LATE_FALLBACKS,
@@ -64,7 +69,8 @@ class Settings:
     or with `frontier_relative` a fraction of the RTT's best possible utility."""
     frontier_relative: bool = False
     max_points: int | None = DEFAULT_MAX_POINTS
-    """Cap on frontier points per RTT (None: none); a capped RTT's epsilon is what fits it."""
+    """The most points a stored frontier may have (None: any number); an RTT whose frontier
+    has more stores none, and the vehicle solves exactly there (`curves.knapsack`)."""
     #: Charge the result's download (`output_bits`) with the upload in the critical bandwidth:
     #: b_c = (S_up + S_down) / slack. Off by default, as the paper counts the upload only.
     charge_download: bool = False
@@ -162,12 +168,13 @@ class Resolution:
 
 @dataclass(frozen=True, eq=False)
 class Compilation:
-    """Everything a bundle stores: curves[i][k] is service k at settings.rtt_ms[i]."""
+    """Everything a bundle stores: curves[i][k] is service k at settings.rtt_ms[i]; frontiers[i]
+    the frontier at that RTT, or None where it has more than `settings.max_points` points."""
 
     settings: Settings
     resolution: Resolution
     curves: tuple[tuple[ServiceCurve, ...], ...]
-    frontiers: tuple[ApplicationFrontier, ...]
+    frontiers: tuple[ApplicationFrontier | None, ...]
 
 
 def _model_accuracy(
@@ -363,7 +370,8 @@ def service_candidates(
 
 
 def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:
-    """Service staircases per RTT (vectorised over the grid), then the frontier per RTT."""
+    """Service staircases per RTT (vectorised over the grid), then the frontier per RTT where
+    it stays within `settings.max_points`."""
     per_service = [
         service_curves(
             spec.name,
@@ -376,7 +384,9 @@ def compile_curves(resolution: Resolution, settings: Settings) -> Compilation:
     ]
     curves = tuple(zip(*per_service, strict=True))
     frontiers = tuple(
-        application_frontier(at_rtt, frontier_epsilon(settings, at_rtt), settings.max_points)
+        application_frontier(at_rtt, frontier_epsilon(settings, at_rtt))
+        if settings.max_points is None
+        else small_frontier(at_rtt, frontier_epsilon(settings, at_rtt), settings.max_points)
         for at_rtt in curves
     )
     return Compilation(settings, resolution, curves, frontiers)

@@ -8,31 +8,32 @@ noise buys nothing). Allocating a budget B is then a lookup of the last frontier
 B, instead of solving the ILP.
 
 Exact frontiers grow about K^1.8 in the number of services on real tables and 2^K in the worst
-case, so a frontier may be approximate. The frontier is built by M merges, one per service with
-more than its floor (a service with one step adds a constant); with epsilon > 0 each merge
-keeps, of the points whose utility falls in one epsilon/M-wide bucket, only the cheapest. A
-dropped point's bucket-mate costs no more and is worth less than epsilon/M below it, and the
-losses of the M merges add, so the lookup's utility is within epsilon of the optimum at every
-budget (`curves.utility.allowance`). A frontier that would exceed `max_points` at any merge is
-rebuilt with the epsilon that guarantees the cap (M * utility span / (max_points - 1), at most
-max_points buckets per merge) and marked `capped`.
+case, so a bundle stores one only where it stays small (`small_frontier`); elsewhere the
+vehicle solves the allocation exactly at query time (`curves.knapsack`). The frontier is built
+by M merges, one per service with more than its floor (a service with one step adds a
+constant); with epsilon > 0 each merge keeps, of the points whose utility falls in one
+epsilon/M-wide bucket, only the cheapest. A dropped point's bucket-mate costs no more and is
+worth less than epsilon/M below it, and the losses of the M merges add, so the lookup's utility
+is within epsilon of the optimum at every budget (`curves.utility.allowance`).
 """
 
 from __future__ import annotations
 
 import math
 from bisect import bisect_right
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from curves.utility import ServiceCurve, budget_limit, utility_threshold
+from curves.utility import MAX_SERVICES, ServiceCurve, utility_threshold
 
-DEFAULT_MAX_POINTS = 4096
-"""Default cap on frontier points per RTT (the six-service reference has at most ~300)."""
+DEFAULT_MAX_POINTS = 1024
+"""Default cap on a stored frontier's points per RTT: the six-service reference has at most
+~300, so its lookups stay precompiled; 24 services have ~2,800 and 48 ~6,600, which the exact
+branch and bound answers in milliseconds without storing them (benchmarks/test_bench_scale.py)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,8 +43,7 @@ class ApplicationFrontier:
     tolerance, `curves.utility.utility_threshold`, at every point).
 
     `epsilon` is the absolute utility the lookup may lie below the optimum (0: exact, see the
-    module docstring); `capped` says the frontier hit the cap and `epsilon` is the one that
-    made it fit.
+    module docstring).
 
     `choice[i, k]` indexes the step of service `services[k]` chosen at point i (into that
     service curve's `steps`), so point 0 is the all-on-vehicle allocation. The arrays are
@@ -56,7 +56,6 @@ class ApplicationFrontier:
     services: tuple[str, ...]
     rtt_s: float
     epsilon: float = 0.0
-    capped: bool = False
     _bandwidths: list[float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -98,10 +97,10 @@ class ApplicationFrontier:
         return self.bandwidth_bps / 1e6
 
     def best_within(self, budget_bps: float) -> int:
-        """Index of the best point whose bandwidth fits the budget: <= budget * (1 + RTOL)."""
+        """Index of the best point whose bandwidth fits the budget: <= budget, exactly."""
         if not budget_bps >= 0.0:
             raise ValueError(f"budget must be >= 0 bits/s, got {budget_bps}")
-        return bisect_right(self._bandwidths, budget_limit(budget_bps)) - 1
+        return bisect_right(self._bandwidths, budget_bps) - 1
 
 
 def _frozen(values: npt.ArrayLike, dtype: type) -> npt.NDArray[Any]:
@@ -116,25 +115,31 @@ def check_curves(curves: Sequence[ServiceCurve]) -> None:
     services = [curve.service for curve in curves]
     if not services or len(set(services)) != len(services):
         raise ValueError("needs at least one curve and unique service names")
+    if len(services) > MAX_SERVICES:
+        raise ValueError(f"at most {MAX_SERVICES} services sum exactly, got {len(services)}")
     if len({curve.rtt_s for curve in curves}) != 1:
         raise ValueError("all service curves must be for the same RTT")
 
 
 SUMS_RTOL = 1e-9
-"""How close a frontier point's bandwidth and utility must be to the sums of its steps."""
+"""How close a frontier point's utility must be to the sum of its steps' (its bandwidth, a sum
+of whole bits/s, must be the sum exactly)."""
 
 
 def sums_mismatch(frontier: ApplicationFrontier, curves: Sequence[ServiceCurve]) -> str | None:
-    """None when every point chooses steps the curves have and its bandwidth and utility are
-    the sums of those steps (in service order, within SUMS_RTOL); else what is wrong. The one
-    check that a frontier belongs to its curves (allocation and bundles use it)."""
+    """None when every point chooses steps the curves have, its bandwidth is the sum of those
+    steps' and its utility too (within SUMS_RTOL); else what is wrong. The one check that a
+    frontier belongs to its curves (allocation and bundles use it)."""
     if (frontier.choice.max(axis=0) >= [len(curve.steps) for curve in curves]).any():
         return "frontier chooses steps the curves do not have"
-    for name, want in (("bandwidth_bps", frontier.bandwidth_bps), ("utility", frontier.utility)):
+    for name, want, rtol in (
+        ("bandwidth_bps", frontier.bandwidth_bps, 0.0),
+        ("utility", frontier.utility, SUMS_RTOL),
+    ):
         got = np.zeros(len(frontier))
         for curve, column in zip(curves, frontier.choice.T, strict=True):
             got = got + np.array([getattr(step, name) for step in curve.steps])[column]
-        if not np.allclose(got, want, rtol=SUMS_RTOL, atol=0.0):
+        if not np.allclose(got, want, rtol=rtol, atol=0.0):
             return f"frontier {name.split('_')[0]} is not the sum of the steps it chooses"
     return None
 
@@ -170,10 +175,50 @@ def _thin_buckets(utility: npt.NDArray[np.float64], width: float) -> npt.NDArray
     return keep
 
 
+Admit = Callable[[npt.NDArray[np.float64], npt.NDArray[np.float64]], npt.NDArray[np.bool_]]
+"""Which candidate sums (bandwidth, utility) a `pareto_sum` may keep."""
+
+
+def pareto_sum(
+    bandwidth: npt.NDArray[np.float64],
+    utility: npt.NDArray[np.float64],
+    step_bandwidth: npt.NDArray[np.float64],
+    step_utility: npt.NDArray[np.float64],
+    admit: Admit | None = None,
+) -> tuple[
+    npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.intp], npt.NDArray[np.intp]
+]:
+    """One merge: every point of a Pareto set (bandwidth increasing) plus every step of one
+    staircase, of those sums the ones `admit` lets through, filtered exactly: sorted by
+    bandwidth (ties: higher utility first, then earlier combination), the points that beat
+    every cheaper one, and of those at one bandwidth the most useful. Returns their bandwidth,
+    utility and (step, prefix point) indices, by increasing bandwidth: the frontier's merge and
+    the branch and bound's (`curves.knapsack`)."""
+    # Step-major: one increasing run per step, which the stable sort (timsort) merges.
+    sum_bandwidth = (step_bandwidth[:, None] + bandwidth).ravel()
+    sum_utility = (step_utility[:, None] + utility).ravel()
+    if admit is None:
+        order = np.argsort(sum_bandwidth, kind="stable")
+    else:
+        candidates = np.flatnonzero(admit(sum_bandwidth, sum_utility))
+        order = candidates[np.argsort(sum_bandwidth[candidates], kind="stable")]
+    ranked_utility = sum_utility[order]
+    pareto = np.ones(len(order), dtype=bool)  # beats every cheaper point, exactly
+    pareto[1:] = ranked_utility[1:] > np.maximum.accumulate(ranked_utility)[:-1]
+    kept = order[pareto]
+    # Of kept points at one bandwidth the last is the most useful: drop the others.
+    same = sum_bandwidth[kept[1:]] == sum_bandwidth[kept[:-1]]
+    if same.any():
+        kept = kept[np.append(~same, True)]
+    step, prefix = np.divmod(kept, len(bandwidth))
+    return sum_bandwidth[kept], sum_utility[kept], step, prefix
+
+
 def _merge(
     curves: Sequence[ServiceCurve], epsilon: float, max_points: int | None
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.intp]] | None:
-    """The frontier's arrays (see application_frontier), or None once a merge exceeds the cap.
+    """The frontier's arrays (see application_frontier), or None once a merge exceeds
+    `max_points`.
 
     A one-step curve (the floor alone: every cloud configuration infeasible at this RTT) adds
     a constant, so those are summed first and only the others are merged (`_merges` of them).
@@ -184,27 +229,17 @@ def _merge(
     utility = np.array([sum(curve.steps[0].utility for curve in curves if len(curve.steps) == 1)])
     links = []  # per merge, each point's (step, prefix point): the choice, read back at the end
     for k in merged:
-        step_bandwidth = np.array([step.bandwidth_bps for step in curves[k].steps])
-        step_utility = np.array([step.utility for step in curves[k].steps])
-        # Step-major: one increasing run per step, which the stable sort (timsort) merges.
-        sum_bandwidth = (step_bandwidth[:, None] + bandwidth).ravel()
-        sum_utility = (step_utility[:, None] + utility).ravel()
-        order = np.argsort(sum_bandwidth, kind="stable")
-        ranked_utility = sum_utility[order]
-        pareto = np.ones(len(order), dtype=bool)  # beats every cheaper point, exactly
-        pareto[1:] = ranked_utility[1:] > np.maximum.accumulate(ranked_utility)[:-1]
-        kept = order[pareto]
-        # Of kept points at one bandwidth the last is the most useful: drop the others.
-        same = sum_bandwidth[kept[1:]] == sum_bandwidth[kept[:-1]]
-        if same.any():
-            kept = kept[np.append(~same, True)]
-        thin = _thin_buckets(sum_utility[kept], width) if width > 0.0 else None
-        kept = kept[_thin_exact(sum_utility[kept]) if thin is None else thin]
-        if max_points is not None and len(kept) > max_points:
+        bandwidth, utility, step, prefix = pareto_sum(
+            bandwidth,
+            utility,
+            np.array([step.bandwidth_bps for step in curves[k].steps]),
+            np.array([step.utility for step in curves[k].steps]),
+        )
+        thin = _thin_buckets(utility, width) if width > 0.0 else _thin_exact(utility)
+        if max_points is not None and thin.sum() > max_points:
             return None
-        links.append(np.divmod(kept, len(bandwidth)))
-        bandwidth = sum_bandwidth[kept]
-        utility = sum_utility[kept]
+        links.append((step[thin], prefix[thin]))
+        bandwidth, utility = bandwidth[thin], utility[thin]
     choice = np.zeros((len(bandwidth), len(curves)), dtype=np.intp)
     point = np.arange(len(bandwidth))
     for k, (step, prefix) in zip(reversed(merged), reversed(links), strict=True):
@@ -219,42 +254,45 @@ def _merges(curves: Sequence[ServiceCurve]) -> int:
     return max(1, sum(len(curve.steps) > 1 for curve in curves))
 
 
-def cap_epsilon(curves: Sequence[ServiceCurve], max_points: int) -> float:
-    """The epsilon that keeps every merge within `max_points` points: the merges (`_merges`)
-    times the sum over services of top minus floor utility, over max_points - 1, a little more
-    for rounding."""
-    span = sum(curve.steps[-1].utility - curve.steps[0].utility for curve in curves)
-    return _merges(curves) * span / (max_points - 1) * (1.0 + 1e-9)
-
-
-def application_frontier(
-    curves: Sequence[ServiceCurve], epsilon: float = 0.0, max_points: int | None = None
-) -> ApplicationFrontier:
-    """Merge service staircases pairwise: Minkowski sum of step sets, then Pareto filter.
-
-    The filter sorts by bandwidth (ties: higher utility first, then earlier combination) and
-    keeps the points that beat every cheaper one; then, exact (epsilon 0), those that beat the
-    last kept point by more than the tolerance (`utility_threshold`), so each point is the
-    cheapest way to its utility and gains of rounding noise are no points; approximate, the
-    cheapest of each epsilon/M-wide utility bucket (see the module docstring). With
-    `max_points` (>= 2), a frontier that would exceed it at any merge is rebuilt with
-    `cap_epsilon` and marked capped. Deterministic. Raises ValueError for no curves, duplicate
-    services, curves from different RTTs, a negative epsilon or a cap below 2.
-    """
+def _checked(curves: Sequence[ServiceCurve], epsilon: float) -> None:
     check_curves(curves)
     if not (math.isfinite(epsilon) and epsilon >= 0.0):
         raise ValueError(f"frontier epsilon must be finite and >= 0, got {epsilon}")
-    if max_points is not None and max_points < 2:
-        raise ValueError(f"a frontier cap must be at least 2 points, got {max_points}")
-    services = tuple(curve.service for curve in curves)
-    arrays = _merge(curves, epsilon, max_points)
-    capped = arrays is None
-    if arrays is None:
-        assert max_points is not None  # only a cap gives up
-        epsilon = max(epsilon, cap_epsilon(curves, max_points))
-        arrays = _merge(curves, epsilon, None)
-    assert arrays is not None  # without a cap every merge completes
+
+
+def _frontier(
+    curves: Sequence[ServiceCurve],
+    epsilon: float,
+    arrays: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.intp]],
+) -> ApplicationFrontier:
     bandwidth, utility, choice = arrays
-    return ApplicationFrontier(
-        bandwidth, utility, choice, services, curves[0].rtt_s, epsilon, capped
-    )
+    services = tuple(curve.service for curve in curves)
+    return ApplicationFrontier(bandwidth, utility, choice, services, curves[0].rtt_s, epsilon)
+
+
+def application_frontier(
+    curves: Sequence[ServiceCurve], epsilon: float = 0.0
+) -> ApplicationFrontier:
+    """Merge service staircases pairwise: Minkowski sum of step sets, then Pareto filter
+    (`pareto_sum`); then, exact (epsilon 0), the points that beat the last kept point by more
+    than the tolerance (`utility_threshold`), so each point is the cheapest way to its utility
+    and gains of rounding noise are no points; approximate, the cheapest of each
+    epsilon/M-wide utility bucket (see the module docstring). Deterministic. Raises ValueError
+    for no curves, duplicate services, curves from different RTTs or a negative epsilon.
+    """
+    _checked(curves, epsilon)
+    arrays = _merge(curves, epsilon, None)
+    assert arrays is not None  # without a cap every merge completes
+    return _frontier(curves, epsilon, arrays)
+
+
+def small_frontier(
+    curves: Sequence[ServiceCurve], epsilon: float, max_points: int
+) -> ApplicationFrontier | None:
+    """The `application_frontier`, or None as soon as a merge keeps more than `max_points`
+    (>= 2) points: what a bundle stores at an RTT, where the lookup stays small."""
+    _checked(curves, epsilon)
+    if max_points < 2:
+        raise ValueError(f"a frontier cap must be at least 2 points, got {max_points}")
+    arrays = _merge(curves, epsilon, max_points)
+    return None if arrays is None else _frontier(curves, epsilon, arrays)

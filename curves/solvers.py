@@ -9,7 +9,6 @@ solver's tolerances.
 
 from __future__ import annotations
 
-import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -22,23 +21,14 @@ import numpy.typing as npt
 from curves.allocate import Allocation, choices
 from curves.errors import SolverError
 from curves.frontier import check_curves
-from curves.utility import UTILITY_TOL, ServiceCurve, budget_limit, utility_threshold
+from curves.utility import UTILITY_TOL, ServiceCurve, utility_threshold
 from formats.extras import MissingExtraError, importable
 
 if TYPE_CHECKING:
     import pulp
 
 ILP_IMPORTS = {"highs": ("scipy", "ilp"), "pulp": ("pulp", "compile")}
-"""Each ILP solver's library and the extra that installs it, in the order `installed_ilp`
-prefers them: HiGHS needs only scipy and solved faster on the reference bundle
-(benchmarks/test_bench_allocate.py)."""
-
-
-@functools.cache
-def installed_ilp() -> str | None:
-    """The first ILP solver whose library is installed, or None (the vehicle's base install);
-    found without importing it."""
-    return next((name for name, (module, _) in ILP_IMPORTS.items() if importable(module)), None)
+"""Each ILP solver's library and the extra that installs it."""
 
 
 def _library(solver: str) -> None:
@@ -50,8 +40,11 @@ def _library(solver: str) -> None:
         )
 
 
-ILP_TIME_LIMIT_S = 2.0
-"""Wall-clock limit of one ILP solve; a solve that stops on it is a SolverError."""
+ILP_TIME_LIMIT_S = 60.0
+"""Wall-clock limit of one ILP solve, a guard against a solver that loops (HiGHS once spun for
+minutes inside one solve): generous, so that a busy machine never decides an answer; a solve
+that stops on it is a SolverError. The vehicle's own exact solver counts work, not seconds
+(`curves.knapsack`); these ILPs are the independent references."""
 ILP_UNIT = 1e-8
 """HiGHS's bandwidth row counts whole units of this fraction of the budget (10 bit/s at 1
 Gbit/s): up to ~1e8 units a step, exact in a double. With 1e-10 (1e10 units a step) HiGHS
@@ -283,7 +276,7 @@ def allocate_ilp(
     both with zero optimality gap and a time limit per solve (default ILP_TIME_LIMIT_S), at
     most `max_solves` solves (default ILP_MAX_SOLVES).
 
-    The bandwidth row's right-hand side is `budget_limit(B)`, the rule every solver shares.
+    The bandwidth row's right-hand side is B itself, the rule every solver shares.
     For HiGHS it counts whole units of B * ILP_UNIT, each b_c and the right-hand side rounded
     down (exactly, in rationals): tolerances cannot blur whole units, and rounding down means
     no choice within the budget looks over it to the solver. For CBC (whose preprocessing
@@ -309,9 +302,9 @@ def allocate_ilp(
     limit_s = ILP_TIME_LIMIT_S if time_limit_s is None else time_limit_s
     most = ILP_MAX_SOLVES if max_solves is None else max_solves
     # A step dearer than the whole budget cannot be chosen, so it gets no column: this keeps
-    # the scaled bandwidth coefficients <= 1 + RTOL (a tiny budget made them ~1e200 and CBC
-    # called the model infeasible). Step 0 (b = 0) always fits.
-    limit = budget_limit(budget_bps)
+    # the scaled bandwidth coefficients <= 1 (a tiny budget made them ~1e200 and CBC called
+    # the model infeasible). Step 0 (b = 0) always fits.
+    limit = budget_bps
     fitting = [
         [m for m, step in enumerate(curve.steps) if step.bandwidth_bps <= limit] for curve in curves
     ]

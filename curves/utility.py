@@ -1,11 +1,13 @@
 """Model- and service-level utility (paper sections 3.1-3.3).
 
-Bandwidths are bits/s and sizes bits; times are milliseconds, the units of the inputs, so the
-slack t_SLO - t_exec - t_RTT of inputs that add up is exactly 0 (in seconds 150 - 130 - 20 ms
-left 8.7e-18 s). Curves keep their RTT in seconds (`ServiceCurve.rtt_s` = rtt_ms / 1e3). A
-remote configuration's utility is a unit step at its critical bandwidth b_c; a service's utility
-curve U_s(b) is the upper staircase of its configurations' steps, floored by the on-vehicle model
-at b = 0, which earns nothing when it misses the SLO (paper eq. model-utility).
+Bandwidths are bits/s and sizes bits; times are milliseconds, the units of the inputs, and a
+slack t_SLO - t_exec - t_RTT of at most SLACK_RESOLUTION_MS is none, so inputs that add up in
+decimal (147.6 + 2.4 = 150 ms) are infeasible. Critical bandwidths are whole bits/s, rounded
+up, below MAX_BANDWIDTH_BPS: sums of them are exact (see MAX_SERVICES). Curves keep their RTT
+in seconds (`ServiceCurve.rtt_s` = rtt_ms / 1e3). A remote configuration's utility is a unit
+step at its critical bandwidth b_c; a service's utility curve U_s(b) is the upper staircase of
+its configurations' steps, floored by the on-vehicle model at b = 0, which earns nothing when
+it misses the SLO (paper eq. model-utility).
 """
 
 from __future__ import annotations
@@ -21,16 +23,21 @@ from typing import overload
 import numpy as np
 import numpy.typing as npt
 
-RTOL = 1e-9
-"""Relative tolerance for "fits within": bandwidth b fits budget B when b <= B * (1 + RTOL).
+MAX_BANDWIDTH_BPS = 1e12
+"""The physical ceiling of a critical bandwidth: 1 Tbit/s, an assumption 100x above the peak
+uplink rate IMT-2020 asks of 5G (10 Gbit/s, ITU-R M.2410). A configuration that needs more is
+infeasible at that RTT (a slack of nanoseconds otherwise gives steps at 1e23 bit/s)."""
 
-It absorbs the rounding of sums of step bandwidths (about 1e-16 per addition) and of unit
-conversions (Mbps to bits/s, ms to s), and is far below any measurable bandwidth (1 bit/s at
-1 Gbit/s). Every solver and lookup in this package uses it, so they agree on feasibility.
-"""
+MAX_SERVICES = int(2**53 // MAX_BANDWIDTH_BPS)
+"""Most services an allocation sums: a step's bandwidth is a whole number of bits/s at most
+MAX_BANDWIDTH_BPS (`ServiceCurve`), so any sum of one step per service is an integer below
+2**53, exact in a double. That makes "fits within the budget" exact: a choice fits B when its
+total is <= B, with no tolerance, in every solver and lookup (the paper's sum x b_c <= B)."""
 
-SLACK = 1.0 + RTOL
-"""`budget_limit`'s factor, for lookups that inline it."""
+SLACK_RESOLUTION_MS = 1e-6
+"""Slack of at most 1 ns counts as none (infeasible). Times are typed and measured in decimal
+milliseconds, which binary floats do not hold exactly: 150 - 147.6 - 2.4 leaves 5.8e-15 ms.
+No measurement resolves a nanosecond, so a residue below it is rounding, not slack."""
 
 UTILITY_TOL = 1e-12
 """Relative tolerance for "more useful": utility u beats `best` when
@@ -49,7 +56,7 @@ tolerance still adds up to a point once the sum exceeds it), the ILPs prove it w
 solve; `epsilon` is an approximate frontier's absolute allowance (0 for exact).
 """
 
-RTT_RTOL = RTOL
+RTT_RTOL = 1e-9
 RTT_ATOL_S = 1e-12
 """A measured RTT r fits curves computed for RTT g when r <= g * (1 + RTT_RTOL) + RTT_ATOL_S
 (`rtt_fits`): unit changes (ms to s) round, and the relative part alone gives no slack at 0."""
@@ -58,11 +65,6 @@ INFEASIBLE = "infeasible at this RTT"
 MISSES_SLO_ON_VEHICLE = "misses the SLO on the vehicle"
 """The reason an on-vehicle candidate slower than the SLO is not a step (another on-vehicle
 candidate meets the SLO; when none does, the fastest stays the floor)."""
-
-
-def budget_limit(budget: float) -> float:
-    """The largest total bandwidth that still fits `budget` (see RTOL)."""
-    return budget * SLACK
 
 
 @overload
@@ -186,19 +188,23 @@ def critical_bandwidth(
     t_exec_ms: npt.ArrayLike,
     t_rtt_ms: npt.ArrayLike,
 ) -> float | npt.NDArray[np.float64]:
-    """b_c = S / (t_SLO - t_exec - t_RTT), eq. (bandwidth-step), in bits/s from times in ms.
+    """b_c = S / (t_SLO - t_exec - t_RTT), eq. (bandwidth-step), in bits/s from times in ms,
+    rounded up to a whole bit/s (never less than the SLO needs).
 
-    The slack is computed in milliseconds, the inputs' units, so times that add up to the SLO
-    give a slack of exactly 0 (infeasible), not a rounding residue with a finite b_c of 1e23.
-    Broadcasts over numpy arrays (e.g. one configuration over an RTT grid); plain numbers give
-    a float. Where the slack is <= 0 (or NaN) no bandwidth meets the SLO and the result is
-    +inf; a zero-size payload with positive slack needs 0.
+    The slack is computed in milliseconds, the inputs' units, with the rounding of both
+    subtractions carried (`slack`), and a slack of at most SLACK_RESOLUTION_MS counts as none:
+    times that add up to the SLO in the decimal values given are infeasible, not a rounding
+    residue with a finite b_c of 1e23. Where there is no slack (or it is NaN), or b_c would
+    exceed MAX_BANDWIDTH_BPS, no bandwidth meets the SLO and the result is +inf; a zero-size
+    payload with slack needs 0. Broadcasts over numpy arrays (e.g. one configuration over an
+    RTT grid); plain numbers give a float.
     """
     size = np.asarray(size_bits, dtype=np.float64)
     slack_ms = slack(t_slo_ms, t_exec_ms, t_rtt_ms)
-    positive = slack_ms > 0.0
-    with np.errstate(over="ignore"):  # a tiny positive slack needs more than any bandwidth
-        bandwidth = np.where(positive, size * 1e3 / np.where(positive, slack_ms, 1.0), np.inf)
+    some = slack_ms > SLACK_RESOLUTION_MS
+    with np.errstate(over="ignore", invalid="ignore"):  # a tiny slack overflows: past the ceiling
+        needed = np.ceil(size * 1e3 / np.where(some, slack_ms, 1.0))
+    bandwidth = np.where(some & (needed <= MAX_BANDWIDTH_BPS), needed, np.inf)
     return float(bandwidth) if bandwidth.ndim == 0 else bandwidth
 
 
@@ -269,7 +275,8 @@ class UtilityStep:
 
 @dataclass(frozen=True)
 class ServiceCurve:
-    """U_s(b) at one RTT: steps by increasing bandwidth and strictly increasing utility.
+    """U_s(b) at one RTT: steps by increasing bandwidth and strictly increasing utility, each
+    bandwidth a whole number of bits/s at most MAX_BANDWIDTH_BPS (so sums are exact).
 
     The first step is the best on-vehicle candidate at b = 0. `dropped` lists every other
     candidate with why it is not a step ("infeasible at this RTT" or "dominated by <config>").
@@ -283,11 +290,15 @@ class ServiceCurve:
     def __post_init__(self) -> None:
         if not self.steps or self.steps[0].bandwidth_bps != 0.0:
             raise ValueError(f"{self.service}: the first step must be at bandwidth 0")
+        for step in self.steps:
+            b = step.bandwidth_bps
+            if not (b <= MAX_BANDWIDTH_BPS and b == math.floor(b)):
+                raise ValueError(
+                    f"{self.service}: step {step.config} needs {b!r} bits/s: not a whole number "
+                    f"of bits/s up to {MAX_BANDWIDTH_BPS:g}"
+                )
         for lower, upper in pairwise(self.steps):
-            if not (
-                lower.bandwidth_bps < upper.bandwidth_bps < math.inf
-                and lower.utility < upper.utility
-            ):
+            if not (lower.bandwidth_bps < upper.bandwidth_bps and lower.utility < upper.utility):
                 raise ValueError(
                     f"{self.service}: steps {lower.config} -> {upper.config} must increase "
                     "in finite bandwidth and in utility"
@@ -298,10 +309,10 @@ class ServiceCurve:
         return [step.bandwidth_bps for step in self.steps]
 
     def step_at(self, bandwidth_bps: float) -> UtilityStep:
-        """The best step a service granted `bandwidth_bps` can run (within RTOL)."""
+        """The best step a service granted `bandwidth_bps` can run (b_c <= the grant)."""
         if not bandwidth_bps >= 0.0:
             raise ValueError(f"bandwidth must be >= 0 bits/s, got {bandwidth_bps}")
-        return self.steps[bisect_right(self._bandwidths, budget_limit(bandwidth_bps)) - 1]
+        return self.steps[bisect_right(self._bandwidths, bandwidth_bps) - 1]
 
     def utility_at(self, bandwidth_bps: float) -> float:
         """U_s(b), the step function of section 3.2."""

@@ -8,7 +8,7 @@ stored curves are the ones their configurations give.
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -18,7 +18,7 @@ from curves.build import curve_tables
 from curves.bundle import MALFORMED, Bundle
 from curves.compile import Resolution, ServiceConfig, ServiceSpec, Settings, compile_curves
 from curves.errors import BundleError, CurvesInputError
-from curves.frontier import sums_mismatch
+from curves.frontier import ApplicationFrontier, sums_mismatch
 from curves.profiles import STATISTICS
 from curves.utility import AffineWeight, ServiceCurve
 from formats.tables import ACCURACY_SOURCES, CONFIG_SCHEMA, INHERITED, ConfigRow
@@ -45,7 +45,6 @@ def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec,
         statistic=str(manifest["statistic"]),
         # Bundles before schema 1.2.0 have no late_fallback: they kept late floors' accuracy.
         late_fallback=str(manifest.get("late_fallback", "keep")),
-        # Before 1.2.0 frontiers were exact and uncapped.
         frontier_epsilon=float(frontier.get("epsilon", 0.0)),
         frontier_relative=bool(frontier.get("relative", False)),
         max_points=None if frontier.get("max_points") is None else int(frontier["max_points"]),
@@ -103,23 +102,51 @@ def verify(bundle: Bundle) -> None:
             raise BundleError(
                 f"{bundle.path}: SLO of service {spec.name} differs from its task {spec.task}'s"
             )
-    want_steps, want_dropped, _ = curve_tables(expected)
+    want_steps, want_dropped, want_frontier = curve_tables(expected)
     if not (
         _same_rows(want_steps, bundle.steps, ("bandwidth_bps", "utility", "accuracy"))
         and _same_rows(want_dropped, bundle.dropped, ())
     ):
         _compare_curves(bundle, expected.curves)
-    for rtt, want_f in zip(bundle.rtt_grid_ms, expected.frontiers, strict=True):
+    stored_epsilons = bundle.manifest["frontier"]["epsilon_per_rtt"]
+    want_epsilons = [None if f is None else f.epsilon for f in expected.frontiers]
+    if not (
+        [e is None for e in stored_epsilons] == [e is None for e in want_epsilons]
+        and _same(
+            np.array([e for e in stored_epsilons if e is not None], dtype=np.float64),
+            np.array([e for e in want_epsilons if e is not None], dtype=np.float64),
+        )
+        and _same_rows(want_frontier, bundle.frontier_table, ("bandwidth_bps", "utility"))
+    ):
+        _compare_frontiers(bundle, expected.frontiers, settings)
+    _check_weak_rows(bundle, stored)
+
+
+def _compare_frontiers(
+    bundle: Bundle, frontiers: Sequence[ApplicationFrontier | None], settings: Settings
+) -> None:
+    """Compare each stored frontier with the recomputed one; raises BundleError naming the first
+    RTT that differs (a frontier that chooses other steps of the same sums, twins swapped, is
+    right if it adds up)."""
+    for rtt, want_f in zip(bundle.rtt_grid_ms, frontiers, strict=True):
         got_f = bundle.frontier(rtt)
+        if want_f is None or got_f is None:
+            if want_f is not got_f:
+                why = "stores none" if got_f is None else "stores one"
+                raise BundleError(
+                    f"{bundle.path}: application frontier at {rtt:g} ms: the bundle {why}, its "
+                    f"settings (max_points {settings.max_points}) say otherwise"
+                )
+            continue
         if not (
             _same(want_f.bandwidth_bps, got_f.bandwidth_bps)
             and _same(want_f.utility, got_f.utility)
             and _same(np.array([want_f.epsilon]), np.array([got_f.epsilon]))
-            and want_f.capped == got_f.capped
         ):
             raise BundleError(f"{bundle.path}: application frontier at {rtt:g} ms is not exact")
-    _check_choices(bundle)
-    _check_weak_rows(bundle, stored)
+        problem = sums_mismatch(got_f, bundle.curves(rtt))
+        if problem is not None:
+            raise BundleError(f"{bundle.path}: frontier at {rtt:g} ms: {problem}")
 
 
 def _same_rows(want: pa.Table, got: pa.Table, floats: tuple[str, ...]) -> bool:
@@ -212,11 +239,3 @@ def _check_provenance(bundle: Bundle, settings: Settings, resolution: Resolution
                 f"{where}: inherited accuracy {c.accuracy:g} is not that of "
                 f"{c.service}/{named['config']}, the row its note names"
             )
-
-
-def _check_choices(bundle: Bundle) -> None:
-    """Each frontier point's bandwidth and utility are the sums of the steps it chooses."""
-    for rtt in bundle.rtt_grid_ms:
-        problem = sums_mismatch(bundle.frontier(rtt), bundle.curves(rtt))
-        if problem is not None:
-            raise BundleError(f"{bundle.path}: frontier at {rtt:g} ms: {problem}")

@@ -2,13 +2,11 @@
 configurations with the window's accuracies (formats.windows; configurations without one keep
 the bundle's), recompiled at one grid RTT.
 
-Cost: the base curves are a frontier lookup (about 2.5 us for the reference bundle on the
-2-core development VM); a window recomputes every service's staircase at that grid RTT from the
-stored configurations (a sort and a running maximum over each service's configurations) and
-then its application frontier and frontier points: about 6 ms for the reference bundle (6
-services, 247 configurations), once per (window, grid RTT), after which `Bundle` serves the
-window from its cache at lookup speed (about 10 us). The compiler's records load here, on the
-first window allocation, never with `from curves import Bundle`.
+Cost: a window recomputes every service's staircase at that grid RTT from the stored
+configurations (a sort and a running maximum over each service's configurations), once per
+(window, grid RTT), and `Bundle` allocates it by branch and bound (`curves.knapsack`) from its
+cache. The compiler's records load here, on the first window allocation, never with
+`from curves import Bundle`.
 """
 
 from __future__ import annotations

@@ -32,11 +32,11 @@ from formats.metadata import check_schema_version, minor_version
 from formats.tables import CONFIG_SCHEMA
 from formats.windows import WINDOWS_SCHEMA
 
-SCHEMA_VERSION = "1.2.0"
-"""1.1.0 added the header's `machine` field to the manifest; 1.2.0 writes `frontier.parquet`
-with one row group per grid RTT (read one RTT at a time), the manifest's late-fallback and
-frontier records, the optional `windows.parquet` member and the `windows`,
-`accuracy_provenance` and `weak_rows` manifest keys. Readers of 1.x read every 1.y."""
+SCHEMA_VERSION = "2.0.0"
+"""2.0.0 stores a frontier only at the grid RTTs where it is small (one row group each, the
+manifest's `frontier.epsilon_per_rtt` null elsewhere: the vehicle solves exactly there), and
+critical bandwidths as whole bits/s; a 1.x reader cannot allocate at an RTT without a frontier,
+so the major changed. Readers of 2.x read every 2.y and refuse 1.x bundles (rebuild them)."""
 KIND = "bundle"
 FORMAT = "turbo-curves-bundle"
 MANIFEST = "manifest.json"
@@ -355,7 +355,10 @@ def _table(path: Path, name: str, blob: bytes, schema: pa.Schema, rows: object) 
     try:
         # ParquetFile, not read_table: read_table imports pyarrow.dataset (Acero, Substrait,
         # and pandas where installed), which reading one file on a vehicle does not need.
-        table = pq.ParquetFile(pa.BufferReader(blob), read_dictionary=strings).read()
+        # One thread: members are small, and a pool's wake-ups dominate on a busy machine.
+        table = pq.ParquetFile(pa.BufferReader(blob), read_dictionary=strings).read(
+            use_threads=False
+        )
         table.validate(full=True)  # strings that are not UTF-8 pass Parquet's own checks
     except (OSError, pa.ArrowException) as exc:
         raise FormatError(f"{path}: {name} is not a readable Parquet table ({exc})") from None

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from curves.allocate import Allocation, choices
 from curves.cli import main
 from curves.frontier import check_curves
-from curves.utility import ServiceCurve, budget_limit, utility_threshold
+from curves.utility import ServiceCurve, utility_threshold
 from formats.extras import missing
 from formats.tables import AccuracyRow, ConfigRow
 from models.motion import MotionCNNConfig, MTRConfig
@@ -87,7 +87,7 @@ def allocate_bruteforce(curves: Sequence[ServiceCurve], budget_bps: float) -> Al
     Sums run in service order, as every solver's do.
     """
     check_curves(curves)
-    limit = budget_limit(budget_bps)
+    limit = budget_bps
     combos = []
     for indices in itertools.product(*(range(len(curve.steps)) for curve in curves)):
         steps = [curve.steps[i] for curve, i in zip(curves, indices, strict=True)]

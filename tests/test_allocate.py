@@ -24,7 +24,7 @@ from curves.compile import Compilation
 from curves.errors import SolverError
 from curves.frontier import application_frontier
 from curves.solvers import ILP_TIME_LIMIT_S, allocate_ilp
-from curves.utility import RTOL, ServiceCurve, UtilityStep, budget_limit
+from curves.utility import ServiceCurve, UtilityStep
 
 RTT = 0.020
 
@@ -41,13 +41,14 @@ CURVES = (
 )
 
 
-BOUNDARY_KS = (-2.0, -1.01, -0.99, -0.8, -0.5, 0.0, 0.5, 0.99, 1.01, 2.5)
-"""Budgets total / (1 + k * RTOL): the total fits for k < 1 and does not for k > 1, by as
-little as 1e-11 of it (k = 0.99, 1.01), far inside any ILP solver's own tolerance."""
+BOUNDARY_KS = (-2.0, -1.01, -0.01, 0.0, 0.01, 0.5, 1.01, 2.5)
+"""Budgets total / (1 + k * 1e-9): the total fits for k <= 0 and does not for k > 0, by as
+little as 1e-11 of it (k = -0.01, 0.01), far inside any ILP solver's own tolerance: the budget
+is strict (sum x b_c <= B, the paper's constraint)."""
 
 
 def on_the_boundary(total: float, k: float) -> float:
-    return total / (1 + k * RTOL)
+    return total / (1 + k * 1e-9)
 
 
 @st.composite
@@ -86,7 +87,7 @@ def instances(draw: st.DrawFn) -> tuple[list[ServiceCurve], float]:
 
 def check_feasible(allocation: Allocation, curves: list[ServiceCurve], budget: float) -> None:
     assert [c.service for c in allocation.services] == [c.service for c in curves]
-    assert allocation.allocated_bps <= budget_limit(budget)
+    assert allocation.allocated_bps <= budget
     assert allocation.utility == pytest.approx(
         sum(c.utility for c in allocation.services), abs=1e-12
     )
@@ -143,10 +144,10 @@ def test_known_allocation(solver: str) -> None:
 @pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("k", BOUNDARY_KS)
 def test_budget_on_the_boundary(solver: str, k: float) -> None:
-    """front-2 + motion-1 (27.8 Mbps, utility 1.29) fits budget_limit(B) exactly when
-    k < 1; otherwise the best is side-1 + motion-1 (20.8 Mbps, 1.25)."""
+    """front-2 + motion-1 (27.8 Mbps, utility 1.29) fits B exactly when k <= 0 (B >= 27.8
+    Mbps); otherwise the best is side-1 + motion-1 (20.8 Mbps, 1.25)."""
     result = allocate(CURVES, on_the_boundary(27e6 + 0.8e6, k), RTT, solver)
-    if k < 1:
+    if k <= 0:
         assert [c.config for c in result.services] == ["front-2", "side-0", "motion-1"]
         assert result.utility == pytest.approx(1.29)
     else:
@@ -173,7 +174,7 @@ def test_budget_on_the_boundary(solver: str, k: float) -> None:
         (1j, RTT, "bandwidth is not a number"),
         (100e6, np.bool_(False), "RTT is not a number"),
         (100e6, Decimal("-1"), "RTT is negative"),
-        (100e6, 0.020 * (1 + 2 * RTOL), "RTT 20 ms exceeds the curves' 20 ms"),
+        (100e6, 0.020 * (1 + 2e-9), "RTT 20 ms exceeds the curves' 20 ms"),
         (100e6, math.nan, "RTT is NaN"),
         (100e6, -0.001, "RTT is negative"),
         (100e6, math.inf, "RTT is infinite"),
@@ -211,7 +212,7 @@ def test_numbers_of_any_kind_are_readings(number: object) -> None:
 
 
 def test_an_rtt_equal_to_the_curves_within_the_tolerance_uses_them() -> None:
-    for rtt in (RTT * (1 + RTOL / 2), RTT * (1 - RTOL / 2)):
+    for rtt in (RTT * (1 + 0.5e-9), RTT * (1 - 0.5e-9)):
         assert allocate(CURVES, 30e6, rtt).fallback is None
     at_zero = [ServiceCurve(c.service, 0.0, c.steps) for c in CURVES]
     assert allocate(at_zero, 30e6, 1e-13).fallback is None
@@ -235,7 +236,7 @@ def test_allocate_answers_any_reading(bandwidth: object, rtt: object) -> None:
             assert number is None
         if result.fallback is None:
             assert number is not None and 0 <= number < math.inf
-            assert result.allocated_bps <= budget_limit(number)
+            assert result.allocated_bps <= number
         else:
             assert result.allocated_bps == 0.0
 
@@ -253,7 +254,7 @@ def test_to_dict_shape() -> None:
     assert result.to_dict() == {
         "bandwidth_mbps": 30.0,
         "rtt_ms": 20.0,
-        "solver": "frontier",
+        "solver": "bnb",
         "utility": result.utility,
         "services": [
             {"service": "front", "config": "front-2", "bandwidth_mbps": 27.0, "accuracy": 0.49},
@@ -270,8 +271,8 @@ def test_to_dict_shape() -> None:
 def test_frontier_lookup_reuses_records_and_checks_its_curves() -> None:
     frontier = application_frontier(CURVES)
     points = FrontierPoints(frontier, CURVES)
-    first = allocate(CURVES, 30e6, RTT, frontier=frontier, points=points)
-    assert allocate(list(CURVES), 30e6, RTT, points=points).services is first.services
+    first = allocate(CURVES, 30e6, RTT, "frontier", frontier=frontier, points=points)
+    assert allocate(list(CURVES), 30e6, RTT, "frontier", points=points).services is first.services
     fallback = allocate(CURVES, math.nan, RTT, points=points)
     assert fallback.services is points.on_vehicle[1]  # the fallback reuses them too
     assert not hasattr(curves.allocate, "_POINTS")  # no hidden module-level cache
@@ -314,11 +315,12 @@ def test_wrong_frontier_from_the_reference_bundle_is_refused(reference: Compilat
 
 def test_highs_does_not_hang_on_a_frontier_total(tmp_path: Path) -> None:
     """Found in review: Bundle.allocate(9515.967084438349, 20, "highs") on the reference
-    bundle span for minutes (HiGHS looping inside one solve). In a subprocess, so a hang
-    fails the test instead of stopping the suite."""
+    bundle spun for minutes (HiGHS looping inside one solve), at the total of a frontier point.
+    The same point's total now (whole bits/s): every solver gives its utility. In a
+    subprocess, so a hang fails the test instead of stopping the suite."""
     script = textwrap.dedent(
         f"""
-        import sys
+        import math, sys
         sys.path.insert(0, {str(Path(__file__).parents[1])!r})
         from conftest import read_reference_tables
         from curves.build import write_bundle
@@ -328,8 +330,13 @@ def test_highs_does_not_hang_on_a_frontier_total(tmp_path: Path) -> None:
         path = {str(tmp_path / "ref.curves.zip")!r}
         write_bundle(path, compile_rows(rows, accuracy, Settings()), [])
         bundle = Bundle.load(path)
-        for solver in ("frontier", "highs", "pulp"):
-            print(bundle.allocate(9515.967084438349, 20, solver).utility)
+        frontier = bundle.frontier(20)
+        point = int(abs(frontier.bandwidth_bps - 9515.967084438349e6).argmin())
+        total = float(frontier.bandwidth_bps[point])
+        mbps = total / 1e6 if total / 1e6 * 1e6 >= total else math.nextafter(total / 1e6, 2e9)
+        print(frontier.utility[point])
+        for solver in ("frontier", "bnb", "highs", "pulp"):
+            print(bundle.allocate(mbps, 20, solver).utility)
         """
     )
     try:
@@ -337,11 +344,11 @@ def test_highs_does_not_hang_on_a_frontier_total(tmp_path: Path) -> None:
             [sys.executable, "-c", script], capture_output=True, text=True, timeout=60
         )
     except subprocess.TimeoutExpired:
-        pytest.fail("allocating 9515.967084438349 Mbps at 20 ms did not finish in 60 s")
+        pytest.fail("allocating a frontier total at 20 ms did not finish in 60 s")
     assert done.returncode == 0, done.stderr
-    frontier, highs, cbc = map(float, done.stdout.split())
-    assert highs == pytest.approx(frontier, abs=1e-9) and cbc == pytest.approx(frontier, abs=1e-9)
-    assert frontier == pytest.approx(3.0355)
+    point, *solved = map(float, done.stdout.split())
+    assert point == pytest.approx(3.0355)
+    assert solved == pytest.approx([point] * 4, abs=1e-9)
 
 
 @pytest.mark.parametrize(
@@ -372,8 +379,8 @@ def test_highs_solves_quietly_where_it_failed(
 def test_ilps_follow_the_shared_budget_rule_on_the_reference_bundle(
     reference: Compilation, solver: str, k: float
 ) -> None:
-    """Found in review: at budgets total / (1 + k * RTOL), k in 0.7..2.5, HiGHS returned lower
-    optima and CBC raised "chose ... over the budget" (its RHS was B (1 + RTOL/2))."""
+    """Found in review: at budgets total / (1 + k * 1e-9), k in 0.7..2.5, HiGHS returned lower
+    optima and CBC raised "chose ... over the budget" (when the budget had a tolerance)."""
     curves, frontier = reference.curves[20], reference.frontiers[20]
     for point in (10, 40, 95, len(frontier) - 1):
         budget = on_the_boundary(float(frontier.bandwidth_bps[point]), k)
@@ -381,20 +388,21 @@ def test_ilps_follow_the_shared_budget_rule_on_the_reference_bundle(
         got = allocate(curves, budget, 0.02, solver)
         assert got.utility == pytest.approx(want.utility, abs=1e-9)
         assert got.allocated_bps == pytest.approx(want.allocated_bps, rel=1e-9)
-        assert got.allocated_bps <= budget_limit(budget)
+        assert got.allocated_bps <= budget
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_tiny_steps_next_to_a_big_one(solver: str) -> None:
-    """Found in review: one 1e10 bit/s step and five 5 bit/s steps at B = 1e10 (HiGHS drops
-    coefficients below 1e-9 of B). The limit is 1e10 + 10 bits/s: the big step and two small
-    ones fit (1.2), not all five (1.5)."""
+    """Found in review: one 1e10 bit/s step and five 5 bit/s steps (HiGHS drops coefficients
+    below 1e-9 of B). At B = 1e10 + 10 bits/s the big step and two small ones fit (1.2), not
+    all five (1.5); at B = 1e10 the big one alone (1.0), not one small one more."""
     big = staircase("big", [(0.0, 0.0), (1e10, 1.0)])
     small = [staircase(f"small{i}", [(0.0, 0.0), (5.0, 0.1)]) for i in range(5)]
-    result = allocate([big, *small], 1e10, RTT, solver)
-    brute = allocate_bruteforce([big, *small], 1e10)
-    assert result.utility == pytest.approx(brute.utility) == pytest.approx(1.2)
-    assert result.allocated_bps == brute.allocated_bps == 1e10 + 10
+    for budget, utility in ((1e10 + 10, 1.2), (1e10, 1.0)):
+        result = allocate([big, *small], budget, RTT, solver)
+        brute = allocate_bruteforce([big, *small], budget)
+        assert result.utility == pytest.approx(brute.utility) == pytest.approx(utility)
+        assert result.allocated_bps == brute.allocated_bps <= budget
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -438,7 +446,7 @@ def test_cbc_stopped_on_time_is_not_called_optimal(monkeypatch: pytest.MonkeyPat
         return pulp.LpStatusOptimal
 
     monkeypatch.setattr(pulp.LpProblem, "solve", stopped)
-    with pytest.raises(SolverError, match="stopped at its time limit of 2 s") as raised:
+    with pytest.raises(SolverError, match="stopped at its time limit of 60 s") as raised:
         allocate_ilp(CURVES, 30e6, "pulp")
     assert "Optimal" not in str(raised.value)
 
@@ -454,7 +462,8 @@ def test_extreme_budgets(solver: str, budget: float) -> None:
 
 
 def test_the_solvers_get_a_time_limit(monkeypatch: pytest.MonkeyPatch) -> None:
-    assert 0 < ILP_TIME_LIMIT_S <= 2
+    """The ILPs' wall-clock limit guards against a looping solver; read per call."""
+    assert ILP_TIME_LIMIT_S > 0
     monkeypatch.setattr(curves.solvers, "ILP_TIME_LIMIT_S", 0.0)  # the default, read per call
     for solver in ("pulp", "highs"):
         with pytest.raises(SolverError):

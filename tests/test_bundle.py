@@ -5,8 +5,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import io
+import itertools
 import json
 import math
+import sys
 import tempfile
 import warnings
 import zipfile
@@ -24,11 +26,10 @@ from helpers import ANY_READING, ReferenceTables, allocate_bruteforce, needs_com
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from curves import solvers
 from curves.build import write_bundle
-from curves.bundle import NO_ILP, Bundle
+from curves.bundle import Bundle
 from curves.compile import Compilation, Settings, compile_rows, rtt_grid
-from curves.errors import BundleError, CurvesInputError, SolverError
+from curves.errors import BundleError, CurvesInputError
 from curves.utility import grid_point
 from formats.bundle import MANIFEST_TYPES, InputFile, bundle_id, read_archive
 from formats.errors import FormatError
@@ -75,7 +76,7 @@ def test_round_trip(compilation: Compilation, bundle: Bundle) -> None:
         assert np.array_equal(got.utility, want_f.utility)
         assert np.array_equal(got.choice, want_f.choice)
     manifest = bundle.manifest
-    assert manifest["schema_version"] == "1.2.0"
+    assert manifest["schema_version"] == "2.0.0"
     assert {"platform", "python", "libraries"} <= set(manifest["machine"])
     assert manifest["slo_ms"] == {"detection": 150.0, "motion": 250.0}
     assert manifest["inputs"] == [{"role": "accuracy-table", "path": "a.csv", "sha256": "0" * 64}]
@@ -223,7 +224,7 @@ def _manifest_edit(edit: Callable[[dict], None]) -> Callable[[dict[str, bytes]],
 def _steps_edit(members: dict[str, bytes], rehash: bool) -> None:
     steps = pq.read_table(io.BytesIO(members["steps.parquet"]))
     bandwidth = steps["bandwidth_bps"].to_pylist()
-    bandwidth[1] *= 0.5  # a cheaper step than the configuration allows
+    bandwidth[1] = math.floor(bandwidth[1] * 0.5)  # cheaper than the configuration allows
     steps = steps.set_column(4, "bandwidth_bps", pa.array(bandwidth))
     buffer = io.BytesIO()
     pq.write_table(steps, buffer)
@@ -241,7 +242,7 @@ def _steps_edit(members: dict[str, bytes], rehash: bool) -> None:
     [
         (lambda m: _steps_edit(m, rehash=False), r"more than the \d+ bytes the manifest records"),
         (lambda m: m.update({"steps.parquet": bytes(reversed(m["steps.parquet"]))}), "SHA-256"),
-        (_manifest_edit(lambda m: m.update(schema_version="2.0.0")), "unknown major"),
+        (_manifest_edit(lambda m: m.update(schema_version="3.0.0")), "unknown major"),
         (_manifest_edit(lambda m: m.update(format="other")), "not a turbo-curves-bundle"),
         (lambda m: m.pop("frontier.parquet"), "do not match the manifest"),
     ],
@@ -453,7 +454,43 @@ def test_allocate_answers_any_reading(bundle: Bundle, bandwidth: object, rtt: ob
     if result.fallback is not None:
         assert all(c.bandwidth_bps == 0.0 for c in result.services)
     else:
-        assert result.allocated_bps <= float(bandwidth) * 1e6 * (1 + 1e-9)  # type: ignore[arg-type]
+        assert result.allocated_bps <= result.bandwidth_bps  # strict: never over the budget
+
+
+@pytest.fixture(scope="module")
+def sparse_module_bundle(
+    reference_tables: ReferenceTables, tmp_path_factory: pytest.TempPathFactory
+) -> Bundle:
+    """The reference bundle on GRID storing frontiers of at most 16 points."""
+    path = tmp_path_factory.mktemp("sparse") / "sparse.zip"
+    write_bundle(path, compile_rows(*reference_tables, Settings(rtt_ms=GRID, max_points=16)), [])
+    return Bundle.load(path)
+
+
+@settings(max_examples=100, deadline=None)
+@given(bandwidth=ANY_READING, rtt=ANY_READING, solver=st.sampled_from(["auto", "bnb"]))
+def test_the_branch_and_bound_answers_any_reading(
+    sparse_module_bundle: Bundle, bandwidth: object, rtt: object, solver: str
+) -> None:
+    """Where no frontier is stored too (issue 18: 1e308 Mbps raised OverflowError there)."""
+    result = sparse_module_bundle.allocate(bandwidth, rtt, solver)  # type: ignore[arg-type]
+    json.dumps(result.to_dict(), allow_nan=False)
+    assert len(result.services) == len(sparse_module_bundle.services)
+    if result.fallback is None:
+        assert result.allocated_bps <= result.bandwidth_bps
+
+
+@needs_compile
+@pytest.mark.parametrize("mbps", [1e308, sys.float_info.max, 1e300, 5e-324, 0.0, 150.0])
+@pytest.mark.parametrize("solver", ["auto", "bnb", "highs", "pulp"])
+def test_extreme_readings_allocate_with_every_solver(
+    sparse_module_bundle: Bundle, mbps: float, solver: str
+) -> None:
+    for rtt in (0.0, 20.0, 55.0):
+        result = sparse_module_bundle.allocate(mbps, rtt, solver)
+        want = sparse_module_bundle.allocate(mbps, rtt, "bnb")
+        assert result.fallback is None and result.utility == pytest.approx(want.utility)
+        json.dumps(result.to_dict(), allow_nan=False)
 
 
 def test_accuracy_provenance_comes_from_the_bundle(bundle: Bundle) -> None:
@@ -488,7 +525,14 @@ def _table_edit(
     def change(members: dict[str, bytes]) -> None:
         table = edit(pq.read_table(io.BytesIO(members[member])))
         buffer = io.BytesIO()
-        pq.write_table(table, buffer)
+        if member == "frontier.parquet":  # one row group per RTT, as the writer groups it
+            rtt = table["rtt_ms"].to_numpy()
+            bounds = [0, *(np.flatnonzero(rtt[1:] != rtt[:-1]) + 1).tolist(), len(rtt)]
+            with pq.ParquetWriter(buffer, table.schema) as writer:
+                for start, stop in itertools.pairwise(bounds):
+                    writer.write_table(table.slice(start, stop - start))
+        else:
+            pq.write_table(table, buffer)
         members[member] = buffer.getvalue()
         manifest = json.loads(members["manifest.json"])
         manifest["members"][member].update(
@@ -519,10 +563,14 @@ def _steps_accuracy(table: pa.Table) -> pa.Table:
 
 
 def _frontier_off_grid(table: pa.Table) -> pa.Table:
-    at_0 = sum(1 for r in table["rtt_ms"].to_pylist() if r == 0.0)
-    rtt = table["rtt_ms"].to_pylist()
-    rtt[at_0 - 1] = 5.0  # the last point at 0 ms, moved between the grid's 0 and 10 ms
-    return _set(table, "rtt_ms", rtt)
+    """The points at 0 ms moved between the grid's 0 and 10 ms."""
+    return _set(table, "rtt_ms", [5.0 if r == 0.0 else r for r in table["rtt_ms"].to_pylist()])
+
+
+def _first(table: pa.Table, column: str, value: float) -> pa.Table:
+    values = table[column].to_pylist()
+    values[0] = value
+    return _set(table, column, values)
 
 
 def _frontier_renumbered(table: pa.Table) -> pa.Table:
@@ -621,7 +669,7 @@ def _garbage(members: dict[str, bytes]) -> None:
         ),
         (
             _table_edit("frontier.parquet", _frontier_off_grid),
-            "frontier rows at an RTT that is not on the grid",
+            "frontier row group 0 is not the grid RTT 0 ms",
         ),
         (
             _table_edit("frontier.parquet", _frontier_renumbered),
@@ -629,7 +677,7 @@ def _garbage(members: dict[str, bytes]) -> None:
         ),
         (
             _table_edit("frontier.parquet", _frontier_dearer),
-            "frontier at 0 ms: frontier bandwidth is not the sum of the steps it chooses",
+            "application frontier at 0 ms is not exact",
         ),
         (
             _table_edit("frontier.parquet", _frontier_noise),
@@ -640,6 +688,16 @@ def _garbage(members: dict[str, bytes]) -> None:
             "steps.parquet column accuracy is string, not double",
         ),
         (_manifest_edit(lambda m: m.update(slo_ms=[150.0])), "manifest slo_ms is not an object"),
+        # Digests that match, tables that cannot allocate (issue 18): refused at load.
+        (_table_edit("steps.parquet", lambda t: t.slice(0, 0)), "front has no steps at 0 ms"),
+        (
+            _table_edit("steps.parquet", lambda t: _first(t, "utility", math.nan)),
+            "steps hold a utility that is not a finite number",
+        ),
+        (
+            _table_edit("steps.parquet", lambda t: _first(t, "bandwidth_bps", 0.5)),
+            "steps hold a bandwidth that is not a whole number of bits/s",
+        ),
     ],
 )
 def test_load_refuses_malformed_bundles(
@@ -648,6 +706,17 @@ def test_load_refuses_malformed_bundles(
     """Past the digests, malformed content is a BundleError (one line), never a traceback."""
     with pytest.raises(BundleError, match=match):
         Bundle.load(rewrite(bundle_path, tmp_path / "t.zip", change)).verify()
+
+
+def test_a_frontier_that_does_not_add_up_is_refused_at_first_use(
+    bundle_path: Path, tmp_path: Path
+) -> None:
+    """Without verify, the lookup's own check (FrontierPoints) refuses the RTT's frontier."""
+    tampered = Bundle.load(
+        rewrite(bundle_path, tmp_path / "t.zip", _table_edit("frontier.parquet", _frontier_dearer))
+    )
+    with pytest.raises(BundleError, match="frontier bandwidth is not the sum of the steps"):
+        tampered.allocate(150, 0)
 
 
 def _extra_member(schema_version: str) -> Callable[[dict[str, bytes]], None]:
@@ -666,14 +735,14 @@ def _extra_member(schema_version: str) -> Callable[[dict[str, bytes]], None]:
 
 
 def test_a_newer_minor_may_add_members(bundle_path: Path, tmp_path: Path) -> None:
-    """A 1.2 reader reads a 1.3 bundle with a member it does not know (digest checked)."""
-    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.3.0")))
+    """A 2.0 reader reads a 2.1 bundle with a member it does not know (digest checked)."""
+    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("2.1.0")))
     newer.verify()
-    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.2"):
-        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.2.3")))
+    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 2.0"):
+        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("2.0.3")))
 
     def bad_digest(members: dict[str, bytes]) -> None:
-        _extra_member("1.3.0")(members)
+        _extra_member("2.1.0")(members)
         members["extra.json"] = b"[]"
 
     with pytest.raises(BundleError, match=r"extra\.json does not match its SHA-256"):
@@ -821,113 +890,90 @@ def test_bundle_id_is_the_manifest_digest(bundle_path: Path, tmp_path: Path) -> 
     assert Bundle.load(edited).bundle_id != loaded.bundle_id
 
 
-def _as_1_1(members: dict[str, bytes]) -> None:
-    """The bundle as 1.1.0 wrote it: the frontier in one row group, no 1.2.0 manifest keys."""
-    frontier = pq.read_table(pa.BufferReader(members["frontier.parquet"]))
-    buffer = io.BytesIO()
-    pq.write_table(frontier, buffer)
-    members["frontier.parquet"] = buffer.getvalue()
-    manifest = json.loads(members["manifest.json"])
-    manifest["schema_version"] = "1.1.0"
-    for key in ("frontier", "late_fallback", "late_on_vehicle"):
-        del manifest[key]
-    manifest["members"]["frontier.parquet"].update(
-        sha256=hashlib.sha256(members["frontier.parquet"]).hexdigest(),
-        bytes=len(members["frontier.parquet"]),
-    )
-    members["manifest.json"] = json.dumps(manifest).encode()
+def test_a_1_x_bundle_is_refused(bundle_path: Path, tmp_path: Path) -> None:
+    """1.x bundles store a frontier at every RTT and fractional bandwidths; this reader reads
+    2.x only and says so."""
+
+    def as_1_2(manifest: dict[str, Any]) -> None:
+        manifest["schema_version"] = "1.2.0"
+
+    old = rewrite(bundle_path, tmp_path / "old.zip", _manifest_edit(as_1_2))
+    with pytest.raises(BundleError, match=r"1\.2\.0.*reads 2\.x"):
+        Bundle.load(old)
 
 
-def test_a_1_1_bundle_still_loads_whole(bundle_path: Path, tmp_path: Path) -> None:
-    """1.2.0 reads one row group per grid RTT when first asked; a 1.1.0 frontier (one row
-    group) is read whole at load, exact and uncapped, and verifies with the rules it was
-    built by (late floors kept)."""
-    new = Bundle.load(bundle_path)
-    assert new.frontier(0) is new.frontier(0)  # built once, on first use
-    old = Bundle.load(rewrite(bundle_path, tmp_path / "old.zip", _as_1_1))
-    old.verify()
-    for rtt in GRID:
-        assert np.array_equal(old.frontier(rtt).utility, new.frontier(rtt).utility)
-        assert old.allocate(150, rtt).services == new.allocate(150, rtt).services
-    assert old.frontier(0).epsilon == 0.0 and not old.frontier(0).capped
-
-
-def test_frontier_row_groups_are_one_per_grid_rtt(bundle_path: Path) -> None:
+def test_frontier_row_groups_are_one_per_stored_rtt(bundle_path: Path) -> None:
     with zipfile.ZipFile(bundle_path) as archive:
         file = pq.ParquetFile(pa.BufferReader(archive.read("frontier.parquet")))
-    assert file.metadata.num_row_groups == len(GRID)
+    assert file.metadata.num_row_groups == len(GRID)  # six services: every frontier is small
     for i, rtt in enumerate(GRID):
         assert set(file.read_row_group(i)["rtt_ms"].to_pylist()) == {rtt}
 
 
 @pytest.fixture()
-def capped_bundle(reference_tables: ReferenceTables, tmp_path: Path) -> Bundle:
-    """The reference bundle on GRID with a cap of 16 frontier points: some RTTs capped."""
-    path = tmp_path / "capped.zip"
+def sparse_bundle(reference_tables: ReferenceTables, tmp_path: Path) -> Bundle:
+    """The reference bundle on GRID storing frontiers of at most 16 points: some RTTs store
+    none."""
+    path = tmp_path / "sparse.zip"
     write_bundle(path, compile_rows(*reference_tables, Settings(rtt_ms=GRID, max_points=16)), [])
     bundle = Bundle.load(path)
     bundle.verify()
     return bundle
 
 
-def test_a_capped_bundle_records_and_notes_its_bound(
-    capped_bundle: Bundle, monkeypatch: pytest.MonkeyPatch
+def test_only_small_frontiers_are_stored(sparse_bundle: Bundle) -> None:
+    """An RTT whose frontier has more than max_points points stores none (null in the
+    manifest, no row group); "auto" solves there by branch and bound, exactly, and looks up
+    where a frontier is stored; "frontier" at an RTT without one is refused."""
+    record = sparse_bundle.manifest["frontier"]
+    assert record["max_points"] == 16
+    missing = [r for r, e in zip(GRID, record["epsilon_per_rtt"], strict=True) if e is None]
+    stored = [r for r in GRID if r not in missing]
+    assert missing and stored and sparse_bundle.stored_frontiers == len(stored)
+    with zipfile.ZipFile(sparse_bundle.path) as archive:
+        file = pq.ParquetFile(pa.BufferReader(archive.read("frontier.parquet")))
+    assert file.metadata.num_row_groups == len(stored)
+    for rtt in missing:
+        assert sparse_bundle.frontier(rtt) is None
+        for mbps in (0.5, 30, 150, 700, 5000):
+            auto = sparse_bundle.allocate(mbps, rtt)
+            brute = allocate_bruteforce(sparse_bundle.curves(rtt), mbps * 1e6)
+            assert auto.solver == "bnb" and auto.bound is None and auto.note is None
+            assert auto.utility == pytest.approx(brute.utility, abs=1e-12)
+            assert auto.allocated_bps == brute.allocated_bps
+        with pytest.raises(CurvesInputError, match="stores no frontier"):
+            sparse_bundle.allocate(150, rtt, "frontier")
+    assert sparse_bundle.allocate(150, stored[0]).solver == "frontier"
+
+
+def test_an_approximate_frontier_is_a_head_start(
+    reference_tables: ReferenceTables, tmp_path: Path
 ) -> None:
-    """An RTT whose frontier would exceed the cap is recorded with its bound. The lookup there
-    says the bound; "auto" on a vehicle without an ILP solver (the base install) looks up too
-    and says that no ILP could solve it exactly."""
-    record = capped_bundle.manifest["frontier"]
-    assert record["max_points"] == 16 and record["capped_rtt_ms"]
-    at = record["capped_rtt_ms"][0]
-    frontier = capped_bundle.frontier(at)
-    assert frontier.capped and len(frontier) <= 16
-    assert frontier.epsilon == record["epsilon_per_rtt"][GRID.index(at)] > 0.0
-    bound = f"capped frontier at this RTT: within {frontier.epsilon:.3g} utility of the optimum"
-    lookup = capped_bundle.allocate(150, at, "frontier")
-    assert lookup.solver == "frontier" and lookup.note == bound
-    monkeypatch.setattr(solvers, "installed_ilp", lambda: None)
-    auto = capped_bundle.allocate(150, at)
-    assert auto.solver == "frontier" and auto.note == f"{bound}; {NO_ILP}"
-    assert auto.services == lookup.services
+    """With --frontier-epsilon the stored frontier is approximate: the lookup says its bound,
+    "auto" solves exactly from it."""
+    path = tmp_path / "approximate.zip"
+    settings = Settings(rtt_ms=GRID, frontier_epsilon=0.05)
+    write_bundle(path, compile_rows(*reference_tables, settings), [])
+    bundle = Bundle.load(path)
+    bundle.verify()
+    frontier = bundle.frontier(20)
+    assert frontier is not None and frontier.epsilon == 0.05
+    lookup = bundle.allocate(150, 20, "frontier")
+    assert lookup.note == "approximate frontier at this RTT: within 0.05 utility of the optimum"
+    assert lookup.bound == pytest.approx(lookup.utility + 0.05)
+    auto = bundle.allocate(150, 20)
+    brute = allocate_bruteforce(bundle.curves(20), 150e6)
+    assert auto.solver == "bnb" and auto.bound is None
+    assert auto.utility == pytest.approx(brute.utility, abs=1e-12)
+    assert auto.utility >= lookup.utility
 
 
 @needs_compile
-def test_auto_solves_a_capped_rtt_with_the_installed_ilp(capped_bundle: Bundle) -> None:
-    """Where the cap applied, "auto" solves the ILP (HiGHS first); elsewhere it looks up."""
-    record = capped_bundle.manifest["frontier"]
-    at = record["capped_rtt_ms"][0]
-    frontier = capped_bundle.frontier(at)
-    auto = capped_bundle.allocate(150, at)
-    exact = capped_bundle.allocate(150, at, "highs")
-    assert auto.solver == "highs" and exact.note is None
-    assert auto.note == "capped frontier at this RTT: solved exactly by highs"
-    assert auto.utility == exact.utility and auto.services == exact.services
-    lookup = capped_bundle.allocate(150, at, "frontier")
-    assert exact.utility - frontier.epsilon - 1e-9 <= lookup.utility <= exact.utility + 1e-9
-    uncapped = next(r for r in GRID if r not in record["capped_rtt_ms"])
-    assert capped_bundle.allocate(150, uncapped).solver == "frontier"
-
-
-def test_auto_looks_up_when_the_ilp_fails(
-    capped_bundle: Bundle, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """A vehicle's allocation never raises: where the ILP at a capped RTT fails, "auto" answers
-    from the lookup within the bound and says why; the ILP asked for by name raises."""
-
-    def fails(*args: object, **kwargs: object) -> None:
-        raise SolverError("highs stopped at its time limit of 2 s without a proven optimum")
-
-    monkeypatch.setattr(solvers, "installed_ilp", lambda: "highs")
-    monkeypatch.setattr(solvers, "allocate_ilp", fails)
-    at = capped_bundle.manifest["frontier"]["capped_rtt_ms"][0]
-    frontier = capped_bundle.frontier(at)
-    auto = capped_bundle.allocate(150, at)
-    assert auto.solver == "frontier"
-    assert auto.note == (
-        f"capped frontier at this RTT: within {frontier.epsilon:.3g} utility of the optimum; "
-        "highs failed (highs stopped at its time limit of 2 s without a proven optimum), so "
-        "this is the lookup"
-    )
-    assert auto.services == capped_bundle.allocate(150, at, "frontier").services
-    with pytest.raises(SolverError, match="time limit"):
-        capped_bundle.allocate(150, at, "highs")
+def test_the_ilps_agree_with_auto_where_no_frontier_is_stored(sparse_bundle: Bundle) -> None:
+    record = sparse_bundle.manifest["frontier"]
+    at = next(r for r, e in zip(GRID, record["epsilon_per_rtt"], strict=True) if e is None)
+    auto = sparse_bundle.allocate(150, at)
+    for solver in ("highs", "pulp"):
+        exact = sparse_bundle.allocate(150, at, solver)
+        assert exact.utility == pytest.approx(auto.utility, abs=1e-9)
+        assert exact.allocated_bps == pytest.approx(auto.allocated_bps, rel=1e-9)

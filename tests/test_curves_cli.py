@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -65,7 +66,7 @@ def test_show_json_shape(bundle: Path, capsys: pytest.CaptureFixture[str]) -> No
             assert set(step) == {"config", "bandwidth_mbps", "utility"}
     motion = shown["services"][-1]["steps"]
     # 146.2 kbit / (0.250 - 0.04586 - 0.020) s
-    assert motion[1]["bandwidth_mbps"] == pytest.approx(0.1462 / (0.25 - 0.04586 - 0.02))
+    assert motion[1]["bandwidth_mbps"] == math.ceil(146.2e3 / (0.25 - 0.04586 - 0.02)) / 1e6
 
 
 def test_export_json(bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

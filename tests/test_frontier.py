@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 from curves.compile import Settings, compile_rows
 from curves.frontier import ApplicationFrontier, application_frontier
 from curves.utility import (
-    RTOL,
     UTILITY_TOL,
     Candidate,
     ServiceCurve,
@@ -102,10 +101,11 @@ def test_paper_like_frontier() -> None:
         service_curve("motion", motion, RTT * 1e3, 250.0),
     ]
     frontier = application_frontier(curves)
-    mtr = 0.1462e6 / (0.250 - 0.04586 - RTT)
-    jpeg = 1.63e6 / (0.150 - 0.0705 - RTT)
-    raw = 25.17e6 / (0.150 - 0.055 - RTT)
-    np.testing.assert_allclose(frontier.bandwidth_bps, [0.0, mtr, mtr + jpeg, mtr + raw])
+    # b_c rounded up to whole bits/s
+    mtr = math.ceil(0.1462e6 / (0.250 - 0.04586 - RTT))
+    jpeg = math.ceil(1.63e6 / (0.150 - 0.0705 - RTT))
+    raw = math.ceil(25.17e6 / (0.150 - 0.055 - RTT))
+    assert frontier.bandwidth_bps.tolist() == [0.0, mtr, mtr + jpeg, mtr + raw]
     np.testing.assert_allclose(frontier.utility, [0.6223, 0.8005, 0.8865, 0.8915])
     assert frontier.choice.tolist() == [[0, 0], [0, 1], [1, 1], [2, 1]]
     assert frontier.services == ("front", "motion")
@@ -113,13 +113,13 @@ def test_paper_like_frontier() -> None:
     assert frontier.bandwidth_mbps[1] == pytest.approx(mtr / 1e6)
 
 
-def test_best_within_uses_the_shared_tolerance() -> None:
+def test_best_within_is_strict() -> None:
+    """A point fits a budget when its total is <= B, exactly (the paper's sum x b_c <= B)."""
     frontier = application_frontier([staircase("a", [(0.0, 0.1), (100.0, 0.2), (300.0, 0.5)])])
     assert frontier.best_within(0.0) == 0
     assert frontier.best_within(99.0) == 0
     assert frontier.best_within(100.0) == 1
-    assert frontier.best_within(100.0 * (1 - RTOL / 2)) == 1
-    assert frontier.best_within(100.0 * (1 - 10 * RTOL)) == 0
+    assert frontier.best_within(math.nextafter(100.0, 0.0)) == 0
     assert frontier.best_within(math.inf) == 2
     for bad in (math.nan, -1.0):
         with pytest.raises(ValueError):

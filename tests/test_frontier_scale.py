@@ -1,5 +1,6 @@
-"""Issue 13: frontiers that stay small (epsilon, cap) within a proven bound, and ILPs that are
-exact, checked against brute force on a 2^K instance."""
+"""Frontiers that stay small (epsilon, the stored cap) within a proven bound, and the exact
+allocators (branch and bound, ILPs) checked against an offline optimum on the 2^K instance,
+where utility is proportional to payload and the LP bound cannot prune."""
 
 from __future__ import annotations
 
@@ -10,10 +11,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from curves.allocate import FrontierPoints, allocate
-from curves.frontier import ApplicationFrontier, application_frontier, cap_epsilon
+from curves.frontier import ApplicationFrontier, application_frontier, small_frontier
+from curves.knapsack import Knapsack
 from curves.utility import ServiceCurve, UtilityStep, allowance
 
 RTT = 0.02
+GAIN_PER_BIT = 1e-7
 
 
 def curve(service: str, points: list[tuple[float, float]]) -> ServiceCurve:
@@ -22,10 +25,11 @@ def curve(service: str, points: list[tuple[float, float]]) -> ServiceCurve:
 
 
 def two_to_the_k(k: int, seed: int = 13) -> list[ServiceCurve]:
-    """Utility proportional to payload: every subset of cloud steps is a frontier point."""
+    """Utility proportional to payload (whole bits/s): every subset of cloud steps is a
+    frontier point, and every step is as efficient as any other."""
     rng = np.random.default_rng(seed)
-    sizes = rng.uniform(1e6, 2e6, k)
-    return [curve(f"s{i}", [(0.0, 0.3), (b, 0.3 + 1e-7 * b)]) for i, b in enumerate(sizes)]
+    sizes = np.round(rng.uniform(1e6, 2e6, k))
+    return [curve(f"s{i}", [(0.0, 0.3), (b, 0.3 + GAIN_PER_BIT * b)]) for i, b in enumerate(sizes)]
 
 
 def brute_force(curves: list[ServiceCurve], budgets: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -36,8 +40,19 @@ def brute_force(curves: list[ServiceCurve], budgets: npt.ArrayLike) -> npt.NDArr
         utility = (utility[:, None] + [s.utility for s in c.steps]).ravel()
     order = np.argsort(bandwidth, kind="stable")
     best = np.maximum.accumulate(utility[order])
-    at = np.searchsorted(bandwidth[order], np.asarray(budgets) * (1 + 1e-9), side="right") - 1
+    at = np.searchsorted(bandwidth[order], np.asarray(budgets), side="right") - 1
     return best[at]
+
+
+def subset_sum_optimum(curves: list[ServiceCurve], budget: float) -> float:
+    """The 2^K instance's optimum by dynamic programming over whole bits (a Python integer
+    as the bitset of reachable totals): independent of every solver here."""
+    reachable = 1
+    for c in curves:
+        reachable |= reachable << int(c.steps[1].bandwidth_bps)
+    within = reachable & ((1 << (int(budget) + 1)) - 1)
+    best_total = within.bit_length() - 1
+    return sum(c.steps[0].utility for c in curves) + GAIN_PER_BIT * best_total
 
 
 def lookup(
@@ -48,21 +63,47 @@ def lookup(
     return [points.best(b)[0] for b in np.asarray(budgets).tolist()]
 
 
-def test_the_2_to_the_k_instance_builds_within_the_cap_and_allocates_within_epsilon() -> None:
+def test_the_2_to_the_k_frontier_is_not_stored_and_the_branch_and_bound_is_exact() -> None:
     curves = two_to_the_k(14)
     exact = application_frontier(curves)
     assert len(exact) > 16_000  # 2^14 = 16,384 less rounding ties: nothing bounds it
-    capped = application_frontier(curves, max_points=512)
-    assert capped.capped and len(capped) <= 512
-    assert capped.epsilon == pytest.approx(cap_epsilon(curves, 512))
-    budgets = np.linspace(0.0, 30e6, 997)
+    assert small_frontier(curves, 0.0, 512) is None  # a bundle stores none for it
+    budgets = np.linspace(0.0, 30e6, 197)
     optimum = brute_force(curves, budgets)
-    got = np.array(lookup(curves, capped, budgets))
-    assert (got <= optimum + 1e-12).all()
-    assert (optimum - got <= np.array([allowance(o, capped.epsilon, 14) for o in optimum])).all()
-    assert (optimum - got).max() > 0.0  # approximate indeed
+    knapsack = Knapsack(curves)
+    for budget, best in zip(budgets.tolist(), optimum.tolist(), strict=True):
+        solution = knapsack.solve(budget)
+        assert solution.proved and solution.bandwidth_bps <= budget
+        assert best - allowance(best) <= solution.utility <= best + 1e-12, budget
     exact_got = np.array(lookup(curves, exact, budgets))
     assert (optimum - exact_got <= np.array([allowance(o, 0.0, 14) for o in optimum])).all()
+
+
+@pytest.mark.parametrize(("k", "budget_share"), [(20, 0.47), (20, 0.8), (24, 0.31)])
+def test_the_branch_and_bound_proves_the_2_to_the_k_optimum(k: int, budget_share: float) -> None:
+    """Meet in the middle: 2 x 2^(K/2) partial choices, within the work limit at K = 24."""
+    curves = two_to_the_k(k)
+    budget = float(round(budget_share * sum(c.steps[1].bandwidth_bps for c in curves)))
+    solution = Knapsack(curves).solve(budget)
+    optimum = subset_sum_optimum(curves, budget)
+    assert solution.proved and solution.bandwidth_bps <= budget
+    assert solution.utility == pytest.approx(optimum, abs=allowance(optimum))
+    assert solution.nodes <= 3 * 2 ** (k // 2 + 1)  # both halves, and their join
+
+
+@pytest.mark.parametrize("seed", [13, 14])
+def test_at_48_services_the_work_limit_gives_a_proven_bound(seed: int) -> None:
+    """Where the work limit is reached, the answer is feasible and below the offline optimum,
+    and the bound it reports is above it."""
+    curves = two_to_the_k(48, seed)
+    budget = float(round(0.47 * sum(c.steps[1].bandwidth_bps for c in curves)))
+    solution = Knapsack(curves).solve(budget)
+    optimum = subset_sum_optimum(curves, budget)
+    assert not solution.proved and solution.bandwidth_bps <= budget
+    assert solution.utility <= optimum + 1e-12 <= solution.bound + 2e-12
+    result = allocate(curves, budget, RTT)
+    assert result.bound == solution.bound and result.utility == solution.utility
+    assert result.note is not None and "work limit" in result.note
 
 
 @pytest.mark.parametrize("solver", ["pulp", "highs"])
@@ -80,7 +121,8 @@ def instances(draw: st.DrawFn) -> tuple[list[ServiceCurve], float]:
     curves = []
     for s in range(draw(st.integers(1, 5))):
         n = draw(st.integers(1, 5))
-        b = np.cumsum([0.0, *draw(st.lists(st.floats(1.0, 1e8), min_size=n - 1, max_size=n - 1))])
+        gaps = draw(st.lists(st.integers(1, 10**8), min_size=n - 1, max_size=n - 1))
+        b = np.cumsum([0.0, *gaps])
         u = np.cumsum(
             [
                 draw(st.floats(0.0, 1.0)),
@@ -97,9 +139,16 @@ def test_an_epsilon_frontier_is_within_epsilon_of_brute_force(
     instance: tuple[list[ServiceCurve], float], cap: int | None
 ) -> None:
     curves, epsilon = instance
-    frontier = application_frontier(curves, epsilon, cap)
+    frontier = (
+        application_frontier(curves, epsilon)
+        if cap is None
+        else small_frontier(curves, epsilon, cap)
+    )
+    if frontier is None:  # a merge kept more points than the cap: a bundle stores none
+        assert cap is not None
+        return
     assert cap is None or len(frontier) <= cap
-    assert frontier.epsilon >= epsilon and frontier.capped == (frontier.epsilon > epsilon)
+    assert frontier.epsilon == epsilon
     top = sum(c.steps[-1].bandwidth_bps for c in curves)
     budgets = np.concatenate([np.linspace(0.0, top * 1.1, 101), frontier.bandwidth_bps])
     optimum = brute_force(curves, budgets)
@@ -107,3 +156,8 @@ def test_an_epsilon_frontier_is_within_epsilon_of_brute_force(
     bound = np.array([allowance(o, frontier.epsilon, len(curves)) for o in optimum])
     assert (got <= optimum + 1e-12).all()
     assert (optimum - got <= bound).all()
+    knapsack = Knapsack(curves)
+    for budget, best in zip(budgets.tolist(), optimum.tolist(), strict=True):
+        solution = knapsack.solve(budget, FrontierPoints(frontier, curves).indices(budget))
+        assert solution.proved and solution.bandwidth_bps <= budget
+        assert solution.utility == pytest.approx(best, abs=allowance(best))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +67,8 @@ def by_policy(rows: tuple[SimulationRow, ...]) -> dict[str, np.ndarray]:
 
 
 def b_c(size_mb: float, t_exec_ms: float, t_slo_ms: float) -> float:
-    return size_mb * 1e6 / ((t_slo_ms - t_exec_ms) / 1e3 - RTT)
+    """S / slack, rounded up to a whole bit/s as the curves store it."""
+    return math.ceil(size_mb * 1e6 / ((t_slo_ms - t_exec_ms) / 1e3 - RTT))
 
 
 def test_turbo_dominates_the_baselines() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from decimal import Decimal
 from fractions import Fraction
 from itertools import pairwise
 
@@ -13,7 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from curves.utility import (
-    RTOL,
+    MAX_BANDWIDTH_BPS,
+    RTT_RTOL,
+    SLACK_RESOLUTION_MS,
     AffineWeight,
     Candidate,
     RttGrid,
@@ -117,12 +120,14 @@ def test_ties_in_bandwidth_keep_higher_utility_then_config_id() -> None:
         }
 
 
-def test_utility_at_is_the_step_function_with_tolerance() -> None:
+def test_utility_at_is_the_step_function() -> None:
+    """A grant buys a step when it is at least its b_c, exactly."""
     curve = service_curve("front", DETECTION, RTT, SLO)
     b = curve.steps[1].bandwidth_bps
     assert curve.utility_at(0.0) == ED1.utility
     assert curve.utility_at(b * (1 - 1e-6)) == ED1.utility
-    assert curve.utility_at(b * (1 - RTOL / 2)) == ED2_INPUT_JPEG90.utility
+    assert curve.utility_at(math.nextafter(b, 0.0)) == ED1.utility
+    assert curve.utility_at(b) == ED2_INPUT_JPEG90.utility
     assert curve.step_at(1e12).config == "ed4-input-raw"
     with pytest.raises(ValueError):
         curve.utility_at(math.nan)
@@ -220,14 +225,13 @@ def staircase_inputs(draw: st.DrawFn) -> tuple[list[Candidate], float, float]:
 
 
 def formula_bandwidth(c: Candidate, rtt: float, t_slo: float) -> float:
-    """b_c of eq. (bandwidth-step) written out here, not through critical_bandwidth."""
+    """b_c of eq. (bandwidth-step) written out here, not through critical_bandwidth: inf at a
+    slack up to the resolution or a b_c past the physical ceiling."""
     slack = Fraction(t_slo) - Fraction(c.t_exec_ms) - Fraction(rtt)  # exact, in ms
-    if not slack > 0:
+    if not slack > Fraction(SLACK_RESOLUTION_MS):
         return math.inf
-    try:
-        return float(Fraction(c.size_bits) * 1000 / slack)
-    except OverflowError:  # pragma: no cover - float division returns inf, never raises
-        return math.inf
+    b_c = Fraction(c.size_bits) * 1000 / slack
+    return float(b_c) if b_c <= MAX_BANDWIDTH_BPS else math.inf
 
 
 @settings(max_examples=200, deadline=None)
@@ -274,20 +278,20 @@ def test_staircase_is_the_max_over_models(inputs: tuple[list[Candidate], float, 
             for c in candidates
             if not c.on_vehicle
             and formula_bandwidth(c, rtt, t_slo) < math.inf
-            and formula_bandwidth(c, rtt, t_slo) <= b * (1 + RTOL)
+            and math.ceil(formula_bandwidth(c, rtt, t_slo)) <= b
         )
         return max([floor_utility, *cloud])
 
     for step in steps[1:]:
         b_c = formula_bandwidth(by_config[step.config], rtt, t_slo)
-        assert step.bandwidth_bps == pytest.approx(b_c, rel=1e-12)
-        below, above = b_c * (1 - 1e-6), b_c * (1 + 1e-6)
+        assert b_c <= step.bandwidth_bps <= math.ceil(b_c * (1 + 1e-15))  # whole bits/s, up
+        below, above = math.nextafter(step.bandwidth_bps, 0.0), step.bandwidth_bps
         assert curve.utility_at(below) < step.utility <= curve.utility_at(above)
     probes = [0.0, 1e6, 1e9, 1e15, math.inf]
     for c in candidates:
         b_c = formula_bandwidth(c, rtt, t_slo)
         if not c.on_vehicle and b_c < math.inf:
-            probes += [b_c * (1 - 1e-6), b_c, b_c * (1 + 1e-6)]
+            probes += [b_c * (1 - 1e-6), b_c, math.ceil(b_c), b_c * (1 + 1e-6)]
     for b in probes:
         assert curve.utility_at(b) == brute(b)
         assert curve.utility_at(b) >= steps[0].utility
@@ -333,9 +337,9 @@ def test_grid_point_is_the_one_rtt_rule() -> None:
     assert grid_point(grid, 1e-13) == (0, True)  # within the absolute tolerance at 0
     assert grid_point(grid, 1e-9) == (1, False)
     assert grid_point(grid, 0.015) == (2, False)
-    assert grid_point(grid, 0.020 * (1 + RTOL / 2)) == (2, True)
-    assert grid_point(grid, 0.020 * (1 - RTOL / 2)) == (2, True)
-    assert grid_point(grid, 0.020 * (1 + 2 * RTOL)) == (3, False)
+    assert grid_point(grid, 0.020 * (1 + RTT_RTOL / 2)) == (2, True)
+    assert grid_point(grid, 0.020 * (1 - RTT_RTOL / 2)) == (2, True)
+    assert grid_point(grid, 0.020 * (1 + 2 * RTT_RTOL)) == (3, False)
     for rtt in (0.0, 1e-13, 0.005, 0.01, 0.0200000000001, 0.021):
         i, _ = grid_point(grid, rtt)
         assert all(not rtt_fits(rtt, g) for g in grid[:i])
@@ -381,7 +385,8 @@ def test_a_late_on_vehicle_floor_earns_nothing() -> None:
 def test_slack_is_exact_in_milliseconds() -> None:
     """t_exec on a 0.1 ms lattice plus an integer RTT equal to the SLO (150 or 250 ms) leaves
     no slack: infeasible. Computed in seconds, 63 of these pairs left a positive residue
-    (8.7e-18 s) and a finite b_c of ~1e23 bit/s."""
+    (8.7e-18 s) and a finite b_c of ~1e23 bit/s. `slack` has the exact sign of the binary
+    floats' slack; below SLACK_RESOLUTION_MS it is no slack (a hair faster is still late)."""
     t_exec = np.arange(3001) / 10
     rtt = np.arange(301.0)
     pairs = [(slo, t, r) for slo in (150.0, 250.0) for r in rtt for t in t_exec if t + r == slo]
@@ -390,5 +395,55 @@ def test_slack_is_exact_in_milliseconds() -> None:
     assert len(in_seconds) == 63
     for slo, t, r in pairs:
         assert critical_bandwidth(1e6, slo, t, r) == math.inf
-        assert slack(slo, math.nextafter(t, -1.0), r) > 0.0  # a hair faster: feasible
+        assert slack(slo, math.nextafter(t, -1.0), r) > 0.0  # a hair faster: exact sign
         assert slack(slo, math.nextafter(t, math.inf), r) < 0.0
+        assert critical_bandwidth(1e6, slo, math.nextafter(t, -1.0), r) == math.inf
+        assert critical_bandwidth(1.0, slo, t - 2 * SLACK_RESOLUTION_MS, r) < math.inf
+
+
+def _decimal(value: float) -> Decimal:
+    """A float as the decimal its shortest representation spells (what a person typed)."""
+    return Decimal(repr(value))
+
+
+@pytest.mark.parametrize(("slo", "step"), [(150.0, 0.1), (250.0, 0.01), (150.0, 0.25)])
+def test_times_that_add_up_in_decimal_are_infeasible_on_any_grid(slo: float, step: float) -> None:
+    """Issue 19: t_exec 147.6 ms at RTT 2.4 ms (grid 0:250:0.1) had a binary slack of 5.8e-15
+    ms and a step at 1.7e23 bit/s. Every t_exec on a 0.1 ms lattice (and the published
+    mtr-tracks-raw time) plus a grid RTT that equals the SLO in decimal is infeasible."""
+    from curves.compile import rtt_grid
+
+    grid = rtt_grid(0.0, 250.0, step)
+    times = {_decimal(t): t for t in [round(k * 0.1, 1) for k in range(1, 2500)] + [45.86]}
+    pairs = [
+        (times[_decimal(slo) - _decimal(r)], r)
+        for r in grid
+        if _decimal(slo) - _decimal(r) in times
+    ]
+    assert len(pairs) > 100
+    if step != 0.25:  # multiples of 0.25 and 0.5 are exact in binary
+        assert any(slack(slo, t, r) != 0.0 for t, r in pairs)  # what the resolution is for
+    for t, r in pairs:
+        assert critical_bandwidth(146.2e3, slo, t, r) == math.inf, (t, r)
+    assert critical_bandwidth(1e6, 150.0, 147.6, 2.4) == math.inf
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    size=st.floats(0.0, 1e12),
+    t_exec=st.floats(0.0, 300.0),
+    rtt=st.floats(0.0, 300.0),
+)
+def test_no_step_is_above_the_physical_ceiling(size: float, t_exec: float, rtt: float) -> None:
+    """Whatever the slack, b_c is a whole number of bits/s up to MAX_BANDWIDTH_BPS, or inf,
+    and never below what the exact slack needs."""
+    b = critical_bandwidth(size, SLO, t_exec, rtt)
+    exact = Fraction(SLO) - Fraction(t_exec) - Fraction(rtt)
+    if b == math.inf:
+        assert exact <= Fraction(SLACK_RESOLUTION_MS) or (
+            exact > 0 and Fraction(size) * 1000 / exact > MAX_BANDWIDTH_BPS * (1 - 1e-15)
+        )
+    else:
+        assert b == math.floor(b) <= MAX_BANDWIDTH_BPS
+        assert exact > Fraction(SLACK_RESOLUTION_MS)
+        assert Fraction(b) >= Fraction(size) * 1000 / exact * (1 - Fraction(1, 10**15))
