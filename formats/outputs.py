@@ -1,6 +1,6 @@
 """Rules every command applies to its outputs before writing: an output is never one of its
-inputs (by path or by file identity, so symlinks and hard links count), and one writer at a
-time holds an output (an advisory lock beside it)."""
+inputs (by path or by file identity, so symlinks and hard links count), an output folder
+never holds one, and one writer at a time holds an output (an advisory lock beside it)."""
 
 from __future__ import annotations
 
@@ -35,6 +35,22 @@ def refuse_overwriting_inputs(
                 raise FormatError(
                     f"{out}: this output is the input {source}; refusing to overwrite it"
                 )
+
+
+def refuse_replacing_inputs(directory: str | Path, inputs: Iterable[str | Path | None]) -> None:
+    """FormatError if the output folder `directory`, to be replaced whole, is or holds any
+    input: by path, or by file identity for the files it holds now (symlinks and hard links
+    count). Call it once the folder is known to be one the command may replace: it reads
+    every file name under it."""
+    folder = Path(directory)
+    given = [Path(i) for i in inputs if i is not None]
+    for source in given:
+        if source.resolve().is_relative_to(folder.resolve()):
+            raise FormatError(
+                f"{folder}: this output folder holds the input {source}; refusing to replace it"
+            )
+    if folder.is_dir():
+        refuse_overwriting_inputs([p for p in folder.rglob("*") if p.is_file()], given)
 
 
 def lock_path(path: str | Path) -> Path:
