@@ -4,7 +4,7 @@ A thin layer over the Python API: each subcommand is one small function, its par
 by a function in `SUBCOMMANDS`, so later subcommands (allocate, simulate) sit beside these.
 Bad input, and an ILP solver that fails (`allocate --solver pulp|highs`), is one line on
 stderr, `turbo-curves: error: ...`, exit 2, and nothing written; a bundle that fails `verify`
-exits 1.
+exits 1, and so does `diff` of two bundles whose curves differ.
 """
 
 from __future__ import annotations
@@ -243,8 +243,15 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    if not args.json:
-        raise CurvesInputError("export needs --json (the only export format)")
+    exporter = EXPORT_FORMATS.get(args.format)
+    if exporter is not None:
+        if args.json:
+            raise CurvesInputError(f"--json is --format json, not --format {args.format}")
+        return exporter(args)
+    if args.window_accuracy is not None:
+        raise CurvesInputError("--window-accuracy applies to --format turbo-runtime")
+    if not (args.json or args.format == "json"):
+        raise CurvesInputError("export needs --json or --format FORMAT")
     if args.output is not None:
         refuse_overwriting_inputs([args.output], [args.bundle])
     text = json.dumps(_verified(args.bundle).export(), allow_nan=False)
@@ -381,10 +388,13 @@ def _add_inspect(sub: Any) -> None:
     p.add_argument("--rtt", required=True, help="RTT (ms, or with a unit: 0.02s)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_show)
-    p = sub.add_parser("export", help="the whole bundle as JSON")
+    p = sub.add_parser("export", help="the whole bundle as JSON, or the authors' runtime inputs")
     p.add_argument("bundle", type=Path)
-    p.add_argument("--json", action="store_true", help="JSON (the only format)")
-    p.add_argument("-o", "--output", type=Path, help="file (default: stdout)")
+    p.add_argument("--json", action="store_true", help="JSON (--format json)")
+    _add_export_formats(p)
+    p.add_argument(
+        "-o", "--output", type=Path, help="file (default: stdout); DIR for turbo-runtime"
+    )
     p.set_defaults(func=cmd_export)
     p = sub.add_parser("plot", help="plot the service curves at one RTT")
     p.add_argument("bundle", type=Path)
@@ -586,6 +596,54 @@ def _add_simulate(sub: Any) -> None:
     fmt.add_argument("--json", action="store_true", help="rows as a JSON array")
     fmt.add_argument("--csv", action="store_true", help="rows as CSV")
     p.set_defaults(func=cmd_simulate)
+
+
+# --- the turbo-runtime export ------------------------------------------------
+
+
+def cmd_export_turbo_runtime(args: argparse.Namespace) -> int:
+    from curves import turbo_runtime as rt
+
+    if args.output is None:
+        raise CurvesInputError("--format turbo-runtime needs -o DIR")
+    bundle = _verified(args.bundle)
+    windows = (
+        rt.bundle_windows(bundle)
+        if args.window_accuracy is None
+        else rt.file_windows(args.window_accuracy)
+    )
+    export = rt.plan_export(bundle, windows)
+    rt.write_export(args.output, export, [args.bundle, args.window_accuracy], str(args.bundle))
+    for note in export.notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
+    sizes = ", ".join(str(w) for w in export.window_sizes)
+    print(
+        f"wrote {args.output}: {rt.MODEL_INFO} ({len(export.model_info)} configurations), "
+        f"{len(export.files)} accuracy files (window sizes {sizes}) for "
+        f"{', '.join(export.cameras)}"
+    )
+    return 0
+
+
+EXPORT_FORMATS: dict[str, Command] = {"turbo-runtime": cmd_export_turbo_runtime}
+"""`export --format` values beyond json, each a command of its own."""
+
+
+def _add_export_formats(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--format",
+        choices=("json", *EXPORT_FORMATS),
+        help="json: the whole bundle (as --json); turbo-runtime: the TURBO authors' runtime "
+        "inputs, experiment_model_info.csv and per-model accuracy Parquet files, into -o DIR "
+        "(docs/turbo-runtime-export.md)",
+    )
+    p.add_argument(
+        "--window-accuracy",
+        type=Path,
+        metavar="FILE",
+        help="turbo-runtime: per-window accuracies from this `turbo-eval windows` table "
+        "instead of the bundle's own",
+    )
 
 
 SUBCOMMANDS: list[Callable[[Any], None]] = [
