@@ -35,7 +35,14 @@ from curves.plot import (
 from curves.profiles import DEFAULT_STATISTIC, STATISTICS
 from curves.simulate import SPLITS
 from curves.solvers import ILP_IMPORTS
-from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
+from curves.units import (
+    DEFAULT_BANDWIDTHS,
+    parse_bandwidth_mbps,
+    parse_duration_ms,
+    parse_range,
+    parse_ranges,
+    parse_reading,
+)
 from curves.utility import LATE_FALLBACKS, AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
 from formats.cli import EXIT_INTERRUPTED, OneLineParser
@@ -598,7 +605,20 @@ def _add_simulate(sub: Any) -> None:
     p.set_defaults(func=cmd_simulate)
 
 
-# --- the turbo-runtime export ------------------------------------------------
+# --- diff and the turbo-runtime export ------------------------------------------------
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    from curves.diff import diff, format_diff
+
+    rtts = None if args.rtt is None else parse_ranges(args.rtt, parse_duration_ms, "--rtt", "ms")
+    bandwidths = parse_ranges(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    result = diff(_verified(args.a), _verified(args.b), rtts, bandwidths)
+    if args.json:
+        print(json.dumps(result.to_dict(), allow_nan=False))
+    else:
+        print("\n".join(format_diff(result)))
+    return 1 if result.differs else 0
 
 
 def cmd_export_turbo_runtime(args: argparse.Namespace) -> int:
@@ -646,6 +666,29 @@ def _add_export_formats(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_diff(sub: Any) -> None:
+    p = sub.add_parser(
+        "diff",
+        help="what changed between two bundles (exit 0 same curves, 1 different, 2 bad input)",
+    )
+    p.add_argument("a", type=Path, metavar="A.curves.zip", help="the old bundle")
+    p.add_argument("b", type=Path, metavar="B.curves.zip", help="the new bundle")
+    p.add_argument(
+        "--rtt",
+        metavar="RTTS",
+        help="RTTs to compare steps and allocations at: values and START:STOP:STEP ranges, "
+        "comma-separated, ms or with units (default: every grid RTT both bundles have)",
+    )
+    p.add_argument(
+        "--bandwidth",
+        default=DEFAULT_BANDWIDTHS,
+        metavar="BANDWIDTHS",
+        help=f"total bandwidths to compare allocations at (default {DEFAULT_BANDWIDTHS} Mbps)",
+    )
+    p.add_argument("--json", action="store_true", help="the differences as JSON")
+    p.set_defaults(func=cmd_diff)
+
+
 SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_build,
     _add_import,
@@ -653,6 +696,7 @@ SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_allocate,
     _add_simulate,
     add_shipping_commands,
+    _add_diff,
 ]
 """Each adds its parsers to the subparsers object; append to add a subcommand."""
 

@@ -37,6 +37,8 @@ _BANDWIDTH = re.compile(
     + "|".join(re.escape(u) for u in _UNITS_MBPS)
     + r")?\s*$"
 )
+DEFAULT_BANDWIDTHS = "0:1000:5"
+"""Mbps: the total bandwidths `diff` and `report` compare and draw when none are given."""
 MAX_RANGE_POINTS = 1_000_000
 """The most values a START:STOP:STEP option may expand to."""
 
@@ -100,3 +102,12 @@ def inclusive_range(
         raise CurvesInputError(f"{what} has more than {MAX_RANGE_POINTS:,} points")
     n = math.floor((stop - start) / step * (1 + 1e-12)) + 1
     return tuple(round(start + i * step, 9) for i in range(n))
+
+
+def parse_ranges(
+    text: str, parse: Callable[[str], float], what: str, unit: str
+) -> tuple[float, ...]:
+    """Comma-separated values and START:STOP:STEP ranges ('20,50,100', '0:100:5,150'), each
+    as `parse_range` takes it, in the order given, repeats dropped."""
+    values = [v for part in text.split(",") for v in parse_range(part, parse, what, unit)]
+    return tuple(dict.fromkeys(values))
