@@ -605,7 +605,7 @@ def _add_simulate(sub: Any) -> None:
     p.set_defaults(func=cmd_simulate)
 
 
-# --- diff and the turbo-runtime export ------------------------------------------------
+# --- diff, report and the turbo-runtime export ------------------------------------------------
 
 
 def cmd_diff(args: argparse.Namespace) -> int:
@@ -619,6 +619,27 @@ def cmd_diff(args: argparse.Namespace) -> int:
     else:
         print("\n".join(format_diff(result)))
     return 1 if result.differs else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from curves import report
+    from formats.profile import sidecar_files
+
+    inputs = [args.bundle, *args.profile, *(s for p in args.profile for s in sidecar_files(p))]
+    refuse_overwriting_inputs([args.output], [*inputs, args.replay])
+    rtts = None if args.rtt is None else parse_ranges(args.rtt, parse_duration_ms, "--rtt", "ms")
+    bandwidths = parse_ranges(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    heatmap_rtts = parse_ranges(args.heatmap_rtt, parse_duration_ms, "--heatmap-rtt", "ms")
+    with output_lock(args.output):
+        bundle = _verified(args.bundle)
+        profiles = report.read_profiles(args.profile)
+        replay = None if args.replay is None else report.read_replay_summary(args.replay)
+        page = report.build_report(
+            bundle, report.report_rtts(bundle, rtts), bandwidths, heatmap_rtts, profiles, replay
+        )
+        report.write_report(args.output, page)
+    print(f"wrote {args.output}")
+    return 0
 
 
 def cmd_export_turbo_runtime(args: argparse.Namespace) -> int:
@@ -689,6 +710,40 @@ def _add_diff(sub: Any) -> None:
     p.set_defaults(func=cmd_diff)
 
 
+def _add_report(sub: Any) -> None:
+    p = sub.add_parser("report", help="one self-contained HTML report of a bundle")
+    p.add_argument("bundle", type=Path)
+    p.add_argument(
+        "--profile",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a stage profile whose table to include (repeatable)",
+    )
+    p.add_argument("--replay", type=Path, metavar="FILE", help="a `turbo-curves replay` output")
+    p.add_argument(
+        "--rtt",
+        metavar="RTTS",
+        help="RTTs of the curves and allocations, comma-separated values or ranges (default "
+        "20,50,100 ms, those within the bundle's grid)",
+    )
+    p.add_argument(
+        "--bandwidth",
+        default=DEFAULT_BANDWIDTHS,
+        metavar="BANDWIDTHS",
+        help=f"total bandwidths of the allocation figures (default {DEFAULT_BANDWIDTHS} Mbps)",
+    )
+    p.add_argument(
+        "--heatmap-rtt",
+        default="0:100:5",
+        metavar="RTTS",
+        help="RTTs of the heatmap (default 0:100:5 ms)",
+    )
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="REPORT.html")
+    p.set_defaults(func=cmd_report)
+
+
 SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_build,
     _add_import,
@@ -697,6 +752,7 @@ SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_simulate,
     add_shipping_commands,
     _add_diff,
+    _add_report,
 ]
 """Each adds its parsers to the subparsers object; append to add a subcommand."""
 
@@ -709,7 +765,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_EXTRAS = {"build": "compile", "plot": "compile", "simulate": "compile"}
+COMMAND_EXTRAS = {"build": "compile", "plot": "compile", "simulate": "compile", "report": "compile"}
 """What each command needs beyond the vehicle runtime (the base install): the fleet's build
 machines install the `compile` extra; `allocate` needs one only for an ILP named by
 `--solver` (`curves.solvers.ILP_IMPORTS`: `ilp` for highs, `compile` for pulp)."""

@@ -179,9 +179,15 @@ def _single_cloud(config: str | Mapping[str, str]) -> Admits:
     return lambda service, c: c.config == single_cloud_config(service, config)
 
 
+B1_CONFIG = "ed4-image-raw"
+B2_CONFIG = "ed4-input-jpeg90"
+"""The paper's single-configuration baselines: ED4 on the raw original image (B1), ED4 on the
+preprocessed input as JPEG q90 (B2)."""
+
+
 def baseline_policies(
-    b1_config: str | Mapping[str, str] = "ed4-image-raw",
-    b2_config: str | Mapping[str, str] = "ed4-input-jpeg90",
+    b1_config: str | Mapping[str, str] = B1_CONFIG,
+    b2_config: str | Mapping[str, str] = B2_CONFIG,
 ) -> tuple[Policy, ...]:
     """Figure 5: B0 on-vehicle only; B1 and B2 one cloud config each with equal split; TURBO.
 
