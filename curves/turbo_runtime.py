@@ -260,6 +260,15 @@ def plan_export(bundle: Bundle, windows: Windows | None = None) -> RuntimeExport
     sizes = [RUNTIME_WINDOW_SIZE]
     if windows is not None:
         notes += _window_notes(windows)
+        known = {(row["service"], row["config"]) for row in rows}
+        table = windows.table
+        pairs = zip(table["service"].to_pylist(), table["config"].to_pylist(), strict=True)
+        unknown = sorted({f"{s}/{c}" for s, c in pairs if (s, c) not in known})
+        if unknown:
+            notes.append(
+                f"left out window accuracies of {len(unknown)} configurations the bundle does "
+                f"not have ({_listed(unknown, 3)})"
+            )
         if windows.size != RUNTIME_WINDOW_SIZE:
             sizes.append(windows.size)
     files = _accuracy_files(kept, cameras, windows, sizes, notes)

@@ -6,6 +6,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 from helpers import ReferenceTables, run
@@ -39,6 +40,12 @@ def _slower(rows: Sequence[ConfigRow], model: str, factor: float) -> tuple[Confi
     )
 
 
+def _json(capsys: pytest.CaptureFixture[str], a: Path, b: Path) -> tuple[int, dict[str, Any]]:
+    """`diff A B --json`: the exit code and the parsed differences."""
+    code, out, _ = run(capsys, "diff", str(a), str(b), "--json")
+    return code, json.loads(out)
+
+
 @pytest.fixture(scope="module")
 def bundles(
     reference_tables: ReferenceTables, tmp_path_factory: pytest.TempPathFactory
@@ -63,8 +70,7 @@ def bundles(
 def test_a_bundle_against_itself_is_identical_and_exits_0(
     bundles: dict[str, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, out, _ = run(capsys, "diff", str(bundles["a"]), str(bundles["a"]), "--json")
-    found = json.loads(out)
+    code, found = _json(capsys, bundles["a"], bundles["a"])
     assert code == 0
     assert found["identical"] and not found["differs"]
     assert found["settings"] == found["provenance"] == found["steps"] == []
@@ -92,8 +98,7 @@ def test_a_rebuild_from_the_same_inputs_has_the_same_curves(
 def test_a_slower_model_moves_its_steps_and_changes_allocations(
     bundles: dict[str, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, out, _ = run(capsys, "diff", str(bundles["a"]), str(bundles["slow"]), "--json")
-    found = json.loads(out)
+    code, found = _json(capsys, bundles["a"], bundles["slow"])
     assert code == 1 and found["differs"] and not found["identical"]
     assert found["settings"] == []  # the same settings: only the inputs changed
     changed = found["configurations"]["changed"]
@@ -152,8 +157,7 @@ def test_the_text_form_groups_services_and_rtts(
 def test_services_and_configurations_only_one_bundle_has(
     bundles: dict[str, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    code, out, _ = run(capsys, "diff", str(bundles["a"]), str(bundles["cameras"]), "--json")
-    found = json.loads(out)
+    code, found = _json(capsys, bundles["a"], bundles["cameras"])
     assert code == 1
     assert found["services"] == {"only_a": ["motion"], "only_b": []}
     assert {c["service"] for c in found["configurations"]["only_a"]} == {"motion"}

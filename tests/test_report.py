@@ -15,6 +15,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from helpers import ReferenceTables, run
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_compile import CLOUD_ROWS, CONFIGURATIONS, VEHICLE_ROWS, write_synthetic
 
 from curves import report
@@ -186,6 +188,31 @@ def test_the_replay_section_shows_the_summary(
 def test_a_malformed_replay_summary_is_refused(summary: object, message: str) -> None:
     with pytest.raises(CurvesInputError, match=re.escape(message)):
         report.replay_section(summary)
+
+
+JSON = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=5),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner, max_size=3)
+    ),
+    max_leaves=12,
+)
+SUMMARY_LIKE = st.fixed_dictionaries(
+    {"traces": JSON, "policies": st.dictionaries(st.text(max_size=5), JSON, max_size=3)}
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(JSON | SUMMARY_LIKE)
+def test_any_replay_summary_renders_or_is_refused_in_one_line(summary: object) -> None:
+    """A crafted metadata object: a page section or a CurvesInputError, never another
+    exception, and nothing of it reaches the page unescaped."""
+    try:
+        section = report.replay_section(summary)
+    except CurvesInputError as exc:
+        assert "\n" not in str(exc)
+        return
+    assert "<script" not in section and section.startswith("<h2>Replay</h2>")
 
 
 def test_a_replay_file_without_a_summary_is_refused(

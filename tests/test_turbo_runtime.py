@@ -263,7 +263,8 @@ def test_per_window_accuracies_are_window_rows(
     write_window_table(file, table, {"window_size": 20, "policy": "window20"})
     plain = _bundle(tmp_path / "plain.zip", rows, accuracies)
     out2 = tmp_path / "from-file"
-    assert _export(capsys, plain, out2, "--window-accuracy", str(file))[0] == 0
+    code, _, err = _export(capsys, plain, out2, "--window-accuracy", str(file))
+    assert code == 0 and f"per-window accuracies from {file}" in err
     name = "efficientdet-d4/efficientdet-d4-compress-inputs-90-window_size=20.parquet"
     assert pq.read_table(out2 / name).equals(pq.read_table(out / name))
 
@@ -329,6 +330,15 @@ def test_runtime_names_are_the_inverse_of_the_import() -> None:
 # --- writing the folder ----------------------------------------------------------------------
 
 
+def _files(folder: Path) -> dict[Path, bytes]:
+    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def _leftovers(folder: Path) -> list[str]:
+    """Hidden names beside the export: temporary folders, locks."""
+    return [p.name for p in folder.iterdir() if p.name.startswith(".")]
+
+
 def test_an_export_replaces_a_previous_one_whole(
     reference: Path,
     reference_tables: ReferenceTables,
@@ -346,7 +356,7 @@ def test_an_export_replaces_a_previous_one_whole(
     record = json.loads((out / rt.MANIFEST).read_text())
     assert record["bundle"]["bundle_id"] == Bundle.load(other).bundle_id
     assert not (out / "stray.txt").exists()  # the folder was replaced, not written into
-    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    assert _leftovers(tmp_path) == []
 
 
 def test_a_failed_export_leaves_the_previous_one(
@@ -357,7 +367,7 @@ def test_a_failed_export_leaves_the_previous_one(
 ) -> None:
     out = tmp_path / "turbo-eval"
     assert _export(capsys, reference, out)[0] == 0
-    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    before = _files(out)
     calls = []
 
     def full_disk(*args: Any, **kwargs: Any) -> None:
@@ -370,9 +380,8 @@ def test_a_failed_export_leaves_the_previous_one(
     monkeypatch.setattr(rt.pq, "write_table", full_disk)
     code, _, err = _export(capsys, reference, out)
     assert code == 2 and "No space left on device" in err and err.count("\n") == 1
-    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    assert after == before
-    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    assert _files(out) == before
+    assert _leftovers(tmp_path) == []
 
 
 def test_the_folder_swap_without_an_exchange(
@@ -389,7 +398,7 @@ def test_the_folder_swap_without_an_exchange(
     (out / "stray.txt").write_text("old")
     assert _export(capsys, reference, out)[0] == 0
     assert (out / rt.MANIFEST).is_file() and not (out / "stray.txt").exists()
-    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    assert _leftovers(tmp_path) == []
 
 
 def test_exchange_swaps_two_folders(tmp_path: Path) -> None:
@@ -456,6 +465,36 @@ def test_an_unknown_format_is_a_usage_error(
     with pytest.raises(SystemExit) as exit_:
         run(capsys, "export", str(reference), "--format", "yaml")
     assert exit_.value.code == 2 and "invalid choice: 'yaml'" in capsys.readouterr().err
+
+
+def test_window_rows_of_configurations_the_bundle_lacks_are_said(
+    reference: Path,
+    reference_tables: ReferenceTables,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    table = _window_rows(reference_tables[1])
+    extra = pa.Table.from_pylist(
+        [
+            {
+                "window": 0,
+                "segment": "seg-a",
+                "start": 0,
+                "service": "rear",
+                "config": "ed9-x",
+                "accuracy": 0.5,
+            }
+        ],
+        schema=WINDOWS_SCHEMA,
+    )
+    file = tmp_path / "w.parquet"
+    write_window_table(file, pa.concat_tables([table, extra]), {"window_size": 20})
+    code, _, err = _export(capsys, reference, tmp_path / "out", "--window-accuracy", str(file))
+    assert code == 0
+    assert (
+        "left out window accuracies of 1 configurations the bundle does not have (rear/ed9-x)"
+        in err
+    )
 
 
 def test_a_window_table_without_a_size_is_refused(
