@@ -46,7 +46,6 @@ td.n { text-align: right; font-variant-numeric: tabular-nums; }
 figure { margin: 1em 0; }
 figure img { max-width: 100%; height: auto; border: 1px solid #eee; }
 figcaption { font-size: 0.9em; color: #444; max-width: 60em; }
-code { font-size: 0.95em; }
 .note { color: #8a4b00; }
 """
 
@@ -356,8 +355,8 @@ def _policy_caption(
         "B1": f"B1: every service sends {sim.B1_CONFIG} (a service without it, its only cloud "
         "configuration), with an equal share B/n of the bandwidth.",
         "B2": f"B2: the same with {sim.B2_CONFIG}.",
-        "TURBO": "TURBO: the bundle's allocation, the best step per service within B (the "
-        "application frontier).",
+        "TURBO": "TURBO: the best step per service within B over every configuration (the "
+        "optimal allocation, which the bundle's frontier looks up).",
     }
     text = " ".join(meaning[n] for n in names)
     text += " Mean accuracy is over services (raw accuracy, not f_s-weighted)."
@@ -460,7 +459,7 @@ def _metrics(where: str, value: object) -> dict[str, float | None]:
         if key == "services":
             continue
         if number is not None and not _is_number(number):
-            raise CurvesInputError(f"replay summary: {where} {key} is {number!r}, not a number")
+            raise CurvesInputError(f"replay summary: {where} {key!r} is {number!r}, not a number")
         found[str(key)] = number
     return found
 
@@ -495,16 +494,17 @@ def replay_section(summary: object) -> str:
                 f"replay summary: trace {i} is not {{name, duration_s, mean_mbps}}"
             )
         trace_rows.append((trace["name"], trace["duration_s"], trace["mean_mbps"]))
-    per_policy = {str(p): _metrics(f"policy {p}", m) for p, m in policies.items()}
+    per_policy = {str(p): _metrics(f"policy {p!r}", m) for p, m in policies.items()}
     per_service = {}
     for policy, m in policies.items():
         services = m.get("services") if isinstance(m, Mapping) else None
         if services is None:
             continue
         if not isinstance(services, Mapping):
-            raise CurvesInputError(f"replay summary: policy {policy} services is not an object")
+            raise CurvesInputError(f"replay summary: policy {policy!r} services is not an object")
         for service, values in services.items():
-            per_service[str(policy), str(service)] = _metrics(f"{policy}/{service}", values)
+            where = f"policy {policy!r} service {service!r}"
+            per_service[str(policy), str(service)] = _metrics(where, values)
     columns = _columns(per_policy.values())
     parts = [
         "<h2>Replay</h2>",

@@ -101,7 +101,7 @@ def test_the_page_has_every_section_and_figure(
     text = html.unescape(page)
     assert "Identical staircases overlap, so one line shows several services: front," in text
     assert "B0: every service on its on-vehicle model" in text
-    assert "TURBO: the bundle's allocation" in text
+    assert "TURBO: the best step per service within B over every configuration" in text
     assert "Colour: TURBO's mean accuracy minus B0's" in text
 
 
@@ -179,10 +179,13 @@ def test_the_replay_section_shows_the_summary(
         ([], "is not an object"),
         ({"traces": []}, "needs a list 'traces' and an object 'policies'"),
         ({"traces": [{}], "policies": {"b0": {}}}, "trace 0 is not"),
-        ({"traces": [], "policies": {"b0": []}}, "policy b0 is not an object"),
-        ({"traces": [], "policies": {"b0": {"frames": "many"}}}, "b0 frames is 'many'"),
+        ({"traces": [], "policies": {"b0": []}}, "policy 'b0' is not an object"),
+        ({"traces": [], "policies": {"b0": {"frames": "many"}}}, "policy 'b0' 'frames' is 'many'"),
         ({"traces": [], "policies": {"b0": {"late_fraction": float("nan")}}}, "not a number"),
-        ({"traces": [], "policies": {"b0": {"services": [1]}}}, "services is not an object"),
+        (
+            {"traces": [], "policies": {"b0": {"services": [1]}}},
+            "policy 'b0' services is not an object",
+        ),
     ],
 )
 def test_a_malformed_replay_summary_is_refused(summary: object, message: str) -> None:
