@@ -4,7 +4,7 @@ A thin layer over the Python API: each subcommand is one small function, its par
 by a function in `SUBCOMMANDS`, so later subcommands (allocate, simulate) sit beside these.
 Bad input, and an ILP solver that fails (`allocate --solver pulp|highs`), is one line on
 stderr, `turbo-curves: error: ...`, exit 2, and nothing written; a bundle that fails `verify`
-exits 1.
+exits 1, and so does `diff` of two bundles whose curves differ.
 """
 
 from __future__ import annotations
@@ -35,7 +35,14 @@ from curves.plot import (
 from curves.profiles import DEFAULT_STATISTIC, STATISTICS
 from curves.simulate import SPLITS
 from curves.solvers import ILP_IMPORTS
-from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
+from curves.units import (
+    DEFAULT_BANDWIDTHS,
+    parse_bandwidth_mbps,
+    parse_duration_ms,
+    parse_range,
+    parse_ranges,
+    parse_reading,
+)
 from curves.utility import LATE_FALLBACKS, AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
 from formats.cli import EXIT_INTERRUPTED, OneLineParser
@@ -242,8 +249,15 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    if not args.json:
-        raise CurvesInputError("export needs --json (the only export format)")
+    exporter = EXPORT_FORMATS.get(args.format)
+    if exporter is not None:
+        if args.json:
+            raise CurvesInputError(f"--json is --format json, not --format {args.format}")
+        return exporter(args)
+    if args.window_accuracy is not None:
+        raise CurvesInputError("--window-accuracy applies to --format turbo-runtime")
+    if not (args.json or args.format == "json"):
+        raise CurvesInputError("export needs --json or --format FORMAT")
     if args.output is not None:
         refuse_overwriting_inputs([args.output], [args.bundle])
     text = json.dumps(_verified(args.bundle).export(), allow_nan=False)
@@ -381,10 +395,13 @@ def _add_inspect(sub: Any) -> None:
     p.add_argument("--rtt", required=True, help="RTT (ms, or with a unit: 0.02s)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_show)
-    p = sub.add_parser("export", help="the whole bundle as JSON")
+    p = sub.add_parser("export", help="the whole bundle as JSON, or the authors' runtime inputs")
     p.add_argument("bundle", type=Path)
-    p.add_argument("--json", action="store_true", help="JSON (the only format)")
-    p.add_argument("-o", "--output", type=Path, help="file (default: stdout)")
+    p.add_argument("--json", action="store_true", help="JSON (--format json)")
+    _add_export_formats(p)
+    p.add_argument(
+        "-o", "--output", type=Path, help="file (default: stdout); DIR for turbo-runtime"
+    )
     p.set_defaults(func=cmd_export)
     p = sub.add_parser("plot", help="plot the service curves at one RTT")
     p.add_argument("bundle", type=Path)
@@ -591,6 +608,145 @@ def _add_simulate(sub: Any) -> None:
     p.set_defaults(func=cmd_simulate)
 
 
+# --- diff, report and the turbo-runtime export ------------------------------------------------
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    from curves.diff import diff, format_diff
+
+    rtts = None if args.rtt is None else parse_ranges(args.rtt, parse_duration_ms, "--rtt", "ms")
+    bandwidths = parse_ranges(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    result = diff(_verified(args.a), _verified(args.b), rtts, bandwidths)
+    if args.json:
+        print(json.dumps(result.to_dict(), allow_nan=False))
+    else:
+        print("\n".join(format_diff(result)))
+    return 1 if result.differs else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from curves import report
+    from formats.profile import sidecar_files
+
+    inputs = [args.bundle, *args.profile, *(s for p in args.profile for s in sidecar_files(p))]
+    refuse_overwriting_inputs([args.output], [*inputs, args.replay])
+    rtts = None if args.rtt is None else parse_ranges(args.rtt, parse_duration_ms, "--rtt", "ms")
+    bandwidths = parse_ranges(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    heatmap_rtts = parse_ranges(args.heatmap_rtt, parse_duration_ms, "--heatmap-rtt", "ms")
+    with output_lock(args.output):
+        bundle = _verified(args.bundle)
+        profiles = report.read_profiles(args.profile)
+        replay = None if args.replay is None else report.read_replay_summary(args.replay)
+        page = report.build_report(
+            bundle, report.report_rtts(bundle, rtts), bandwidths, heatmap_rtts, profiles, replay
+        )
+        report.write_report(args.output, page)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_export_turbo_runtime(args: argparse.Namespace) -> int:
+    from curves import turbo_runtime as rt
+
+    if args.output is None:
+        raise CurvesInputError("--format turbo-runtime needs -o DIR")
+    bundle = _verified(args.bundle)
+    windows = (
+        rt.bundle_windows(bundle)
+        if args.window_accuracy is None
+        else rt.file_windows(args.window_accuracy)
+    )
+    export = rt.plan_export(bundle, windows)
+    rt.write_export(args.output, export, [args.bundle, args.window_accuracy], str(args.bundle))
+    for note in export.notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
+    sizes = ", ".join(str(w) for w in export.window_sizes)
+    print(
+        f"wrote {args.output}: {rt.MODEL_INFO} ({len(export.model_info)} configurations), "
+        f"{len(export.files)} accuracy files (window sizes {sizes}) for "
+        f"{', '.join(export.cameras)}"
+    )
+    return 0
+
+
+EXPORT_FORMATS: dict[str, Command] = {"turbo-runtime": cmd_export_turbo_runtime}
+"""`export --format` values beyond json, each a command of its own."""
+
+
+def _add_export_formats(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--format",
+        choices=("json", *EXPORT_FORMATS),
+        help="json: the whole bundle (as --json); turbo-runtime: the TURBO authors' runtime "
+        "inputs, experiment_model_info.csv and per-model accuracy Parquet files, into -o DIR "
+        "(docs/turbo-runtime-export.md)",
+    )
+    p.add_argument(
+        "--window-accuracy",
+        type=Path,
+        metavar="FILE",
+        help="turbo-runtime: per-window accuracies from this `turbo-eval windows` table "
+        "instead of the bundle's own",
+    )
+
+
+def _add_diff(sub: Any) -> None:
+    p = sub.add_parser(
+        "diff",
+        help="what changed between two bundles (exit 0 same curves, 1 different, 2 bad input)",
+    )
+    p.add_argument("a", type=Path, metavar="A.curves.zip", help="the old bundle")
+    p.add_argument("b", type=Path, metavar="B.curves.zip", help="the new bundle")
+    p.add_argument(
+        "--rtt",
+        metavar="RTTS",
+        help="RTTs to compare steps and allocations at: values and START:STOP:STEP ranges, "
+        "comma-separated, ms or with units (default: every grid RTT both bundles have)",
+    )
+    p.add_argument(
+        "--bandwidth",
+        default=DEFAULT_BANDWIDTHS,
+        metavar="BANDWIDTHS",
+        help=f"total bandwidths to compare allocations at (default {DEFAULT_BANDWIDTHS} Mbps)",
+    )
+    p.add_argument("--json", action="store_true", help="the differences as JSON")
+    p.set_defaults(func=cmd_diff)
+
+
+def _add_report(sub: Any) -> None:
+    p = sub.add_parser("report", help="one self-contained HTML report of a bundle")
+    p.add_argument("bundle", type=Path)
+    p.add_argument(
+        "--profile",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a stage profile whose table to include (repeatable)",
+    )
+    p.add_argument("--replay", type=Path, metavar="FILE", help="a `turbo-curves replay` output")
+    p.add_argument(
+        "--rtt",
+        metavar="RTTS",
+        help="RTTs of the curves and allocations, comma-separated values or ranges (default "
+        "20,50,100 ms, those within the bundle's grid)",
+    )
+    p.add_argument(
+        "--bandwidth",
+        default=DEFAULT_BANDWIDTHS,
+        metavar="BANDWIDTHS",
+        help=f"total bandwidths of the allocation figures (default {DEFAULT_BANDWIDTHS} Mbps)",
+    )
+    p.add_argument(
+        "--heatmap-rtt",
+        default="0:100:5",
+        metavar="RTTS",
+        help="RTTs of the heatmap (default 0:100:5 ms)",
+    )
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="REPORT.html")
+    p.set_defaults(func=cmd_report)
+
+
 SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_build,
     _add_import,
@@ -598,6 +754,8 @@ SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_allocate,
     _add_simulate,
     add_shipping_commands,
+    _add_diff,
+    _add_report,
 ]
 """Each adds its parsers to the subparsers object; append to add a subcommand."""
 
@@ -610,7 +768,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_EXTRAS = {"build": "compile", "plot": "compile", "simulate": "compile"}
+COMMAND_EXTRAS = {"build": "compile", "plot": "compile", "simulate": "compile", "report": "compile"}
 """What each command needs beyond the vehicle runtime (the base install): the fleet's build
 machines install the `compile` extra; `allocate` needs one only for an ILP named by
 `--solver` (`curves.solvers.ILP_IMPORTS`: `ilp` for highs, `compile` for pulp)."""
