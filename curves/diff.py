@@ -17,7 +17,7 @@ from typing import Any
 
 from curves.allocate import Allocation
 from curves.bundle import Bundle
-from curves.utility import RTOL, UTILITY_TOL, ServiceCurve, UtilityStep
+from curves.utility import UTILITY_TOL, ServiceCurve, UtilityStep
 
 SETTINGS = (
     "format",
@@ -288,13 +288,10 @@ def _step(step: UtilityStep) -> Step:
 
 
 def _moved(a: UtilityStep, b: UtilityStep) -> bool:
-    """b_c beyond the feasibility tolerance (RTOL), accuracy or utility beyond the utility
-    tolerance (UTILITY_TOL): what the allocator could tell apart."""
-    bandwidth = abs(a.bandwidth_bps - b.bandwidth_bps) > RTOL * max(
-        a.bandwidth_bps, b.bandwidth_bps
-    )
+    """b_c changed (whole bits/s, compared exactly, as the budget is), accuracy or utility
+    beyond the utility tolerance (UTILITY_TOL): what the allocator could tell apart."""
     return (
-        bandwidth
+        a.bandwidth_bps != b.bandwidth_bps
         or abs(a.accuracy - b.accuracy) > UTILITY_TOL * max(1.0, abs(a.accuracy))
         or abs(a.utility - b.utility) > UTILITY_TOL * max(1.0, abs(a.utility))
     )

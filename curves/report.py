@@ -176,7 +176,6 @@ def provenance_section(bundle: Bundle) -> str:
 def _frontier_text(frontier: Mapping[str, Any]) -> str:
     if not frontier:
         return "exact"
-    capped = frontier.get("capped_rtt_ms") or []
     epsilon = frontier.get("epsilon", 0)
     text = (
         "exact"
@@ -184,8 +183,13 @@ def _frontier_text(frontier: Mapping[str, Any]) -> str:
         else f"epsilon {epsilon:g}"
         + (" of each RTT's best utility" if frontier.get("relative") else "")
     )
-    if capped:
-        text += f"; capped at {frontier.get('max_points')} points at {len(capped)} RTTs"
+    per_rtt = frontier.get("epsilon_per_rtt") or []
+    stored = sum(e is not None for e in per_rtt)
+    if stored < len(per_rtt):
+        text += (
+            f"; stored at {stored} of {len(per_rtt)} RTTs (at most {frontier.get('max_points')} "
+            "points), solved exactly by branch and bound elsewhere"
+        )
     return text
 
 
@@ -356,7 +360,7 @@ def _policy_caption(
         "configuration), with an equal share B/n of the bandwidth.",
         "B2": f"B2: the same with {sim.B2_CONFIG}.",
         "TURBO": "TURBO: the best step per service within B over every configuration (the "
-        "optimal allocation, which the bundle's frontier looks up).",
+        "optimal allocation, as the vehicle's exact allocator gives it).",
     }
     text = " ".join(meaning[n] for n in names)
     text += " Mean accuracy is over services (raw accuracy, not f_s-weighted)."

@@ -213,7 +213,9 @@ def test_their_reader_rebuilds_the_bundles_curves(
             ours = [(s.bandwidth_mbps, s.accuracy) for s in curve.steps]
             assert len(theirs) == len(ours), (curve.service, rtt)
             for (b1, u1), (b2, u2) in zip(theirs, ours, strict=True):
-                assert b1 == pytest.approx(b2, rel=1e-9) and u1 == pytest.approx(u2, abs=1e-6)
+                # ours rounds b_c up to a whole bit/s, theirs does not
+                assert b1 <= b2 * (1 + 1e-12) and (b2 - b1) * 1e6 < 1.0 + 1e-9 * b2 * 1e6
+                assert u1 == pytest.approx(u2, abs=1e-6)
 
 
 def test_per_window_accuracies_are_window_rows(
