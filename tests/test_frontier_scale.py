@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 import pytest
+from helpers import needs_compile
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -14,6 +15,8 @@ from curves.allocate import FrontierPoints, allocate
 from curves.frontier import ApplicationFrontier, application_frontier, small_frontier
 from curves.knapsack import Knapsack
 from curves.utility import ServiceCurve, UtilityStep, allowance
+
+pytestmark = pytest.mark.vehicle  # the branch and bound is the vehicle's allocator
 
 RTT = 0.02
 GAIN_PER_BIT = 1e-7
@@ -106,6 +109,7 @@ def test_at_48_services_the_work_limit_gives_a_proven_bound(seed: int) -> None:
     assert result.note is not None and "work limit" in result.note
 
 
+@needs_compile
 @pytest.mark.parametrize("solver", ["pulp", "highs"])
 def test_the_ilps_give_the_brute_force_optimum_on_the_14_service_instance(solver: str) -> None:
     """CBC returned up to 9.9e-6 and HiGHS 9e-7 below the optimum here before the proof solve."""
