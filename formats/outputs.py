@@ -1,16 +1,22 @@
 """Rules every command applies to its outputs before writing: an output is never one of its
-inputs (by path or by file identity, so symlinks and hard links count), and one writer at a
-time holds an output (an advisory lock beside it)."""
+inputs (by path or by file identity, so symlinks and hard links count) nor inside a vehicle's
+state folder (formats.state: only `fetch` writes there), and one writer at a time holds an
+output (an advisory lock beside it)."""
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
 import os
+import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from formats.errors import FormatError
+from formats.state import refuse_state_folder
+
+LOCK_POLL_S = 0.05
+"""How often a writer that waits for a lock (`output_lock(..., wait_s=...)`) tries again."""
 
 
 def same_file(a: str | Path, b: str | Path) -> bool:
@@ -27,9 +33,11 @@ def same_file(a: str | Path, b: str | Path) -> bool:
 def refuse_overwriting_inputs(
     outputs: Iterable[str | Path], inputs: Iterable[str | Path | None]
 ) -> None:
-    """FormatError if any output (sidecars included) is the same file as any input."""
+    """FormatError if any output (sidecars included) is the same file as any input, or lies
+    inside a vehicle's state folder."""
     given = [Path(i) for i in inputs if i is not None]
     for out in outputs:
+        refuse_state_folder(out)
         for source in given:
             if same_file(out, source):
                 raise FormatError(
@@ -44,22 +52,32 @@ def lock_path(path: str | Path) -> Path:
 
 
 @contextlib.contextmanager
-def output_lock(path: str | Path) -> Iterator[Path]:
-    """Hold the advisory lock of output `path` for the block; FormatError, at once, if another
-    process holds it. The lock file is removed on release (while still locked; a waiter that
-    opened the removed file notices and retries on the new one), and so are the folders it
-    had to create when nothing was written into them."""
+def output_lock(path: str | Path, wait_s: float = 0.0) -> Iterator[Path]:
+    """Hold the advisory lock of output `path` for the block; FormatError if another process
+    holds it for longer than `wait_s` seconds (default: refused at once). The lock file is
+    removed on release (while still locked; a waiter that opened the removed file notices and
+    retries on the new one), and so are the folders it had to create when nothing was written
+    into them."""
     lock = lock_path(path)
-    created = [f for f in (lock.parent, *lock.parent.parents) if not f.exists()]
-    lock.parent.mkdir(parents=True, exist_ok=True)
+    created: list[Path] = []
+    deadline = time.monotonic() + wait_s
     while True:
+        # (again on each try: the holder before us may have removed a folder it had created)
+        missing = [f for f in (lock.parent, *lock.parent.parents) if not f.exists()]
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        created += [f for f in missing if f not in created]
         fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
+            if time.monotonic() < deadline:
+                time.sleep(LOCK_POLL_S)
+                continue
+            waited = f", waited {wait_s:g} s" if wait_s > 0 else ""
             raise FormatError(
-                f"{path}: another process is writing it (lock {lock}); wait for it to finish"
+                f"{path}: another process is writing it (lock {lock}{waited}); "
+                "wait for it to finish"
             ) from None
         try:
             if os.fstat(fd).st_ino == os.stat(lock).st_ino:
@@ -73,6 +91,6 @@ def output_lock(path: str | Path) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             lock.unlink()
         os.close(fd)
-        for folder in created:  # a writer that wrote nothing leaves no folder either
+        for folder in sorted(created, key=lambda f: len(f.parts), reverse=True):
             with contextlib.suppress(OSError):  # not empty: something was written
                 folder.rmdir()
