@@ -36,10 +36,6 @@ if TYPE_CHECKING:  # the compiler's records: only verification and simulations b
 
 _INHERITED_NOTE = re.compile(r"^from \S+ \(\w+\)(?:: )?")
 """The prefix curves.compile.resolve gives the note of an inherited accuracy."""
-INSTALLED_BUNDLE = "bundle.curves.zip"
-INSTALLED_LINKS = ("current", "previous")
-"""A vehicle's installed state: STATE/LINK/INSTALLED_BUNDLE, LINK a symlink swapped by rename
-(shipping.vehicle installs; Bundle.load_installed reads)."""
 _T = TypeVar("_T")
 MALFORMED = (AttributeError, IndexError, KeyError, TypeError, ValueError)
 """What reading malformed manifest values or tables raises (a list where an object belongs)."""
@@ -306,20 +302,19 @@ class Bundle:
     )
     """Per (window, grid RTT index), the window's recomputed curves and their frontier points
     (curves.windows)."""
+    install_note: str | None = None
+    """Set by `load_installed` when it noticed something wrong with the installs (why it
+    used `previous`): for the runtime to log. None otherwise."""
 
     @classmethod
     def load_installed(cls, state_dir: str | Path) -> Bundle:
         """The bundle in use on the vehicle (installed by `turbo-curves fetch`): `current`, or
-        `previous` if `current` does not load (a damaged disk; installs never leave `current`
-        half-written). Raises BundleError when neither loads."""
-        state = Path(state_dir)
-        errors = []
-        for link in INSTALLED_LINKS:
-            try:
-                return cls.load(state / link / INSTALLED_BUNDLE)
-            except BundleError as exc:
-                errors.append(str(exc))
-        raise BundleError(f"{state}: no installed bundle loads ({errors[0]})")
+        `previous` when `current` is not what the signed metadata says, does not load or cannot
+        allocate (curves.installed: checked on every call, `install_note` says why). Raises
+        BundleError when neither can be used."""
+        from curves.installed import load_installed
+
+        return load_installed(state_dir)
 
     @classmethod
     def load(cls, path: str | Path) -> Bundle:

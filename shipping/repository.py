@@ -5,15 +5,22 @@ N.targets.json, N.snapshot.json, timestamp.json: consistent snapshots, so a vehi
 while a publish writes sees one whole version) and `targets/` (bundles, named by their
 hash). Private keys live only in KEYDIR, one PEM file per key, `ROLE.KEYID.pem` (mode 0600).
 Metadata is written and signed with python-tuf's Metadata API and securesystemslib signers.
+
+Every command that writes (init, publish, resign, rotate-root) holds the repository's lock
+(`DIR/.metadata.lock`, formats.outputs.output_lock) from reading the metadata to writing it;
+a second one waits up to LOCK_WAIT_S, then is refused. Each writes its files in an order
+that ends with one commit point (the file vehicles or the next command read first) and,
+failing or interrupted before it, removes what it wrote: the repository is as it was.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
@@ -21,6 +28,7 @@ from typing import Any
 
 from cryptography.hazmat.primitives.serialization import load_pem_private_key
 from securesystemslib.signer import CryptoSigner, SSlibKey
+from tuf.api.exceptions import RepositoryError
 from tuf.api.metadata import (
     Metadata,
     MetaFile,
@@ -33,8 +41,9 @@ from tuf.api.metadata import (
 )
 
 from curves.bundle import Bundle
-from curves.errors import CurvesInputError
+from curves.errors import BundleError, CurvesInputError
 from formats.atomic import atomic_output
+from formats.outputs import output_lock
 
 ROLES = ("root", "targets", "snapshot", "timestamp")
 DEFAULT_EXPIRES = {
@@ -49,11 +58,26 @@ SETTINGS = "repository.json"
 _PERIOD = re.compile(r"^(\d+)([smhdw])$")
 _UNITS = {"s": "seconds", "m": "minutes", "h": "hours", "d": "days", "w": "weeks"}
 _CLASS = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+_ROOT_FILE = re.compile(r"([1-9][0-9]{0,18})\.root\.json")
 MetadataAny = Metadata[Any]
+KEY_MAX_BYTES = 1 << 16
+"""The most a private key's PEM file may hold (an ed25519 one is about 120 bytes)."""
+MAX_PERIOD = timedelta(days=36_525)
+"""The longest expiry period: a century."""
+LOCK_WAIT_S = 60.0
+"""How long a repository command waits for another one's lock before it is refused."""
+MAX_LENGTH = {"root": 512_000, "timestamp": 16_384, "snapshot": 2_000_000, "targets": 5_000_000}
+"""The most bytes each role's metadata may hold: what tuf.ngclient accepts (UpdaterConfig),
+so a repository never grows metadata its vehicles would refuse."""
 
 
 class ShippingInputError(CurvesInputError):
     """Input the repository or vehicle commands refuse (exit 2, nothing written)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM, raised as the same) during a repository command's writes; its
+    message says what the repository holds now."""
 
 
 @dataclass(frozen=True)
@@ -70,7 +94,13 @@ def parse_period(text: str) -> timedelta:
     match = _PERIOD.match(text.strip())
     if match is None or int(match[1]) == 0:
         raise ShippingInputError(f"period {text!r} is not a positive N followed by s, m, h, d or w")
-    return timedelta(**{_UNITS[match[2]]: int(match[1])})
+    try:
+        period = timedelta(**{_UNITS[match[2]]: int(match[1])})
+    except OverflowError:
+        period = MAX_PERIOD * 2
+    if period > MAX_PERIOD:
+        raise ShippingInputError(f"period {text!r} is longer than a century")
+    return period
 
 
 def check_vehicle_class(name: str) -> str:
@@ -91,19 +121,83 @@ def _key_file(keydir: Path, role: str, keyid: str) -> Path:
     return keydir / f"{role}.{keyid}.pem"
 
 
-def _write_key(keydir: Path, role: str, signer: CryptoSigner) -> None:
-    """The private key as PKCS#8 PEM, created 0600 (never readable by others, even briefly)."""
-    path = _key_file(keydir, role, signer.public_key.keyid)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "wb") as f:
-        f.write(signer.private_bytes)
-        f.flush()
-        os.fsync(f.fileno())
+class _Writes:
+    """The files (and folders) a command has created so far, so that a failure or an
+    interrupt before its commit point removes them again."""
+
+    def __init__(self) -> None:
+        self.created: list[Path] = []
+
+    def folder(self, path: Path, mode: int = 0o777) -> None:
+        """Create `path` and its missing parents (an existing folder keeps its mode)."""
+        missing = [p for p in (path, *path.parents) if not os.path.lexists(p)]
+        path.mkdir(mode=mode, parents=True, exist_ok=True)
+        self.created += reversed(missing)
+
+    def write(self, path: Path, data: bytes) -> None:
+        """Write `path` atomically, remembered when it is new."""
+        new = not os.path.lexists(path)
+        self.folder(path.parent)
+        with atomic_output(path) as tmp:
+            tmp.write_bytes(data)
+        if new:
+            self.created.append(path)
+
+    def key(self, keydir: Path, role: str, signer: CryptoSigner) -> None:
+        """The private key as PKCS#8 PEM, created 0600 (never readable by others, even
+        briefly)."""
+        path = _key_file(keydir, role, signer.public_key.keyid)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        self.created.append(path)
+        with os.fdopen(fd, "wb") as f:
+            f.write(signer.private_bytes)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def undo(self) -> None:
+        for path in reversed(self.created):
+            with contextlib.suppress(OSError):  # a folder something else was written into
+                if path.is_dir() and not path.is_symlink():
+                    path.rmdir()
+                else:
+                    path.unlink()
+        self.created.clear()
+
+    @contextlib.contextmanager
+    def until(
+        self,
+        commit: Path,
+        data: bytes,
+        done: str,
+        undone: str,
+        after: Mapping[Path, bytes] | None = None,
+    ) -> Iterator[None]:
+        """Run the block, which writes `data` to `commit` (the commit point) and then `after`;
+        on any exception before `commit` holds `data`, undo every write, else finish `after`.
+        An interrupt becomes Interrupted saying `done` (the commit happened) or `undone`."""
+        try:
+            yield
+        except BaseException as exc:
+            committed = False
+            with contextlib.suppress(OSError):
+                committed = commit.read_bytes() == data
+            if committed:
+                for path, blob in (after or {}).items():
+                    self.write(path, blob)
+            else:
+                self.undo()
+            if isinstance(exc, KeyboardInterrupt) and not isinstance(exc, Interrupted):
+                raise Interrupted(done if committed else undone) from exc
+            raise
 
 
 def _read_key(path: Path, public: SSlibKey | None = None) -> CryptoSigner:
     try:
-        private = load_pem_private_key(path.read_bytes(), password=None)
+        with open(path, "rb") as f:
+            data = f.read(KEY_MAX_BYTES + 1)
+        if len(data) > KEY_MAX_BYTES:
+            raise ValueError(f"over {KEY_MAX_BYTES} bytes")
+        private = load_pem_private_key(data, password=None)
         return CryptoSigner(private, public)
     except (OSError, ValueError, TypeError) as exc:
         raise ShippingInputError(f"{path}: not an unencrypted PEM private key ({exc})") from None
@@ -135,9 +229,20 @@ def _sign(metadata: MetadataAny, signers: Sequence[CryptoSigner]) -> None:
 
 
 def _check_dirs(repo: Path, keydir: Path) -> None:
-    """KEYDIR must not be DIR or inside it: whatever serves DIR would serve the keys."""
+    """DIR and KEYDIR are folders (or absent), and KEYDIR is not DIR or inside it: whatever
+    serves DIR would serve the keys."""
+    for path, what in ((repo, "the repository"), (keydir, "--keys")):
+        if os.path.lexists(path) and not path.is_dir():
+            raise ShippingInputError(f"{what} {path}: not a folder")
     if keydir.resolve().is_relative_to(repo.resolve()):
         raise ShippingInputError(f"--keys {keydir} is inside the served folder {repo}")
+
+
+@contextlib.contextmanager
+def _locked(repo: Path) -> Iterator[None]:
+    """Hold the repository's lock (waiting up to LOCK_WAIT_S for another writer's)."""
+    with output_lock(_metadata_dir(repo), wait_s=LOCK_WAIT_S):
+        yield
 
 
 # --- the repository's files ---------------------------------------------------------------
@@ -157,33 +262,55 @@ def _metadata_dir(repo: Path) -> Path:
     return repo / "metadata"
 
 
+def _load(path: Path, role: type[Signed]) -> MetadataAny:
+    """One role's metadata file, at most MAX_LENGTH bytes, of that role."""
+    with open(path, "rb") as f:
+        data = f.read(MAX_LENGTH[role.type] + 1)
+    if len(data) > MAX_LENGTH[role.type]:
+        raise ValueError(f"{path.name} is over the {MAX_LENGTH[role.type]} bytes vehicles accept")
+    metadata: MetadataAny = Metadata.from_bytes(data)
+    if not isinstance(metadata.signed, role):
+        raise ValueError(f"{path.name} holds {metadata.signed.type} metadata, not {role.type}")
+    return metadata
+
+
 def _read_state(repo: Path) -> _State:
     """Follow timestamp -> snapshot -> targets, as a vehicle does (without the signature
     checks: this is the owner's own folder)."""
     meta = _metadata_dir(repo)
     try:
-        root = Metadata[Root].from_file(str(meta / "root.json"))
-        timestamp = Metadata[Timestamp].from_file(str(meta / "timestamp.json"))
-        snapshot = Metadata[Snapshot].from_file(
-            str(meta / f"{timestamp.signed.snapshot_meta.version}.snapshot.json")
-        )
+        # The newest N.root.json (what vehicles follow), not root.json: the copy for
+        # provisioning, written after it
+        found = (_ROOT_FILE.fullmatch(p.name) for p in meta.glob("*.root.json"))
+        versions = [int(m[1]) for m in found if m]
+        root = _load(meta / f"{max(versions, default=0)}.root.json", Root)
+        timestamp = _load(meta / "timestamp.json", Timestamp)
+        snapshot = _load(meta / f"{timestamp.signed.snapshot_meta.version}.snapshot.json", Snapshot)
         version = snapshot.signed.meta["targets.json"].version
-        targets = Metadata[Targets].from_file(str(meta / f"{version}.targets.json"))
-    except (OSError, ValueError, KeyError) as exc:
+        targets = _load(meta / f"{version}.targets.json", Targets)
+    except (OSError, ValueError, KeyError, RecursionError, RepositoryError) as exc:
         raise ShippingInputError(f"{repo}: not a bundle repository ({exc})") from None
     return _State(root, targets, snapshot, timestamp)
-
-
-def _write(path: Path, metadata: MetadataAny) -> None:
-    with atomic_output(path) as tmp:
-        tmp.write_bytes(metadata.to_bytes())
 
 
 def _settings(keydir: Path) -> dict[str, timedelta]:
     try:
         stored = json.loads((keydir / SETTINGS).read_text())
-        return {role: timedelta(seconds=float(s)) for role, s in stored["expires"].items()}
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        periods = {role: timedelta(seconds=float(s)) for role, s in stored["expires"].items()}
+        if set(periods) != set(ROLES) or not all(
+            timedelta(0) < p <= MAX_PERIOD for p in periods.values()
+        ):
+            raise ValueError(f"expires is not a period per role, each up to {MAX_PERIOD.days} d")
+        return periods
+    except (
+        OSError,
+        ValueError,
+        KeyError,
+        TypeError,
+        AttributeError,
+        OverflowError,
+        RecursionError,
+    ) as exc:
         raise ShippingInputError(f"{keydir}: not a repository key folder ({exc})") from None
 
 
@@ -196,15 +323,19 @@ def _commit(
     repo: Path,
     keydir: Path,
     state: _State,
+    done: str,
     period: timedelta | None = None,
     files: Mapping[Path, bytes] | None = None,
 ) -> None:
     """Bump and re-sign targets, snapshot and timestamp, then write `files` (new targets) and
-    the metadata, timestamp.json last: a vehicle sees the new versions all at once or not at
-    all, and nothing is written when a signature cannot be made."""
+    the metadata, timestamp.json last (the commit point): a vehicle sees the new versions all
+    at once or not at all, nothing is written when a signature cannot be made, and nothing
+    stays when a write fails or is interrupted before timestamp.json. `done` is what an
+    interrupt after it says."""
     periods = _settings(keydir)
     signers = {role: _signers(keydir, state.root.signed, role) for role in ROLES[1:]}
     meta = _metadata_dir(repo)
+    unchanged = f"the repository is as it was (targets version {state.targets.signed.version})"
     targets, snapshot, timestamp = state.targets, state.snapshot, state.timestamp
     _bump(targets.signed, period or periods["targets"])
     _sign(targets, signers["targets"])
@@ -214,12 +345,19 @@ def _commit(
     timestamp.signed.snapshot_meta = MetaFile(version=snapshot.signed.version)
     _bump(timestamp.signed, period or periods["timestamp"])
     _sign(timestamp, signers["timestamp"])
-    for path, data in (files or {}).items():
-        with atomic_output(path) as tmp:
-            tmp.write_bytes(data)
-    _write(meta / f"{targets.signed.version}.targets.json", targets)
-    _write(meta / f"{snapshot.signed.version}.snapshot.json", snapshot)
-    _write(meta / "timestamp.json", timestamp)
+    final = timestamp.to_bytes()
+    if len(targets.to_bytes()) > MAX_LENGTH["targets"]:
+        raise ShippingInputError(
+            f"{repo}: the targets metadata would exceed the {MAX_LENGTH['targets']} bytes "
+            "vehicles accept"
+        )
+    writes = _Writes()
+    with writes.until(meta / "timestamp.json", final, done, unchanged):
+        for path, data in (files or {}).items():
+            writes.write(path, data)
+        writes.write(meta / f"{targets.signed.version}.targets.json", targets.to_bytes())
+        writes.write(meta / f"{snapshot.signed.version}.snapshot.json", snapshot.to_bytes())
+        writes.write(meta / "timestamp.json", final)
 
 
 # --- commands -----------------------------------------------------------------------------
@@ -234,7 +372,9 @@ def init(
 ) -> Path:
     """A new repository in `repo` and its keys in `keydir`; returns the root.json vehicles are
     provisioned with. Each role gets max(threshold, given keys) keys: the given PEM files
-    (copied into KEYDIR), then new ed25519 keys."""
+    (copied into KEYDIR), then new ed25519 keys. All or nothing: metadata/root.json, written
+    last, is the commit point; a failure or an interrupt before it leaves no key, no
+    metadata and no folder that init created."""
     repo, keydir = Path(repo), Path(keydir)
     thresholds, expires, keys = dict(thresholds or {}), dict(expires or {}), dict(keys or {})
     _check_dirs(repo, keydir)
@@ -243,10 +383,6 @@ def init(
             raise ShippingInputError(f"unknown role {name!r} (roles: {', '.join(ROLES)})")
     if any(n < 1 for n in thresholds.values()):
         raise ShippingInputError("a threshold must be at least 1")
-    if (_metadata_dir(repo) / "root.json").exists():
-        raise ShippingInputError(f"{repo}: already a repository")
-    if (keydir / SETTINGS).exists():
-        raise ShippingInputError(f"{keydir}: already holds a repository's keys")
     periods = {**DEFAULT_EXPIRES, **expires}
     signers: dict[str, list[CryptoSigner]] = {}
     for role in ROLES:
@@ -268,21 +404,32 @@ def init(
     for metadata, role in ((root, "root"), (targets, "targets"), (snapshot, "snapshot")):
         _sign(metadata, signers[role])
     _sign(timestamp, signers["timestamp"])
-    if not keydir.exists():
-        keydir.mkdir(mode=0o700, parents=True)  # an existing folder keeps its permissions
-    for role, group in signers.items():
-        for signer in group:
-            _write_key(keydir, role, signer)
     settings = {"expires": {r: p.total_seconds() for r, p in periods.items()}}
-    with atomic_output(keydir / SETTINGS) as tmp:
-        tmp.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")
     meta = _metadata_dir(repo)
-    (repo / "targets").mkdir(parents=True, exist_ok=True)
-    _write(meta / "1.root.json", root)
-    _write(meta / "1.targets.json", targets)
-    _write(meta / "1.snapshot.json", snapshot)
-    _write(meta / "timestamp.json", timestamp)
-    _write(meta / "root.json", root)
+    with _locked(repo):
+        if (meta / "root.json").exists():
+            raise ShippingInputError(f"{repo}: already a repository")
+        if (keydir / SETTINGS).exists():
+            raise ShippingInputError(f"{keydir}: already holds a repository's keys")
+        writes = _Writes()
+        final = root.to_bytes()
+        done = f"{repo} was initialised (keys in {keydir})"
+        with writes.until(
+            meta / "root.json", final, done, "nothing was created: no key, no metadata"
+        ):
+            writes.folder(keydir, mode=0o700)
+            for role, group in signers.items():
+                for signer in group:
+                    writes.key(keydir, role, signer)
+            writes.write(
+                keydir / SETTINGS, (json.dumps(settings, indent=1, sort_keys=True) + "\n").encode()
+            )
+            writes.folder(repo / "targets")
+            writes.write(meta / "1.root.json", final)
+            writes.write(meta / "1.targets.json", targets.to_bytes())
+            writes.write(meta / "1.snapshot.json", snapshot.to_bytes())
+            writes.write(meta / "timestamp.json", timestamp.to_bytes())
+            writes.write(meta / "root.json", final)
     return meta / "root.json"
 
 
@@ -321,8 +468,9 @@ def publish(
     expires: timedelta | None = None,
 ) -> Published:
     """Verify the bundle (`Bundle.load` + `verify`, on a private copy of the very bytes that
-    are published), add it as the newest target of its vehicle class, and re-sign targets,
-    snapshot and timestamp (`expires`, when given, for all three)."""
+    are published), then, holding the repository's lock, add it as the newest target of its
+    vehicle class and re-sign targets, snapshot and timestamp (`expires`, when given, for all
+    three)."""
     repo, keydir = Path(repo), Path(keydir)
     _check_dirs(repo, keydir)
     check_vehicle_class(vehicle_class)
@@ -336,18 +484,24 @@ def publish(
     with tempfile.TemporaryDirectory() as scratch:
         copy = Path(scratch) / "bundle.zip"
         copy.write_bytes(data)
-        bundle = Bundle.load(copy)
-        bundle.verify()
-    sequence = state.targets.signed.version + 1
+        try:
+            bundle = Bundle.load(copy)
+            bundle.verify()
+        except BundleError as exc:  # named as the user named it, not as the private copy
+            raise BundleError(str(exc).replace(str(copy), str(bundle_path))) from None
     target = f"{vehicle_class}/{bundle.bundle_id}.curves.zip"
     info = TargetFile.from_data(target, data, ["sha256"])
-    custom = _custom(bundle, vehicle_class, sequence)
-    info.unrecognized_fields["custom"] = custom
     served = (
         repo / "targets" / vehicle_class / f"{info.hashes['sha256']}.{bundle.bundle_id}.curves.zip"
     )
-    state.targets.signed.targets[target] = info
-    _commit(repo, keydir, state, expires, {served: data})
+    with _locked(repo):
+        state = _read_state(repo)  # as the lock holder before us left it
+        sequence = state.targets.signed.version + 1
+        custom = _custom(bundle, vehicle_class, sequence)
+        info.unrecognized_fields["custom"] = custom
+        state.targets.signed.targets[target] = info
+        done = f"{target} was published (sequence {sequence})"
+        _commit(repo, keydir, state, done, expires, {served: data})
     return Published(target, len(data), custom)
 
 
@@ -357,8 +511,10 @@ def resign(repo: str | Path, keydir: str | Path, expires: timedelta | None = Non
     targets version."""
     repo, keydir = Path(repo), Path(keydir)
     _check_dirs(repo, keydir)
-    state = _read_state(repo)
-    _commit(repo, keydir, state, expires)
+    with _locked(repo):
+        state = _read_state(repo)
+        done = f"re-signed as targets version {state.targets.signed.version + 1}"
+        _commit(repo, keydir, state, done, expires)
     return state.targets.signed.version
 
 
@@ -370,26 +526,35 @@ def rotate_root(
 ) -> int:
     """Replace the root keys: new ed25519 keys (threshold of them, default the old threshold)
     in a new root version signed by the old keys and the new ones, so a vehicle trusting
-    the old root verifies the new one and follows it. Returns the new root version."""
+    the old root verifies the new one and follows it. Returns the new root version. The
+    commit point is metadata/N.root.json (what vehicles look for); before it, a failure
+    or an interrupt leaves no new key."""
     repo, keydir = Path(repo), Path(keydir)
     _check_dirs(repo, keydir)
-    state = _read_state(repo)
-    root = state.root
-    old = _signers(keydir, root.signed, "root")
-    count = threshold or root.signed.roles["root"].threshold
-    if count < 1:
+    if threshold is not None and threshold < 1:
         raise ShippingInputError("a threshold must be at least 1")
-    new = [CryptoSigner.generate_ed25519() for _ in range(count)]
-    for keyid in list(root.signed.roles["root"].keyids):
-        root.signed.revoke_key(keyid, "root")
-    for signer in new:
-        root.signed.add_key(signer.public_key, "root")
-    root.signed.roles["root"].threshold = count
-    _bump(root.signed, expires or _settings(keydir)["root"])
-    _sign(root, [*new, *old])
-    for signer in new:
-        _write_key(keydir, "root", signer)
-    meta = _metadata_dir(repo)
-    _write(meta / f"{root.signed.version}.root.json", root)
-    _write(meta / "root.json", root)
-    return root.signed.version
+    with _locked(repo):
+        state = _read_state(repo)
+        root = state.root
+        old = _signers(keydir, root.signed, "root")
+        count = root.signed.roles["root"].threshold if threshold is None else threshold
+        new = [CryptoSigner.generate_ed25519() for _ in range(count)]
+        for keyid in list(root.signed.roles["root"].keyids):
+            root.signed.revoke_key(keyid, "root")
+        for signer in new:
+            root.signed.add_key(signer.public_key, "root")
+        root.signed.roles["root"].threshold = count
+        _bump(root.signed, expires or _settings(keydir)["root"])
+        _sign(root, [*new, *old])
+        meta, final, version = _metadata_dir(repo), root.to_bytes(), root.signed.version
+        writes = _Writes()
+        done = f"root version {version} was written"
+        committed = meta / f"{version}.root.json"
+        provision = {meta / "root.json": final}  # the copy vehicles are provisioned with
+        undone = "the root is as it was (no new key kept)"
+        with writes.until(committed, final, done, undone, after=provision):
+            for signer in new:
+                writes.key(keydir, "root", signer)
+            writes.write(committed, final)
+            writes.write(meta / "root.json", final)
+    return version

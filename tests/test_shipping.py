@@ -3,137 +3,42 @@ TUF's attack list while the installed bundle keeps loading, and install atomical
 
 from __future__ import annotations
 
-import contextlib
-import functools
 import json
 import os
 import stat
 import subprocess
 import sys
-import threading
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable
 from datetime import datetime, timedelta, timezone
-from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
 import pytest
 from bundle_files import rewrite
 from cryptography.hazmat.primitives.serialization import load_pem_private_key
-from helpers import ReferenceTables
 from securesystemslib.signer import CryptoSigner
+from shipping_sites import (
+    ROOT,
+    Site,
+    bundles,
+    installed_site,
+    make_site,
+    serve,
+    served,
+    site,
+)
 from tuf.api.metadata import Metadata, MetaFile
 
-from curves.build import write_bundle
 from curves.bundle import Bundle
 from curves.cli import main
-from curves.compile import Settings, compile_rows, rtt_grid
 from formats.bundle import SCHEMA_VERSION as BUNDLE_SCHEMA_VERSION
 from formats.bundle import bundle_id
+from formats.state import BUNDLE, DOWNLOADS
 from shipping import repository, vehicle
-from shipping.vehicle import FetchRefused, fetch, installed
+from shipping.vehicle import FetchRefused, installed
 
 pytestmark = pytest.mark.vehicle
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def bundles(
-    reference_tables: ReferenceTables, tmp_path_factory: pytest.TempPathFactory
-) -> list[Path]:
-    """Three small, different bundles (five cameras; three RTT grids)."""
-    rows, accuracies = reference_tables
-    folder = tmp_path_factory.mktemp("bundles")
-    paths = []
-    for i, step in enumerate((20, 25, 50)):
-        path = folder / f"b{i}.curves.zip"
-        settings = Settings(rtt_ms=rtt_grid(0, 100, step))
-        write_bundle(path, compile_rows(rows[:12], accuracies, settings), [])
-        paths.append(path)
-    return paths
-
-
-class _Quiet(SimpleHTTPRequestHandler):
-    def log_message(self, format: str, *args: Any) -> None:
-        pass
-
-
-@dataclass(frozen=True)
-class Site:
-    """A repository, its keys, the URL it is served at, and one vehicle's state folder."""
-
-    repo: Path
-    keys: Path
-    url: str
-    root: Path
-    state: Path
-
-    def publish(self, bundle: Path, vehicle_class: str = "car") -> repository.Published:
-        return repository.publish(bundle, self.repo, self.keys, vehicle_class)
-
-    def fetch(self, vehicle_class: str = "car", **kwargs: Any) -> vehicle.Fetched:
-        return fetch(self.url, self.root, self.state, vehicle_class, **kwargs)
-
-    def metadata(self, name: str) -> Path:
-        return self.repo / "metadata" / name
-
-    def newest(self, role: str) -> Path:
-        """The newest versioned metadata file of `role` (N.targets.json, N.snapshot.json)."""
-        files = self.repo.glob(f"metadata/*.{role}.json")
-        return max(files, key=lambda p: int(p.name.split(".")[0]))
-
-    def served(self, bundle: Path, vehicle_class: str = "car") -> Path:
-        """The file the repository serves for a published bundle."""
-        return next(self.repo.glob(f"targets/{vehicle_class}/*.{bundle_id(bundle)}.curves.zip"))
-
-
-@contextlib.contextmanager
-def _serve(folder: Path) -> Iterator[str]:
-    """The folder over HTTP on 127.0.0.1 at an ephemeral port, closed afterwards."""
-    server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_Quiet, directory=folder))
-    thread = threading.Thread(target=server.serve_forever, args=(0.05,), daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join()
-
-
-def _site(tmp_path: Path, url: str, **init: Any) -> Site:
-    root = repository.init(tmp_path / "repo", tmp_path / "keys", **init)
-    provisioned = tmp_path / "provisioned-root.json"
-    provisioned.write_bytes(root.read_bytes())
-    return Site(tmp_path / "repo", tmp_path / "keys", url, provisioned, tmp_path / "vehicle")
-
-
-@pytest.fixture
-def served(tmp_path: Path) -> Iterator[str]:
-    (tmp_path / "repo").mkdir()
-    with _serve(tmp_path / "repo") as url:
-        yield url
-
-
-@pytest.fixture
-def site(tmp_path: Path, served: str) -> Site:
-    return _site(tmp_path, served)
-
-
-@pytest.fixture
-def installed_site(site: Site, bundles: list[Path]) -> Site:
-    """A vehicle that has installed bundles[0]; bundles[1] is published next by the test."""
-    site.publish(bundles[0])
-    assert site.fetch().status == "installed"
-    return site
-
-
-def _installed_id(site: Site) -> str:
-    record = installed(site.state)
-    assert record is not None
-    return str(record["custom"]["bundle_id"])
+__all__ = ["bundles", "installed_site", "served", "site"]  # fixtures
 
 
 def _assert_refused(site: Site, still: Path, match: str) -> None:
@@ -141,7 +46,7 @@ def _assert_refused(site: Site, still: Path, match: str) -> None:
     before = sorted((site.state / "bundles").iterdir())
     with pytest.raises(FetchRefused, match=match):
         site.fetch()
-    assert _installed_id(site) == bundle_id(still)
+    assert site.installed_id() == bundle_id(still)
     assert Bundle.load_installed(site.state).manifest == Bundle.load(still).manifest
     assert sorted((site.state / "bundles").iterdir()) == before
 
@@ -177,7 +82,8 @@ def test_three_publishes_install_in_turn(site: Site, bundles: list[Path]) -> Non
         assert result.custom == published.custom
         assert Bundle.load_installed(site.state).rtt_grid_ms == Bundle.load(bundle).rtt_grid_ms
     assert site.fetch().status == "current"
-    assert installed(site.state, "previous")["custom"]["bundle_id"] == bundle_id(bundles[1])
+    previous = installed(site.state, "previous")
+    assert previous is not None and previous.bundle_id == bundle_id(bundles[1])
     assert {p.name for p in (site.state / "bundles").iterdir()} == {
         bundle_id(b) for b in bundles[1:]
     }
@@ -225,7 +131,7 @@ def test_rollback_to_an_older_timestamp(installed_site: Site, bundles: list[Path
     installed_site.metadata("timestamp.json").write_bytes(old)  # the state before bundles[1]
     with pytest.raises(FetchRefused, match="BadVersionNumber"):
         installed_site.fetch()
-    assert _installed_id(installed_site) == bundle_id(bundles[1])
+    assert installed_site.installed_id() == bundle_id(bundles[1])
 
 
 def test_rollback_to_an_older_snapshot_even_with_the_timestamp_key(
@@ -288,7 +194,7 @@ def test_metadata_signed_by_an_untrusted_key(installed_site: Site, bundles: list
 
 
 def test_targets_below_threshold(tmp_path: Path, served: str, bundles: list[Path]) -> None:
-    site = _site(tmp_path, served, thresholds={"targets": 2})
+    site = make_site(tmp_path, served, thresholds={"targets": 2})
     site.publish(bundles[0])
     assert site.fetch().status == "installed"
     site.publish(bundles[1])
@@ -315,7 +221,7 @@ def test_a_bundle_for_another_vehicle_class(installed_site: Site, bundles: list[
     site = installed_site
     site.publish(bundles[1], vehicle_class="truck")
     assert site.fetch().status == "current"  # the newest car bundle is still bundles[0]
-    assert _installed_id(site) == bundle_id(bundles[0])
+    assert site.installed_id() == bundle_id(bundles[0])
     site.publish(bundles[2])
     # A mirror serving the truck bundle where the car's is signed: refused by its hash.
     site.served(bundles[2]).write_bytes(site.served(bundles[1], "truck").read_bytes())
@@ -350,8 +256,8 @@ def test_an_unreachable_repository_leaves_the_bundle_in_use(
     tmp_path: Path, bundles: list[Path]
 ) -> None:
     (tmp_path / "repo").mkdir()
-    with _serve(tmp_path / "repo") as url:
-        site = _site(tmp_path, url)
+    with serve(tmp_path / "repo") as url:
+        site = make_site(tmp_path, url)
         site.publish(bundles[0])
         site.fetch()
         site.publish(bundles[1])
@@ -408,42 +314,63 @@ def test_a_fetch_killed_between_download_and_install(
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     done = subprocess.run([sys.executable, "-c", kill, *args], env=env, check=False)
     assert done.returncode == -9
-    assert (site.state / "downloads" / vehicle.BUNDLE).is_file()  # downloaded, not installed
-    assert _installed_id(site) == bundle_id(bundles[0])
+    assert (site.state / DOWNLOADS / BUNDLE).is_file()  # downloaded, not installed
+    assert site.installed_id() == bundle_id(bundles[0])
     assert Bundle.load_installed(site.state).rtt_grid_ms == Bundle.load(bundles[0]).rtt_grid_ms
     assert site.fetch().status == "installed"
-    assert _installed_id(site) == bundle_id(bundles[1])
+    assert site.installed_id() == bundle_id(bundles[1])
 
 
 class _Crash(BaseException):
     """Stands for the process dying at a rename."""
 
 
-@pytest.mark.parametrize("at", [1, 2, 3, 4])
-def test_a_crash_at_any_rename_of_the_install_leaves_a_loadable_bundle(
-    installed_site: Site, bundles: list[Path], monkeypatch: pytest.MonkeyPatch, at: int
-) -> None:
-    """Renames: the download into the staging folder, the staging folder into bundles/,
-    the `previous` link, the `current` link."""
-    site = installed_site
-    site.publish(bundles[1])
-    real = os.replace
-    calls = []
+def _renames(monkeypatch: pytest.MonkeyPatch, crash_at: int | None = None) -> list[Any]:
+    """Count the fetch's renames (os.replace: its own and every atomic write's); with
+    `crash_at`, the process "dies" at that one."""
+    real, calls = os.replace, []
 
-    def crash_at(src: Any, dst: Any) -> None:
+    def counted(src: Any, dst: Any) -> None:
         calls.append(dst)
-        if len(calls) == at:
+        if len(calls) == crash_at:
             raise _Crash
         real(src, dst)
 
-    monkeypatch.setattr(vehicle.os, "replace", crash_at)
-    with pytest.raises(_Crash):
-        site.fetch()
-    monkeypatch.undo()
-    assert _installed_id(site) == bundle_id(bundles[0])
-    assert Bundle.load_installed(site.state).rtt_grid_ms == Bundle.load(bundles[0]).rtt_grid_ms
-    assert site.fetch().status == "installed"
-    assert Bundle.load_installed(site.state).rtt_grid_ms == Bundle.load(bundles[1]).rtt_grid_ms
+    monkeypatch.setattr(vehicle.os, "replace", counted)
+    return calls
+
+
+def test_a_crash_at_any_rename_of_the_install_leaves_a_loadable_bundle(
+    tmp_path: Path, bundles: list[Path], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """At each rename of an install (the records, the download into the staging folder, the
+    staging folder into bundles/, the links), on a vehicle that had bundles[0]: the old or
+    the new bundle loads, and the next fetch installs the new one."""
+    at = 0
+    while True:
+        at += 1
+        (tmp_path / str(at) / "repo").mkdir(parents=True)
+        with serve(tmp_path / str(at) / "repo") as url:
+            site = make_site(tmp_path / str(at), url)
+            site.publish(bundles[0])
+            site.fetch()
+            site.publish(bundles[1])
+            calls = _renames(monkeypatch, crash_at=at)
+            try:
+                site.fetch()
+            except _Crash:
+                pass
+            else:
+                break  # no rename left to crash at
+            finally:
+                monkeypatch.undo()
+            loaded = Bundle.load_installed(site.state)
+            assert loaded.bundle_id in {bundle_id(bundles[0]), bundle_id(bundles[1])}, at
+            assert site.fetch().status in {"installed", "current"}
+            assert site.installed_id() == bundle_id(bundles[1])
+            assert Bundle.load_installed(site.state).install_note is None
+    renamed = {Path(c).name for c in calls}  # the last, whole fetch's: each one crashed at once
+    assert {"current", "previous", bundle_id(bundles[1]), "turbo-state.json"} <= renamed
 
 
 # --- the command line ---------------------------------------------------------------------
