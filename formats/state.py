@@ -28,6 +28,7 @@ from typing import Any, TypeGuard
 
 from formats.digest import file_sha256
 from formats.errors import FormatError
+from formats.files import read_limited
 
 BUNDLE = "bundle.curves.zip"
 TARGET = "target.json"
@@ -81,19 +82,7 @@ class InstallRecord:
 def read_json(path: Path, limit: int) -> dict[str, Any]:
     """A JSON object from a regular file of at most `limit` bytes (not a link: the state
     folder holds no links but `current` and `previous`)."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-    except FileNotFoundError:
-        raise FormatError(f"{path}: missing") from None
-    except OSError as exc:
-        raise FormatError(f"{path}: unreadable ({exc.strerror or exc})") from None
-    with os.fdopen(fd, "rb") as f:
-        info = os.fstat(f.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise FormatError(f"{path}: not a regular file")
-        if info.st_size > limit:
-            raise FormatError(f"{path}: {info.st_size} bytes, more than the {limit} allowed")
-        data = f.read(limit + 1)
+    data = read_limited(path, limit, follow_links=False)
     try:
         found = json.loads(data)
     except (ValueError, RecursionError) as exc:

@@ -43,6 +43,8 @@ from tuf.api.metadata import (
 from curves.bundle import Bundle
 from curves.errors import BundleError, CurvesInputError
 from formats.atomic import atomic_output
+from formats.bundle import MAX_BUNDLE_BYTES
+from formats.files import read_limited
 from formats.outputs import output_lock
 
 ROLES = ("root", "targets", "snapshot", "timestamp")
@@ -61,7 +63,8 @@ _CLASS = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 _ROOT_FILE = re.compile(r"([1-9][0-9]{0,18})\.root\.json")
 MetadataAny = Metadata[Any]
 KEY_MAX_BYTES = 1 << 16
-"""The most a private key's PEM file may hold (an ed25519 one is about 120 bytes)."""
+"""The most a private key's PEM file (or KEYDIR's settings) may hold (an ed25519 key's is
+about 120 bytes)."""
 MAX_PERIOD = timedelta(days=36_525)
 """The longest expiry period: a century."""
 LOCK_WAIT_S = 60.0
@@ -193,13 +196,9 @@ class _Writes:
 
 def _read_key(path: Path, public: SSlibKey | None = None) -> CryptoSigner:
     try:
-        with open(path, "rb") as f:
-            data = f.read(KEY_MAX_BYTES + 1)
-        if len(data) > KEY_MAX_BYTES:
-            raise ValueError(f"over {KEY_MAX_BYTES} bytes")
-        private = load_pem_private_key(data, password=None)
+        private = load_pem_private_key(read_limited(path, KEY_MAX_BYTES), password=None)
         return CryptoSigner(private, public)
-    except (OSError, ValueError, TypeError) as exc:
+    except (ValueError, TypeError) as exc:  # FormatError is a ValueError
         raise ShippingInputError(f"{path}: not an unencrypted PEM private key ({exc})") from None
 
 
@@ -263,12 +262,9 @@ def _metadata_dir(repo: Path) -> Path:
 
 
 def _load(path: Path, role: type[Signed]) -> MetadataAny:
-    """One role's metadata file, at most MAX_LENGTH bytes, of that role."""
-    with open(path, "rb") as f:
-        data = f.read(MAX_LENGTH[role.type] + 1)
-    if len(data) > MAX_LENGTH[role.type]:
-        raise ValueError(f"{path.name} is over the {MAX_LENGTH[role.type]} bytes vehicles accept")
-    metadata: MetadataAny = Metadata.from_bytes(data)
+    """One role's metadata file, at most MAX_LENGTH bytes (what vehicles accept), of that
+    role."""
+    metadata: MetadataAny = Metadata.from_bytes(read_limited(path, MAX_LENGTH[role.type]))
     if not isinstance(metadata.signed, role):
         raise ValueError(f"{path.name} holds {metadata.signed.type} metadata, not {role.type}")
     return metadata
@@ -295,7 +291,7 @@ def _read_state(repo: Path) -> _State:
 
 def _settings(keydir: Path) -> dict[str, timedelta]:
     try:
-        stored = json.loads((keydir / SETTINGS).read_text())
+        stored = json.loads(read_limited(keydir / SETTINGS, KEY_MAX_BYTES))
         periods = {role: timedelta(seconds=float(s)) for role, s in stored["expires"].items()}
         if set(periods) != set(ROLES) or not all(
             timedelta(0) < p <= MAX_PERIOD for p in periods.values()
@@ -477,10 +473,7 @@ def publish(
     state = _read_state(repo)
     for role in ROLES[1:]:
         _signers(keydir, state.root.signed, role)
-    try:
-        data = Path(bundle_path).read_bytes()
-    except OSError as exc:
-        raise ShippingInputError(f"{bundle_path}: {exc.strerror or exc}") from None
+    data = read_limited(bundle_path, MAX_BUNDLE_BYTES)
     with tempfile.TemporaryDirectory() as scratch:
         copy = Path(scratch) / "bundle.zip"
         copy.write_bytes(data)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Literal
+from urllib.parse import urlsplit
 
 from tuf.api import exceptions
 from tuf.api.metadata import Metadata, Root, TargetFile, Targets
@@ -37,6 +38,7 @@ from curves.installed import Installed, choose_installed
 from formats.atomic import atomic_output
 from formats.bundle import bundle_id
 from formats.errors import FormatError
+from formats.files import read_limited
 from formats.outputs import output_lock
 from formats.state import (
     BUNDLE,
@@ -293,17 +295,25 @@ def _newest(metadata_dir: Path, vehicle_class: str) -> tuple[str, dict[str, Any]
     return path, custom
 
 
+def _check_url(url: str) -> None:
+    """An http(s) URL with a host and, if any, a port in range."""
+    try:
+        parts = urlsplit(url)
+        parts.port  # noqa: B018 (raises ValueError when out of range)
+    except ValueError as exc:
+        raise ShippingInputError(f"--repo {url!r}: {exc}") from None
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise ShippingInputError(f"--repo {url!r} is not an http(s) URL with a host")
+
+
 def _trusted_root(root: str | Path) -> bytes:
     try:
-        with open(root, "rb") as f:
-            trusted = f.read(MAX_LENGTH["root"] + 1)
-        if len(trusted) > MAX_LENGTH["root"]:
-            raise ValueError(f"over the {MAX_LENGTH['root']} bytes a root may hold")
+        trusted = read_limited(root, MAX_LENGTH["root"])
         anchor = Metadata[Root].from_bytes(trusted)
         if not isinstance(anchor.signed, Root):
             raise ValueError(f"a {anchor.signed.type} file")
         anchor.signed.verify_delegate(Root.type, anchor.signed_bytes, anchor.signatures)
-    except (OSError, ValueError, RecursionError, exceptions.RepositoryError) as exc:
+    except (ValueError, RecursionError, exceptions.RepositoryError) as exc:
         raise ShippingInputError(f"{root}: not a trusted TUF root ({exc})") from None
     return trusted
 
@@ -326,8 +336,7 @@ def fetch(
     """
     start = time.monotonic()
     check_vehicle_class(vehicle_class)
-    if not repo_url.startswith(("http://", "https://")):
-        raise ShippingInputError(f"--repo {repo_url!r} is not an http(s) URL")
+    _check_url(repo_url)
     if not (isinstance(timeout_s, (int, float)) and math.isfinite(timeout_s) and timeout_s > 0):
         raise ShippingInputError(f"--timeout {timeout_s!r} is not a positive number of seconds")
     trusted = _trusted_root(root)

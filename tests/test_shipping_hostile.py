@@ -79,7 +79,7 @@ def _init(tmp_path: Path, *extra: str) -> list[str]:
         (
             ("--key", "targets=big.pem"),
             lambda t: (t / "big.pem").write_bytes(b"-" * 100_000),
-            "over 65536 bytes",
+            "100000 bytes, more than the 65536 allowed",
         ),
         (
             ("--key", "targets=k.pem", "--key", "snapshot=k.pem"),
@@ -184,6 +184,12 @@ def _publish(site: Site, bundle: Path | str, *extra: str) -> list[str]:
             "--vehicle-class", "car", *extra]  # fmt: skip
 
 
+def _fifo(tmp_path: Path, bundle: Path) -> Path:
+    """A named pipe: a reader that opened it as a file would wait for a writer forever."""
+    os.mkfifo(tmp_path / "pipe.zip")
+    return tmp_path / "pipe.zip"
+
+
 def _not_a_zip(tmp_path: Path, bundle: Path) -> Path:
     (tmp_path / "x.zip").write_text("not a zip")
     return tmp_path / "x.zip"
@@ -199,15 +205,25 @@ def _bit_flip(tmp_path: Path, bundle: Path) -> Path:
 @pytest.mark.parametrize(
     ("bundle", "extra", "needle"),
     [
-        (lambda t, b: t / "missing.zip", (), "No such file"),
-        (lambda t, b: t, (), "Is a directory"),
+        (lambda t, b: t / "missing.zip", (), "missing.zip: missing"),
+        (lambda t, b: t, (), "not a regular file"),
+        (_fifo, (), "not a regular file"),
         (_not_a_zip, (), "x.zip"),
         (_bit_flip, (), "flipped.zip"),
         (lambda t, b: b, ("--vehicle-class", "../x"), "vehicle class '../x'"),
         (lambda t, b: b, ("--vehicle-class", "x" * 65), "is not 1-64 letters"),
         (lambda t, b: b, ("--expires", "0d"), "is not a positive N"),
     ],
-    ids=["missing", "a folder", "not a zip", "bit flip", "class ..", "class long", "expires"],
+    ids=[
+        "missing",
+        "a folder",
+        "a FIFO",
+        "not a zip",
+        "bit flip",
+        "class ..",
+        "class long",
+        "expires",
+    ],
 )
 def test_publish_refuses_bad_input(
     installed_site: Site,
@@ -235,7 +251,7 @@ def test_publish_refuses_bad_input(
         ),
         (
             lambda s: (s.repo / "metadata" / "timestamp.json").write_bytes(b" " * 20_000),
-            "over the 16384 bytes vehicles accept",
+            "more than the 16384 allowed",
         ),
         (lambda s: shutil.rmtree(s.repo / "metadata"), "not a bundle repository"),
         (lambda s: [k.unlink() for k in s.keys.glob("targets.*.pem")], "0 of the targets role's"),
@@ -358,12 +374,15 @@ def _root_signed_by_a_stranger(site: Site, path: Path) -> None:
     [
         (None, {"--repo": "ftp://x"}, "is not an http(s) URL"),
         (None, {"--repo": "bundles.example"}, "is not an http(s) URL"),
+        (None, {"--repo": "http://"}, "is not an http(s) URL with a host"),
+        (None, {"--repo": "http://127.0.0.1:99999"}, "Port out of range"),
         (None, {"--vehicle-class": "../up"}, "vehicle class '../up'"),
         (None, {"--timeout": "0"}, "--timeout '0'"),
         (lambda s, p: None, {}, "not a trusted TUF root"),  # missing
         (lambda s, p: p.write_text("{"), {}, "not a trusted TUF root"),
         (lambda s, p: p.write_text(DEEP), {}, "not a trusted TUF root"),
-        (lambda s, p: p.write_bytes(b" " * 600_000), {}, "over the 512000 bytes"),
+        (lambda s, p: p.write_bytes(b" " * 600_000), {}, "more than the 512000 allowed"),
+        (lambda s, p: os.mkfifo(p), {}, "not a regular file"),
         (
             lambda s, p: shutil.copy(s.repo / "metadata" / "timestamp.json", p),
             {},
@@ -375,12 +394,15 @@ def _root_signed_by_a_stranger(site: Site, path: Path) -> None:
     ids=[
         "ftp",
         "no scheme",
+        "no host",
+        "bad port",
         "class",
         "timeout",
         "root missing",
         "root not JSON",
         "root deep",
         "root huge",
+        "root a FIFO",
         "root is a timestamp",
         "root unsigned",
         "state a file",
