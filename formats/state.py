@@ -46,7 +46,7 @@ RECORD_MAX_BYTES = 1 << 20
 TARGETS_MAX_BYTES = 5_000_000
 """The most tuf/targets.json may hold: tuf.ngclient's own limit for targets metadata
 (UpdaterConfig.targets_max_length), so whatever ngclient stored is read."""
-_HEX64 = re.compile(r"[0-9a-f]{64}")
+SHA256_HEX = re.compile(r"[0-9a-f]{64}")
 """A SHA-256 in hex: a file's digest, and a bundle ID (the folder name under bundles/)."""
 
 
@@ -107,10 +107,10 @@ def read_install_record(folder: Path) -> InstallRecord:
         isinstance(target, str)
         and isinstance(custom, dict)
         and isinstance(custom.get("bundle_id"), str)
-        and _HEX64.fullmatch(custom["bundle_id"])
+        and SHA256_HEX.fullmatch(custom["bundle_id"])
         and _int(custom.get("sequence"))
         and (length is None or (_int(length) and length >= 0))
-        and (sha256 is None or (isinstance(sha256, str) and _HEX64.fullmatch(sha256)))
+        and (sha256 is None or (isinstance(sha256, str) and SHA256_HEX.fullmatch(sha256)))
     ):
         raise FormatError(f"{path}: not an install record (target, length, hashes, custom)")
     return InstallRecord(target, length, sha256, custom)
@@ -127,7 +127,7 @@ def installed_folder(state: Path, link: str) -> Path:
     except OSError:
         raise FormatError(f"{path}: not a link fetch made (a {_kind(path)})") from None
     name = value.removeprefix(f"{BUNDLES}/")
-    if value != f"{BUNDLES}/{name}" or not _HEX64.fullmatch(name):
+    if value != f"{BUNDLES}/{name}" or not SHA256_HEX.fullmatch(name):
         raise FormatError(f"{path} points outside the state folder's bundles ({value!r})")
     folder = state / BUNDLES / name
     for part in (state / BUNDLES, folder):

@@ -47,6 +47,7 @@ from formats.state import (
     LINKS,
     QUARANTINE,
     RECORD,
+    SHA256_HEX,
     TARGET,
     TUF,
     InstallRecord,
@@ -147,12 +148,14 @@ class _Folder:
             self.owned -= gone
             self._write()
 
-    def folder(self, rel: str) -> None:
-        """Make `rel` a real folder: anything else there is moved aside first."""
+    def folder(self, rel: str, create: bool = True) -> None:
+        """Make `rel` a real folder (or absent, unless `create`): anything else there, a
+        link to a folder elsewhere too, is moved aside first."""
         path = self.state / rel
         if os.path.lexists(path) and (path.is_symlink() or not path.is_dir()):
             self._quarantine(rel)
-        path.mkdir(exist_ok=True)
+        if create:
+            path.mkdir(exist_ok=True)
 
     def link(self, rel: str) -> None:
         """Make way for fetch's link `rel`: anything there but a link the record lists (a
@@ -391,12 +394,15 @@ def _fetch(
             info = updater.get_targetinfo(path)
             if info is None or info.custom != custom:
                 raise FetchRefused(f"target {path} is not in the verified targets metadata")
+            name = str(custom.get("bundle_id"))
+            if not SHA256_HEX.fullmatch(name):
+                raise FetchRefused(f"target {path}: its signed bundle_id is not a SHA-256")
+            folder.folder(BUNDLES, create=False)  # nothing below is reached through a link
             for rel in folder.temporaries():  # the repository answered: a crash's leftovers go
                 folder.clear(rel)
             current, repaired = _current(state, info)
             if current:
                 return _done(folder, "current", path, custom, start)
-            name = str(custom["bundle_id"])
             reuse = _intact(folder, name, info)
             if not reuse:
                 folder.clear(DOWNLOADS)

@@ -309,6 +309,25 @@ def test_a_fetch_that_installs_nothing_leaves_no_new_folder(
     assert list(site.state.iterdir()) == []
 
 
+def test_nothing_is_removed_through_a_link_out_of_the_state_folder(
+    updated: Site, bundles: list[Path], tmp_path: Path
+) -> None:
+    """bundles/ made a link to a folder elsewhere, holding a file the record lists as a
+    leftover: the link is moved aside, the file elsewhere stays."""
+    state, elsewhere = updated.state, tmp_path / "elsewhere"
+    shutil.move(state / BUNDLES, elsewhere)
+    (state / BUNDLES).symlink_to(elsewhere)
+    leftover = f".{'a' * 64}.tmp"
+    (elsewhere / leftover).write_text("not fetch's")
+    record = json.loads((state / RECORD).read_text())
+    record["written"].append(f"{BUNDLES}/{leftover}")
+    (state / RECORD).write_text(json.dumps(record))
+    result = updated.fetch()
+    assert result.status == "installed" and str(state / BUNDLES) in dict(result.quarantined)
+    assert (elsewhere / leftover).read_text() == "not fetch's"
+    assert_in_use(updated, bundles[1])
+
+
 def test_a_corrupt_fetch_record_lists_nothing_and_is_moved_aside(
     updated: Site, bundles: list[Path]
 ) -> None:
