@@ -143,7 +143,7 @@ def _in_use(state: str) -> dict[str, Any] | None:
 def _stays(args: argparse.Namespace) -> str:
     found = _in_use(args.state)
     if found is None:
-        return "nothing is installed"
+        return "no installed bundle can be used"
     return f"installed bundle {found['bundle_id'][:16]} ({found['link']}) stays in use"
 
 
