@@ -43,10 +43,6 @@ if TYPE_CHECKING:  # the compiler's records: only verification and simulations b
 
 _INHERITED_NOTE = re.compile(r"^from \S+ \(\w+\)(?:: )?")
 """The prefix curves.compile.resolve gives the note of an inherited accuracy."""
-INSTALLED_BUNDLE = "bundle.curves.zip"
-INSTALLED_LINKS = ("current", "previous")
-"""A vehicle's installed state: STATE/LINK/INSTALLED_BUNDLE, LINK a symlink swapped by rename
-(shipping.vehicle installs; Bundle.load_installed reads)."""
 _T = TypeVar("_T")
 MALFORMED = (AttributeError, IndexError, KeyError, TypeError, ValueError)
 """What reading malformed manifest values or tables raises (a list where an object belongs)."""
@@ -158,19 +154,7 @@ class _PerRtt:
             group = next(g for g, (a, b) in enumerate(self._step_groups) if a <= bad < b)
             rtt, service = grid[group // len(services)], services[group % len(services)]
             raise BundleError(f"steps of {service} at {rtt:g} ms are not numbered 0, 1, ...")
-        empty = next((g for g, (a, b) in enumerate(self._step_groups) if a == b), None)
-        if empty is not None:
-            rtt, service = grid[empty // len(services)], services[empty % len(services)]
-            raise BundleError(f"{service} has no steps at {rtt:g} ms (not even its floor)")
-        for name in ("bandwidth_bps", "utility", "accuracy"):
-            if not np.isfinite(steps[name].to_numpy()).all():
-                raise BundleError(f"steps hold a {name} that is not a finite number")
-        bandwidth = steps["bandwidth_bps"].to_numpy()
-        if ((bandwidth != np.floor(bandwidth)) | (bandwidth > MAX_BANDWIDTH_BPS)).any():
-            raise BundleError(
-                f"steps hold a bandwidth that is not a whole number of bits/s up to "
-                f"{MAX_BANDWIDTH_BPS:g} (bundles before schema 2.0: rebuild)"
-            )
+        self._check_steps(steps)
         self._steps, self._dropped = steps, dropped
         self._curves: dict[int, tuple[ServiceCurve, ...]] = {}
         self._frontiers: dict[int, ApplicationFrontier] = {}
@@ -180,6 +164,27 @@ class _PerRtt:
         stored = [i for i, e in enumerate(epsilons) if e is not None]
         self._row_group = {i: g for g, i in enumerate(stored)}
         self._check_row_groups(stored)
+
+    def _check_steps(self, steps: pa.Table) -> None:
+        """Steps that can allocate: every service has steps at every grid RTT (at least its
+        floor), every value is finite and every bandwidth a whole number of bits/s up to the
+        ceiling (digests that match say nothing of that)."""
+        empty = next((g for g, (a, b) in enumerate(self._step_groups) if a == b), None)
+        if empty is not None:
+            n = len(self.services)
+            raise BundleError(
+                f"{self.services[empty % n]} has no steps at {self.grid[empty // n]:g} ms "
+                "(not even its floor)"
+            )
+        for name in ("bandwidth_bps", "utility", "accuracy"):
+            if not np.isfinite(steps[name].to_numpy()).all():
+                raise BundleError(f"steps hold a {name} that is not a finite number")
+        bandwidth = steps["bandwidth_bps"].to_numpy()
+        if ((bandwidth != np.floor(bandwidth)) | (bandwidth > MAX_BANDWIDTH_BPS)).any():
+            raise BundleError(
+                f"steps hold a bandwidth that is not a whole number of bits/s up to "
+                f"{MAX_BANDWIDTH_BPS:g} (bundles before schema 2.0: rebuild)"
+            )
 
     def _check_row_groups(self, stored: Sequence[int]) -> None:
         """Row group g holds exactly the rows at the g-th grid RTT that stores a frontier
@@ -325,20 +330,19 @@ class Bundle:
     _window_curves: dict[tuple[int, int], Knapsack] = field(default_factory=dict, repr=False)
     """Per (window, grid RTT index), the window's recomputed curves, prepared for the branch
     and bound (curves.windows)."""
+    install_note: str | None = None
+    """Set by `load_installed` when it noticed something wrong with the installs (why it
+    used `previous`): for the runtime to log. None otherwise."""
 
     @classmethod
     def load_installed(cls, state_dir: str | Path) -> Bundle:
         """The bundle in use on the vehicle (installed by `turbo-curves fetch`): `current`, or
-        `previous` if `current` does not load (a damaged disk; installs never leave `current`
-        half-written). Raises BundleError when neither loads."""
-        state = Path(state_dir)
-        errors = []
-        for link in INSTALLED_LINKS:
-            try:
-                return cls.load(state / link / INSTALLED_BUNDLE)
-            except BundleError as exc:
-                errors.append(str(exc))
-        raise BundleError(f"{state}: no installed bundle loads ({errors[0]})")
+        `previous` when `current` is not what the signed metadata says, does not load or cannot
+        allocate (curves.installed: checked on every call, `install_note` says why). Raises
+        BundleError when neither can be used."""
+        from curves.installed import load_installed
+
+        return load_installed(state_dir)
 
     @classmethod
     def load(cls, path: str | Path) -> Bundle:
