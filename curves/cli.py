@@ -4,7 +4,7 @@ A thin layer over the Python API: each subcommand is one small function, its par
 by a function in `SUBCOMMANDS`, so later subcommands (allocate, simulate) sit beside these.
 Bad input, and an ILP solver that fails (`allocate --solver pulp|highs`), is one line on
 stderr, `turbo-curves: error: ...`, exit 2, and nothing written; a bundle that fails `verify`
-exits 1.
+exits 1, and so does `diff` of two bundles whose curves differ.
 """
 
 from __future__ import annotations
@@ -36,7 +36,14 @@ from curves.plot import (
 from curves.profiles import DEFAULT_STATISTIC, STATISTICS
 from curves.simulate import SPLITS
 from curves.solvers import ILP_IMPORTS
-from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
+from curves.units import (
+    DEFAULT_BANDWIDTHS,
+    parse_bandwidth_mbps,
+    parse_duration_ms,
+    parse_range,
+    parse_ranges,
+    parse_reading,
+)
 from curves.utility import LATE_FALLBACKS, AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
 from formats.cli import EXIT_INTERRUPTED, OneLineParser
@@ -151,15 +158,14 @@ def cmd_build(args: argparse.Namespace) -> int:
     resolution = compilation.resolution
     for late in resolution.late:
         print(f"{PROG}: note: {late.sentence(settings.late_fallback)}", file=sys.stderr)
-    capped = [
-        rtt for rtt, f in zip(settings.rtt_ms, compilation.frontiers, strict=True) if f.capped
+    unstored = [
+        rtt for rtt, f in zip(settings.rtt_ms, compilation.frontiers, strict=True) if f is None
     ]
-    if capped:
-        worst = max(f.epsilon for f in compilation.frontiers)
+    if unstored:
         print(
-            f"{PROG}: note: the frontier hit its cap of {settings.max_points} points at "
-            f"{len(capped)} RTTs ({capped[0]:g}-{capped[-1]:g} ms): allocations there lie up to "
-            f"{worst:.3g} utility below the optimum (recorded in the bundle)",
+            f"{PROG}: note: no frontier stored at {len(unstored)} of {len(settings.rtt_ms)} RTTs "
+            f"({unstored[0]:g}-{unstored[-1]:g} ms; more than {settings.max_points} points): "
+            "the vehicle allocates there exactly by branch and bound, in milliseconds",
             file=sys.stderr,
         )
     print(
@@ -244,8 +250,15 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    if not args.json:
-        raise CurvesInputError("export needs --json (the only export format)")
+    exporter = EXPORT_FORMATS.get(args.format)
+    if exporter is not None:
+        if args.json:
+            raise CurvesInputError(f"--json is --format json, not --format {args.format}")
+        return exporter(args)
+    if args.window_accuracy is not None:
+        raise CurvesInputError("--window-accuracy applies to --format turbo-runtime")
+    if not (args.json or args.format == "json"):
+        raise CurvesInputError("export needs --json or --format FORMAT")
     if args.output is not None:
         refuse_overwriting_inputs([args.output], [args.bundle])
     text = json.dumps(_verified(args.bundle).export(), allow_nan=False)
@@ -353,8 +366,9 @@ def _add_build(sub: Any) -> None:
         type=int,
         default=DEFAULT_MAX_POINTS,
         metavar="N",
-        help=f"cap on frontier points per RTT; a capped RTT gets the epsilon that fits N "
-        f"(recorded; default {DEFAULT_MAX_POINTS}, 0: no cap)",
+        help=f"store each RTT's frontier (the vehicle's lookup) only where it has at most N "
+        f"points; elsewhere the vehicle solves exactly (default {DEFAULT_MAX_POINTS}, 0: store "
+        "every frontier)",
     )
     p.add_argument(
         "--charge-download",
@@ -382,10 +396,13 @@ def _add_inspect(sub: Any) -> None:
     p.add_argument("--rtt", required=True, help="RTT (ms, or with a unit: 0.02s)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_show)
-    p = sub.add_parser("export", help="the whole bundle as JSON")
+    p = sub.add_parser("export", help="the whole bundle as JSON, or the authors' runtime inputs")
     p.add_argument("bundle", type=Path)
-    p.add_argument("--json", action="store_true", help="JSON (the only format)")
-    p.add_argument("-o", "--output", type=Path, help="file (default: stdout)")
+    p.add_argument("--json", action="store_true", help="JSON (--format json)")
+    _add_export_formats(p)
+    p.add_argument(
+        "-o", "--output", type=Path, help="file (default: stdout); DIR for turbo-runtime"
+    )
     p.set_defaults(func=cmd_export)
     p = sub.add_parser("plot", help="plot the service curves at one RTT")
     p.add_argument("bundle", type=Path)
@@ -416,6 +433,8 @@ def cmd_allocate(args: argparse.Namespace) -> int:
     for label, text in (("note", allocation.note), ("fallback", allocation.fallback)):
         if text is not None:
             print(f"{label}: {text}")
+    if allocation.bound is not None:
+        print(f"bound: the optimum's utility is at most {allocation.bound:.6g}")
     width = max(len("service"), *(len(c.service) for c in allocation.services))
     config_width = max(len("config"), *(len(c.config) for c in allocation.services))
     print(f"{'service':<{width}}  {'config':<{config_width}}  {'b_c [Mbps]':>12}  {'accuracy':>8}")
@@ -536,8 +555,9 @@ def _add_allocate(sub: Any) -> None:
         "--solver",
         choices=(AUTO, *SOLVERS),
         default=AUTO,
-        help="auto (default): the frontier lookup, and an installed ILP where the bundle's "
-        "frontier was capped; frontier: always the lookup; the paper's ILP in PuLP/CBC or HiGHS",
+        help="auto (default, exact): the stored frontier's lookup, else the branch and bound; "
+        "frontier: the lookup only; bnb: the branch and bound; pulp, highs: the paper's ILP in "
+        "PuLP/CBC or HiGHS (independent references)",
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_allocate)
@@ -673,14 +693,14 @@ def _print_replay(summary: Mapping[str, Any]) -> None:
     if len(summary["traces"]) > 1:
         print("all traces:")
         table(summary["policies"])
+    for f in summary["sustained_over_rate"]:
+        print(
+            f"note: {f['policy']} offloaded {f['service']}/{f['config']} at "
+            f"{f['rate_mbps_min']:.3f}-{f['rate_mbps_max']:.3f} Mbps, below its sustained "
+            f"{f['sustained_mbps']:.3f} Mbps (S x fps: b_c counts one frame at a time); "
+            f"{100 * f['late_fraction']:.1f}% of those {f['frames']} frames late"
+        )
     for name, m in summary["policies"].items():
-        for f in m["sustained_over_rate"]:
-            print(
-                f"note: {name} offloaded {f['service']}/{f['config']} at "
-                f"{f['rate_mbps'][0]:.3f}-{f['rate_mbps'][1]:.3f} Mbps, below its sustained "
-                f"{f['sustained_mbps']:.3f} Mbps (S x fps: b_c counts one frame at a time); "
-                f"{100 * f['late_fraction']:.1f}% of those {f['frames']} frames late"
-            )
         if m["fallback_periods"]:
             print(f"note: {name} fell back to the vehicle in {m['fallback_periods']} periods")
 
@@ -820,6 +840,145 @@ def _add_replay(sub: Any) -> None:
     p.set_defaults(func=cmd_replay)
 
 
+# --- diff, report and the turbo-runtime export ------------------------------------------------
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    from curves.diff import diff, format_diff
+
+    rtts = None if args.rtt is None else parse_ranges(args.rtt, parse_duration_ms, "--rtt", "ms")
+    bandwidths = parse_ranges(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    result = diff(_verified(args.a), _verified(args.b), rtts, bandwidths)
+    if args.json:
+        print(json.dumps(result.to_dict(), allow_nan=False))
+    else:
+        print("\n".join(format_diff(result)))
+    return 1 if result.differs else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from curves import report
+    from formats.profile import sidecar_files
+
+    inputs = [args.bundle, *args.profile, *(s for p in args.profile for s in sidecar_files(p))]
+    refuse_overwriting_inputs([args.output], [*inputs, args.replay])
+    rtts = None if args.rtt is None else parse_ranges(args.rtt, parse_duration_ms, "--rtt", "ms")
+    bandwidths = parse_ranges(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    heatmap_rtts = parse_ranges(args.heatmap_rtt, parse_duration_ms, "--heatmap-rtt", "ms")
+    with output_lock(args.output):
+        bundle = _verified(args.bundle)
+        profiles = report.read_profiles(args.profile)
+        replay = None if args.replay is None else report.read_replay_summary(args.replay)
+        page = report.build_report(
+            bundle, report.report_rtts(bundle, rtts), bandwidths, heatmap_rtts, profiles, replay
+        )
+        report.write_report(args.output, page)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_export_turbo_runtime(args: argparse.Namespace) -> int:
+    from curves import turbo_runtime as rt
+
+    if args.output is None:
+        raise CurvesInputError("--format turbo-runtime needs -o DIR")
+    bundle = _verified(args.bundle)
+    windows = (
+        rt.bundle_windows(bundle)
+        if args.window_accuracy is None
+        else rt.file_windows(args.window_accuracy)
+    )
+    export = rt.plan_export(bundle, windows)
+    rt.write_export(args.output, export, [args.bundle, args.window_accuracy], str(args.bundle))
+    for note in export.notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
+    sizes = ", ".join(str(w) for w in export.window_sizes)
+    print(
+        f"wrote {args.output}: {rt.MODEL_INFO} ({len(export.model_info)} configurations), "
+        f"{len(export.files)} accuracy files (window sizes {sizes}) for "
+        f"{', '.join(export.cameras)}"
+    )
+    return 0
+
+
+EXPORT_FORMATS: dict[str, Command] = {"turbo-runtime": cmd_export_turbo_runtime}
+"""`export --format` values beyond json, each a command of its own."""
+
+
+def _add_export_formats(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--format",
+        choices=("json", *EXPORT_FORMATS),
+        help="json: the whole bundle (as --json); turbo-runtime: the TURBO authors' runtime "
+        "inputs, experiment_model_info.csv and per-model accuracy Parquet files, into -o DIR "
+        "(docs/turbo-runtime-export.md)",
+    )
+    p.add_argument(
+        "--window-accuracy",
+        type=Path,
+        metavar="FILE",
+        help="turbo-runtime: per-window accuracies from this `turbo-eval windows` table "
+        "instead of the bundle's own",
+    )
+
+
+def _add_diff(sub: Any) -> None:
+    p = sub.add_parser(
+        "diff",
+        help="what changed between two bundles (exit 0 same curves, 1 different, 2 bad input)",
+    )
+    p.add_argument("a", type=Path, metavar="A.curves.zip", help="the old bundle")
+    p.add_argument("b", type=Path, metavar="B.curves.zip", help="the new bundle")
+    p.add_argument(
+        "--rtt",
+        metavar="RTTS",
+        help="RTTs to compare steps and allocations at: values and START:STOP:STEP ranges, "
+        "comma-separated, ms or with units (default: every grid RTT both bundles have)",
+    )
+    p.add_argument(
+        "--bandwidth",
+        default=DEFAULT_BANDWIDTHS,
+        metavar="BANDWIDTHS",
+        help=f"total bandwidths to compare allocations at (default {DEFAULT_BANDWIDTHS} Mbps)",
+    )
+    p.add_argument("--json", action="store_true", help="the differences as JSON")
+    p.set_defaults(func=cmd_diff)
+
+
+def _add_report(sub: Any) -> None:
+    p = sub.add_parser("report", help="one self-contained HTML report of a bundle")
+    p.add_argument("bundle", type=Path)
+    p.add_argument(
+        "--profile",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a stage profile whose table to include (repeatable)",
+    )
+    p.add_argument("--replay", type=Path, metavar="FILE", help="a `turbo-curves replay` output")
+    p.add_argument(
+        "--rtt",
+        metavar="RTTS",
+        help="RTTs of the curves and allocations, comma-separated values or ranges (default "
+        "20,50,100 ms, those within the bundle's grid)",
+    )
+    p.add_argument(
+        "--bandwidth",
+        default=DEFAULT_BANDWIDTHS,
+        metavar="BANDWIDTHS",
+        help=f"total bandwidths of the allocation figures (default {DEFAULT_BANDWIDTHS} Mbps)",
+    )
+    p.add_argument(
+        "--heatmap-rtt",
+        default="0:100:5",
+        metavar="RTTS",
+        help="RTTs of the heatmap (default 0:100:5 ms)",
+    )
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="REPORT.html")
+    p.set_defaults(func=cmd_report)
+
+
 SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_build,
     _add_import,
@@ -828,6 +987,8 @@ SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_simulate,
     _add_replay,
     add_shipping_commands,
+    _add_diff,
+    _add_report,
 ]
 """Each adds its parsers to the subparsers object; append to add a subcommand."""
 
@@ -845,6 +1006,7 @@ COMMAND_EXTRAS = {
     "plot": "compile",
     "simulate": "compile",
     "replay": "compile",
+    "report": "compile",
 }
 """What each command needs beyond the vehicle runtime (the base install): the fleet's build
 machines install the `compile` extra; `allocate` needs one only for an ILP named by

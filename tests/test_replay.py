@@ -131,11 +131,16 @@ def test_step_trace_gives_the_late_frames_of_the_hand_calculation(
 # --- the reference bundle -----------------------------------------------------------------
 
 
+def _turbo_edge(bundle: Bundle, mbps: float) -> float:
+    """The total of TURBO's allocation within `mbps` at 20 ms: exactly a step edge (Mbps)."""
+    return bundle.allocate(mbps, RTT_MS).allocated_bps / 1e6
+
+
 def _edges(bundle: Bundle) -> list[float]:
     """Total bandwidths at and just below steps of every policy at 20 ms (Mbps): TURBO's
-    frontier points, B2's and B1's equal-split steps (six services), none, and plenty."""
-    frontier = bundle.frontier(RTT_MS).bandwidth_bps / 1e6
-    points = [frontier[k] for k in (1, 5, len(frontier) // 2, len(frontier) - 1)]
+    (its allocation's total within a few budgets), B2's and B1's equal-split steps (six
+    services), none, and plenty."""
+    points = [_turbo_edge(bundle, b) for b in (2.0, 60.0, 200.0, 900.0)]
     jpeg = float(critical_bandwidth(1.63e6, 150.0, 70.5, RTT_MS)) / 1e6
     raw = float(critical_bandwidth(58.98e6, 150.0, 45.1, RTT_MS)) / 1e6
     edges = [*points, 6 * jpeg, 6 * raw]
@@ -175,8 +180,8 @@ def test_constant_trace_equals_simulate_at_every_step_edge(
 
 def test_a_long_replay_keeps_a_step_edge(reference_bundle: Bundle, tmp_path: Path) -> None:
     """An hour in, windows still end at their deadlines to within the 1e-12 tolerance."""
-    frontier = reference_bundle.frontier(RTT_MS).bandwidth_bps / 1e6
-    path = tf.write_table(tmp_path / "c.csv", tf.constant(frontier[len(frontier) // 2], 3600.0))
+    edge = _turbo_edge(reference_bundle, 200.0)
+    path = tf.write_table(tmp_path / "c.csv", tf.constant(edge, 3600.0))
     result = _replay(reference_bundle, [path], fps=SLOW_MOTION, policies=("turbo",))
     assert result.summary["policies"]["turbo"]["late_fraction"] == 0.0
 
@@ -190,15 +195,16 @@ def test_sustained_rate_above_the_allocation_is_named(
     path = tf.write_table(tmp_path / "c.csv", tf.constant(150.0, 4.0))
     result = _replay(reference_bundle, [path], policies=("turbo", "b0"))
     turbo = result.summary["policies"]["turbo"]
-    [finding] = turbo["sustained_over_rate"]
-    assert (finding["service"], finding["config"]) == ("motion", "mtr-tracks-raw")
+    [finding] = result.summary["sustained_over_rate"]  # b0 offloads nothing
+    assert (finding["policy"], finding["service"]) == ("turbo", "motion")
+    assert finding["config"] == "mtr-tracks-raw"
     assert finding["sustained_mbps"] == pytest.approx(1.462)
-    assert finding["rate_mbps"][0] == pytest.approx(0.1462 / (0.250 - 0.04586 - 0.020))
+    b_c = 0.1462 / (0.250 - 0.04586 - 0.020)  # Mbps; the bundle's is rounded up to a bit/s
+    assert finding["rate_mbps_min"] == finding["rate_mbps_max"] == pytest.approx(b_c, abs=1e-6)
     motion = _frames(result, "turbo", "motion")
     dropped = motion.column("dropped").to_numpy(zero_copy_only=False)
     assert dropped[:-1].all() and finding["late_fraction"] == pytest.approx(39 / 40)
     assert turbo["services"]["front"]["late_fraction"] == 0.0
-    assert result.summary["policies"]["b0"]["sustained_over_rate"] == []
 
 
 @pytest.mark.parametrize(
@@ -688,3 +694,17 @@ def test_the_replay_reader_refuses_substituted_columns_and_metadata(
         table = table.replace_schema_metadata({b"turbo": json.dumps(metadata)})
     pq.write_table(table, path)
     _read_or_refuse(path)
+
+
+def test_the_report_renders_a_replay_output(small: Bundle, tmp_path: Path) -> None:
+    """`turbo-curves report --replay` reads the summary back from the file, unchanged."""
+    from curves.report import read_replay_summary, replay_section
+
+    trace = tf.write_table(tmp_path / "c.csv", tf.step(24.0, 12.0, 0.52, 2.0))
+    result = _replay(small, [trace], policies=("turbo", "b0", "replay_allocators:greedy_top"))
+    result.write(tmp_path / "r.parquet")
+    summary = read_replay_summary(tmp_path / "r.parquet")
+    assert summary == json.loads(json.dumps(result.summary))
+    page = replay_section(summary)
+    for name in ("turbo", "b0", "replay_allocators:greedy_top", "fallback_periods"):
+        assert name in page

@@ -6,10 +6,11 @@ of each service's mean delivered accuracy over its frames (raw accuracy, as `sim
 `mean_accuracy`: with equal frame rates the mean over all frames), `late_fraction` and
 `offloaded_fraction` the shares of all frames that were offloaded and late, or offloaded,
 `frames` their number and `gain_over_b0` 100 x the difference to `b0`'s mean accuracy
-(accuracy points; null without `b0`); the same per service. `sustained_over_rate` names each
-configuration a policy offloaded at a rate below its sustained need S x fps (the paper's b_c
-counts one frame at a time), with how often those frames were late; `fallback_periods` counts
-the periods the policy's answer fell back to the vehicle.
+(accuracy points; null without `b0`); the same per service; `fallback_periods` counts the
+periods the policy's answer fell back to the vehicle. Every per-policy value is a number or
+null (a report tabulates them: `curves.report`). `sustained_over_rate`, beside `policies`,
+names each configuration a policy offloaded at a rate below its sustained need S x fps (the
+paper's b_c counts one frame at a time), with how often those frames were late.
 """
 
 from __future__ import annotations
@@ -20,8 +21,6 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-
-from curves.utility import budget_limit
 
 GROUPS = ["trace", "policy", "service"]
 
@@ -110,18 +109,18 @@ def _policies(
     return policies
 
 
-def sustained_over_rate(frames: pa.Table, fps: Mapping[str, float]) -> dict[str, list[Any]]:
-    """Per policy, the offloaded configurations whose sustained rate S x fps exceeds the rate
-    they were allocated (beyond the allocator's tolerance): the frames that follow queue
-    behind one another, whatever b_c promises for one frame alone."""
+def sustained_over_rate(frames: pa.Table, fps: Mapping[str, float]) -> list[dict[str, Any]]:
+    """The offloaded (policy, service, configuration)s whose sustained rate S x fps exceeds
+    the rate they were allocated: each frame starts before the one before it finished,
+    whatever b_c promises for one frame alone."""
     names, index = _codes(frames, "service")
     rate_hz = np.array([fps[s] for s in names] or [0.0])[index]
     need = frames.column("size_bits").to_numpy() * rate_hz
     over = frames.column("offloaded").to_numpy(zero_copy_only=False) & (
-        need > budget_limit(frames.column("rate_bps").to_numpy())
+        need > frames.column("rate_bps").to_numpy()
     )
     if not over.any():
-        return {}
+        return []
     rows = frames.filter(pa.array(over)).append_column("need_bps", pa.array(need[over]))
     grouped = rows.group_by(["policy", "service", "config"]).aggregate(
         [
@@ -132,19 +131,19 @@ def sustained_over_rate(frames: pa.Table, fps: Mapping[str, float]) -> dict[str,
             ("late", "count"),
         ]
     )
-    found: dict[str, list[Any]] = {}
-    for row in grouped.to_pylist():
-        found.setdefault(str(row["policy"]), []).append(
-            {
-                "service": str(row["service"]),
-                "config": str(row["config"]),
-                "sustained_mbps": row["need_bps_max"] / 1e6,
-                "rate_mbps": [row["rate_bps_min"] / 1e6, row["rate_bps_max"] / 1e6],
-                "frames": row["late_count"],
-                "late_fraction": row["late_sum"] / row["late_count"],
-            }
-        )
-    return found
+    return [
+        {
+            "policy": str(row["policy"]),
+            "service": str(row["service"]),
+            "config": str(row["config"]),
+            "sustained_mbps": row["need_bps_max"] / 1e6,
+            "rate_mbps_min": row["rate_bps_min"] / 1e6,
+            "rate_mbps_max": row["rate_bps_max"] / 1e6,
+            "frames": row["late_count"],
+            "late_fraction": row["late_sum"] / row["late_count"],
+        }
+        for row in grouped.to_pylist()
+    ]
 
 
 def summary(
@@ -170,9 +169,10 @@ def summary(
         fallback_periods[policy] = fallback_periods.get(policy, 0) + 1
     for policy, m in policies.items():
         m["fallback_periods"] = fallback_periods.get(policy, 0)
-        m["sustained_over_rate"] = findings.get(policy, [])
     entries = []
     for trace in traces:
         mine = {(p, s): t for (n, p, s), t in per_trace.items() if n == trace["name"]}
         entries.append({**trace, "policies": _policies(mine, policies_order, services)})
-    return {"traces": entries, "policies": policies}
+    order = {p: k for k, p in enumerate(policies_order)}
+    findings.sort(key=lambda f: (order.get(f["policy"], len(order)), f["service"], f["config"]))
+    return {"traces": entries, "policies": policies, "sustained_over_rate": findings}

@@ -30,7 +30,7 @@ from curves.simulate import (
     rtt_use,
     shared_steps,
 )
-from curves.utility import ServiceCurve, budget_limit
+from curves.utility import ServiceCurve
 
 BUILT_IN = ("turbo", "b0", "b1", "b2")
 """The policies replay knows by name, in the order they are replayed by default."""
@@ -109,9 +109,8 @@ def b0(bundle: Bundle) -> Policy:
 def shared(bundle: Bundle, services: Sequence[Service], name: str, setup: Baselines) -> Policy:
     """`b1` or `b2` as `curves.simulate` defines it: its admitted configurations' curves at the
     grid RTT at or above the RTT (on-vehicle above the grid), the estimate split by
-    `setup.split`, and each service the best step its share buys. A service's rate is its
-    share, raised to its step's b_c where the step fits only within the allocator's
-    tolerance (`curves.utility.RTOL`)."""
+    `setup.split`, and each service the best step its share buys (b_c <= share). A service's
+    rate is its share."""
     policy = {"b1": 1, "b2": 2}[name]
     rule = baseline_policies(setup.b1_config, setup.b2_config)[policy]
     on_vehicle = _on_vehicle(bundle)
@@ -129,7 +128,7 @@ def shared(bundle: Bundle, services: Sequence[Service], name: str, setup: Baseli
         steps = shared_steps(cache[use.curves_rtt_ms], o.bandwidth_mbps * 1e6, setup.split)
         return Decision(
             tuple(step.config for step, _ in steps),
-            tuple(max(share, step.bandwidth_bps) for step, share in steps),
+            tuple(share for _, share in steps),
             None,
             use.note,
         )
@@ -192,7 +191,8 @@ def request_services(
 def allocator(bundle: Bundle, spec: str, function: Allocator) -> Policy:
     """Any allocator: called with the request (docs/replay-format.md) and checked. Its answer
     is a mapping service -> configuration naming a step of each service at that RTT, within
-    the budget (`curves.utility.budget_limit`); each service's rate is its step's b_c."""
+    the budget (the sum of b_c <= the budget, exactly, as every allocator's rule:
+    `curves.allocate`); each service's rate is its step's b_c."""
     on_vehicle = _on_vehicle(bundle)
     floor_curves = bundle.curves(bundle.rtt_grid_ms[0])
     floor_only = [
@@ -258,7 +258,7 @@ def _check_answer(
                 (),
             )
         rates.append(step.bandwidth_bps)
-    if sum(rates) > budget_limit(budget_bps):
+    if sum(rates) > budget_bps:  # whole bits/s: the sum is exact
         return (
             f"asked for {sum(rates) / 1e6:.6g} Mbps, over the {budget_bps / 1e6:.6g} Mbps budget",
             (),
