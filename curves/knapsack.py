@@ -69,10 +69,9 @@ class Solution:
     nodes: int
 
 
-def upper_hull(bandwidth: Floats, utility: Floats) -> list[int]:
-    """Indices of the steps on the upper convex hull of a staircase (bandwidth and utility
+def upper_hull(b: Sequence[float], u: Sequence[float]) -> list[int]:
+    """Indices of the steps on the upper convex hull of a staircase (bandwidth b and utility u
     strictly increasing from step 0): the vertices of the LP relaxation's concave curve."""
-    b, u = bandwidth.tolist(), utility.tolist()
     hull = [0]
     for j in range(1, len(b)):
         while len(hull) >= 2:
@@ -116,44 +115,40 @@ class Knapsack:
     def __init__(self, curves: Sequence[ServiceCurve]) -> None:
         check_curves(curves)
         self.curves = tuple(curves)
-        self._bandwidth = [np.array([s.bandwidth_bps for s in c.steps]) for c in self.curves]
-        utility = [np.array([s.utility for s in c.steps]) for c in self.curves]
-        self._gain = [u - u[0] for u in utility]
-        self._hulls = [upper_hull(b, u) for b, u in zip(self._bandwidth, utility, strict=True)]
+        bandwidths = [[s.bandwidth_bps for s in c.steps] for c in self.curves]
+        utilities = [[s.utility for s in c.steps] for c in self.curves]
+        self._bandwidth = [np.array(b) for b in bandwidths]
+        self._gain = [np.array(u) - u[0] for u in utilities]
+        self._hulls = [upper_hull(b, u) for b, u in zip(bandwidths, utilities, strict=True)]
         service: list[int] = []
         segment: list[int] = []
         width: list[float] = []
         rise: list[float] = []
-        for k, (hull, b, u) in enumerate(zip(self._hulls, self._bandwidth, utility, strict=True)):
+        for k, (hull, b, u) in enumerate(zip(self._hulls, bandwidths, utilities, strict=True)):
             for j, (lo, hi) in enumerate(itertools.pairwise(hull)):
                 service.append(k)
                 segment.append(j)
                 width.append(b[hi] - b[lo])
                 rise.append(u[hi] - u[lo])
-        efficiency = np.array(rise) / np.array(width, dtype=np.float64)
+        widths, rises = np.array(width, dtype=np.float64), np.array(rise, dtype=np.float64)
         # By decreasing efficiency (a service's own segments strictly decrease: hull order),
         # larger first among equals, so the greedy packs like first-fit decreasing.
-        order = np.lexsort(
-            (np.array(segment), np.array(service), -np.array(width, dtype=np.float64), -efficiency)
-        )
-        self._segments = (
-            np.array(service, dtype=np.intp)[order],
-            np.array(width, dtype=np.float64)[order],
-            np.array(rise, dtype=np.float64)[order],
-        )
-        active = [k for k, b in enumerate(self._bandwidth) if len(b) > 1]
-        self._groups = _halves(active, [len(self._bandwidth[k]) for k in active])
+        order = np.lexsort((np.array(segment), np.array(service), -widths, -rises / widths))
+        self._segments = (np.array(service, dtype=np.intp)[order], widths[order], rises[order])
+        active = [k for k, b in enumerate(bandwidths) if len(b) > 1]
+        self._groups = _halves(active, [len(bandwidths[k]) for k in active])
         # tables[g][d]: the relaxation of the services not yet chosen once group g has chosen
-        # its first d services (the other group's included).
-        self._tables = [
-            [self._relaxation({*group[d:], *other}) for d in range(len(group) + 1)]
-            for group, other in (self._groups, self._groups[::-1])
-        ]
-        self._root = self._relaxation(set(active))
+        # its first d services: those of rank >= d, the other group's ranked past them all.
+        self._tables = []
+        for group in self._groups:
+            rank = np.full(len(self.curves), len(group), dtype=np.intp)
+            rank[group] = np.arange(len(group))
+            of_segment = rank[self._segments[0]]
+            self._tables.append([self._relaxation(of_segment >= d) for d in range(len(group) + 1)])
+        self._root = self._tables[0][0]
 
-    def _relaxation(self, services: set[int]) -> _Relaxation:
-        service, width, rise = self._segments
-        mask = np.isin(service, list(services))
+    def _relaxation(self, mask: npt.NDArray[np.bool_]) -> _Relaxation:
+        _, width, rise = self._segments
         return _Relaxation(
             np.concatenate(([0.0], np.cumsum(width[mask]))),
             np.concatenate(([0.0], np.cumsum(rise[mask]))),
