@@ -4,12 +4,13 @@ A thin layer over the Python API: each subcommand is one small function, its par
 by a function in `SUBCOMMANDS`, so later subcommands (allocate, simulate) sit beside these.
 Bad input, and an ILP solver that fails (`allocate --solver pulp|highs`), is one line on
 stderr, `turbo-curves: error: ...`, exit 2, and nothing written; a bundle that fails `verify`
-exits 1.
+exits 1, and so does `diff` of two bundles whose curves differ.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -34,12 +35,19 @@ from curves.plot import (
 from curves.profiles import DEFAULT_STATISTIC, STATISTICS
 from curves.simulate import SPLITS
 from curves.solvers import ILP_IMPORTS
-from curves.units import parse_bandwidth_mbps, parse_duration_ms, parse_range, parse_reading
+from curves.units import (
+    DEFAULT_BANDWIDTHS,
+    parse_bandwidth_mbps,
+    parse_duration_ms,
+    parse_range,
+    parse_ranges,
+    parse_reading,
+)
 from curves.utility import LATE_FALLBACKS, AffineWeight, between_grid_points, grid_point
 from formats.atomic import atomic_output
 from formats.cli import OneLineParser, run_command
 from formats.extras import require
-from formats.outputs import Written, output_lock, refuse_overwriting_inputs
+from formats.outputs import Written, output_lock, refuse_overwriting_inputs, same_file
 from formats.tables import import_turbo_csv, write_config_table
 from shipping.cli import add_shipping_commands
 
@@ -148,15 +156,14 @@ def cmd_build(args: argparse.Namespace) -> int:
     resolution = compilation.resolution
     for late in resolution.late:
         print(f"{PROG}: note: {late.sentence(settings.late_fallback)}", file=sys.stderr)
-    capped = [
-        rtt for rtt, f in zip(settings.rtt_ms, compilation.frontiers, strict=True) if f.capped
+    unstored = [
+        rtt for rtt, f in zip(settings.rtt_ms, compilation.frontiers, strict=True) if f is None
     ]
-    if capped:
-        worst = max(f.epsilon for f in compilation.frontiers)
+    if unstored:
         print(
-            f"{PROG}: note: the frontier hit its cap of {settings.max_points} points at "
-            f"{len(capped)} RTTs ({capped[0]:g}-{capped[-1]:g} ms): allocations there lie up to "
-            f"{worst:.3g} utility below the optimum (recorded in the bundle)",
+            f"{PROG}: note: no frontier stored at {len(unstored)} of {len(settings.rtt_ms)} RTTs "
+            f"({unstored[0]:g}-{unstored[-1]:g} ms; more than {settings.max_points} points): "
+            "the vehicle allocates there exactly by branch and bound, in milliseconds",
             file=sys.stderr,
         )
     print(
@@ -241,8 +248,15 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    if not args.json:
-        raise CurvesInputError("export needs --json (the only export format)")
+    exporter = EXPORT_FORMATS.get(args.format)
+    if exporter is not None:
+        if args.json:
+            raise CurvesInputError(f"--json is --format json, not --format {args.format}")
+        return exporter(args)
+    if args.window_accuracy is not None:
+        raise CurvesInputError("--window-accuracy applies to --format turbo-runtime")
+    if not (args.json or args.format == "json"):
+        raise CurvesInputError("export needs --json or --format FORMAT")
     if args.output is not None:
         refuse_overwriting_inputs([args.output], [args.bundle])
     text = json.dumps(_verified(args.bundle).export(), allow_nan=False)
@@ -350,8 +364,9 @@ def _add_build(sub: Any) -> None:
         type=int,
         default=DEFAULT_MAX_POINTS,
         metavar="N",
-        help=f"cap on frontier points per RTT; a capped RTT gets the epsilon that fits N "
-        f"(recorded; default {DEFAULT_MAX_POINTS}, 0: no cap)",
+        help=f"store each RTT's frontier (the vehicle's lookup) only where it has at most N "
+        f"points; elsewhere the vehicle solves exactly (default {DEFAULT_MAX_POINTS}, 0: store "
+        "every frontier)",
     )
     p.add_argument(
         "--charge-download",
@@ -379,10 +394,13 @@ def _add_inspect(sub: Any) -> None:
     p.add_argument("--rtt", required=True, help="RTT (ms, or with a unit: 0.02s)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_show)
-    p = sub.add_parser("export", help="the whole bundle as JSON")
+    p = sub.add_parser("export", help="the whole bundle as JSON, or the authors' runtime inputs")
     p.add_argument("bundle", type=Path)
-    p.add_argument("--json", action="store_true", help="JSON (the only format)")
-    p.add_argument("-o", "--output", type=Path, help="file (default: stdout)")
+    p.add_argument("--json", action="store_true", help="JSON (--format json)")
+    _add_export_formats(p)
+    p.add_argument(
+        "-o", "--output", type=Path, help="file (default: stdout); DIR for turbo-runtime"
+    )
     p.set_defaults(func=cmd_export)
     p = sub.add_parser("plot", help="plot the service curves at one RTT")
     p.add_argument("bundle", type=Path)
@@ -413,6 +431,8 @@ def cmd_allocate(args: argparse.Namespace) -> int:
     for label, text in (("note", allocation.note), ("fallback", allocation.fallback)):
         if text is not None:
             print(f"{label}: {text}")
+    if allocation.bound is not None:
+        print(f"bound: the optimum's utility is at most {allocation.bound:.6g}")
     width = max(len("service"), *(len(c.service) for c in allocation.services))
     config_width = max(len("config"), *(len(c.config) for c in allocation.services))
     print(f"{'service':<{width}}  {'config':<{config_width}}  {'b_c [Mbps]':>12}  {'accuracy':>8}")
@@ -426,6 +446,11 @@ def cmd_allocate(args: argparse.Namespace) -> int:
     mean = sum(c.accuracy for c in allocation.services) / len(allocation.services)
     print(f"utility {allocation.utility:.4f} (sum of f_s(U_s)), mean accuracy {mean:.4f}")
     return 0
+
+
+BASELINE_DEFAULTS = {"b1": "ed4-image-raw", "b2": "ed4-input-jpeg90"}
+"""B1's and B2's cloud configuration unless --b1-config / --b2-config say otherwise (the
+defaults of `curves.simulate.baseline_policies`)."""
 
 
 def _cloud_config_option(
@@ -492,10 +517,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         policies = (
             sim.factor_policies(sim.bundle_compressed(bundle))
             if args.factors
-            else sim.baseline_policies(
-                _cloud_config_option(args.b1_config, "ed4-image-raw", "--b1-config", services),
-                _cloud_config_option(args.b2_config, "ed4-input-jpeg90", "--b2-config", services),
-            )
+            else sim.baseline_policies(*baseline_configs(args, services))
         )
         rows = sim.simulate(services, policies, bandwidths_bps, rtts_s, grid_ms, args.split)
     mapping = sim.rtt_mapping(rows)
@@ -531,11 +553,44 @@ def _add_allocate(sub: Any) -> None:
         "--solver",
         choices=(AUTO, *SOLVERS),
         default=AUTO,
-        help="auto (default): the frontier lookup, and an installed ILP where the bundle's "
-        "frontier was capped; frontier: always the lookup; the paper's ILP in PuLP/CBC or HiGHS",
+        help="auto (default, exact): the stored frontier's lookup, else the branch and bound; "
+        "frontier: the lookup only; bnb: the branch and bound; pulp, highs: the paper's ILP in "
+        "PuLP/CBC or HiGHS (independent references)",
     )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_allocate)
+
+
+def _add_baseline_options(p: argparse.ArgumentParser) -> None:
+    """B1's and B2's cloud configurations and how the baselines share the bandwidth, as
+    `simulate` and `replay` take them (`baseline_configs` reads them)."""
+    for name, default in BASELINE_DEFAULTS.items():
+        p.add_argument(
+            f"--{name}-config",
+            action="append",
+            default=[],
+            metavar="[SERVICE=]CONFIG",
+            help=f"{name.upper()}'s cloud configuration (default {default}; a service with one "
+            "cloud configuration uses it); repeatable",
+        )
+    p.add_argument(
+        "--split",
+        choices=SPLITS,
+        default="equal",
+        help="how B1, B2 and D1 share the bandwidth: equal (B/n each, the paper's, default) or "
+        "maxmin (max-min fair, as TCP: a service needing less leaves the rest to the others)",
+    )
+
+
+def baseline_configs(
+    args: argparse.Namespace, services: Sequence[Any]
+) -> tuple[dict[str, str], dict[str, str]]:
+    """B1's and B2's configuration per service from --b1-config and --b2-config."""
+    b1, b2 = (
+        _cloud_config_option(getattr(args, f"{name}_config"), default, f"--{name}-config", services)
+        for name, default in BASELINE_DEFAULTS.items()
+    )
+    return b1, b2
 
 
 def _add_simulate(sub: Any) -> None:
@@ -557,22 +612,7 @@ def _add_simulate(sub: Any) -> None:
         "--heatmap", action="store_true", help="TURBO's gain over B0 over bandwidth x RTT"
     )
     what.add_argument("--factors", action="store_true", help="factor analysis D1, D2, D3")
-    for name, default in (("b1", "ed4-image-raw"), ("b2", "ed4-input-jpeg90")):
-        p.add_argument(
-            f"--{name}-config",
-            action="append",
-            default=[],
-            metavar="[SERVICE=]CONFIG",
-            help=f"{name.upper()}'s cloud configuration (default {default}; a service with one "
-            "cloud configuration uses it); repeatable",
-        )
-    p.add_argument(
-        "--split",
-        choices=SPLITS,
-        default="equal",
-        help="how B1, B2 and D1 share the bandwidth: equal (B/n each, the paper's, default) or "
-        "maxmin (max-min fair, as TCP: a service needing less leaves the rest to the others)",
-    )
+    _add_baseline_options(p)
     p.add_argument(
         "--exact-rtt",
         action="store_true",
@@ -586,13 +626,367 @@ def _add_simulate(sub: Any) -> None:
     p.set_defaults(func=cmd_simulate)
 
 
+# --- replay ---------------------------------------------------------------------------------
+
+
+def parse_fps(items: Sequence[str]) -> dict[str, float]:
+    """SERVICE=HZ items -> frame rate per service."""
+    fps = {}
+    for item in items:
+        service, value = _key_value(item, "--fps")
+        try:
+            fps[service] = float(value)
+        except ValueError:
+            raise CurvesInputError(f"--fps {item!r}: {value!r} is not a number of Hz") from None
+    return fps
+
+
+def _replay_settings(args: argparse.Namespace, bundle: Bundle) -> Any:
+    from curves.replay.estimators import parse_estimator
+    from curves.replay.harness import ReplaySettings
+    from curves.replay.policies import Baselines
+    from curves.simulate import bundle_services
+
+    services = bundle_services(bundle)
+    policies = [p for p in args.policy.split(",") if p] + list(args.allocator)
+    duration = args.duration and parse_reading(args.duration, parse_duration_ms, "--duration", "ms")
+    window = args.window_s and parse_reading(args.window_s, parse_duration_ms, "--window-s", "ms")
+    return ReplaySettings(
+        period_s=parse_reading(args.period, parse_duration_ms, "--period", "ms") / 1e3,
+        estimator=parse_estimator(args.estimator),
+        headroom=args.headroom,
+        policies=tuple(policies),
+        baselines=Baselines(*baseline_configs(args, services), args.split),
+        fps=parse_fps(args.fps),
+        rtt_ms=None
+        if args.rtt is None
+        else parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms"),
+        scale=args.scale,
+        duration_s=None if duration is None else duration / 1e3,
+        windows=args.windows,
+        window_s=None if window is None else window / 1e3,
+    )
+
+
+def _print_replay(summary: Mapping[str, Any]) -> None:
+    """Per trace (and pooled, with several), one line per policy; then the findings."""
+
+    def table(policies: Mapping[str, Any]) -> None:
+        width = max(len("policy"), *map(len, policies))
+        print(
+            f"  {'policy':<{width}}  {'accuracy [%]':>12}  {'late [%]':>8}  "
+            f"{'offloaded [%]':>13}  {'gain [pt]':>9}  {'frames':>8}"
+        )
+        for name, m in policies.items():
+            gain = "" if m["gain_over_b0"] is None else f"{m['gain_over_b0']:.3f}"
+            print(
+                f"  {name:<{width}}  {100 * m['mean_accuracy']:>12.3f}  "
+                f"{100 * m['late_fraction']:>8.3f}  {100 * m['offloaded_fraction']:>13.3f}  "
+                f"{gain:>9}  {m['frames']:>8}"
+            )
+
+    for trace in summary["traces"]:
+        print(f"{trace['name']}: {trace['duration_s']:g} s, mean {trace['mean_mbps']:.3f} Mbps")
+        table(trace["policies"])
+    if len(summary["traces"]) > 1:
+        print("all traces:")
+        table(summary["policies"])
+    for f in summary["sustained_over_rate"]:
+        print(
+            f"note: {f['policy']} offloaded {f['service']}/{f['config']} at "
+            f"{f['rate_mbps_min']:.3f}-{f['rate_mbps_max']:.3f} Mbps, below its sustained "
+            f"{f['sustained_mbps']:.3f} Mbps (S x fps: b_c counts one frame at a time); "
+            f"{100 * f['late_fraction']:.1f}% of those {f['frames']} frames late"
+        )
+    for name, m in summary["policies"].items():
+        if m["fallback_periods"]:
+            print(f"note: {name} fell back to the vehicle in {m['fallback_periods']} periods")
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from curves.replay.api import read_traces, run
+    from formats.traces import read_trace
+
+    if args.backend == "ray":
+        require("eval", f"{PROG} replay --backend ray")
+    outputs = [p for p in (args.output, args.plot) if p is not None]
+    if args.plot is not None:
+        figure_format(args.plot)
+        if args.output is not None and same_file(args.output, args.plot):
+            raise CurvesInputError("-o and --plot name the same file")
+    modules = [Path(a.rpartition(":")[0]) for a in args.allocator if ".py:" in a]
+    refuse_overwriting_inputs(outputs, [args.bundle, *args.trace, args.rtt_trace, *modules])
+    bundle = _verified(args.bundle)
+    settings = _replay_settings(args, bundle)
+    traces = read_traces(args.trace, args.trace_format)
+    rtt = None if args.rtt_trace is None else read_trace(args.rtt_trace, uplink=False)
+    with contextlib.ExitStack() as locks:
+        if args.output is not None:
+            locks.enter_context(output_lock(args.output))
+        result = run(bundle, traces, settings, rtt=rtt, workers=args.jobs, backend=args.backend)
+        wrote = sys.stderr if args.json else sys.stdout
+        if args.output is not None:
+            result.write(args.output)
+            print(f"wrote {args.output}", file=wrote)
+    if args.plot is not None:
+        from curves.plot import plot_replay
+
+        plot_replay(result.frames, result.periods, args.plot, bundle.accuracy_provenance())
+        print(f"wrote {args.plot}", file=wrote)
+    if args.json:
+        print(json.dumps(result.summary, allow_nan=False))
+    else:
+        _print_replay(result.summary)
+    return 0
+
+
+def _add_replay(sub: Any) -> None:
+    from curves.replay.estimators import SPEC
+    from curves.replay.jobs import BACKENDS
+    from curves.replay.policies import BUILT_IN
+    from formats.traces import TRACE_FORMATS
+
+    p = sub.add_parser("replay", help="replay allocators over network traces (fluid link)")
+    p.add_argument("bundle", type=Path)
+    p.add_argument(
+        "--trace",
+        type=Path,
+        action="append",
+        required=True,
+        metavar="FILE",
+        help="capacity trace: Mahimahi, or CSV/Parquet with time_s, uplink_mbps[, rtt_ms] "
+        "(repeatable; docs/trace-format.md)",
+    )
+    p.add_argument(
+        "--trace-format", choices=TRACE_FORMATS, help="force the format (default: from content)"
+    )
+    rtt = p.add_mutually_exclusive_group()
+    rtt.add_argument("--rtt", help="a constant RTT (ms, or with a unit) instead of the trace's")
+    rtt.add_argument(
+        "--rtt-trace", type=Path, metavar="FILE", help="RTT over time: a table with time_s, rtt_ms"
+    )
+    p.add_argument(
+        "--scale", type=float, default=1.0, metavar="F", help="multiply the capacity by F"
+    )
+    p.add_argument(
+        "--duration",
+        help="replay this long (ms, or with a unit: 90s; default: the trace once, longer "
+        "repeats it)",
+    )
+    p.add_argument(
+        "--period",
+        default="500ms",
+        help="allocation period (ms, or with a unit; default 500ms, the paper's)",
+    )
+    p.add_argument(
+        "--estimator",
+        default="last",
+        metavar=SPEC,
+        help="bandwidth estimate from past periods (default last: the last period's mean)",
+    )
+    p.add_argument(
+        "--headroom",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="policies allocate F x the estimate (default 1)",
+    )
+    p.add_argument(
+        "--policy",
+        default=",".join(BUILT_IN),
+        metavar="LIST",
+        help=f"comma-separated built-in policies (default {','.join(BUILT_IN)})",
+    )
+    p.add_argument(
+        "--allocator",
+        action="append",
+        default=[],
+        metavar="MODULE:FUNCTION",
+        help="also replay this allocator (a module or a .py file; request and response in "
+        "docs/replay-format.md); repeatable",
+    )
+    _add_baseline_options(p)
+    p.add_argument(
+        "--fps",
+        action="append",
+        default=[],
+        metavar="SERVICE=HZ",
+        help="a service's frame rate (default 10 Hz each); repeatable",
+    )
+    p.add_argument(
+        "--windows",
+        action="store_true",
+        help="use the bundle's per-window accuracies: window i covers [i w, (i + 1) w)",
+    )
+    p.add_argument(
+        "--window-s",
+        metavar="DURATION",
+        help="w (default: the bundle's window size x 100 ms, Waymo's 10 Hz moments)",
+    )
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="replays in parallel")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="local",
+        help="local processes (default) or ray (a local Ray instance of N CPUs)",
+    )
+    p.add_argument(
+        "-o", "--output", type=Path, metavar="OUT.parquet", help="per-frame and per-period log"
+    )
+    p.add_argument("--plot", type=Path, metavar="FIGURE.png", help="time series and accuracy CDF")
+    p.add_argument("--json", action="store_true", help="the summary as JSON on stdout")
+    p.set_defaults(func=cmd_replay)
+
+
+# --- diff, report and the turbo-runtime export ------------------------------------------------
+
+
+def cmd_diff(args: argparse.Namespace) -> int:
+    from curves.diff import diff, format_diff
+
+    rtts = None if args.rtt is None else parse_ranges(args.rtt, parse_duration_ms, "--rtt", "ms")
+    bandwidths = parse_ranges(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    result = diff(_verified(args.a), _verified(args.b), rtts, bandwidths)
+    if args.json:
+        print(json.dumps(result.to_dict(), allow_nan=False))
+    else:
+        print("\n".join(format_diff(result)))
+    return 1 if result.differs else 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from curves import report
+    from formats.profile import sidecar_files
+
+    inputs = [args.bundle, *args.profile, *(s for p in args.profile for s in sidecar_files(p))]
+    refuse_overwriting_inputs([args.output], [*inputs, args.replay])
+    rtts = None if args.rtt is None else parse_ranges(args.rtt, parse_duration_ms, "--rtt", "ms")
+    bandwidths = parse_ranges(args.bandwidth, parse_bandwidth_mbps, "--bandwidth", "Mbps")
+    heatmap_rtts = parse_ranges(args.heatmap_rtt, parse_duration_ms, "--heatmap-rtt", "ms")
+    with output_lock(args.output):
+        bundle = _verified(args.bundle)
+        profiles = report.read_profiles(args.profile)
+        replay = None if args.replay is None else report.read_replay_summary(args.replay)
+        page = report.build_report(
+            bundle, report.report_rtts(bundle, rtts), bandwidths, heatmap_rtts, profiles, replay
+        )
+        report.write_report(args.output, page)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_export_turbo_runtime(args: argparse.Namespace) -> int:
+    from curves import turbo_runtime as rt
+
+    if args.output is None:
+        raise CurvesInputError("--format turbo-runtime needs -o DIR")
+    bundle = _verified(args.bundle)
+    windows = (
+        rt.bundle_windows(bundle)
+        if args.window_accuracy is None
+        else rt.file_windows(args.window_accuracy)
+    )
+    export = rt.plan_export(bundle, windows)
+    rt.write_export(args.output, export, [args.bundle, args.window_accuracy], str(args.bundle))
+    for note in export.notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
+    sizes = ", ".join(str(w) for w in export.window_sizes)
+    print(
+        f"wrote {args.output}: {rt.MODEL_INFO} ({len(export.model_info)} configurations), "
+        f"{len(export.files)} accuracy files (window sizes {sizes}) for "
+        f"{', '.join(export.cameras)}"
+    )
+    return 0
+
+
+EXPORT_FORMATS: dict[str, Command] = {"turbo-runtime": cmd_export_turbo_runtime}
+"""`export --format` values beyond json, each a command of its own."""
+
+
+def _add_export_formats(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--format",
+        choices=("json", *EXPORT_FORMATS),
+        help="json: the whole bundle (as --json); turbo-runtime: the TURBO authors' runtime "
+        "inputs, experiment_model_info.csv and per-model accuracy Parquet files, into -o DIR "
+        "(docs/turbo-runtime-export.md)",
+    )
+    p.add_argument(
+        "--window-accuracy",
+        type=Path,
+        metavar="FILE",
+        help="turbo-runtime: per-window accuracies from this `turbo-eval windows` table "
+        "instead of the bundle's own",
+    )
+
+
+def _add_diff(sub: Any) -> None:
+    p = sub.add_parser(
+        "diff",
+        help="what changed between two bundles (exit 0 same curves, 1 different, 2 bad input)",
+    )
+    p.add_argument("a", type=Path, metavar="A.curves.zip", help="the old bundle")
+    p.add_argument("b", type=Path, metavar="B.curves.zip", help="the new bundle")
+    p.add_argument(
+        "--rtt",
+        metavar="RTTS",
+        help="RTTs to compare steps and allocations at: values and START:STOP:STEP ranges, "
+        "comma-separated, ms or with units (default: every grid RTT both bundles have)",
+    )
+    p.add_argument(
+        "--bandwidth",
+        default=DEFAULT_BANDWIDTHS,
+        metavar="BANDWIDTHS",
+        help=f"total bandwidths to compare allocations at (default {DEFAULT_BANDWIDTHS} Mbps)",
+    )
+    p.add_argument("--json", action="store_true", help="the differences as JSON")
+    p.set_defaults(func=cmd_diff)
+
+
+def _add_report(sub: Any) -> None:
+    p = sub.add_parser("report", help="one self-contained HTML report of a bundle")
+    p.add_argument("bundle", type=Path)
+    p.add_argument(
+        "--profile",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a stage profile whose table to include (repeatable)",
+    )
+    p.add_argument("--replay", type=Path, metavar="FILE", help="a `turbo-curves replay` output")
+    p.add_argument(
+        "--rtt",
+        metavar="RTTS",
+        help="RTTs of the curves and allocations, comma-separated values or ranges (default "
+        "20,50,100 ms, those within the bundle's grid)",
+    )
+    p.add_argument(
+        "--bandwidth",
+        default=DEFAULT_BANDWIDTHS,
+        metavar="BANDWIDTHS",
+        help=f"total bandwidths of the allocation figures (default {DEFAULT_BANDWIDTHS} Mbps)",
+    )
+    p.add_argument(
+        "--heatmap-rtt",
+        default="0:100:5",
+        metavar="RTTS",
+        help="RTTs of the heatmap (default 0:100:5 ms)",
+    )
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="REPORT.html")
+    p.set_defaults(func=cmd_report)
+
+
 SUBCOMMANDS: list[Callable[[Any], None]] = [
     _add_build,
     _add_import,
     _add_inspect,
     _add_allocate,
     _add_simulate,
+    _add_replay,
     add_shipping_commands,
+    _add_diff,
+    _add_report,
 ]
 """Each adds its parsers to the subparsers object; append to add a subcommand."""
 
@@ -605,7 +999,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_EXTRAS = {"build": "compile", "plot": "compile", "simulate": "compile"}
+COMMAND_EXTRAS = {
+    "build": "compile",
+    "plot": "compile",
+    "simulate": "compile",
+    "replay": "compile",
+    "report": "compile",
+}
 """What each command needs beyond the vehicle runtime (the base install): the fleet's build
 machines install the `compile` extra; `allocate` needs one only for an ILP named by
 `--solver` (`curves.solvers.ILP_IMPORTS`: `ilp` for highs, `compile` for pulp)."""
