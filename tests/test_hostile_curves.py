@@ -181,6 +181,16 @@ CASES: dict[str, tuple[Callable[[Path], object], Callable[[Path], list[str]], st
         lambda w: ["plot", str(w / "b.zip"), "--rtt", "20", "-o", str(w / "b.png")],
         "this output is the input",
     ),
+    "replay -o its bundle": (
+        lambda w: None,
+        lambda w: ["replay", str(w / "b.zip"), "--trace", str(w / "t.csv"), "-o", str(w / "b.zip")],
+        "this output is the input",
+    ),
+    "report -o its bundle (symlink)": (
+        lambda w: os.symlink(w / "b.zip", w / "b.html"),
+        lambda w: ["report", str(w / "b.zip"), "-o", str(w / "b.html")],
+        "this output is the input",
+    ),
     "simulate -o its bundle (hard link)": (
         lambda w: os.link(w / "b.zip", w / "b.png"),
         lambda w: ["simulate", str(w / "b.zip"), "--bandwidth", "10", "-o", str(w / "b.png")],
