@@ -240,7 +240,7 @@ def _names(task: str, entry: Mapping[str, Any], field: str, known: Mapping[str, 
     if not isinstance(names, list):
         raise CatalogError(f"task {task!r}: {field} must be a list")
     for name in names:
-        if name not in known:
+        if not isinstance(name, str) or name not in known:  # a list there is unhashable
             raise CatalogError(f"task {task!r}: {field} names unknown entry {name!r}")
     return names
 

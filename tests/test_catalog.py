@@ -443,6 +443,12 @@ BAD: list[tuple[str, str, str, tuple[str, ...]]] = [
         ("task 'detection'", "vehicle model"),
     ),
     (
+        "a vehicle list holding a list (found by the fuzzer: a TypeError before)",
+        'vehicle = ["ed1"]\n',
+        "vehicle = [[]]\n",
+        ("task 'detection'", "names unknown entry []"),
+    ),
+    (
         "task with an empty vehicle list",
         'vehicle = ["ed1"]',
         "vehicle = []",
