@@ -23,7 +23,7 @@ from curves.allocate import Allocation, choices
 from curves.errors import SolverError
 from curves.frontier import check_curves
 from curves.utility import UTILITY_TOL, ServiceCurve, budget_limit, utility_threshold
-from formats.extras import MissingExtraError, importable
+from formats.extras import MissingExtraError, importable, install_hint
 
 if TYPE_CHECKING:
     import pulp
@@ -43,11 +43,9 @@ def installed_ilp() -> str | None:
 
 def _library(solver: str) -> None:
     """MissingExtraError (one line) unless the solver's library is installed."""
-    module, extra = ILP_IMPORTS[solver]
+    module, _ = ILP_IMPORTS[solver]
     if not importable(module):
-        raise MissingExtraError(
-            f"the {solver} ILP needs {module}: pip install 'turbo-toolkit[{extra}]'"
-        )
+        raise MissingExtraError(f"the {solver} ILP needs {module}: {install_hint((module,))}")
 
 
 ILP_TIME_LIMIT_S = 2.0

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import importlib.util
+import re
 from pathlib import Path
 
 import pytest
 
 from formats import toml
-from formats.extras import EXTRAS, MissingExtraError, missing, require
+from formats.extras import EXTRAS, MissingExtraError, load_extra, missing, require
 
 pytestmark = pytest.mark.vehicle
 
@@ -29,12 +30,50 @@ def test_missing_module_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None
     with pytest.raises(MissingExtraError) as info:
         require("compile", "turbo-curves build")
     message = str(info.value)
+    # only what is missing, with the repository's pins (run here from the repository root)
     assert message == (
         "turbo-curves build needs the 'compile' extra (missing: pulp, matplotlib): "
-        "pip install 'turbo-toolkit[compile]'"
+        "pip install -c constraints.txt pulp matplotlib"
     )
     assert "\n" not in message
     assert isinstance(info.value, ImportError)
+
+
+def test_the_hint_names_distributions_and_finds_the_pins_from_elsewhere(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    _hide(monkeypatch, "cv2", "PIL")
+    monkeypatch.chdir(tmp_path)  # outside the repository: the pins' absolute path
+    with pytest.raises(MissingExtraError) as info:
+        require("profile", "turbo-profile")
+    assert str(info.value).endswith(
+        f"(missing: opencv-python-headless, pillow): pip install -c {ROOT / 'constraints.txt'} "
+        "opencv-python-headless pillow"
+    )
+
+
+def test_a_package_that_fails_to_import_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    """As torch on a Jetson whose CUDA libraries are missing: OSError at import."""
+    import importlib
+
+    _hide(monkeypatch)
+    real = importlib.import_module
+
+    def broken(name: str, package: str | None = None) -> object:
+        if name == "torch":
+            raise OSError("libcudnn.so.9: cannot open shared object file: No such file")
+        return real(name, package)
+
+    monkeypatch.setattr(importlib, "import_module", broken)
+    with pytest.raises(MissingExtraError) as info:
+        load_extra("profile", "turbo-profile", ("numpy", "torch"))
+    message = str(info.value)
+    assert message.startswith(
+        "turbo-profile needs torch, which is installed but fails to import (OSError: "
+        "libcudnn.so.9: cannot open shared object file: No such file); a library it was "
+        "built against is missing"
+    )
+    assert "\n" not in message
 
 
 def test_installed_extra_passes(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -49,10 +88,14 @@ def test_unknown_extra_is_a_programming_error() -> None:
 
 
 def test_extras_match_pyproject() -> None:
-    """Every extra the check knows is declared in pyproject.toml (and `all` covers them)."""
+    """Every extra the check knows is declared in pyproject.toml (and `all` covers them), and
+    each distribution the hint names is one that extra declares."""
     declared = _optional_dependencies()
     assert set(EXTRAS) <= set(declared)
     assert declared["all"] == [f"turbo-toolkit[{','.join(EXTRAS)}]"]
+    for extra, packages in EXTRAS.items():
+        names = {re.split(r"[<>=!~;\[ ]", r, maxsplit=1)[0].lower() for r in declared[extra]}
+        assert {dist for _, dist in packages} <= names, extra
 
 
 def _optional_dependencies() -> dict[str, list[str]]:
@@ -75,7 +118,7 @@ def test_a_command_without_its_extra_says_which_to_install(
     )
     assert capsys.readouterr().err == (
         "turbo-curves: error: turbo-curves build needs the 'compile' extra (missing: pulp): "
-        "pip install 'turbo-toolkit[compile]'\n"
+        "pip install -c constraints.txt pulp\n"
     )
     with pytest.raises(SystemExit) as info:
         profile(["--out", str(tmp_path / "p.parquet")])
@@ -90,7 +133,7 @@ def test_the_frontier_allocation_needs_no_extra(
 ) -> None:
     from curves.cli import main as curves
 
-    _hide(monkeypatch, *EXTRAS["compile"])
+    _hide(monkeypatch, *(name for name, _ in EXTRAS["compile"]))
     argv = ["allocate", str(reference_bundle_path), "--bandwidth", "150", "--rtt", "20"]
     assert curves(argv) == 0
     assert curves([*argv, "--solver", "pulp"]) == 2
@@ -110,7 +153,7 @@ def test_an_ilp_named_without_its_library_says_which_extra(
     assert curves([*argv, "--solver", "highs"]) == 2
     assert capsys.readouterr().err == (
         "turbo-curves: error: turbo-curves allocate needs the 'ilp' extra (missing: scipy): "
-        "pip install 'turbo-toolkit[ilp]'\n"
+        "pip install -c constraints.txt scipy\n"
     )
     bundle = Bundle.load(reference_bundle_path)
     with pytest.raises(MissingExtraError, match=r"the highs ILP needs scipy: pip install"):
