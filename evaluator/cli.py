@@ -230,7 +230,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=_threads, help="torch CPU threads per shard (default: torch's)"
     )
     run.add_argument("--catalog", help="configuration catalog (TOML); default: the TURBO space")
-    run.add_argument("--configs", default="*", help="configuration-id glob")
+    run.add_argument(
+        "--configs",
+        default="*",
+        help="comma-separated configuration-id globs, e.g. 'ed1-*,ed4-input-jpeg90'",
+    )
     run.add_argument("--services", help="comma-separated services (default: the dataset's)")
     run.add_argument(
         "--detections",

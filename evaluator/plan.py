@@ -7,7 +7,6 @@ detections. JPEG configurations, and configurations scored from saved detections
 
 from __future__ import annotations
 
-import fnmatch
 import hashlib
 import importlib
 import json
@@ -21,7 +20,15 @@ import numpy.typing as npt
 from evaluator.datasets import Frame
 from evaluator.errors import EvalInputError
 from evaluator.storage import codec_is_lossless, file_sha256
-from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
+from models.catalog import (
+    Catalog,
+    CatalogError,
+    Configuration,
+    Service,
+    config_matches,
+    config_patterns,
+    load_catalog,
+)
 
 
 class Detector(Protocol):
@@ -154,6 +161,10 @@ def plan_request(
     if bad := [f"{k}={p}" for k, p in weights.items() if not _exists(p)]:
         raise EvalInputError(f"--checkpoint {bad[0]}: no such file")
     inputs |= {f"checkpoint:{k}": file_sha256(p) for k, p in weights.items()}
+    try:
+        patterns = config_patterns(configs_glob)
+    except CatalogError as exc:
+        raise EvalInputError(str(exc)) from None
     configs: list[EvalConfig] = []
     if factory is not None or weights or not saved:
         try:
@@ -170,7 +181,7 @@ def plan_request(
             run = [c for s, c in pairs if s.name == service and c.id not in saved]
             configs += _share(catalog, service, run)
     for config, path in sorted(saved.items()):
-        if not fnmatch.fnmatchcase(config, configs_glob):
+        if not config_matches(config, patterns):
             raise EvalInputError(
                 f"--detections {config}: not matched by --configs {configs_glob!r}"
             )

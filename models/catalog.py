@@ -12,6 +12,7 @@ Reading a catalog imports no torch.
 
 from __future__ import annotations
 
+import difflib
 import fnmatch
 import hashlib
 import re
@@ -107,7 +108,8 @@ class Catalog:
     def select(
         self, services: Iterable[str] | None = None, configs: str = "*"
     ) -> list[tuple[Service, Configuration]]:
-        """(service, configuration) pairs, filtered by service names and a config-id glob."""
+        """(service, configuration) pairs, filtered by service names and comma-separated
+        config-id globs (`config_patterns`); CatalogError for a pattern matching nothing."""
         names = list(services) if services is not None else list(self.services)
         twice = sorted({n for n in names if names.count(n) > 1})
         if twice:
@@ -117,15 +119,54 @@ class Catalog:
             raise CatalogError(
                 f"unknown service {', '.join(unknown)} (catalog has {', '.join(self.services)})"
             )
-        pairs = [
+        patterns = config_patterns(configs)
+        offered = [c for n in names for c in self.services[n].configurations]
+        for pattern in patterns:
+            if not any(fnmatch.fnmatchcase(c.id, pattern) for c in offered):
+                raise CatalogError(_no_match(pattern, [c.id for c in offered]))
+        return [
             (self.services[n], c)
             for n in names
             for c in self.services[n].configurations
-            if fnmatch.fnmatchcase(c.id, configs)
+            if config_matches(c.id, patterns)
         ]
-        if not pairs:
-            raise CatalogError(f"configuration glob {configs!r} matches no configuration")
-        return pairs
+
+
+def config_patterns(configs: str) -> tuple[str, ...]:
+    """`--configs`: comma-separated config-id globs (as `--services` takes names)."""
+    patterns = tuple(p.strip() for p in configs.split(","))
+    if not all(patterns):
+        raise CatalogError(f"configuration globs {configs!r}: an empty pattern (a stray comma?)")
+    return patterns
+
+
+def config_matches(config_id: str, patterns: Iterable[str]) -> bool:
+    return any(fnmatch.fnmatchcase(config_id, p) for p in patterns)
+
+
+def _no_match(pattern: str, ids: list[str]) -> str:
+    """A pattern that matches nothing, with the ids it comes closest to."""
+    unique = list(dict.fromkeys(ids))
+    close = difflib.get_close_matches(pattern, unique, n=3, cutoff=0.6)
+    hint = f"closest: {', '.join(close)}" if close else f"ids look like {', '.join(unique[:2])}"
+    return (
+        f"configuration glob {pattern!r} matches no configuration of the selected services "
+        f"({hint}; turbo-profile --list-configs lists them)"
+    )
+
+
+def configuration_record(service: Service, config: Configuration) -> dict[str, object]:
+    """What a profile and `--list-configs` say about one (service, configuration)."""
+    return {
+        "service": service.name,
+        "config": config.id,
+        "task": config.task,
+        "model": config.model,
+        "side": config.side,
+        "placement": config.placement,
+        "codec": config.codec,
+        "slo_ms": service.slo_ms,
+    }
 
 
 def default_catalog_path() -> Path:
