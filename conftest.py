@@ -106,11 +106,12 @@ def quiet_host() -> Iterator[None]:
     """Profiles made in tests read a quiet host instead of watching `/proc` for 0.2 s before
     and after every stage (and re-measuring whatever else the machine runs): tests assert
     behaviour, not this machine's load. Only where the profiler is imported (test modules are
-    imported before any fixture runs), so tests that never profile import no torch for it."""
-    runner = sys.modules.get("profiler.runner")
-    if runner is None:
+    imported before any fixture runs; `profiler.api` and `profiler.cli` import the runner only
+    when a run starts), so tests that never profile import no torch for it."""
+    if not any(m in sys.modules for m in ("profiler.runner", "profiler.api", "profiler.cli")):
         yield
         return
+    from profiler import runner
     from profiler.interference import HostLoad
 
     quiet = HostLoad(0.0, 0.0, (0,), 0.0, 0.0, 0.0, ())

@@ -167,6 +167,19 @@ class Profile:
         return table
 
 
+def side_totals(
+    rows: Mapping[str, Mapping[str, Any]], configuration: Mapping[str, Any], column: str
+) -> dict[str, float | None]:
+    """A configuration's `column` summed over its stages on each side (how t_exec adds up):
+    null where a stage has no row or a null value (a side the profile's role did not measure)."""
+    totals: dict[str, float | None] = dict.fromkeys(SIDES, 0.0)
+    for ref in configuration["stages"]:
+        row, current = rows.get(ref["stage_id"]), totals[ref["side"]]
+        value = None if row is None else row.get(column)
+        totals[ref["side"]] = None if value is None or current is None else current + value
+    return totals
+
+
 def _read_meta(path: str | Path) -> dict[str, Any]:
     if not Path(path).is_file():
         raise FormatError(f"{path}: no such profile file")

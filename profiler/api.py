@@ -1,6 +1,9 @@
 """The profiler's Python API: validate a request, run it, write the profile, summarise it.
 
-Everything a request can get wrong is checked before anything is measured or written.
+Everything a request can get wrong is checked before anything is measured or written; what
+needs no torch, OpenCV or model code (arguments, the catalog, the files named, the device
+spec) before any of it is imported, so `turbo-profile` refuses bad input at once. The
+measuring modules are imported where a request is resolved and run.
 """
 
 from __future__ import annotations
@@ -12,24 +15,36 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from formats.errors import FormatError
 from formats.outputs import output_lock, refuse_overwriting_inputs
-from formats.profile import checkpoint_path, profile_outputs, sidecar_files, write_profile
-from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
+from formats.profile import (
+    checkpoint_path,
+    profile_outputs,
+    side_totals,
+    sidecar_files,
+    write_profile,
+)
+from models.catalog import (
+    Catalog,
+    CatalogError,
+    Configuration,
+    Service,
+    configuration_record,
+    load_catalog,
+)
 from models.checkpoints import CheckpointError
 from models.registry import count_parameters, get_model_config, list_models, model_family
 from models.tasks import frame_size, scene_limits
-from pipelines.threads import torch_threads
-from profiler.device import DeviceError, DeviceInfo, resolve_device
-from profiler.frames import FrameError, resolve_frames
+from profiler.device import DeviceError, DeviceInfo, check_device, resolve_device
 from profiler.interference import CpuSpecError, parse_cpus, pinned
-from profiler.plan import Plan, build_plan, configuration_record
-from profiler.runner import ProfileRun, ResumeError, RunSettings, run_plan
-from profiler.scenes import SceneError, resolve_scenes
-from profiler.stages import Source
-from profiler.stats import P99_MIN_SAMPLES
+from profiler.settings import RunSettings
+
+if TYPE_CHECKING:  # the measuring modules (torch, OpenCV) are imported where they run
+    from profiler.plan import Plan
+    from profiler.runner import ProfileRun
+    from profiler.stages import Source
 
 
 class UsageError(ValueError):
@@ -98,6 +113,10 @@ class ProfileRequest:
                 raise UsageError(str(exc)) from None
         if budget_s is not None and not (math.isfinite(budget_s) and budget_s > 0):
             raise UsageError(f"--budget must be a finite number of seconds > 0, got {budget_s}")
+        try:
+            check_device(device)
+        except DeviceError as exc:
+            raise UsageError(str(exc)) from None
         overrides = []
         for item in task_samples:
             task, sep, count = item.partition("=")
@@ -123,7 +142,12 @@ class ProfileRequest:
         _check_out(target)
         given = [catalog, *weights.values()]
         for item in frames or ():
-            given += [item, item.partition("=")[2] or None]
+            paths = [item, item.partition("=")[2] or None]
+            if not any(p is not None and Path(p).exists() for p in paths):
+                raise UsageError(f"--frames {item!r}: no such folder or file")
+            given += paths
+        if scenes is not None and not Path(scenes).exists():
+            raise UsageError(f"--scenes {scenes}: no such file or folder")
         try:
             refuse_overwriting_inputs([*profile_outputs(target), *sidecar_files(target)], given)
         except FormatError as exc:
@@ -149,6 +173,8 @@ class ProfileRequest:
         )
 
     def _cameras(self, services: Mapping[str, Service]) -> dict[str, Source]:
+        from profiler.frames import resolve_frames
+
         sizes = {name: frame_size(s.declared) for name, s in services.items()}
         return dict(
             resolve_frames(
@@ -157,6 +183,8 @@ class ProfileRequest:
         )
 
     def _scenes(self, services: Mapping[str, Service]) -> dict[str, Source]:
+        from profiler.scenes import resolve_scenes
+
         limits = {name: scene_limits(s.declared) for name, s in services.items()}
         return dict(
             resolve_scenes(
@@ -186,6 +214,10 @@ class ProfileRequest:
         """The device, the frames or scenes of every service (each of the service's size or
         limits), every checkpoint read and checked against its model, and the plan;
         UsageError if any is bad. Nothing is measured or written."""
+        from profiler.frames import FrameError
+        from profiler.plan import build_plan
+        from profiler.scenes import SceneError
+
         try:
             device = resolve_device(self.device, force=self.force)
             frame_sets = self.sources()
@@ -239,6 +271,8 @@ def _source_sets(plan: Plan, frame_sets: Mapping[str, Source]) -> list[Source]:
 
 def payload_warnings(fs: Source) -> list[str]:
     """Why payload P99s from this frame set are weak: too few frames, stand-in frames."""
+    from profiler.stats import P99_MIN_SAMPLES
+
     out = []
     if fs.n_frames < P99_MIN_SAMPLES:
         out.append(
@@ -303,6 +337,10 @@ def profile(
 def _profile_locked(
     request: ProfileRequest, resume: bool, progress: bool, log: Callable[[str], None]
 ) -> ProfileResult:
+    from pipelines.threads import torch_threads
+    from profiler.runner import ResumeError, run_plan
+    from profiler.stats import P99_MIN_SAMPLES
+
     ckpt = checkpoint_path(request.out)
     if ckpt.exists() and not resume:
         raise UsageError(
@@ -349,11 +387,7 @@ def summary(result: ProfileResult) -> dict[str, Any]:
     stand_in = {fs["name"]: fs["stand_in"] for fs in meta["frames"]["sources"]}
     configs = []
     for ch in meta["configurations"]:
-        sides: dict[str, float | None] = {"vehicle": 0.0, "cloud": 0.0}
-        for ref in ch["stages"]:
-            row = rows.get(ref["stage_id"])
-            current = sides[ref["side"]]
-            sides[ref["side"]] = None if row is None or current is None else current + row["p99_ms"]
+        sides = side_totals(rows, ch, "p99_ms")
         payload = rows.get(ch["payload"]) if ch["payload"] else None
         configs.append(
             {

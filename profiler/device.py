@@ -26,9 +26,6 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any, Protocol
 
-import cv2
-import torch
-
 JETSON_CLASSES = ("orin-agx", "orin-nx", "orin-nano")
 H100_CLASSES = ("h100-pcie", "h100-sxm", "h100-nvl")
 DEVICE_CLASSES = ("cpu", "cuda", *JETSON_CLASSES, *H100_CLASSES)
@@ -91,19 +88,27 @@ class CudaProbe(Protocol):
 
 
 class TorchCuda:
-    """The real CUDA probe."""
+    """The real CUDA probe (imports torch on first use)."""
 
     @property
     def version(self) -> str | None:
+        import torch
+
         return torch.version.cuda
 
     def count(self) -> int:
+        import torch
+
         return torch.cuda.device_count() if torch.cuda.is_available() else 0
 
     def name(self, index: int) -> str:
+        import torch
+
         return torch.cuda.get_device_name(index)
 
     def uuid(self, index: int) -> str | None:
+        import torch
+
         uuid = getattr(torch.cuda.get_device_properties(index), "uuid", None)
         return None if uuid is None else f"GPU-{uuid}"
 
@@ -147,6 +152,8 @@ class DeviceInfo:
         """What the harness calls before reading the clock (None: nothing to wait for)."""
         if not self.is_cuda:
             return None
+        import torch
+
         device = torch.device(self.torch_device)
         return lambda: torch.cuda.synchronize(device)
 
@@ -254,6 +261,49 @@ def _nvml_identity(nvml: _Nvml) -> dict[str, Any]:
     }
 
 
+#: What an NVIDIA driver (or a Jetson's GPU, or WSL's GPU bridge) leaves in the file system:
+#: without any of these, no CUDA device can exist, and saying so needs no torch.
+NVIDIA_TRACES = (
+    "/dev/nvidia[0-9]*",
+    "/proc/driver/nvidia/gpus/*",
+    "/dev/nvgpu",
+    "/dev/nvhost-*",
+    "/etc/nv_tegra_release",
+    "/dev/dxg",
+)
+
+
+def nvidia_trace(root: str | os.PathLike[str] = "/") -> str | None:
+    """The first NVIDIA_TRACES path present under `root`, or None (a CPU-only machine)."""
+    for pattern in NVIDIA_TRACES:
+        found = sorted(glob.glob(str(Path(root) / pattern.lstrip("/"))))
+        if found:
+            return found[0]
+    return None
+
+
+def check_device(
+    requested: str, *, root: str | os.PathLike[str] = "/", traces: bool = True
+) -> tuple[str, str]:
+    """What can be said of a device spec without torch: (class or family, index); DeviceError
+    when the spec is unknown, or (`traces`) names CUDA on a machine with no trace of an
+    NVIDIA GPU."""
+    cls, _, index = requested.partition(":")
+    known = (*DEVICE_CLASSES, *FAMILIES)
+    if cls not in known or (index and (cls == "cpu" or not index.isdigit())):
+        raise DeviceError(
+            f"unknown device {requested!r} (use cpu, cuda[:N], {', '.join(known[2:])}, "
+            "optionally with :N)"
+        )
+    if traces and cls != "cpu" and nvidia_trace(root) is None:
+        raise DeviceError(_no_cuda(requested) + " (no NVIDIA driver or device files)")
+    return cls, index
+
+
+def _no_cuda(requested: str) -> str:
+    return f"device {requested!r} needs CUDA, and no CUDA device is available here"
+
+
 def resolve_device(
     requested: str,
     force: bool = False,
@@ -266,22 +316,17 @@ def resolve_device(
 
     DeviceError when the spec is unknown, no such CUDA device exists, or the machine is not
     the class requested (unless `force`, which records the requested class as forced). `cuda`
-    (default: torch's), `nvml` (default: pynvml if installed) and `root` are injectable.
+    (default: torch's, after `check_device` found a trace of a GPU), `nvml` (default: pynvml
+    if installed) and `root` are injectable.
     """
-    cls, _, index = requested.partition(":")
-    known = (*DEVICE_CLASSES, *FAMILIES)
-    if cls not in known or (index and (cls == "cpu" or not index.isdigit())):
-        raise DeviceError(
-            f"unknown device {requested!r} (use cpu, cuda[:N], {', '.join(known[2:])}, "
-            "optionally with :N)"
-        )
+    cls, index = check_device(requested, root=root, traces=cuda is None)  # a probe is the machine
     if cls == "cpu":
         model = jetson_model(root)  # a CPU profile on a Jetson still says which module
         return DeviceInfo(requested, "cpu", "cpu", False, "cpu", cpu_model(root), model, None, None)
     probe = cuda if cuda is not None else TorchCuda()
     count = probe.count()
     if count == 0:
-        raise DeviceError(f"device {requested!r} needs CUDA, and no CUDA device is available here")
+        raise DeviceError(_no_cuda(requested))
     n = int(index or 0)
     if n >= count:
         raise DeviceError(f"device {requested!r}: only {count} CUDA devices")
@@ -327,6 +372,9 @@ def _version(package: str) -> str | None:
 
 def environment() -> dict[str, Any]:
     """Library versions and the host, recorded in every profile."""
+    import cv2
+    import torch
+
     packages = ["torch", "torchvision", "effdet", "timm", "opencv-python-headless", "numpy"]
     return {
         "packages": {p: _version(p) for p in [*packages, "pyarrow", "pillow", "turbo-toolkit"]},

@@ -20,10 +20,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
-import cv2
 import numpy as np
 import numpy.typing as npt
-import torch
 
 #: Other processes may use at most this share of the CPUs this process may run on.
 OTHERS_SHARE_MAX = 0.10
@@ -160,6 +158,9 @@ def host_load(
 
 def thread_settings(pinned: str | None = None) -> dict[str, Any]:
     """Torch intra-/inter-op threads, OpenCV threads and the CPU affinity of this run."""
+    import cv2
+    import torch
+
     return {
         "torch_intra_op": torch.get_num_threads(),
         "torch_inter_op": torch.get_num_interop_threads(),

@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from models.catalog import Catalog, Configuration, Service
+from models.catalog import Catalog, Configuration, Service, configuration_record
 from pipelines import Options, Pipeline, StageSpec, Step, pipeline
 from profiler.stages import Source
 
@@ -60,20 +60,6 @@ class Chain:
             "result": self.result,
             "stages": [{"stage_id": s, "side": side} for s, side in self.stages],
         }
-
-
-def configuration_record(service: Service, config: Configuration) -> dict[str, object]:
-    """What a profile and `--list-configs` say about one (service, configuration)."""
-    return {
-        "service": service.name,
-        "config": config.id,
-        "task": config.task,
-        "model": config.model,
-        "side": config.side,
-        "placement": config.placement,
-        "codec": config.codec,
-        "slo_ms": service.slo_ms,
-    }
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,7 @@ from profiler.frames import frames_digest
 from profiler.harness import TIMER, Measurement, Stage, measure
 from profiler.interference import host_load, thread_settings, watched
 from profiler.plan import Plan
+from profiler.settings import RunSettings
 from profiler.stages import Source, StepStage, Workspace
 from profiler.stats import (
     NOISY_IQR_RATIO,
@@ -51,29 +52,6 @@ from profiler.stats import (
 
 class ResumeError(ValueError):
     """A checkpoint that belongs to a different run."""
-
-
-@dataclass(frozen=True)
-class RunSettings:
-    samples: int
-    warmup: int
-    budget_s: float | None = None
-    implementation: str = "cv2"
-    #: (task family, samples) overrides: a motion model on a CPU may take seconds a run.
-    task_samples: tuple[tuple[str, int], ...] = ()
-
-    def stage_samples(self, plan: Plan) -> dict[str, int]:
-        """Timed samples per measured stage: its task family's override, else `samples`."""
-        override = dict(self.task_samples)
-        per: dict[str, int] = {}
-        for ch in plan.chains:
-            n = override.get(ch.service.family, self.samples)
-            for sid, _ in ch.stages:
-                per[sid] = max(per.get(sid, 0), n)
-        return {sid: per[sid] for sid in plan.measured}
-
-    #: The `--cpus` list the run is pinned to (recorded; the caller pins), or None.
-    cpus: str | None = None
 
 
 @dataclass(frozen=True)

@@ -550,6 +550,7 @@ def test_resume_fingerprint_follows_weight_content_and_opencv_threads(tmp_path, 
 
 def test_a_forced_device_class_warns_and_is_recorded(tmp_path, frames_dir, capsys, monkeypatch):
     from profiler import api
+    from profiler import device as devices
     from profiler.device import resolve_device
 
     class A100:
@@ -570,6 +571,8 @@ def test_a_forced_device_class_warns_and_is_recorded(tmp_path, frames_dir, capsy
         return replace(info, torch_device="cpu")
 
     monkeypatch.setattr(api, "resolve_device", on_an_a100)
+    # this machine has no GPU; the early check (before torch) looks for NVIDIA device files
+    monkeypatch.setattr(devices, "nvidia_trace", lambda root="/": "/dev/nvidia0")
     out = tmp_path / "d.parquet"
     argv = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
     argv += ["--configs", "c0-input-raw", "--device", "h100-sxm", "--out", str(out)]
