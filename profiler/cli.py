@@ -1,5 +1,10 @@
 """`turbo-profile`: measure the stages of TURBO configurations on this device and write a
-versioned Parquet profile. A thin layer over `profiler.api`."""
+versioned Parquet profile; `turbo-profile compare A B` compares two. A thin layer over
+`profiler.api` and `profiler.compare`.
+
+Arguments, the catalog, the files named and the device spec are checked before torch, OpenCV
+and the model code are imported (`profiler.api` is light until a request runs), so bad input
+is refused at once; listing configurations and comparing profiles import none of them."""
 
 from __future__ import annotations
 
@@ -10,19 +15,27 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from formats.cli import EXIT_INTERRUPTED, EXIT_USAGE, OneLineParser
-from formats.extras import MissingExtraError, require
+from formats.errors import FormatError
+from formats.extras import MissingExtraError, load_extra
 from formats.profile import checkpoint_path
 
-if TYPE_CHECKING:  # imported in main, after the check for the profile extra
+if TYPE_CHECKING:
     from profiler.api import ProfileRequest
+
+PROG = "turbo-profile"
+MEASURING_IMPORTS = ("torch", "torchvision", "cv2", "effdet")
+"""What measuring (and `--list-models`) imports: loaded in one place, after the checks, so a
+package that is installed but broken is one line (formats.extras.load_extra)."""
 
 
 def _parser() -> argparse.ArgumentParser:
     p = OneLineParser(
-        prog="turbo-profile",
+        prog=PROG,
         description="Measure the stages of every configuration on this device (cameras: "
         "preprocessing, PNG/JPEG encode/decode, inference; motion: rasterizing, track "
         "(de)serialization, MTR inputs, inference), sharing stages, and write a Parquet profile.",
+        epilog="turbo-profile compare A.parquet B.parquet [--fail-on COLUMN:+5%%] [--json] "
+        "compares two profiles (turbo-profile compare --help).",
     )
     p.add_argument(
         "--device",
@@ -35,11 +48,21 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="profile as --device even on a machine of another class (recorded as forced)",
     )
-    p.add_argument("--role", default="all", choices=["vehicle", "cloud", "all"])
+    p.add_argument(
+        "--role",
+        default="all",
+        choices=["vehicle", "cloud", "all"],
+        help="which configurations' stages to measure: the vehicle side, the cloud side, or "
+        "all (default all)",
+    )
     p.add_argument("--out", help="profile file to write (default: profile-<device>-<role>.parquet)")
     p.add_argument("--catalog", help="configuration catalog (TOML); default: the TURBO space")
     p.add_argument("--services", help="comma-separated services (default: all in the catalog)")
-    p.add_argument("--configs", default="*", help="configuration-id glob, e.g. 'ed2-*'")
+    p.add_argument(
+        "--configs",
+        default="*",
+        help="comma-separated configuration-id globs, e.g. 'ed1-*,ed2-image-jpeg90' (default: all)",
+    )
     p.add_argument(
         "--frames",
         action="append",
@@ -109,13 +132,34 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _compare_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(
+        prog=f"{PROG} compare",
+        description="Compare two profiles, per stage and per configuration: each statistic on "
+        "both sides and its change (B against A); exit 1 when a --fail-on threshold is crossed.",
+    )
+    p.add_argument("a", metavar="A.parquet", help="the baseline profile")
+    p.add_argument("b", metavar="B.parquet", help="the profile compared with it")
+    p.add_argument(
+        "--fail-on",
+        action="append",
+        default=[],
+        metavar="COLUMN:[+|-]N[%]",
+        help="exit 1 when a stage's or configuration's COLUMN changes by more than N%% of A's "
+        "value (+: increases, -: decreases, no sign: either; without %%, N in the column's "
+        "unit); a value on one side only crosses it; repeatable, e.g. p99_upper_ms:+5%%",
+    )
+    p.add_argument("--json", action="store_true", help="print the comparison as JSON")
+    return p
+
+
 def _fail(message: str) -> NoReturn:
-    print(f"turbo-profile: error: {message}", file=sys.stderr)
+    print(f"{PROG}: error: {message}", file=sys.stderr)
     raise SystemExit(EXIT_USAGE)
 
 
 def _log(message: str) -> None:
-    print(f"turbo-profile: {message}", file=sys.stderr)
+    print(f"{PROG}: {message}", file=sys.stderr)
 
 
 def _os_error(exc: OSError) -> str:
@@ -137,24 +181,55 @@ def _interrupted(request: ProfileRequest | None) -> int:
     return EXIT_INTERRUPTED
 
 
-def _print_list(rows: list[dict[str, Any]], line: str, as_json: bool) -> None:
-    """A `--list-*` answer: JSON, or one formatted line per row."""
+def _cell(value: Any) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, int) and not isinstance(value, bool):
+        return f"{value:,}"
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def _print_list(rows: list[dict[str, Any]], columns: dict[str, str], as_json: bool) -> None:
+    """A `--list-*` answer: JSON, or a table of `columns` (key -> heading) with its header;
+    numbers right-aligned."""
     if as_json:
         print(json.dumps(rows, indent=2))
-    else:
-        for row in rows:
-            print(line.format(**row))
+        return
+    table = [list(columns.values()), *([_cell(row[k]) for k in columns] for row in rows)]
+    numeric = [all(isinstance(row[k], (int, float)) for row in rows) for k in columns]
+    widths = [max(len(line[i]) for line in table) for i in range(len(columns))]
+    for line in table:
+        cells = (
+            cell.rjust(w) if right else cell.ljust(w)
+            for cell, w, right in zip(line, widths, numeric, strict=True)
+        )
+        print("  ".join(cells).rstrip())
+
+
+def compare_main(argv: Sequence[str]) -> int:
+    """`turbo-profile compare`: 0 when no threshold is crossed, 1 when one is, 2 bad input."""
+    from formats.profile import read_profile
+    from profiler.compare import CompareError, Threshold, compare, format_comparison
+
+    args = _compare_parser().parse_args(argv)
+    try:
+        thresholds = [Threshold.parse(t) for t in args.fail_on]
+        result = compare(read_profile(args.a), read_profile(args.b), thresholds)
+    except (CompareError, FormatError) as exc:
+        _fail(" ".join(str(exc).split()))
+    print(json.dumps(result.to_dict(), indent=2) if args.json else format_comparison(result))
+    return 1 if result.crossings else 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["compare"]:  # `turbo-profile` with no subcommand measures, as it always did
+        return compare_main(argv[1:])
     args = _parser().parse_args(argv)
     request = None
-    try:
-        require("profile", "turbo-profile")
-    except MissingExtraError as exc:
-        _fail(str(exc))
-    # After the check: the API imports torch, OpenCV and the model families.
-    from profiler.api import (
+    from profiler.api import (  # light: the measuring modules are imported when a run starts
         ProfileRequest,
         UsageError,
         format_summary,
@@ -164,10 +239,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         summary,
     )
 
-    if args.list_models:
-        _print_list(list_model_records(), "{name:<24} {family:<13} {parameters:>12,}", args.json)
-        return 0
     try:
+        if args.list_models:
+            load_extra("profile", PROG, MEASURING_IMPORTS)
+            _print_list(
+                list_model_records(),
+                {"name": "model", "family": "family", "parameters": "parameters"},
+                args.json,
+            )
+            return 0
         request = ProfileRequest.from_args(
             device=args.device,
             role=args.role,
@@ -192,12 +272,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             cpus=args.cpus,
         )
         if args.list_configs:
-            _print_list(
-                list_configurations(request), "{service:<12} {config:<20} {side}", args.json
-            )
+            _print_list(list_configurations(request), LIST_COLUMNS, args.json)
             return 0
+        load_extra("profile", PROG, MEASURING_IMPORTS)
         result = profile(request, resume=args.resume, progress=not args.quiet, log=_log)
-    except UsageError as exc:
+    except (UsageError, MissingExtraError) as exc:
         _fail(str(exc))
     except OSError as exc:  # writing the checkpoint or the profile (disk full, permissions)
         _fail(_os_error(exc))
@@ -206,6 +285,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     report = summary(result)
     print(json.dumps(report, indent=2) if args.json else format_summary(report))
     return 0
+
+
+LIST_COLUMNS = {
+    "service": "service",
+    "config": "config",
+    "side": "side",
+    "model": "model",
+    "placement": "placement",
+    "codec": "codec",
+    "slo_ms": "SLO ms",
+}
+"""What `--list-configs` prints per configuration (`--json`: every field of the record)."""
 
 
 if __name__ == "__main__":
