@@ -5,14 +5,12 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from evaluator.datasets import Dataset, Shard, iter_pixels, load_dataset
 from evaluator.errors import EvalInputError
@@ -29,17 +27,11 @@ from evaluator.results import (
 )
 from evaluator.scoring import Detections, Scorer, empty_detections, from_boxes, read_results_json
 from evaluator.storage import atomic_dir
+from formats.progress import Progress, grow
+from formats.progress import progress as show_progress
 from models.catalog import load_catalog
 
 BACKENDS = ("local", "ray")
-
-
-class Progress(Protocol):
-    """A progress bar (tqdm): shards add their frames to `total` once they know them."""
-
-    total: float | None
-
-    def update(self, n: float | None = 1) -> bool | None: ...
 
 
 def _detectors(request: Request, dataset: Dataset) -> dict[tuple[str, str], Detector]:
@@ -109,8 +101,8 @@ def evaluate_shard(request: Request, shard: Shard, progress: Progress | None = N
     found: dict[tuple[str, str], list[Detections]] = {k: [] for k in detectors}
     category_ids = [c.id for c in dataset.categories]
     wanted = [f for f in dataset.frames if any(k[0] == f.service for k in detectors)]
-    if progress is not None:
-        progress.total = (progress.total or 0) + len(dataset.frames)
+    if progress is not None:  # a shard's frames are known once it is read
+        grow(progress, len(dataset.frames))
     for frame, pixels in iter_pixels(wanted):
         for (service, config), detector in detectors.items():
             if service == frame.service:
@@ -160,7 +152,7 @@ def run_shard(
             )
         if progress is not None:
             n = len(set(done.frames.column("image_id").to_pylist()))
-            progress.total = (progress.total or 0) + n
+            grow(progress, n)
             progress.update(n)
         return target
     from pipelines.threads import torch_threads  # torch: `run` needs the profile extra
@@ -188,7 +180,7 @@ def _run_ray(
         task = ray.remote(_shard_task)
         pending = [task.remote(request, s, str(work), threads) for s in shards]
         paths = []
-        with tqdm(total=len(pending), desc="shards", unit="shard", disable=None) as bar:
+        with show_progress(len(pending), desc="shards", unit="shard") as bar:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 paths += ray.get(done)
@@ -223,9 +215,7 @@ def evaluate(
         if backend == "ray":
             paths = _run_ray(request, parts, folder, threads)
         else:
-            with tqdm(
-                desc="frames", unit="frame", file=sys.stderr, disable=None if progress else True
-            ) as bar:
+            with show_progress(desc="frames", unit="frame", enabled=progress) as bar:
                 paths = [run_shard(request, s, folder, bar, threads) for s in parts]
         merged = merge_shards([read_shard(p) for p in sorted(paths)])
         write_outputs(merged, accuracy_path, perframe_path)

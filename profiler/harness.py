@@ -72,7 +72,7 @@ def measure(
     warmup: int,
     sync: Callable[[], None] | None = None,
     deadline_ns: int | None = None,
-    progress: Callable[[int], None] | None = None,
+    progress: Callable[[int], object] | None = None,
 ) -> Measurement:
     """Time `samples` runs of `stage`, cycling over `frames`, after `warmup` untimed runs.
 

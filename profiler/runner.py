@@ -8,12 +8,11 @@ interfered with is measured once more, and flagged in its row if it still is.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
 import json
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,13 +23,14 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
-from tqdm import tqdm
 
 from formats.atomic import atomic_output
 from formats.columns import check_types, read_table
 from formats.errors import FormatError
 from formats.metadata import read_metadata, with_metadata
 from formats.profile import SAMPLE_SCHEMA, STAGE_SCHEMA
+from formats.progress import Progress, grow
+from formats.progress import progress as show_progress
 from models.catalog import Catalog
 from models.efficientdet.detector import INPUT_DTYPE, INPUT_MEMORY_FORMAT
 from pipelines import Op, StageSpec, size_bits
@@ -221,13 +221,21 @@ def _write_checkpoint(path: Path, state: _RunState, fingerprint: str, s: RunSett
         pq.write_table(with_metadata(table, meta), tmp)
 
 
-@contextlib.contextmanager
-def _progress(total: int, enabled: bool) -> Iterator[tqdm]:
-    bar = tqdm(total=total, unit="run", disable=not enabled, dynamic_ncols=True, leave=False)
-    try:
-        yield bar
-    finally:
-        bar.close()
+def _growing(
+    measure_once: Callable[[], Measurement], bar: Progress, runs: int
+) -> Callable[[], Measurement]:
+    """`measure_once`, growing the bar's total by its `runs` each time it is called again (a
+    stage measured again), so the count and ETA stay true."""
+    calls = 0
+
+    def once() -> Measurement:
+        nonlocal calls
+        if calls:
+            grow(bar, runs)
+        calls += 1
+        return measure_once()
+
+    return once
 
 
 def _stage_row(
@@ -320,7 +328,7 @@ def _measure_all(
     todo = [s for s in plan.measured if s not in state.done]
     samples = settings.stage_samples(plan)
     save(state)  # a run stopped before its first stage can still be resumed
-    with _progress(sum(samples[s] for s in todo), progress) as bar:
+    with show_progress(sum(samples[s] for s in todo), unit="run", enabled=progress) as bar:
         for sid in todo:
             if deadline is not None and time.perf_counter_ns() > deadline:
                 state.stopped = "budget"
@@ -330,7 +338,7 @@ def _measure_all(
             if op.weights is not None:
                 key, record = op.weights
                 state.weights[key] = dict(record)
-            once = functools.partial(
+            timed = functools.partial(
                 measure,
                 sid,
                 stage,
@@ -341,6 +349,7 @@ def _measure_all(
                 deadline_ns=deadline,
                 progress=bar.update,
             )
+            once = _growing(timed, bar, samples[sid])
             w = watched(
                 once,
                 lambda m: (m.times_ns, m.cpu_ns),
@@ -354,7 +363,7 @@ def _measure_all(
                 log(f"{sid}: measured again ({w.remeasured})")
             if w.interfered is not None:
                 log(f"warning: {sid} is flagged interfered: {w.interfered}")
-            del stage, op, once, w
+            del stage, op, once, timed, w
             if device.is_cuda:
                 torch.cuda.empty_cache()
             if not m.complete:
