@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -178,3 +179,43 @@ def test_other_machines_take_the_default_path(setup: Setup, force: str | None) -
     assert calls[0] == "CALL -m venv .venv"
     assert calls[1].endswith("-c constraints.txt -e .[all,dev]")
     assert "torch==2.14.1" in setup.pins()
+    # not silent: a line per phase, pip's own lines between them (no -qq)
+    assert "-qq" not in calls[1]
+    lines = result.stdout.splitlines()
+    assert lines[0] == f"setup.sh: creating .venv with {setup.python}"
+    assert lines[1].startswith("setup.sh: installing .[all,dev] into .venv with the pins")
+    assert lines[-1].startswith("setup.sh: .venv is ready (")
+
+
+def test_torch_that_fails_to_import_is_one_line(setup: Setup) -> None:
+    """JetPack's torch raising OSError at import (a CUDA library not on the library path):
+    one line naming it, not a traceback and "could not run"."""
+    setup.tegra()
+    broken = "python=3.10.12\ntorch=broken:OSError: libcudnn.so.9: cannot open shared object file\n"
+    result = setup.run(report=broken)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1
+    assert "torch for python3 fails to import (OSError: libcudnn.so.9: cannot open" in result.stderr
+    assert not (setup.repo / ".venv").exists()
+
+
+def test_the_torch_check_reports_a_broken_import(tmp_path: Path) -> None:
+    """The check itself, run by a real Python whose `torch` raises OSError when imported."""
+    script = (ROOT / "scripts" / "setup.sh").read_text()
+    check = script.split("TORCH_CHECK='", 1)[1].split("\n'\n", 1)[0]
+    fake = tmp_path / "site" / "torch"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text(
+        'raise OSError("libcudnn.so.9: cannot open shared object file: No such file")\n'
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", check],
+        env={**os.environ, "PYTHONPATH": str(fake.parent)},
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert done.returncode == 0 and done.stderr == ""
+    assert done.stdout.splitlines()[1] == (
+        "torch=broken:OSError: libcudnn.so.9: cannot open shared object file: No such file"
+    )
