@@ -25,12 +25,17 @@ from curves.compile import DEFAULT_SLO_MS, Settings
 from curves.errors import BundleError, CurvesInputError, SolverError
 from curves.frontier import DEFAULT_MAX_POINTS
 from curves.plot import (
+    FACTORS_TITLE,
+    POLICIES_TITLE,
     XSCALES,
     figure_format,
+    figure_notes,
     plot_heatmap,
     plot_policies,
     plot_service_curves,
+    policy_legend,
     trust_notes,
+    weak_note,
 )
 from curves.profiles import DEFAULT_STATISTIC, STATISTICS
 from curves.simulate import SPLITS
@@ -183,23 +188,38 @@ def cmd_verify(args: argparse.Namespace) -> int:
         bundle = Bundle.load(args.bundle)
         bundle.verify()
     except BundleError as exc:
-        print(f"{PROG}: invalid: {exc}", file=sys.stderr)
+        if args.json:
+            print(json.dumps({"bundle": str(args.bundle), "valid": False, "error": str(exc)}))
+        else:
+            print(f"{PROG}: invalid: {exc}", file=sys.stderr)
         return 1
     weak = bundle.manifest.get("weak_rows", [])
+    if args.json:
+        report = {
+            "bundle": str(args.bundle),
+            "valid": True,
+            "bundle_id": bundle.bundle_id,
+            "schema_version": bundle.manifest["schema_version"],
+            "services": list(bundle.services),
+            "rtt_ms": list(bundle.rtt_grid_ms),
+            "weak_rows": weak,
+        }
+        print(json.dumps(report, allow_nan=False))
+        return 0
     print(
         f"{args.bundle}: valid (schema {bundle.manifest['schema_version']}, "
         f"{len(bundle.services)} services, {len(bundle.rtt_grid_ms)} RTTs"
-        + (f"; {len(weak)} weak rows, built with --allow-weak" if weak else "")
+        + (f"; {len(weak)} weak rows, built with --allow-weak: `show` lists them" if weak else "")
         + ")"
     )
-    _print_weak(weak)
     return 0
 
 
-def _note_grid(bundle: Bundle, rtt_ms: float) -> None:
-    used = bundle.show(rtt_ms)["rtt_ms"]
-    if not grid_point(bundle.rtt_grid_s, rtt_ms / 1e3)[1]:
-        print(f"{PROG}: note: {between_grid_points(rtt_ms, used, 'showing')}", file=sys.stderr)
+def _grid_notes(bundle: Bundle, rtt_ms: float, used: str) -> list[str]:
+    """The note for an RTT between grid points (the next grid point's curves are used)."""
+    if grid_point(bundle.rtt_grid_s, rtt_ms / 1e3)[1]:
+        return []
+    return [between_grid_points(rtt_ms, bundle.show(rtt_ms)["rtt_ms"], used)]
 
 
 def _verified(path: Path) -> Bundle:
@@ -214,18 +234,18 @@ def cmd_show(args: argparse.Namespace) -> int:
     rtt = parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms")
     bundle = _verified(args.bundle)
     shown = bundle.show(rtt)
-    _note_grid(bundle, rtt)
     weak = bundle.manifest.get("weak_rows", [])
-    notes = trust_notes(bundle)
+    notes = [*_grid_notes(bundle, rtt, "showing"), *trust_notes(bundle)]
     if args.json:
-        print(json.dumps({**shown, "weak_rows": weak, "notes": list(notes)}, allow_nan=False))
+        print(json.dumps({**shown, "weak_rows": weak, "notes": notes}, allow_nan=False))
         return 0
     print(f"bundle {shown['bundle_id']}")
     print(bundle.accuracy_provenance())
     for sentence in bundle.late_floor_sentences():
         print(sentence)
     for note in notes:
-        print(f"note: {note}")
+        if not (weak and note == weak_note(weak)):  # the list below says it, once
+            print(f"note: {note}")
     if weak:
         print(f"weak rows (built with --allow-weak): {len(weak)}")
         for line in weak_summary(weak):
@@ -242,9 +262,15 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+EXPORT_FORMATS = ("json",)
+"""What `export --format` writes; `--json` is `--format json` (the default)."""
+
+
 def cmd_export(args: argparse.Namespace) -> int:
-    if not args.json:
-        raise CurvesInputError("export needs --json (the only export format)")
+    if args.json and args.format not in (None, "json"):
+        raise CurvesInputError(
+            f"--json means --format json; it cannot go with --format {args.format}"
+        )
     if args.output is not None:
         refuse_overwriting_inputs([args.output], [args.bundle])
     text = json.dumps(_verified(args.bundle).export(), allow_nan=False)
@@ -261,7 +287,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
     refuse_overwriting_inputs([args.output], [args.bundle])
     rtt = parse_reading(args.rtt, parse_duration_ms, "--rtt", "ms")
     bundle = _verified(args.bundle)
-    _note_grid(bundle, rtt)
+    for note in _grid_notes(bundle, rtt, "plotting"):
+        print(f"{PROG}: note: {note}", file=sys.stderr)
     plot_service_curves(bundle, rtt, args.output, args.xscale)
     print(f"wrote {args.output}")
     return 0
@@ -375,15 +402,23 @@ def _add_import(sub: Any) -> None:
 def _add_inspect(sub: Any) -> None:
     p = sub.add_parser("verify", help="check digests, schema version, steps and frontiers")
     p.add_argument("bundle", type=Path)
+    p.add_argument(
+        "--json", action="store_true", help="the verdict as JSON (docs/bundle-format.md, JSON)"
+    )
     p.set_defaults(func=cmd_verify)
     p = sub.add_parser("show", help="service staircases at one RTT")
     p.add_argument("bundle", type=Path)
     p.add_argument("--rtt", required=True, help="RTT (ms, or with a unit: 0.02s)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--json", action="store_true", help="the staircases, weak rows and notes as JSON"
+    )
     p.set_defaults(func=cmd_show)
-    p = sub.add_parser("export", help="the whole bundle as JSON")
+    p = sub.add_parser("export", help="the whole bundle in another format (default JSON)")
     p.add_argument("bundle", type=Path)
-    p.add_argument("--json", action="store_true", help="JSON (the only format)")
+    p.add_argument(
+        "--format", choices=EXPORT_FORMATS, help="json: the manifest and every table (default)"
+    )
+    p.add_argument("--json", action="store_true", help="the same as --format json")
     p.add_argument("-o", "--output", type=Path, help="file (default: stdout)")
     p.set_defaults(func=cmd_export)
     p = sub.add_parser("plot", help="plot the service curves at one RTT")
@@ -505,8 +540,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(f"{PROG}: note: {mapping}", file=sys.stderr)
     data = args.json or args.csv
     if args.output is not None:
-        plot = plot_heatmap if args.heatmap else plot_policies
-        plot(rows, args.output, bundle.accuracy_provenance())
+        provenance, notes = bundle.accuracy_provenance(), figure_notes(bundle)
+        if args.heatmap:
+            plot_heatmap(rows, args.output, provenance, notes=notes)
+        else:
+            legend, sharing = policy_legend(policies, rows, args.split, bundle)
+            plot_policies(
+                rows,
+                args.output,
+                provenance,
+                notes=(*sharing, *notes),
+                legend=legend,
+                title=FACTORS_TITLE if args.factors else POLICIES_TITLE,
+            )
         print(f"wrote {args.output}", file=sys.stderr if data else sys.stdout)
     if args.json:
         print(json.dumps([r.to_dict() for r in rows], allow_nan=False))

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import os
 import textwrap
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from curves.errors import CurvesInputError
-from curves.simulate import SimulationRow, gain_over_b0, rtt_mapping
+from curves.simulate import Policy, SimulationRow, gain_over_b0, rtt_mapping
 from formats.atomic import atomic_output
 
 if TYPE_CHECKING:
@@ -21,34 +21,40 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from curves.bundle import Bundle
+    from curves.utility import ServiceCurve
 
 XSCALES = ("symlog", "linear")
-SUBTITLE_WIDTH = 105
-"""Characters per line of the small type under a figure's title."""
-SUBTITLE_SIZE = 6.5
+NOTE_WIDTH = 120
+"""Characters per line of the small type under a figure's axes."""
+NOTE_SIZE = 6.5
 """Font size (points) of that small type."""
+NOTE_OFFSET = 36.0
+"""Points from the bottom of the axes to the notes' first line: below tick labels and the
+x label."""
 
 
 def set_title_with_provenance(
     axes: Axes, title: str, provenance: str | None, notes: Sequence[str] = ()
 ) -> None:
-    """The title, and under it in small type between title and axes: the provenance (e.g.
-    `Bundle.accuracy_provenance()`) and any notes, each wrapped to SUBTITLE_WIDTH. Every
-    figure of the toolkit (`plot`, `simulate`) lays its subtitle out with this."""
+    """The title above the axes, and the provenance (e.g. `Bundle.accuracy_provenance()`) and
+    any notes in small type under them, each wrapped to NOTE_WIDTH: the figure grows below
+    for what there is to say (`_save` keeps it in), and the plot keeps its height. Every
+    figure of the toolkit (`plot`, `simulate`) lays its notes out with this."""
+    axes.set_title(title)
     texts = [text for text in (provenance, *notes) if text]
-    lines = [line for text in texts for line in textwrap.wrap(text, SUBTITLE_WIDTH)]
+    lines = [line for text in texts for line in textwrap.wrap(text, NOTE_WIDTH)]
     if not lines:
-        axes.set_title(title)
         return
-    axes.text(
-        0.0,
-        1.015,
+    axes.annotate(
         "\n".join(lines),
-        transform=axes.transAxes,
-        fontsize=SUBTITLE_SIZE,
-        va="bottom",
+        xy=(0.0, 0.0),
+        xycoords="axes fraction",
+        xytext=(0.0, -NOTE_OFFSET),
+        textcoords="offset points",
+        fontsize=NOTE_SIZE,
+        va="top",
+        annotation_clip=False,
     )
-    axes.set_title(title, pad=8.0 + 1.25 * SUBTITLE_SIZE * len(lines))
 
 
 def figure_format(path: str | os.PathLike[str]) -> str:
@@ -73,16 +79,70 @@ def trust_notes(bundle: Bundle) -> tuple[str, ...]:
     if stand_ins:
         notes.append(f"payloads of {stand_ins} configurations from built-in stand-in frames")
     if weak:
-        notes.append(f"{len(weak)} weak rows (too few samples/frames, noisy or interfered)")
+        notes.append(weak_note(weak))
     return tuple(notes)
+
+
+def weak_note(weak: Sequence[object]) -> str:
+    """The one-line note for rows built with --allow-weak (the manifest's weak_rows)."""
+    return f"{len(weak)} weak rows (too few samples/frames, noisy or interfered)"
+
+
+def late_note(bundle: Bundle) -> str | None:
+    """The on-vehicle models that miss their SLO (`Bundle.late_floor_sentences`), in one line
+    for a figure: grouped by model, time and SLO."""
+    from curves.compile import LateFloor
+
+    bundle.late_floor_sentences()  # BundleError for a malformed entry
+    groups: dict[tuple[str, float, float], list[str]] = {}
+    for entry in bundle.manifest.get("late_on_vehicle", []):
+        floor = LateFloor(**entry)
+        groups.setdefault((floor.config, floor.t_exec_ms, floor.slo_ms), []).append(floor.service)
+    if not groups:
+        return None
+    worth = (
+        "so they earn nothing (the paper's rule)"
+        if bundle.manifest.get("late_fallback", "keep") == "zero"
+        else "yet count as on time (--late-fallback keep)"
+    )
+    late = "; ".join(
+        f"{config} takes {t:g} ms against a {slo:g} ms SLO on {', '.join(services)}"
+        for (config, t, slo), services in groups.items()
+    )
+    return f"Late on the vehicle profiled: {late}, {worth}."
+
+
+def figure_notes(bundle: Bundle) -> tuple[str, ...]:
+    """What every figure of a bundle says under its axes besides the provenance."""
+    late = late_note(bundle)
+    return (*([late] if late else []), *trust_notes(bundle))
+
+
+def _same_curves(curves: Sequence[ServiceCurve]) -> list[tuple[str, ServiceCurve]]:
+    """Services whose staircases are identical (the cameras of one table) drawn once, labelled
+    with all their names: one line over another would hide it and its legend entry."""
+    groups: dict[tuple[tuple[float, float], ...], list[ServiceCurve]] = {}
+    for curve in curves:
+        key = tuple((step.bandwidth_mbps, step.utility) for step in curve.steps)
+        groups.setdefault(key, []).append(curve)
+    return [
+        (
+            same[0].service
+            if len(same) == 1
+            else f"{', '.join(c.service for c in same)} (identical)",
+            same[0],
+        )
+        for same in groups.values()
+    ]
 
 
 def plot_service_curves(
     bundle: Bundle, rtt_ms: float, path: str | os.PathLike[str], xscale: str = "symlog"
 ) -> float:
-    """Draw every service's staircase U_s(b) at the grid RTT at or above `rtt_ms`, with the
-    bundle's accuracy provenance under the title, and write it atomically to `path` (format
-    from the suffix). Returns the grid RTT drawn (ms)."""
+    """Draw every service's staircase U_s(b) at the grid RTT at or above `rtt_ms` (services
+    with identical staircases as one line), with the bundle's accuracy provenance and notes
+    under the axes, and write it atomically to `path` (format from the suffix). Returns the
+    grid RTT drawn (ms)."""
     fmt = figure_format(path)
     if xscale not in XSCALES:
         raise CurvesInputError(f"xscale {xscale!r} is not one of {', '.join(XSCALES)}")
@@ -94,10 +154,10 @@ def plot_service_curves(
     axes = figure.add_subplot()
     top = max(step.bandwidth_mbps for curve in curves for step in curve.steps)
     right = max(top * 1.15, 1.0)
-    for curve in curves:
+    for label, curve in _same_curves(curves):
         x = [step.bandwidth_mbps for step in curve.steps] + [right]
         y = [step.utility for step in curve.steps]
-        axes.step(x, [*y, y[-1]], where="post", label=curve.service, alpha=0.8)
+        axes.step(x, [*y, y[-1]], where="post", label=label, alpha=0.8)
     axes.set_xlim(0, right)
     if xscale == "symlog":  # steps span 1 Mbps (motion) to Gbps (raw images)
         axes.set_xscale("symlog", linthresh=1.0)
@@ -107,7 +167,7 @@ def plot_service_curves(
         axes,
         f"Service utility curves at RTT {used:g} ms",
         bundle.accuracy_provenance(),
-        (*bundle.late_floor_sentences(), *trust_notes(bundle)),
+        figure_notes(bundle),
     )
     axes.grid(alpha=0.3)
     axes.legend(fontsize="small")
@@ -115,13 +175,50 @@ def plot_service_curves(
     return used
 
 
+def policy_legend(
+    policies: Iterable[Policy], rows: Iterable[SimulationRow], split: str, bundle: Bundle
+) -> tuple[dict[str, str], tuple[str, ...]]:
+    """Each policy's legend entry (its name and meaning; B0's says why it is 0 where it is 0
+    everywhere: its on-vehicle models miss their SLO) and the note that says how the
+    policies that do not allocate optimally share the bandwidth."""
+    policies, rows = list(policies), list(rows)
+    legend = {p.name: f"{p.name}: {p.meaning}" if p.meaning else p.name for p in policies}
+    b0 = [r.mean_accuracy for r in rows if r.policy == "B0"]
+    if b0 and not any(b0) and late_note(bundle) is not None:
+        legend["B0"] += " (0: each is late, see below)"
+    shared = [p.name for p in policies if not p.optimal and p.name != "B0"]
+    how = "equally (B/n each)" if split == "equal" else "max-min fair (water-filling)"
+    optimal = [p.name for p in policies if p.optimal]
+    notes = []
+    if shared:
+        notes.append(f"{', '.join(shared)} split the bandwidth {how} between the services")
+    if optimal:
+        notes.append(
+            f"{', '.join(optimal)} allocate it by the application frontier (paper section 3.4)"
+        )
+    return legend, (f"{'; '.join(notes)}.",) if notes else ()
+
+
+POLICIES_TITLE = "Mean accuracy across services vs bandwidth"
+"""The title of `simulate`'s figure (the paper's Figure 5)."""
+FACTORS_TITLE = "Factor analysis: what each part of TURBO adds"
+"""The title of `simulate --factors`'s figure (the paper's Figure 7)."""
+
+
 def plot_policies(
-    rows: Iterable[SimulationRow], path: str | os.PathLike[str], provenance: str | None = None
+    rows: Iterable[SimulationRow],
+    path: str | os.PathLike[str],
+    provenance: str | None = None,
+    *,
+    notes: Sequence[str] = (),
+    legend: Mapping[str, str] | None = None,
+    title: str = POLICIES_TITLE,
 ) -> None:
     """Figure 5 / 7: mean accuracy versus total bandwidth, one line per policy (and RTT).
 
-    `provenance` (e.g. `Bundle.accuracy_provenance()`) is printed under the title, and so
-    is which RTTs used another grid point's curves (`curves.simulate.rtt_mapping`).
+    `provenance` (e.g. `Bundle.accuracy_provenance()`) and `notes` (e.g. `figure_notes`) are
+    printed under the axes, and so is which RTTs used another grid point's curves
+    (`curves.simulate.rtt_mapping`); `legend` maps a policy to its entry (`policy_legend`).
     """
     fmt = figure_format(path)
     from matplotlib.figure import Figure
@@ -135,27 +232,32 @@ def plot_policies(
     axes = figure.add_subplot()
     for (policy, rtt), points in series.items():
         points.sort(key=lambda r: r.bandwidth_bps)
+        name = (legend or {}).get(policy, policy)
         axes.plot(
             [p.bandwidth_mbps for p in points],
             [100.0 * p.mean_accuracy for p in points],
-            label=f"{policy}, RTT {rtt * 1e3:g} ms" if several_rtts else policy,
+            label=f"{name}, RTT {rtt * 1e3:g} ms" if several_rtts else name,
             drawstyle="steps-post",
         )
     axes.set_xlabel("total uplink bandwidth (Mbps)")
     axes.set_ylabel("mean accuracy across services (%)")
-    title = "Mean accuracy across services vs bandwidth"
     if not several_rtts and series:
         title += f", RTT {next(iter(series))[1] * 1e3:g} ms"
-    set_title_with_provenance(axes, title, provenance, _notes(rows))
-    axes.legend()
+    set_title_with_provenance(axes, title, provenance, (*notes, *_notes(rows)))
+    axes.legend(fontsize="small", loc="best")
     axes.grid(alpha=0.3)
     _save(figure, path, fmt)
 
 
 def plot_heatmap(
-    rows: Iterable[SimulationRow], path: str | os.PathLike[str], provenance: str | None = None
+    rows: Iterable[SimulationRow],
+    path: str | os.PathLike[str],
+    provenance: str | None = None,
+    *,
+    notes: Sequence[str] = (),
 ) -> None:
-    """Figure 1: TURBO's gain over B0 (accuracy points) over bandwidth x RTT."""
+    """Figure 1: TURBO's gain over B0 (accuracy points) over bandwidth x RTT; what B0 and
+    TURBO are is said under the axes with `provenance` and `notes`."""
     fmt = figure_format(path)
     from matplotlib.figure import Figure
 
@@ -167,8 +269,15 @@ def plot_heatmap(
     figure.colorbar(mesh, ax=axes, label="TURBO gain over B0 (accuracy points)")
     axes.set_xlabel("total uplink bandwidth (Mbps)")
     axes.set_ylabel("RTT (ms)")
+    explained = (
+        "B0: on-vehicle models only. TURBO: any configuration per service, bandwidth "
+        "allocated optimally."
+    )
     set_title_with_provenance(
-        axes, "TURBO's mean accuracy gain over on-vehicle models (B0)", provenance, _notes(rows)
+        axes,
+        "TURBO's mean accuracy gain over on-vehicle models (B0)",
+        provenance,
+        (explained, *notes, *_notes(rows)),
     )
     _save(figure, path, fmt)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -98,11 +99,13 @@ Admits = Callable[[Service, Candidate], bool]
 
 @dataclass(frozen=True)
 class Policy:
-    """Which cloud configurations each service may use, and whether sharing is optimal."""
+    """Which cloud configurations each service may use, and whether sharing is optimal;
+    `meaning` says it in a few words (figure legends)."""
 
     name: str
     admits: Admits
     optimal: bool
+    meaning: str = ""
 
 
 ROW_COLUMNS = ["policy", "bandwidth_mbps", "rtt_ms", "mean_accuracy"]
@@ -189,11 +192,20 @@ def baseline_policies(
     vehicle and JPEG q90.
     """
     return (
-        Policy("B0", lambda service, c: False, optimal=False),
-        Policy("B1", _single_cloud(b1_config), optimal=False),
-        Policy("B2", _single_cloud(b2_config), optimal=False),
-        Policy("TURBO", lambda service, c: True, optimal=True),
+        Policy("B0", lambda service, c: False, optimal=False, meaning="on-vehicle only"),
+        Policy("B1", _single_cloud(b1_config), optimal=False, meaning=_for_all(b1_config)),
+        Policy("B2", _single_cloud(b2_config), optimal=False, meaning=_for_all(b2_config)),
+        Policy("TURBO", lambda service, c: True, optimal=True, meaning="optimal allocation"),
     )
+
+
+def _for_all(config: str | Mapping[str, str]) -> str:
+    """A baseline's configuration in words: the one most services use, and the others'."""
+    if isinstance(config, str):
+        return f"{config} for all"
+    common = Counter(config.values()).most_common(1)[0][0] if config else ""
+    others = [f"{service}: {c}" for service, c in config.items() if c != common]
+    return f"{common} for all" + (f" ({'; '.join(others)})" if others else "")
 
 
 def factor_policies(compressed: Callable[[str], bool] = is_compressed) -> tuple[Policy, ...]:
@@ -208,9 +220,9 @@ def factor_policies(compressed: Callable[[str], bool] = is_compressed) -> tuple[
         return not compressed(c.config)
 
     return (
-        Policy("D1", uncompressed, optimal=False),
-        Policy("D2", uncompressed, optimal=True),
-        Policy("D3", lambda service, c: True, optimal=True),
+        Policy("D1", uncompressed, optimal=False, meaning="uncompressed, shared"),
+        Policy("D2", uncompressed, optimal=True, meaning="uncompressed, optimal allocation"),
+        Policy("D3", lambda service, c: True, optimal=True, meaning="+ compression (= TURBO)"),
     )
 
 

@@ -53,9 +53,14 @@ def test_build_verify_show(bundle: Path, capsys: pytest.CaptureFixture[str]) -> 
 def test_show_json_shape(bundle: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, out, err = run(capsys, "show", str(bundle), "--rtt", "0.015s", "--json")
     shown = json.loads(out)
-    assert code == 0 and "showing 20 ms" in err
+    assert (code, err) == (0, "")
     assert set(shown) == {"bundle_id", "rtt_ms", "services", "weak_rows", "notes"}
-    assert shown["rtt_ms"] == 20.0 and shown["weak_rows"] == [] and shown["notes"] == []
+    assert shown["rtt_ms"] == 20.0 and shown["weak_rows"] == []
+    # between grid points: said in the notes, as the text form's note line says it
+    assert shown["notes"] == ["RTT 15 ms is between grid points: showing 20 ms"]
+    code, out, err = run(capsys, "show", str(bundle), "--rtt", "15")
+    assert err == "" and "note: RTT 15 ms is between grid points: showing 20 ms" in out
+    assert json.loads(run(capsys, "show", str(bundle), "--rtt", "20", "--json")[1])["notes"] == []
     assert shown["bundle_id"] == bundle_id(bundle)
     assert [s["service"] for s in shown["services"]][-1] == "motion"
     for service in shown["services"]:
@@ -75,6 +80,60 @@ def test_export_json(bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture
     assert set(exported) == {"manifest", "configurations", "steps", "dropped", "frontier"}
     assert exported["manifest"]["rtt_ms"] == [float(r) for r in range(0, 101, 10)]
     assert len(exported["frontier"][0]["choice"]) == 6
+    # JSON is the default format; --format json and --json name it too
+    for argv in ([], ["--format", "json"], ["--format", "json", "--json"]):
+        code, out, err = run(capsys, "export", str(bundle), *argv)
+        assert (code, err) == (0, "") and json.loads(out) == exported, argv
+    with pytest.raises(SystemExit) as exc:
+        main(["export", str(bundle), "--format", "csv"])
+    assert exc.value.code == 2 and "invalid choice: 'csv'" in capsys.readouterr().err
+
+
+def _weak(members: dict[str, bytes]) -> None:
+    """Two weak rows in the manifest, as a --allow-weak build records them."""
+    manifest = json.loads(members["manifest.json"])
+    why = "n=30 samples, too few for a P99 at 99% confidence (459)"
+    manifest["weak_rows"] = [
+        {"service": s, "config": "ed1-vehicle", "stage": "infer/ed1", "why": why}
+        for s in ("front", "side_left")
+    ]
+    members["manifest.json"] = json.dumps(manifest).encode()
+
+
+def test_weak_rows_are_listed_once(
+    bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    weak = rewrite(bundle, tmp_path / "weak.zip", _weak)
+    code, out, err = run(capsys, "show", str(weak), "--rtt", "20")
+    assert (code, err) == (0, "")
+    line = "  infer/ed1: n=30 samples, too few for a P99 at 99% confidence (459) (2 configurations)"
+    assert out.splitlines().count(line) == 1
+    assert "weak rows (built with --allow-weak): 2" in out and "note: 2 weak rows" not in out
+    code, out, err = run(capsys, "verify", str(weak))  # counted, not listed again
+    assert (code, err) == (0, "") and out.count("\n") == 1 and "2 weak rows" in out
+    shown = json.loads(run(capsys, "show", str(weak), "--rtt", "20", "--json")[1])
+    assert len(shown["weak_rows"]) == 2
+    assert shown["notes"] == ["2 weak rows (too few samples/frames, noisy or interfered)"]
+    assert len(json.loads(run(capsys, "verify", str(weak), "--json")[1])["weak_rows"]) == 2
+
+
+def test_verify_json(bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = run(capsys, "verify", str(bundle), "--json")
+    report = json.loads(out)
+    assert (code, err) == (0, "")
+    assert report == {
+        "bundle": str(bundle),
+        "valid": True,
+        "bundle_id": bundle_id(bundle),
+        "schema_version": "1.2.0",
+        "services": ["front", "front_left", "front_right", "side_left", "side_right", "motion"],
+        "rtt_ms": [float(r) for r in range(0, 101, 10)],
+        "weak_rows": [],
+    }
+    code, out, err = run(capsys, "verify", str(_tampered(bundle, tmp_path)), "--json")
+    report = json.loads(out)
+    assert (code, err, report["valid"]) == (1, "", False)
+    assert "steps.parquet does not match its SHA-256" in report["error"]
 
 
 def test_plot(bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
