@@ -13,7 +13,7 @@ from typing import Any
 from evaluator.errors import EvalInputError
 from formats.cli import EXIT_INTERRUPTED, OneLineParser
 from formats.errors import FormatError
-from formats.extras import MissingExtraError, require
+from formats.extras import MissingExtraError, load_extra, require
 from formats.outputs import refuse_overwriting_inputs
 
 PROG = "turbo-eval"
@@ -75,6 +75,7 @@ def _run(args: argparse.Namespace) -> int:
             "--checkpoint): their mAP is meaningless (recorded in the output metadata)",
             file=sys.stderr,
         )
+    load_extra("profile", f"{PROG} run", ("torch", "cv2"))  # one line if torch cannot load
     if args.shard:
         shard = Shard.parse(args.shard)
         path = run_shard(request, shard, args.out, threads=args.threads)

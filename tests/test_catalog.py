@@ -203,6 +203,31 @@ def test_select_glob_matching_nothing(default: Catalog) -> None:
         default.select(["side_right"], "ed1-image-*")
 
 
+def test_select_takes_comma_separated_globs(default: Catalog) -> None:
+    """As --services takes names (issue 22: 'ed1-*,ed2-image-jpeg90' matched nothing)."""
+    pairs = default.select(["front", "side_left"], "ed1-*, ed2-image-jpeg90")
+    assert [(s.name, c.id) for s, c in pairs] == [
+        ("front", "ed1-vehicle"),
+        ("front", "ed2-image-jpeg90"),
+        ("side_left", "ed1-vehicle"),
+        ("side_left", "ed2-image-jpeg90"),
+    ]
+    assert len(default.select(["front"], "ed1-*,ed1-vehicle")) == 1  # overlaps count once
+
+
+def test_a_pattern_matching_nothing_names_the_closest_ids(default: Catalog) -> None:
+    with pytest.raises(CatalogError) as err:
+        default.select(["front"], "ed1-*,ed2-jpeg90")  # the placement left out
+    message = str(err.value)
+    assert message.startswith("configuration glob 'ed2-jpeg90' matches no configuration")
+    assert "closest: ed2-input-jpeg90, ed2-image-jpeg90" in message
+    assert "turbo-profile --list-configs lists them" in message
+    with pytest.raises(CatalogError, match="ids look like ed1-vehicle, ed2-image-raw"):
+        default.select(["front"], "zz*")
+    with pytest.raises(CatalogError, match="an empty pattern"):
+        default.select(["front"], "ed1-*,")
+
+
 # --- small catalogs -----------------------------------------------------------------------
 
 BASE = """\
