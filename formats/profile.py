@@ -68,6 +68,8 @@ SAMPLE_SCHEMA = pa.schema(
 ADDED_COLUMNS = frozenset({"interfered", "cpu_ns"})
 """Columns added in a 1.y: a file from before them reads them as null."""
 TIME_COLUMNS = ("mean_ms", "min_ms", "p50_ms", "p90_ms", "p99_ms", "max_ms")
+OPTIONAL_TIME_COLUMNS = ("std_ms", "p99_upper_ms")
+"""Null where they do not exist (one sample's spread, a bound from too few samples)."""
 BITS_COLUMNS = ("bits_mean", "bits_p50", "bits_p99", "bits_max")
 
 
@@ -247,9 +249,11 @@ def read_profile(path: str | Path) -> Profile:
     for sid, row in rows.items():
         if sid is None or row["op"] is None:
             raise FormatError(f"{path}: a stage row without stage_id or op")
-        columns = BITS_COLUMNS if row["op"] in SIZE_OPS else TIME_COLUMNS
-        for col in columns:
+        sizes = row["op"] in SIZE_OPS
+        for col in BITS_COLUMNS if sizes else (*TIME_COLUMNS, *OPTIONAL_TIME_COLUMNS):
             value = row[col]
+            if value is None and col in OPTIONAL_TIME_COLUMNS:
+                continue
             if value is None or not math.isfinite(value) or value < 0:
                 raise FormatError(f"{path}: stage {sid}: {col} is {value!r}")
         try:

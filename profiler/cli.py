@@ -219,7 +219,10 @@ def compare_main(argv: Sequence[str]) -> int:
         result = compare(read_profile(args.a), read_profile(args.b), thresholds)
     except (CompareError, FormatError) as exc:
         _fail(" ".join(str(exc).split()))
-    print(json.dumps(result.to_dict(), indent=2) if args.json else format_comparison(result))
+    if args.json:
+        print(json.dumps(result.to_dict(), indent=2, allow_nan=False))
+    else:
+        print(format_comparison(result))
     return 1 if result.crossings else 0
 
 

@@ -4,6 +4,7 @@ on one side, and bad specs (one line, exit 2)."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -198,6 +199,16 @@ def test_bad_profiles_are_one_line(measured, tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1 and str(junk) in err
     code, _, err = _run(capsys, str(measured))
     assert code == 2 and err.startswith("turbo-profile: error:")
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -1.0])
+def test_a_crafted_bound_is_refused_not_compared(tmp_path, capsys, bad):
+    """A NaN bound would cross no threshold and print as invalid JSON: the reader refuses it."""
+    good = _synthetic(tmp_path / "good.parquet", 31.0)
+    crafted = _synthetic(tmp_path / "crafted.parquet", bad)
+    code, out, err = _run(capsys, str(good), str(crafted), "--fail-on", "p99_upper_ms:+5%")
+    assert (code, out) == (2, "")
+    assert err == f"turbo-profile: error: {crafted}: stage infer/ed4: p99_upper_ms is {bad!r}\n"
 
 
 def test_compare_api_reads_stored_profiles_only(measured):
