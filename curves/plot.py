@@ -28,6 +28,8 @@ NOTE_WIDTH = 120
 """Characters per line of the small type under a figure's axes."""
 NOTE_SIZE = 6.5
 """Font size (points) of that small type."""
+LABEL_WIDTH = 34
+"""Characters per line of a legend entry that names several services."""
 NOTE_OFFSET = 36.0
 """Points from the bottom of the axes to the notes' first line: below tick labels and the
 x label."""
@@ -129,7 +131,7 @@ def _same_curves(curves: Sequence[ServiceCurve]) -> list[tuple[str, ServiceCurve
         (
             same[0].service
             if len(same) == 1
-            else f"{', '.join(c.service for c in same)} (identical)",
+            else textwrap.fill(f"{', '.join(c.service for c in same)} (identical)", LABEL_WIDTH),
             same[0],
         )
         for same in groups.values()

@@ -48,7 +48,8 @@ def test_curves_figure_draws_identical_cameras_once_and_notes_lateness_briefly(
     out = tmp_path / "c.svg"
     assert run(capsys, "plot", str(late), "--rtt", "20", "-o", str(out))[0] == 0
     texts = _texts(out)
-    assert f"{CAMERAS} (identical)" in texts and "motion" in texts  # two legend entries
+    # two legend entries, the cameras' wrapped over two lines
+    assert f"{CAMERAS} (identical)" in " ".join(texts) and "motion" in texts
     assert not any(t in {"front", "side_left"} for t in texts)
     notes = " ".join(texts[texts.index("service utility $f_s(U_s)$") + 1 :])
     late_ed1 = "Late on the vehicle profiled: ed1-vehicle takes 413.8 ms against a 150 ms SLO"
