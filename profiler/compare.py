@@ -17,19 +17,10 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from formats.profile import SIDES, SIZE_OPS, Profile, side_totals
+from formats.profile import BITS_COLUMNS, SIDES, SIZE_OPS, STAGE_SCHEMA, Profile, side_totals
 
-TIME_COLUMNS = (
-    "mean_ms",
-    "std_ms",
-    "min_ms",
-    "p50_ms",
-    "p90_ms",
-    "p99_ms",
-    "p99_upper_ms",
-    "max_ms",
-)
-BITS_COLUMNS = ("bits_mean", "bits_p50", "bits_p99", "bits_max")
+TIME_COLUMNS = tuple(name for name in STAGE_SCHEMA.names if name.endswith("_ms"))
+"""The stage table's statistics in ms (docs/profile-format.md)."""
 STAGE_COLUMNS = ("n", *TIME_COLUMNS, *BITS_COLUMNS)
 """The profile columns compared per stage row (timed rows: n and times; size rows: n, bits)."""
 CONFIG_COLUMNS = tuple(c for c in TIME_COLUMNS if c != "std_ms")
