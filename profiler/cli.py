@@ -34,7 +34,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Measure the stages of every configuration on this device (cameras: "
         "preprocessing, PNG/JPEG encode/decode, inference; motion: rasterizing, track "
         "(de)serialization, MTR inputs, inference), sharing stages, and write a Parquet profile.",
-        epilog="turbo-profile compare A.parquet B.parquet [--fail-on COLUMN:+5%%] [--json] "
+        epilog="turbo-profile compare A.parquet B.parquet [--fail-on COLUMN:+5%] [--json] "
         "compares two profiles (turbo-profile compare --help).",
     )
     p.add_argument(
@@ -128,7 +128,7 @@ def _parser() -> argparse.ArgumentParser:
         help="list every registered model with its family and parameter count, and exit",
     )
     p.add_argument("--json", action="store_true", help="print the summary (or list) as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress (bar, or lines in a log)")
     return p
 
 
