@@ -22,7 +22,7 @@ from curves.allocate import Allocation, choices
 from curves.errors import SolverError
 from curves.frontier import check_curves
 from curves.utility import UTILITY_TOL, ServiceCurve, utility_threshold
-from formats.extras import MissingExtraError, importable
+from formats.extras import MissingExtraError, importable, install_hint
 
 if TYPE_CHECKING:
     import pulp
@@ -33,11 +33,9 @@ ILP_IMPORTS = {"highs": ("scipy", "ilp"), "pulp": ("pulp", "compile")}
 
 def _library(solver: str) -> None:
     """MissingExtraError (one line) unless the solver's library is installed."""
-    module, extra = ILP_IMPORTS[solver]
+    module, _ = ILP_IMPORTS[solver]
     if not importable(module):
-        raise MissingExtraError(
-            f"the {solver} ILP needs {module}: pip install 'turbo-toolkit[{extra}]'"
-        )
+        raise MissingExtraError(f"the {solver} ILP needs {module}: {install_hint((module,))}")
 
 
 ILP_TIME_LIMIT_S = 60.0

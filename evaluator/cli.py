@@ -13,7 +13,7 @@ from typing import Any
 from evaluator.errors import EvalInputError
 from formats.cli import EXIT_INTERRUPTED, OneLineParser
 from formats.errors import FormatError
-from formats.extras import MissingExtraError, require
+from formats.extras import MissingExtraError, load_extra, require
 from formats.outputs import refuse_overwriting_inputs
 
 PROG = "turbo-eval"
@@ -75,6 +75,7 @@ def _run(args: argparse.Namespace) -> int:
             "--checkpoint): their mAP is meaningless (recorded in the output metadata)",
             file=sys.stderr,
         )
+    load_extra("profile", f"{PROG} run", ("torch", "cv2"))  # one line if torch cannot load
     if args.shard:
         shard = Shard.parse(args.shard)
         path = run_shard(request, shard, args.out, threads=args.threads)
@@ -230,7 +231,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads", type=_threads, help="torch CPU threads per shard (default: torch's)"
     )
     run.add_argument("--catalog", help="configuration catalog (TOML); default: the TURBO space")
-    run.add_argument("--configs", default="*", help="configuration-id glob")
+    run.add_argument(
+        "--configs",
+        default="*",
+        help="comma-separated configuration-id globs, e.g. 'ed1-*,ed4-input-jpeg90'",
+    )
     run.add_argument("--services", help="comma-separated services (default: the dataset's)")
     run.add_argument(
         "--detections",

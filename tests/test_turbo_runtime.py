@@ -450,7 +450,7 @@ def test_an_output_folder_that_must_not_be_replaced_is_refused(
     ("argv", "message"),
     [
         (["--format", "turbo-runtime"], "needs -o DIR"),
-        (["--format", "turbo-runtime", "--json", "-o", "x"], "--json is --format json"),
+        (["--format", "turbo-runtime", "--json", "-o", "x"], "--json means --format json"),
         (["--json", "--window-accuracy", "w.parquet"], "--window-accuracy applies to"),
     ],
 )
