@@ -554,11 +554,10 @@ class Bundle:
         per `accuracy_source`, and the note most of them share, an inherited accuracy counting
         with the note of the row it came from."""
         sources = Counter(_pylist(self.configurations["accuracy_source"]))
-        notes = Counter(
-            _INHERITED_NOTE.sub("", note)
-            for note in _pylist(self.configurations["accuracy_note"])
-            if note
+        stripped = (
+            _INHERITED_NOTE.sub("", n) for n in _pylist(self.configurations["accuracy_note"])
         )
+        notes = Counter(note for note in stripped if note)
         counts = ", ".join(f"{n} {source}" for source, n in sources.most_common())
         text = f"Accuracies of {sum(sources.values())} configurations: {counts}."
         if notes:

@@ -500,6 +500,19 @@ def test_accuracy_provenance_comes_from_the_bundle(bundle: Bundle) -> None:
     assert "a stand-in, not the paper's Waymo accuracy" in text
 
 
+def test_accuracy_provenance_without_notes_says_no_empty_note(
+    reference_tables: ReferenceTables, tmp_path: Path
+) -> None:
+    """Accuracy rows without a note: inherited notes name only their source row, and the
+    sentence does not end in "say: " (found in review)."""
+    rows, accuracies = reference_tables
+    plain = [dataclasses.replace(a, note="") for a in accuracies]
+    path = tmp_path / "plain.zip"
+    write_bundle(path, compile_rows(rows, plain, Settings(rtt_ms=GRID)), [])
+    text = Bundle.load(path).accuracy_provenance()
+    assert "say:" not in text and text.startswith("Accuracies of 247 configurations: ")
+
+
 def test_resolution_round_trips(compilation: Compilation, bundle: Bundle) -> None:
     settings_, resolution = bundle.resolution()
     assert settings_.rtt_ms == GRID
