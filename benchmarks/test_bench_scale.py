@@ -16,6 +16,7 @@ asserted); 6 services steady <= 5 us. The figures are printed at the end of the 
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -109,10 +110,14 @@ def test_allocations_at_random_readings(benchmark, bundles, summary, k: int) -> 
     answers: list[Allocation] = []
 
     def run() -> None:
-        for mbps, rtt in readings:
-            start = time.perf_counter()
-            answers.append(bundle.allocate(mbps, rtt))
-            calls.append(time.perf_counter() - start)
+        gc.disable()  # as timeit does: a collection of this process's heap is not the call's
+        try:
+            for mbps, rtt in readings:
+                start = time.perf_counter()
+                answers.append(bundle.allocate(mbps, rtt))
+                calls.append(time.perf_counter() - start)
+        finally:
+            gc.enable()
 
     benchmark.pedantic(run, rounds=1, iterations=1)
     assert all(a.fallback is None and a.bound is None for a in answers)

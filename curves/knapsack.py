@@ -109,6 +109,7 @@ class Knapsack:
         "_root",
         "_segments",
         "_tables",
+        "_units",
         "curves",
     )
 
@@ -137,15 +138,41 @@ class Knapsack:
         self._segments = (np.array(service, dtype=np.intp)[order], widths[order], rises[order])
         active = [k for k, b in enumerate(bandwidths) if len(b) > 1]
         self._groups = _halves(active, [len(bandwidths[k]) for k in active])
+        self._units = [self._paired(group) for group in self._groups]
         # tables[g][d]: the relaxation of the services not yet chosen once group g has chosen
-        # its first d services: those of rank >= d, the other group's ranked past them all.
+        # its first d units: those of rank >= d, the other group's ranked past them all.
         self._tables = []
-        for group in self._groups:
-            rank = np.full(len(self.curves), len(group), dtype=np.intp)
-            rank[group] = np.arange(len(group))
+        for units in self._units:
+            rank = np.full(len(self.curves), len(units), dtype=np.intp)
+            for d, unit in enumerate(units):
+                rank[list(unit.services)] = d
             of_segment = rank[self._segments[0]]
-            self._tables.append([self._relaxation(of_segment >= d) for d in range(len(group) + 1)])
+            self._tables.append([self._relaxation(of_segment >= d) for d in range(len(units) + 1)])
         self._root = self._tables[0][0]
+
+    def _paired(self, group: Sequence[int]) -> list[_Unit]:
+        """The group's services two at a time as one staircase each: the exact Pareto set of
+        their sums (`pareto_sum`), so a solve merges half as often (numpy's cost per merge is
+        mostly per call at these sizes)."""
+        units = []
+        for start in range(0, len(group), 2):
+            pair = tuple(group[start : start + 2])
+            first = pair[0]
+            if len(pair) == 1:
+                m = len(self._bandwidth[first])
+                units.append(
+                    _Unit(pair, self._bandwidth[first], self._gain[first], np.arange(m)[:, None])
+                )
+                continue
+            second = pair[1]
+            bandwidth, gain, step, prefix = pareto_sum(
+                self._bandwidth[first],
+                self._gain[first],
+                self._bandwidth[second],
+                self._gain[second],
+            )
+            units.append(_Unit(pair, bandwidth, gain, np.column_stack([prefix, step])))
+        return units
 
     def _relaxation(self, mask: npt.NDArray[np.bool_]) -> _Relaxation:
         _, width, rise = self._segments
@@ -222,6 +249,17 @@ def _halves(services: Sequence[int], sizes: Sequence[int]) -> tuple[list[int], l
     return groups
 
 
+@dataclass(frozen=True)
+class _Unit:
+    """Services searched as one (`Knapsack._paired`): the Pareto set of their sums, point j
+    choosing step choice[j, i] of services[i]."""
+
+    services: tuple[int, ...]
+    bandwidth: Floats
+    gain: Floats
+    choice: Indices
+
+
 @dataclass
 class _Half:
     """A group's surviving partial choices (Pareto set: bandwidth and gain increasing) and the
@@ -253,31 +291,30 @@ class _Search:
         if bandwidth <= self.budget and gain > self.best_gain:
             self.best_gain, self.best = gain, choice
 
-    def _spell(
-        self, group: Sequence[int], links: Sequence[tuple[Indices, Indices]], i: int
-    ) -> dict[int, int]:
-        """The steps of group services chosen by state i after len(links) merges."""
+    def _spell(self, g: int, links: Sequence[tuple[Indices, Indices]], i: int) -> dict[int, int]:
+        """The steps of group g's services chosen by state i after len(links) merges."""
         steps = {}
-        for k, (step, prefix) in zip(reversed(group[: len(links)]), reversed(links), strict=True):
-            steps[k] = int(step[i])
+        units = self.k._units[g][: len(links)]
+        for unit, (point, prefix) in zip(reversed(units), reversed(links), strict=True):
+            for service, step in zip(unit.services, unit.choice[point[i]].tolist(), strict=True):
+                steps[service] = step
             i = int(prefix[i])
         return steps
 
     def half(self, g: int) -> _Half | None:
         """Group g's partial choices that can still beat the incumbent; None at the node
         limit (with `open_bound` set)."""
-        group, tables = self.k._groups[g], self.k._tables[g]
+        units, tables = self.k._units[g], self.k._tables[g]
         bandwidth, gain = np.zeros(1), np.zeros(1)
         links: list[tuple[Indices, Indices]] = []
-        for d, k in enumerate(group):
-            steps = int(np.searchsorted(self.k._bandwidth[k], self.budget, side="right"))
+        for d, unit in enumerate(units):
+            steps = int(np.searchsorted(unit.bandwidth, self.budget, side="right"))
             if self.nodes + len(bandwidth) * steps > self.node_limit:
                 open_ = gain + tables[d](self.budget - bandwidth)
                 self.open_bound = max(self.open_bound, float(open_.max()))
                 # The answer: the most promising open choices, completed greedily.
                 for i in np.argsort(-open_)[:_COMPLETED].tolist():
-                    fixed = self._spell(group, links, i)
-                    self.offer_choice(self.k.greedy(self.budget, fixed))
+                    self.offer_choice(self.k.greedy(self.budget, self._spell(g, links, i)))
                 return None
             self.nodes += len(bandwidth) * steps
             rest = tables[d + 1]
@@ -289,17 +326,17 @@ class _Search:
                 room = self.budget - total
                 return (room >= 0.0) & (worth + rest(room) >= bar)
 
-            bandwidth, gain, step, prefix = pareto_sum(
-                bandwidth, gain, self.k._bandwidth[k][:steps], self.k._gain[k][:steps], admit
+            bandwidth, gain, point, prefix = pareto_sum(
+                bandwidth, gain, unit.bandwidth[:steps], unit.gain[:steps], admit
             )
-            links.append((step, prefix))
+            links.append((point, prefix))
             if not len(gain):  # nothing here can beat the incumbent
                 break
             if gain[-1] > self.best_gain:  # the most useful, completed with the others' floors
                 self.best_gain = float(gain[-1])
                 self.best = [0] * len(self.k.curves)
-                for service, step_index in self._spell(group, links, len(gain) - 1).items():
-                    self.best[service] = step_index
+                for service, step in self._spell(g, links, len(gain) - 1).items():
+                    self.best[service] = step
         return _Half(bandwidth, gain, links)
 
     def stopped(self) -> Solution:
@@ -339,6 +376,6 @@ class _Search:
     def _pair(self, left: _Half, right: _Half, i: int, j: int) -> list[int]:
         choice = [0] * len(self.k.curves)
         for g, half, state in ((0, left, i), (1, right, j)):
-            for service, step in self._spell(self.k._groups[g], half.links, state).items():
+            for service, step in self._spell(g, half.links, state).items():
                 choice[service] = step
         return choice
