@@ -6,15 +6,13 @@ from __future__ import annotations
 import contextlib
 import shutil
 import signal
-import sys
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from evaluator.datasets import Dataset, Shard, iter_pixels, load_dataset
 from evaluator.errors import EvalInputError
@@ -33,17 +31,11 @@ from evaluator.scoring import Detections, Scorer, empty_detections, from_boxes, 
 from evaluator.storage import atomic_dir
 from formats.documents import load_json
 from formats.errors import FormatError
+from formats.progress import Progress, grow
+from formats.progress import progress as show_progress
 from models.catalog import load_catalog
 
 BACKENDS = ("local", "ray")
-
-
-class Progress(Protocol):
-    """A progress bar (tqdm): shards add their frames to `total` once they know them."""
-
-    total: float | None
-
-    def update(self, n: float | None = 1) -> bool | None: ...
 
 
 def _detectors(request: Request, dataset: Dataset) -> dict[tuple[str, str], Detector]:
@@ -115,8 +107,8 @@ def evaluate_shard(request: Request, shard: Shard, progress: Progress | None = N
     found: dict[tuple[str, str], list[Detections]] = {k: [] for k in detectors}
     category_ids = [c.id for c in dataset.categories]
     wanted = [f for f in dataset.frames if any(k[0] == f.service for k in detectors)]
-    if progress is not None:
-        progress.total = (progress.total or 0) + len(dataset.frames)
+    if progress is not None:  # a shard's frames are known once it is read
+        grow(progress, len(dataset.frames))
     for frame, pixels in iter_pixels(wanted):
         for (service, config), detector in detectors.items():
             if service == frame.service:
@@ -166,7 +158,7 @@ def run_shard(
             )
         if progress is not None:
             n = len(set(done.frames.column("image_id").to_pylist()))
-            progress.total = (progress.total or 0) + n
+            grow(progress, n)
             progress.update(n)
         return target
     from pipelines.threads import torch_threads  # torch: `run` needs the profile extra
@@ -197,7 +189,7 @@ def _run_ray(
         task = ray.remote(_shard_task)
         pending = [task.remote(request, s, str(work), threads) for s in shards]
         paths = []
-        with tqdm(total=len(pending), desc="shards", unit="shard", disable=None) as bar:
+        with show_progress(len(pending), desc="shards", unit="shard") as bar:
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 paths += ray.get(done)
@@ -232,16 +224,12 @@ def evaluate(
         folder.mkdir(parents=True)
         (folder / WORK_MARK).touch()
     before = {p.name for p in folder.iterdir()}
-    paths: list[Path] = []
     try:
         if backend == "ray":
             paths = _run_ray(request, parts, folder, threads)
         else:
-            with tqdm(
-                desc="frames", unit="frame", file=sys.stderr, disable=None if progress else True
-            ) as bar:
-                for s in parts:
-                    paths.append(run_shard(request, s, folder, bar, threads))
+            with show_progress(desc="frames", unit="frame", enabled=progress) as bar:
+                paths = [run_shard(request, s, folder, bar, threads) for s in parts]
         merged = merge_shards([read_shard(p) for p in sorted(paths)])
         write_outputs(merged, accuracy_path, perframe_path)
     except EvalInputError:  # bad input writes nothing; an interruption keeps its shards

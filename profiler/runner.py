@@ -8,12 +8,11 @@ interfered with is measured once more, and flagged in its row if it still is.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
 import json
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,13 +23,14 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
-from tqdm import tqdm
 
 from formats.atomic import atomic_output
 from formats.columns import check_types, read_table
 from formats.errors import FormatError
 from formats.metadata import read_metadata, with_metadata
 from formats.profile import SAMPLE_SCHEMA, STAGE_SCHEMA
+from formats.progress import Progress, grow
+from formats.progress import progress as show_progress
 from models.catalog import Catalog
 from models.efficientdet.detector import INPUT_DTYPE, INPUT_MEMORY_FORMAT
 from pipelines import Op, StageSpec, size_bits
@@ -39,6 +39,7 @@ from profiler.frames import frames_digest
 from profiler.harness import TIMER, Measurement, Stage, measure
 from profiler.interference import host_load, thread_settings, watched
 from profiler.plan import Plan
+from profiler.settings import RunSettings
 from profiler.stages import Source, StepStage, Workspace
 from profiler.stats import (
     NOISY_IQR_RATIO,
@@ -51,29 +52,6 @@ from profiler.stats import (
 
 class ResumeError(ValueError):
     """A checkpoint that belongs to a different run."""
-
-
-@dataclass(frozen=True)
-class RunSettings:
-    samples: int
-    warmup: int
-    budget_s: float | None = None
-    implementation: str = "cv2"
-    #: (task family, samples) overrides: a motion model on a CPU may take seconds a run.
-    task_samples: tuple[tuple[str, int], ...] = ()
-
-    def stage_samples(self, plan: Plan) -> dict[str, int]:
-        """Timed samples per measured stage: its task family's override, else `samples`."""
-        override = dict(self.task_samples)
-        per: dict[str, int] = {}
-        for ch in plan.chains:
-            n = override.get(ch.service.family, self.samples)
-            for sid, _ in ch.stages:
-                per[sid] = max(per.get(sid, 0), n)
-        return {sid: per[sid] for sid in plan.measured}
-
-    #: The `--cpus` list the run is pinned to (recorded; the caller pins), or None.
-    cpus: str | None = None
 
 
 @dataclass(frozen=True)
@@ -243,13 +221,21 @@ def _write_checkpoint(path: Path, state: _RunState, fingerprint: str, s: RunSett
         pq.write_table(with_metadata(table, meta), tmp)
 
 
-@contextlib.contextmanager
-def _progress(total: int, enabled: bool) -> Iterator[tqdm]:
-    bar = tqdm(total=total, unit="run", disable=not enabled, dynamic_ncols=True, leave=False)
-    try:
-        yield bar
-    finally:
-        bar.close()
+def _growing(
+    measure_once: Callable[[], Measurement], bar: Progress, runs: int
+) -> Callable[[], Measurement]:
+    """`measure_once`, growing the bar's total by its `runs` each time it is called again (a
+    stage measured again), so the count and ETA stay true."""
+    calls = 0
+
+    def once() -> Measurement:
+        nonlocal calls
+        if calls:
+            grow(bar, runs)
+        calls += 1
+        return measure_once()
+
+    return once
 
 
 def _stage_row(
@@ -342,7 +328,7 @@ def _measure_all(
     todo = [s for s in plan.measured if s not in state.done]
     samples = settings.stage_samples(plan)
     save(state)  # a run stopped before its first stage can still be resumed
-    with _progress(sum(samples[s] for s in todo), progress) as bar:
+    with show_progress(sum(samples[s] for s in todo), unit="run", enabled=progress) as bar:
         for sid in todo:
             if deadline is not None and time.perf_counter_ns() > deadline:
                 state.stopped = "budget"
@@ -352,7 +338,7 @@ def _measure_all(
             if op.weights is not None:
                 key, record = op.weights
                 state.weights[key] = dict(record)
-            once = functools.partial(
+            timed = functools.partial(
                 measure,
                 sid,
                 stage,
@@ -363,6 +349,7 @@ def _measure_all(
                 deadline_ns=deadline,
                 progress=bar.update,
             )
+            once = _growing(timed, bar, samples[sid])
             w = watched(
                 once,
                 lambda m: (m.times_ns, m.cpu_ns),
@@ -376,7 +363,7 @@ def _measure_all(
                 log(f"{sid}: measured again ({w.remeasured})")
             if w.interfered is not None:
                 log(f"warning: {sid} is flagged interfered: {w.interfered}")
-            del stage, op, once, w
+            del stage, op, once, timed, w
             if device.is_cuda:
                 torch.cuda.empty_cache()
             if not m.complete:

@@ -479,6 +479,7 @@ def test_an_interrupt_after_the_outputs_are_written_says_so(
     out = work / "new.parquet"
     code, err = run_main(main, _run(work, "-o", str(out)), capsys)
     assert code == 130
-    assert err.strip().splitlines() == [
+    said = [line for line in err.splitlines() if line.startswith(f"{PROG}:")]  # not progress
+    assert said == [
         f"{PROG}: interrupted: {out} and {out.with_suffix('.frames.parquet')} were written in full"
     ]
