@@ -148,8 +148,16 @@ class ProfileRequest:
             given += paths
         if scenes is not None and not Path(scenes).exists():
             raise UsageError(f"--scenes {scenes}: no such file or folder")
+        if scenes is not None:  # its files are inputs too (the module loads torch: only now)
+            from profiler.scenes import SceneError, scene_files
+
+            try:
+                given += [str(f) for f in scene_files(scenes)]
+            except SceneError as exc:
+                raise UsageError(str(exc)) from None
         try:
-            refuse_overwriting_inputs([*profile_outputs(target), *sidecar_files(target)], given)
+            outputs = dict.fromkeys([*profile_outputs(target), *sidecar_files(target)])  # once
+            refuse_overwriting_inputs(outputs, given)
         except FormatError as exc:
             raise UsageError(f"--out {exc}") from None
         return cls(

@@ -14,9 +14,10 @@ import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, NoReturn
 
-from formats.cli import EXIT_INTERRUPTED, EXIT_USAGE, OneLineParser
+from formats.cli import EXIT_USAGE, OneLineParser, one_line, os_error, run_command
 from formats.errors import FormatError
 from formats.extras import MissingExtraError, load_extra
+from formats.outputs import Written
 from formats.profile import checkpoint_path
 
 if TYPE_CHECKING:
@@ -154,7 +155,8 @@ def _compare_parser() -> argparse.ArgumentParser:
 
 
 def _fail(message: str) -> NoReturn:
-    print(f"{PROG}: error: {message}", file=sys.stderr)
+    """Bad input: one line and SystemExit(2), as argparse does (run_command lets it out)."""
+    print(f"{PROG}: error: {one_line(message)}", file=sys.stderr)
     raise SystemExit(EXIT_USAGE)
 
 
@@ -162,23 +164,17 @@ def _log(message: str) -> None:
     print(f"{PROG}: {message}", file=sys.stderr)
 
 
-def _os_error(exc: OSError) -> str:
-    """An OSError on one line: the file, and what went wrong."""
-    what = exc.strerror or next(iter(str(exc).splitlines()), "") or type(exc).__name__
-    return f"{exc.filename}: {what}" if exc.filename else what
-
-
-def _interrupted(request: ProfileRequest | None) -> int:
-    """Ctrl-C: one line saying what was kept and how to go on."""
+def _kept(request: ProfileRequest | None, written: Written | None) -> str:
+    """Ctrl-C or SIGTERM: what was kept and how to go on."""
+    if written is not None and written.since():
+        return written.sentence()
     ckpt = None if request is None else checkpoint_path(request.out)
     if ckpt is not None and ckpt.is_file():
-        _log(
-            f"interrupted: the stages measured so far are kept in {ckpt}; "
+        return (
+            f"the stages measured so far are kept in {ckpt}; "
             "run the same command with --resume to continue"
         )
-    else:
-        _log("interrupted: nothing was written")
-    return EXIT_INTERRUPTED
+    return "nothing was written"
 
 
 def _cell(value: Any) -> str:
@@ -226,12 +222,7 @@ def compare_main(argv: Sequence[str]) -> int:
     return 1 if result.crossings else 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["compare"]:  # `turbo-profile` with no subcommand measures, as it always did
-        return compare_main(argv[1:])
-    args = _parser().parse_args(argv)
-    request = None
+def _profile(args: argparse.Namespace, state: dict[str, Any]) -> int:
     from profiler.api import (  # light: the measuring modules are imported when a run starts
         ProfileRequest,
         UsageError,
@@ -251,7 +242,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 args.json,
             )
             return 0
-        request = ProfileRequest.from_args(
+        request = state["request"] = ProfileRequest.from_args(
             device=args.device,
             role=args.role,
             out=args.out,
@@ -278,16 +269,32 @@ def main(argv: Sequence[str] | None = None) -> int:
             _print_list(list_configurations(request), LIST_COLUMNS, args.json)
             return 0
         load_extra("profile", PROG, MEASURING_IMPORTS)
+        state["written"] = Written([request.out])
         result = profile(request, resume=args.resume, progress=not args.quiet, log=_log)
     except (UsageError, MissingExtraError) as exc:
         _fail(str(exc))
     except OSError as exc:  # writing the checkpoint or the profile (disk full, permissions)
-        _fail(_os_error(exc))
-    except KeyboardInterrupt:
-        return _interrupted(request)
+        _fail(os_error(exc))
     report = summary(result)
     print(json.dumps(report, indent=2) if args.json else format_summary(report))
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    state: dict[str, Any] = {}
+
+    def body() -> int:
+        if args_in[:1] == ["compare"]:  # `turbo-profile` with no subcommand measures, as ever
+            return compare_main(args_in[1:])
+        return _profile(_parser().parse_args(args_in), state)
+
+    return run_command(
+        PROG,
+        body,
+        kept=lambda: _kept(state.get("request"), state.get("written")),
+        final=argv is None,
+    )
 
 
 LIST_COLUMNS = {

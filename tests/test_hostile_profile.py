@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from hostile import assert_refused, digests, interrupt, run_main
+from hostile import STOPS, assert_refused, assert_stopped, digests, run_main
 
 import profiler.api
 from formats.metadata import read_metadata, with_metadata
@@ -149,7 +149,34 @@ def _frames_parquet(w: Path) -> Path:
     return path
 
 
+def _scenes(folder: Path) -> Path:
+    """A folder holding one scene file."""
+    from profiler.scenes import generate_scene, write_scene
+
+    folder.mkdir(exist_ok=True)
+    write_scene(folder / "s.parquet", generate_scene(0))
+    return folder
+
+
 OUT_CASES: dict[str, tuple[Callable[[Path], list[str]], str]] = {
+    "--out is the --scenes file": (
+        lambda w: [
+            "--scenes",
+            str(_scenes(w / "scenes") / "s.parquet"),
+            "--out",
+            str(w / "scenes" / "s.parquet"),
+        ],
+        "this output is the input",
+    ),
+    "--out is a file of the --scenes folder": (
+        lambda w: [
+            "--scenes",
+            str(_scenes(w / "scenes")),
+            "--out",
+            str(w / "scenes" / "s.parquet"),
+        ],
+        "this output is the input",
+    ),
     "--out is a --frames file": (
         lambda w: ["--frames", str(_frames_parquet(w)), "--out", str(w / "waymo.parquet")],
         "this output is the input",
@@ -231,26 +258,25 @@ def test_a_second_writer_is_refused(
         )  # fmt: skip
 
 
+@STOPS
 @pytest.mark.parametrize("kept", [False, True])
-def test_ctrl_c_says_what_was_kept(
+def test_ctrl_c_and_sigterm_say_what_was_kept(
     kept: bool,
     tmp_path: Path,
     frames: Path,
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
+    stop: Callable[..., None],
+    code: int,
 ) -> None:
     out = tmp_path / "p.parquet"
     if kept:
         checkpoint_path(out).write_bytes(b"a checkpoint")
 
-    monkeypatch.setattr(profiler.api, "profile", interrupt)
-    before = digests(tmp_path)
-    code, err = run_main(main, [*_args(frames, out), "--resume"], capsys)
+    monkeypatch.setattr(profiler.api, "profile", stop)
     needle = "run the same command with --resume" if kept else "nothing was written"
-    assert_refused(
-        code, err, prog=f"{PROG}: interrupted", needle=needle, folder=tmp_path, before=before,
-        expected_code=130,
-    )  # fmt: skip
+    argv = [*_args(frames, out), "--resume"]
+    assert_stopped(main, argv, capsys, prog=PROG, needle=needle, folder=tmp_path, code=code)
 
 
 # --- a writer killed at each rename -----------------------------------------------------
