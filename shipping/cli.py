@@ -2,8 +2,8 @@
 
 `add_shipping_commands` adds them to turbo-curves' subparsers; bad input raises
 ShippingInputError (a CurvesInputError: one line, exit 2, nothing written), and a fetch the
-repository refuses exits 1 with the installed bundle left in use. Ctrl-C (and SIGTERM, which
-the CLI raises as the same KeyboardInterrupt) exits 130 with one line saying what is there.
+repository refuses exits 1 with the installed bundle left in use. Ctrl-C exits 130 and
+SIGTERM 143 (formats.cli), each with one line saying what is there.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from collections.abc import Callable, Sequence
 from datetime import timedelta
 from typing import Any
 
-from formats.cli import EXIT_INTERRUPTED
+from formats.cli import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated
 from shipping.fetcher import REQUEST_TIMEOUT_S
 from shipping.repository import (
     ROLES,
@@ -69,8 +69,8 @@ def _period(text: str | None) -> timedelta | None:
 
 
 def _interrupts(says: Callable[[argparse.Namespace], str]) -> Callable[[Command], Command]:
-    """Ctrl-C in the command: one line, what `says` reports (or what the interrupted library
-    call said it left), exit 130."""
+    """Ctrl-C or SIGTERM in the command: one line, what `says` reports (or what the interrupted
+    library call said it left), exit 130 or 143 (formats.cli)."""
 
     def wrap(command: Command) -> Command:
         @functools.wraps(command)
@@ -79,7 +79,7 @@ def _interrupts(says: Callable[[argparse.Namespace], str]) -> Callable[[Command]
                 return command(args)
             except KeyboardInterrupt as exc:
                 print(f"{PROG}: interrupted: {str(exc) or says(args)}", file=sys.stderr)
-                return EXIT_INTERRUPTED
+                return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
 
         return run
 

@@ -14,6 +14,7 @@ import pytest
 
 from curves.build import build
 from curves.compile import Settings
+from curves.utility import critical_bandwidth
 from formats.profile import read_profile
 from formats.tables import codec_is_lossless
 from models.catalog import load_catalog
@@ -181,8 +182,13 @@ def test_build_takes_motion_rows_and_charges_the_download(
     # zstd (lossless, inheriting raw's accuracy, fewer bits) is the curve's cloud step
     zstd = rows["mtr-tracks-zstd"]
     assert zstd.output_bits == raw.output_bits and zstd.size_bits < raw.size_bits
-    ratio = bandwidth(charged, "mtr-tracks-zstd") / bandwidth(plain, "mtr-tracks-zstd")
-    assert ratio == pytest.approx((zstd.size_bits + zstd.output_bits) / zstd.size_bits)
+    # b_c of the upload alone, and of upload plus download (whole bits/s, rounded up)
+    assert bandwidth(plain, "mtr-tracks-zstd") == critical_bandwidth(
+        zstd.size_bits, 1e6, zstd.t_exec_ms, 0.0
+    )
+    assert bandwidth(charged, "mtr-tracks-zstd") == critical_bandwidth(
+        zstd.size_bits + zstd.output_bits, 1e6, zstd.t_exec_ms, 0.0
+    )
     from curves.bundle import Bundle
 
     assert Bundle.load(tmp_path / "a.zip").manifest["charge_download"] is False

@@ -24,6 +24,7 @@ import formats.atomic
 from curves.bundle import Bundle
 from curves.cli import main
 from curves.errors import BundleError
+from formats.cli import Terminated
 from formats.errors import FormatError
 from formats.state import (
     BUNDLE,
@@ -433,18 +434,22 @@ def test_a_refused_fetch_is_one_line_and_changes_nothing(
     _refused(argv, tmp_path, "no bundle for vehicle class bus", capsys, code=1)
 
 
+@pytest.mark.parametrize(("signal", "exit_code"), [(KeyboardInterrupt, 130), (Terminated, 143)])
 def test_fetch_interrupted_says_what_stays_in_use(
     installed_site: Site,
     bundles: list[Path],
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
+    signal: type[KeyboardInterrupt],
+    exit_code: int,
 ) -> None:
+    """Ctrl-C exits 130, SIGTERM (raised as formats.cli.Terminated) 143, one line each."""
     installed_site.publish(bundles[1])
     before = tree(installed_site.state / BUNDLES)
-    monkeypatch.setattr(Bundle, "verify", lambda self: (_ for _ in ()).throw(KeyboardInterrupt))
+    monkeypatch.setattr(Bundle, "verify", lambda self: (_ for _ in ()).throw(signal))
     code, err = run_main(main, _fetch(installed_site), capsys)
-    assert code == 130 and err.count("\n") == 1, err
+    assert code == exit_code and err.count("\n") == 1, err
     assert f"installed bundle {installed_site.installed_id()[:16]} (current) stays in use" in err
     assert tree(installed_site.state / BUNDLES) == before
     assert not (installed_site.state / "downloads").exists()
