@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, TypeGuard
 
 from formats.digest import file_sha256
+from formats.documents import load_json
 from formats.errors import FormatError
 from formats.files import read_limited
 
@@ -82,11 +83,7 @@ class InstallRecord:
 def read_json(path: Path, limit: int) -> dict[str, Any]:
     """A JSON object from a regular file of at most `limit` bytes (not a link: the state
     folder holds no links but `current` and `previous`)."""
-    data = read_limited(path, limit, follow_links=False)
-    try:
-        found = json.loads(data)
-    except (ValueError, RecursionError) as exc:
-        raise FormatError(f"{path}: not JSON ({type(exc).__name__})") from None
+    found = load_json(read_limited(path, limit, follow_links=False), str(path))
     if not isinstance(found, dict):
         raise FormatError(f"{path}: a JSON {type(found).__name__}, not an object")
     return found

@@ -44,6 +44,7 @@ from curves.bundle import Bundle
 from curves.errors import BundleError, CurvesInputError
 from formats.atomic import atomic_output
 from formats.bundle import MAX_BUNDLE_BYTES
+from formats.documents import load_json
 from formats.files import read_limited
 from formats.outputs import output_lock
 
@@ -291,7 +292,7 @@ def _read_state(repo: Path) -> _State:
 
 def _settings(keydir: Path) -> dict[str, timedelta]:
     try:
-        stored = json.loads(read_limited(keydir / SETTINGS, KEY_MAX_BYTES))
+        stored = load_json(read_limited(keydir / SETTINGS, KEY_MAX_BYTES), str(keydir / SETTINGS))
         periods = {role: timedelta(seconds=float(s)) for role, s in stored["expires"].items()}
         if set(periods) != set(ROLES) or not all(
             timedelta(0) < p <= MAX_PERIOD for p in periods.values()
@@ -305,8 +306,7 @@ def _settings(keydir: Path) -> dict[str, timedelta]:
         TypeError,
         AttributeError,
         OverflowError,
-        RecursionError,
-    ) as exc:
+    ) as exc:  # a FormatError from load_json is a ValueError
         raise ShippingInputError(f"{keydir}: not a repository key folder ({exc})") from None
 
 

@@ -502,7 +502,7 @@ STATE_ATTACKS: dict[str, tuple[Callable[[Path], None], str]] = {
         _in_current(TARGET, lambda p: p.write_bytes(b" " * 2_000_000)),
         "more than the 1048576 allowed",
     ),
-    "record deep": (_in_current(TARGET, lambda p: p.write_text(DEEP)), "not JSON"),
+    "record deep": (_in_current(TARGET, lambda p: p.write_text(DEEP)), "nested deeper than 64"),
     "record a list": (_in_current(TARGET, lambda p: p.write_text("[]")), "not an object"),
     "record a FIFO": (_in_current(TARGET, lambda p: os.mkfifo(p)), "not a regular file"),
     "record types": (
@@ -533,7 +533,7 @@ def test_load_installed_refuses_a_crafted_state_folder(
     ("write", "needle"),
     [
         ("{", "not JSON"),
-        (DEEP, "not JSON"),
+        (DEEP, "nested deeper than 64"),
         ('{"signed": {"targets": []}}', "does not list target"),
         ('{"signed": {"targets": {"T": {"length": true, "hashes": {}}}}}', "does not list"),
         (" " * 5_000_001, "more than the 5000000 allowed"),
