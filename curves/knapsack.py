@@ -313,7 +313,8 @@ class _Search:
                 open_ = gain + tables[d](self.budget - bandwidth)
                 self.open_bound = max(self.open_bound, float(open_.max()))
                 # The answer: the most promising open choices, completed greedily.
-                for i in np.argsort(-open_)[:_COMPLETED].tolist():
+                top = np.argpartition(-open_, min(_COMPLETED, len(open_)) - 1)[:_COMPLETED]
+                for i in top[np.argsort(-open_[top])].tolist():
                     self.offer_choice(self.k.greedy(self.budget, self._spell(g, links, i)))
                 return None
             self.nodes += len(bandwidth) * steps
