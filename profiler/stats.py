@@ -2,6 +2,12 @@
 
 Profiles keep every raw sample, so everything here is recomputable; the percentile method
 and the confidence of the P99 upper bound are recorded beside the numbers they produce.
+
+The distribution-free bound assumes independent samples. Samples taken in a row are not
+(interference comes in bursts, and then the top 1% bunch together), so `dependence` measures
+how the largest samples cluster in measuring order and turns that into an effective sample
+count (`n_effective`); the bound and the 459-sample rule are applied to it (docs/profile-
+format.md, "Dependence").
 """
 
 from __future__ import annotations
@@ -12,7 +18,7 @@ from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-from scipy.stats import binom
+from scipy.stats import binom, hypergeom
 
 PERCENTILE_METHOD: Final = "linear"
 """numpy's default quantile method (Hyndman-Fan type 7); recorded in profiles."""
@@ -22,6 +28,14 @@ P99_CONFIDENCE: Final = 0.99
 for payload frames alike) and the distribution-free upper bound's. At the same confidence the
 bound exists exactly when the rule is met: with fewer than 459 samples even the maximum does
 not bound P99 at 99% (`p99_upper` is then NaN)."""
+
+EXCEEDANCE_SHARE: Final = 0.02
+"""`dependence` looks at how the largest 2% of the samples cluster: twice the P99's share, so
+that 500 samples give 10 exceedances (1% would give 5, too few to see pairs)."""
+DEPENDENCE_ALPHA: Final = 0.001
+"""Significance of the runs test that declares samples dependent. The test is exact for
+independent samples of any distribution, so at most 0.1% of independent stages are taken for
+dependent."""
 
 NOISY_IQR_RATIO = 0.1
 """IQR/median above this flags a noisy stage (torch.utils.benchmark warns at the same ratio)."""
@@ -79,6 +93,36 @@ def min_samples(q: float = 0.99, confidence: float = P99_CONFIDENCE, overruns: i
 
 P99_MIN_SAMPLES = min_samples(0.99, P99_CONFIDENCE, 0)
 """Samples a P99 claim needs at 99% confidence with no overrun (MLPerf: 459)."""
+ADAPTIVE_MAX_SAMPLES = 8 * P99_MIN_SAMPLES
+"""`--max-samples` when `--precision` is given without it: checks at 918, 1,836 and 3,672."""
+
+
+def adaptive_checks(max_samples: int) -> tuple[int, ...]:
+    """Where adaptive sampling may stop: n = 459 x 2^j up to `max_samples`. With a check
+    beyond 459 the error of the P99 claim is split among the checks (`check_confidence`), and
+    at 459 no bound reaches its share of it, so the checks start at 918."""
+    checks = []
+    n = P99_MIN_SAMPLES
+    while n <= max_samples:
+        checks.append(n)
+        n *= 2
+    return tuple(checks[1:]) if len(checks) > 1 else tuple(checks)
+
+
+def check_confidence(checks: int, confidence: float = P99_CONFIDENCE) -> float:
+    """The confidence of each check's bound so that, whichever check stops, the claim holds
+    at `confidence` (a union bound: the error 1 - confidence split evenly)."""
+    return 1.0 - (1.0 - confidence) / max(checks, 1)
+
+
+def precise_enough(s: Summary, precision: float) -> bool:
+    """A stage may stop sampling: its P99 claim holds (on `n_effective`) and its upper bound
+    lies within `precision` of the point estimate."""
+    return (
+        s.enough_for_p99
+        and math.isfinite(s.p99_upper)
+        and (s.p99_upper - s.p99 <= precision * abs(s.p99))
+    )
 
 
 def _as_samples(samples: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -92,11 +136,19 @@ def _as_samples(samples: npt.ArrayLike) -> npt.NDArray[np.float64]:
     return x
 
 
-def _upper_bound(x: npt.NDArray[np.float64], q: float, confidence: float) -> float:
-    rank = quantile_upper_bound_rank(x.size, q, confidence)
+def _upper_bound(
+    x: npt.NDArray[np.float64], q: float, confidence: float, n_effective: int | None = None
+) -> float:
+    """The order statistic that leaves above it as many samples as the bound of `n_effective`
+    independent samples would (all of x when None): clustered exceedances count once per
+    cluster, so at most that many samples above the true quantile is still no more likely
+    than for independent ones. NaN when `n_effective` samples cannot bound it."""
+    m = x.size if n_effective is None else n_effective
+    rank = quantile_upper_bound_rank(m, q, confidence) if m >= 1 else None
     if rank is None:
         return math.nan
-    return float(np.partition(x, rank - 1)[rank - 1])
+    k = x.size - (m - rank)
+    return float(np.partition(x, k - 1)[k - 1])
 
 
 def quantile_upper_bound(
@@ -105,6 +157,63 @@ def quantile_upper_bound(
     """Order statistic that is >= the true q-quantile with at least `confidence`; NaN when
     there are too few samples for any order statistic to qualify."""
     return _upper_bound(_as_samples(samples), q, confidence)
+
+
+def lag1_autocorrelation(samples: npt.ArrayLike) -> float:
+    """Sample autocorrelation at lag 1 (the usual estimator, mean-centred, divided by the
+    variance); NaN for fewer than 3 samples or constant ones."""
+    x = _as_samples(samples)
+    if x.size < 3:
+        return math.nan
+    d = x - x.mean()
+    denominator = float(d @ d)
+    return float(d[:-1] @ d[1:]) / denominator if denominator > 0 else math.nan
+
+
+@dataclass(frozen=True)
+class Dependence:
+    """How the largest samples cluster in measuring order, and what that leaves of n.
+
+    `exceedances` samples lie strictly above the sample quantile at 1 - EXCEEDANCE_SHARE; they
+    form `runs` maximal runs of consecutive samples. For independent samples (exchangeable is
+    enough) the exceedances sit at uniformly random positions, so `runs` follows the
+    hypergeometric law P(R = r) = C(n-m+1, r) C(m-1, m-r) / C(n, m) and `p_value` = P(R <= runs)
+    is exact. Below DEPENDENCE_ALPHA the samples are dependent, and `n_effective` is n times
+    runs / E[R] (E[R] = m (n-m+1) / n): the extremal index (1 / mean cluster size) estimated by
+    runs, as a count of independent samples. Otherwise `n_effective` is n.
+    """
+
+    n: int
+    lag1: float
+    exceedances: int
+    runs: int
+    p_value: float
+    n_effective: int
+
+    @property
+    def dependent(self) -> bool:
+        return self.n_effective < self.n
+
+
+def dependence(samples: npt.ArrayLike, alpha: float = DEPENDENCE_ALPHA) -> Dependence:
+    """The clustering of `samples` (in the order they were taken) as `Dependence` says."""
+    x = _as_samples(samples)
+    n = int(x.size)
+    lag1 = lag1_autocorrelation(x) if n >= 3 else math.nan
+    m_target = math.ceil(EXCEEDANCE_SHARE * n)
+    if n < 3 or m_target >= n:
+        return Dependence(n, lag1, 0, 0, 1.0, n)
+    threshold = np.partition(x, n - m_target - 1)[n - m_target - 1]
+    above = x > threshold
+    m = int(above.sum())
+    if m < 2:  # ties at the top: nothing to cluster
+        return Dependence(n, lag1, m, m, 1.0, n)
+    runs = int(above[0]) + int(np.count_nonzero(above[1:] & ~above[:-1]))
+    p_value = float(hypergeom.cdf(runs, n, n - m + 1, m))
+    if p_value >= alpha:
+        return Dependence(n, lag1, m, runs, p_value, n)
+    expected = m * (n - m + 1) / n
+    return Dependence(n, lag1, m, runs, p_value, max(1, min(n, math.floor(n * runs / expected))))
 
 
 @dataclass(frozen=True)
@@ -126,6 +235,9 @@ class Summary:
     noisy: bool
     enough_for_p99: bool
     unit: str = ""
+    #: Effective independent samples (`dependence`); n when the samples show no clustering.
+    n_effective: int = 0
+    lag1: float = math.nan
 
     def to(self, unit: str) -> Summary:
         """The same summary in another time unit (ns, us, ms, s)."""
@@ -160,22 +272,28 @@ class Summary:
             "max": self.max,
             "p99_upper": self.p99_upper,
         }
-        return {"n": self.n} | {f"{k}{suffix}": v for k, v in values.items()}
+        return {"n": self.n, "n_effective": self.n_effective, "lag1_autocorr": self.lag1} | {
+            f"{k}{suffix}": v for k, v in values.items()
+        }
 
 
 def summarize(
     samples: npt.ArrayLike, *, unit: str = "", confidence: float = P99_CONFIDENCE
 ) -> Summary:
-    """Summarise raw samples measured in `unit`; `confidence` is that of the P99 upper bound.
+    """Summarise raw samples measured in `unit`, in the order they were taken; `confidence` is
+    that of the P99 upper bound, which (like `enough_for_p99`) counts `n_effective` samples.
 
     Raises ValueError on empty or non-finite samples rather than reporting NaN statistics.
     """
     x = _as_samples(samples)
+    dep = dependence(x)
     p25, p50, p75, p90, p99 = np.quantile(
         x, [0.25, 0.5, 0.75, 0.9, 0.99], method=PERCENTILE_METHOD
     ).tolist()
     mean = float(x.mean())
     std = float(x.std(ddof=1)) if x.size > 1 else 0.0
+    # The bound exists exactly when n_effective meets the sample rule at this confidence.
+    upper = _upper_bound(x, 0.99, confidence, dep.n_effective)
     return Summary(
         n=int(x.size),
         mean=mean,
@@ -185,11 +303,13 @@ def summarize(
         p90=p90,
         p99=p99,
         max=float(x.max()),
-        p99_upper=_upper_bound(x, 0.99, confidence),
+        p99_upper=upper,
         p99_upper_confidence=confidence,
         method=PERCENTILE_METHOD,
         cv=std / abs(mean) if mean else math.nan,
         noisy=p75 - p25 > NOISY_IQR_RATIO * abs(p50),
-        enough_for_p99=x.size >= P99_MIN_SAMPLES,
+        enough_for_p99=not math.isnan(upper),
         unit=unit,
+        n_effective=dep.n_effective,
+        lag1=dep.lag1,
     )

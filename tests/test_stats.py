@@ -11,12 +11,18 @@ from hypothesis import strategies as st
 from scipy import stats as sps
 
 from profiler.stats import (
+    DEPENDENCE_ALPHA,
     NOISY_IQR_RATIO,
     P99_CONFIDENCE,
     P99_MIN_SAMPLES,
     PERCENTILE_METHOD,
     Summary,
+    adaptive_checks,
+    check_confidence,
+    dependence,
+    lag1_autocorrelation,
     min_samples,
+    precise_enough,
     quantile_upper_bound,
     quantile_upper_bound_rank,
     summarize,
@@ -207,6 +213,8 @@ def test_nanosecond_samples_to_millisecond_columns() -> None:
     cols = summarize(ns, unit="ns").to("ms").columns()
     assert list(cols) == [
         "n",
+        "n_effective",
+        "lag1_autocorr",
         "mean_ms",
         "std_ms",
         "min_ms",
@@ -262,3 +270,125 @@ def test_summary_is_frozen() -> None:
     assert isinstance(s, Summary)
     with pytest.raises(AttributeError):
         s.n = 3  # type: ignore[misc]
+
+
+# --- dependence and n_effective -----------------------------------------------------------
+
+
+def _runs_pmf_by_enumeration(n: int, m: int) -> dict[int, float]:
+    """The law of the number of runs of m exceedances at random positions among n, counted."""
+    import itertools
+
+    counts: dict[int, int] = {}
+    for positions in itertools.combinations(range(n), m):
+        runs = 1 + sum(1 for a, b in itertools.pairwise(positions) if b != a + 1)
+        counts[runs] = counts.get(runs, 0) + 1
+    total = sum(counts.values())
+    return {r: c / total for r, c in counts.items()}
+
+
+@pytest.mark.parametrize(("n", "m"), [(9, 4), (12, 3), (10, 5)])
+def test_runs_law_is_the_hypergeometric_the_docstring_names(n: int, m: int) -> None:
+    for runs, p in _runs_pmf_by_enumeration(n, m).items():
+        assert sps.hypergeom.pmf(runs, n, n - m + 1, m) == pytest.approx(p)
+
+
+def test_independent_samples_keep_every_sample() -> None:
+    rng = np.random.default_rng(11)
+    weak = 0
+    trials = 1000
+    for _ in range(trials):
+        d = dependence(rng.lognormal(0.0, 0.3, 500))
+        assert d.exceedances == 10 and 1 <= d.runs <= 10
+        weak += d.n_effective < 500
+    # The runs test is exact: at most DEPENDENCE_ALPHA of independent stages are flagged
+    # (3.5 Monte-Carlo standard errors of slack).
+    assert weak / trials <= DEPENDENCE_ALPHA + 3.5 * math.sqrt(DEPENDENCE_ALPHA / trials)
+
+
+def test_bursts_that_bunch_the_top_are_dependent() -> None:
+    x = np.random.default_rng(5).lognormal(0.0, 0.05, 500)
+    for start in (50, 180, 300, 420):
+        x[start : start + 5] *= 3.0  # four bursts of five slow samples: 4% of the samples
+    d = dependence(x)
+    assert d.dependent and d.p_value < DEPENDENCE_ALPHA
+    assert d.runs < d.exceedances and d.n_effective < P99_MIN_SAMPLES
+    assert d.lag1 > 0.5
+    s = summarize(x)
+    assert s.n_effective == d.n_effective and not s.enough_for_p99 and math.isnan(s.p99_upper)
+
+
+def test_ties_at_the_top_are_not_clusters() -> None:
+    d = dependence(np.ones(500))
+    assert (d.exceedances, d.n_effective, d.p_value) == (0, 500, 1.0)
+    assert math.isnan(d.lag1) and math.isnan(lag1_autocorrelation(np.ones(10)))
+
+
+def test_lag1_matches_the_textbook_estimator() -> None:
+    x = np.random.default_rng(2).normal(size=200).cumsum()
+    d = x - x.mean()
+    assert lag1_autocorrelation(x) == pytest.approx(float(d[:-1] @ d[1:] / (d @ d)))
+
+
+def test_the_bound_leaves_as_many_samples_above_it_as_n_effective_would() -> None:
+    x = np.random.default_rng(4).permutation(np.arange(1.0, 2001.0))
+    # 2000 independent: the rank of binom.ppf; as if 1000 effective: the order statistic with
+    # as many samples above it as the bound of 1000 independent samples leaves.
+    from profiler.stats import _upper_bound
+
+    rank_1000 = quantile_upper_bound_rank(1000, 0.99, 0.99)
+    assert rank_1000 is not None
+    assert _upper_bound(x, 0.99, 0.99, 1000) == 2000 - (1000 - rank_1000)
+    assert _upper_bound(x, 0.99, 0.99, 2000) == quantile_upper_bound(x)
+    assert math.isnan(_upper_bound(x, 0.99, 0.99, 458))
+
+
+# --- adaptive sampling --------------------------------------------------------------------
+
+
+def test_checks_are_459_times_powers_of_two() -> None:
+    assert adaptive_checks(3672) == (918, 1836, 3672)
+    assert adaptive_checks(5000) == (918, 1836, 3672)
+    assert adaptive_checks(917) == (459,)  # one check: all the error on it
+    assert adaptive_checks(100) == ()
+
+
+def test_the_error_is_split_across_the_checks() -> None:
+    assert check_confidence(1) == pytest.approx(0.99)
+    assert check_confidence(3) == pytest.approx(1 - 0.01 / 3)
+    # Every check after the first can bound at its share of the error.
+    for n in adaptive_checks(3672):
+        assert quantile_upper_bound_rank(n, 0.99, check_confidence(3)) is not None
+
+
+def test_precise_enough_needs_the_claim_and_the_precision() -> None:
+    tight = summarize(np.random.default_rng(1).lognormal(0.0, 0.02, 918), confidence=0.995)
+    assert precise_enough(tight, 0.05)
+    assert not precise_enough(tight, 1e-6)
+    few = summarize(np.ones(100))
+    assert not precise_enough(few, 0.5)
+
+
+def test_optional_stopping_at_the_checks_keeps_the_coverage() -> None:
+    """Stopping at the first check whose bound is within 5% (lognormal sigma 0.1, so stops
+    happen at each check), the bound still covers the true P99 in 99% of runs: the checks
+    split the error. 2,000 runs, vectorised over runs at each check."""
+    runs, checks = 2000, adaptive_checks(3672)
+    conf = check_confidence(len(checks))
+    rng = np.random.default_rng(99)
+    x = rng.lognormal(0.0, 0.1, (runs, checks[-1]))
+    true_p99 = math.exp(0.1 * sps.norm.ppf(0.99))
+    bound = np.full(runs, np.nan)
+    open_ = np.ones(runs, dtype=bool)
+    stopped_at = np.zeros(runs, dtype=int)
+    for n in checks:
+        rank = quantile_upper_bound_rank(n, 0.99, conf)
+        assert rank is not None
+        part = np.sort(x[:, :n], axis=1)
+        upper, point = part[:, rank - 1], np.quantile(part, 0.99, axis=1)
+        stop = open_ & ((upper - point <= 0.05 * point) | (n == checks[-1]))
+        bound[stop], stopped_at[stop] = upper[stop], n
+        open_ &= ~stop
+    assert set(np.unique(stopped_at)) >= {918, 1836}  # the rule stops at several checks
+    covered = float(np.mean(bound >= true_p99))
+    assert covered >= 0.99 - 3.5 * math.sqrt(0.99 * 0.01 / runs)
