@@ -1,12 +1,15 @@
-"""Evidence that other work shared the CPU while a stage was measured, and CPU pinning.
+"""Interference as a measurement: how much CPU other work took while a stage ran, and CPU
+pinning.
 
 Contention inflates a stage's tail without moving its median much, so a profile keeps the
 evidence beside the samples: the process's CPU time per sample (a host stage that got less CPU
-than wall time was waiting for a core), the load average and other processes' CPU share just
-before and after the stage, and the thread settings and CPU affinity of the run. `interfered`
-turns that evidence into a reason, or None, by the thresholds below.
+than wall time was waiting for a core) and, through `OthersMeter`, the CPU other processes
+used on the CPUs this run may use while each stage's samples ran (read from `/proc/stat`
+between rounds and shared among the stages that ran in between by their wall time). A stage
+over the thresholds below is measured once more and the quieter attempt kept
+(`keep_quieter`), with the other's slowdown against it. The busiest other processes and the
+load average before and after measuring are kept as context.
 
-The harness owns the clock; `CpuClock` is the only thing it adds around a timed run.
 All `/proc` reads go through a root directory so tests can fake a machine.
 """
 
@@ -15,20 +18,18 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Generic, TypeVar
+from typing import Any
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 import torch
 
-#: Other processes may use at most this share of the CPUs this process may run on.
+#: Other processes may use at most this share of the watched CPUs while a stage's samples run.
 OTHERS_SHARE_MAX = 0.10
-#: The 1-minute load average may be at most this many runnable threads per online CPU.
-LOAD_PER_CPU_MAX = 1.0
 #: A host-stage sample whose process CPU time is below this share of its wall time waited for
 #: a core (single- and multi-threaded stages alike use at least one core while they run).
 STARVED_CPU_PER_WALL = 0.5
@@ -36,31 +37,13 @@ STARVED_CPU_PER_WALL = 0.5
 STARVED_SAMPLES_MAX = 0.01
 #: The stage's total process CPU time may fall at most this far below its total wall time.
 CPU_PER_WALL_MIN = 0.8
-#: How long `host_load` watches `/proc` (short: it runs before and after every stage).
+#: How long `host_load` watches `/proc` (short: it runs before and after measuring).
 WINDOW_S = 0.2
+#: `OthersMeter` reads `/proc/stat` at most this often (the kernel counts CPU time in ticks of
+#: 10 ms; shorter intervals would only add reads).
+METER_EVERY_NS = 20_000_000
 #: Busiest other processes kept as evidence.
 TOP_PROCESSES = 3
-
-
-class CpuClock:
-    """Process CPU time per timed run, recorded beside the harness's wall time.
-
-    Hook (profiler/harness.measure): `cpu = CpuClock(samples)` before the timed loop; in it,
-    `cpu.start()` just before `t0 = clock()` and `cpu.stop(i)` just after `t1 = clock()`; then
-    `cpu.times_ns[:n]` is the per-sample CPU time (all of the process's threads), to keep in
-    the Measurement. The reads bracket the wall clock's, so the wall samples are unchanged.
-    """
-
-    def __init__(self, samples: int, clock: Callable[[], int] = time.process_time_ns) -> None:
-        self.times_ns = np.zeros(samples, dtype=np.int64)
-        self._clock = clock
-        self._t0 = 0
-
-    def start(self) -> None:
-        self._t0 = self._clock()
-
-    def stop(self, i: int) -> None:
-        self.times_ns[i] = self._clock() - self._t0
 
 
 @dataclass(frozen=True)
@@ -76,7 +59,7 @@ class HostLoad:
     own_cores: float
     #: Other work's share of the watched CPUs, 0..1: (busy - own) / len(cpus).
     others_share: float
-    #: The busiest other processes: (pid, command, cores).
+    #: The busiest other processes that last ran on a watched CPU: (pid, command, cores).
     top: tuple[tuple[int, str, float], ...]
 
     def to_dict(self) -> dict[str, Any]:
@@ -103,8 +86,9 @@ def _cpu_ticks(root: str | os.PathLike[str], cpus: Iterable[int]) -> int:
     return busy
 
 
-def _process_ticks(root: str | os.PathLike[str]) -> dict[int, tuple[str, int]]:
-    """pid -> (command, utime + stime ticks) from every `/proc/[pid]/stat`."""
+def _process_ticks(root: str | os.PathLike[str]) -> dict[int, tuple[str, int, int]]:
+    """pid -> (command, utime + stime ticks, the CPU it last ran on) from every
+    `/proc/[pid]/stat` (-1 where the CPU is not given)."""
     out = {}
     for entry in (Path(root) / "proc").iterdir():
         if not entry.name.isdigit():
@@ -115,7 +99,8 @@ def _process_ticks(root: str | os.PathLike[str]) -> dict[int, tuple[str, int]]:
             continue  # the process ended while we looked
         comm = text[text.index("(") + 1 : text.rindex(")")]
         fields = text[text.rindex(")") + 2 :].split()
-        out[int(entry.name)] = (comm, int(fields[11]) + int(fields[12]))  # utime, stime
+        cpu = int(fields[36]) if len(fields) > 36 else -1  # field 39, `processor`
+        out[int(entry.name)] = (comm, int(fields[11]) + int(fields[12]), cpu)  # utime, stime
     return out
 
 
@@ -130,8 +115,8 @@ def host_load(
     ticks_per_s: int | None = None,
 ) -> HostLoad:
     """Watch `/proc` for `window_s`: the load average, the busy ticks of `cpus` (default: this
-    process's affinity) and every process's ticks, before and after. Call it just before and
-    just after a stage is measured."""
+    process's affinity) and the ticks of the processes that last ran on one of them, before
+    and after. Call it just before and just after measuring."""
     own = os.getpid() if pid is None else pid
     watched = tuple(sorted(os.sched_getaffinity(0) if cpus is None else cpus))
     hz = ticks_per_s or os.sysconf("SC_CLK_TCK")
@@ -139,7 +124,11 @@ def host_load(
     sleep(window_s)
     t1, cpu1, procs1 = clock(), _cpu_ticks(root, watched), _process_ticks(root)
     loadavg = float(_read(root, "/proc/loadavg").split()[0])
-    delta = {p: (c, t - procs0[p][1]) for p, (c, t) in procs1.items() if p in procs0}
+    delta = {
+        p: (c, t - procs0[p][1])
+        for p, (c, t, cpu) in procs1.items()
+        if p in procs0 and (cpu in watched or p == own)
+    }
     seconds = hz * max(t1 - t0, window_s / 2)  # the window as it was (reading /proc takes time)
     busy = (cpu1 - cpu0) / seconds
     own_cores = delta.get(own, ("", 0))[1] / seconds
@@ -241,30 +230,105 @@ def _threads(root: str | os.PathLike[str]) -> list[int]:
         return [0]  # no /proc: the calling thread only
 
 
+class OthersMeter:
+    """Other processes' CPU time on the watched CPUs, attributed to the stages that ran.
+
+    The harness reports each sample's wall time (`add`); between rounds `tick` reads the busy
+    ticks of the watched CPUs from `/proc/stat` (at most every METER_EVERY_NS) and this
+    process's CPU time, and shares what the others used in the interval (busy less own) among
+    the stages that ran in it, by their wall time. `share(stage)` is then the wall-time-weighted
+    mean share of the watched CPUs that other processes used while that stage's samples ran.
+    The kernel counts busy time in ticks, so one interval's reading is coarse; nothing is
+    clamped until `share`, so the intervals' errors cancel.
+    """
+
+    def __init__(
+        self,
+        cpus: Iterable[int] | None = None,
+        *,
+        root: str | os.PathLike[str] = "/",
+        clock: Callable[[], int] = time.monotonic_ns,
+        own_cpu: Callable[[], int] = time.process_time_ns,
+        ticks_per_s: int | None = None,
+        every_ns: int = METER_EVERY_NS,
+    ) -> None:
+        self.cpus = tuple(sorted(os.sched_getaffinity(0) if cpus is None else cpus))
+        self._root, self._clock, self._own = root, clock, own_cpu
+        self._ns_per_tick = 1e9 / (ticks_per_s or os.sysconf("SC_CLK_TCK"))
+        self._every = every_ns
+        self._last = self._read()
+        self._pending: dict[str, int] = {}
+        self._others: dict[str, float] = {}
+        self._wall: dict[str, int] = {}
+
+    def _read(self) -> tuple[int, int, int]:
+        return self._clock(), _cpu_ticks(self._root, self.cpus), self._own()
+
+    def add(self, stage: str, wall_ns: int) -> None:
+        self._pending[stage] = self._pending.get(stage, 0) + wall_ns
+
+    def tick(self, *, force: bool = False) -> None:
+        """Attribute the interval since the last reading, if it is long enough (or `force`)."""
+        if not self._pending or (not force and self._clock() - self._last[0] < self._every):
+            return
+        t, busy, own = self._read()
+        t0, busy0, own0 = self._last
+        interval = max(t - t0, 1)
+        others = (busy - busy0) * self._ns_per_tick - (own - own0)
+        for stage, wall in self._pending.items():
+            self._others[stage] = self._others.get(stage, 0.0) + others * wall / interval
+            self._wall[stage] = self._wall.get(stage, 0) + wall
+        self._pending.clear()
+        self._last = (t, busy, own)
+
+    def carry(self, stage: str, others_ns: float, wall_ns: int) -> None:
+        """Start from totals measured before (a resumed run's)."""
+        if wall_ns:
+            self._others[stage] = others_ns
+            self._wall[stage] = wall_ns
+
+    def totals(self, stage: str) -> tuple[float, int]:
+        """(others' CPU ns, wall ns) attributed to `stage` so far."""
+        return self._others.get(stage, 0.0), self._wall.get(stage, 0)
+
+    def share(self, stage: str) -> float | None:
+        """Others' share of the watched CPUs while `stage` ran, 0..1 (None: it never ran)."""
+        wall = self._wall.get(stage)
+        if not wall:
+            return None
+        return min(1.0, max(0.0, self._others[stage] / wall / len(self.cpus)))
+
+
 @dataclass(frozen=True)
 class Evidence:
-    """What `interfered` judges for one measured stage."""
+    """What `interfered` judges for one attempt at measuring a stage."""
 
     wall_ns: npt.NDArray[np.int64]
-    #: Process CPU time per sample (CpuClock), or None when not recorded.
+    #: Process CPU time per sample, or None when not recorded.
     cpu_ns: npt.NDArray[np.int64] | None
     #: A host (CPU-bound) stage; the CPU-time rules apply only to these.
     host: bool
-    before: HostLoad
-    after: HostLoad
-    cpus_online: int
+    #: Other processes' share of the watched CPUs while its samples ran (`OthersMeter`), or
+    #: None when not measured.
+    others_share: float | None
+    cpus: tuple[int, ...]
 
     def summary(self) -> dict[str, Any]:
         """The evidence as profile metadata (per-sample CPU times go to the samples file)."""
         return {
             "host": self.host,
+            "n": int(self.wall_ns.size),
+            "others_share": self.others_share,
             "cpu_per_wall": _cpu_per_wall(self),
             "starved_share": _starved_share(self),
-            "before": self.before.to_dict(),
-            "after": self.after.to_dict(),
-            "cpus_online": self.cpus_online,
+            "p50_ms": _quantile_ms(self.wall_ns, 0.5),
+            "p99_ms": _quantile_ms(self.wall_ns, 0.99),
             "interfered": interfered(self),
         }
+
+
+def _quantile_ms(wall_ns: npt.NDArray[np.int64], q: float) -> float | None:
+    return float(np.quantile(wall_ns, q)) / 1e6 if wall_ns.size else None
 
 
 def _cpu_per_wall(e: Evidence) -> float | None:
@@ -281,16 +345,11 @@ def _starved_share(e: Evidence) -> float | None:
 
 def interfered(e: Evidence) -> str | None:
     """Why the stage's samples look interfered with (one line), or None (pure)."""
-    for when, load in (("before", e.before), ("after", e.after)):
-        if load.others_share > OTHERS_SHARE_MAX:
-            top = ", ".join(f"{c} (pid {p}) {k:.2f} cores" for p, c, k in load.top)
-            return (
-                f"other processes used {load.others_share:.0%} of CPUs {_ranges(list(load.cpus))} "
-                f"{when} the stage (limit {OTHERS_SHARE_MAX:.0%})" + (f": {top}" if top else "")
-            )
-    load_max = max(e.before.loadavg_1m, e.after.loadavg_1m)
-    if load_max > LOAD_PER_CPU_MAX * e.cpus_online:
-        return f"load average {load_max:.2f} above the {e.cpus_online} online CPUs"
+    if e.others_share is not None and e.others_share > OTHERS_SHARE_MAX:
+        return (
+            f"other processes used {e.others_share:.0%} of CPUs {_ranges(list(e.cpus))} while "
+            f"its samples ran (limit {OTHERS_SHARE_MAX:.0%})"
+        )
     if not e.host:
         return None
     starved = _starved_share(e)
@@ -305,49 +364,32 @@ def interfered(e: Evidence) -> str | None:
     return None
 
 
-T = TypeVar("T")
+def _quietness(e: Evidence) -> tuple[float, float]:
+    """Lower is quieter: others' share first, then the starved share."""
+    return (e.others_share or 0.0, _starved_share(e) or 0.0)
 
 
-@dataclass(frozen=True)
-class Watched(Generic[T]):
-    """A measurement with its evidence, after at most one re-measurement."""
-
-    result: T
-    evidence: Evidence
-    #: Why the first measurement was judged interfered (it was then measured again), or None.
-    remeasured: str | None
-
-    @property
-    def interfered(self) -> str | None:
-        """Why the kept measurement is interfered, or None: what the profile flags."""
-        return interfered(self.evidence)
-
-    def summary(self) -> dict[str, Any]:
-        return {**self.evidence.summary(), "remeasured": self.remeasured}
-
-
-def watched(
-    measure_once: Callable[[], T],
-    samples: Callable[[T], tuple[npt.NDArray[np.int64], npt.NDArray[np.int64] | None]],
-    *,
-    host: bool,
-    load: Callable[[], HostLoad] = host_load,
-    cpus_online: int | None = None,
-    again: Callable[[T], bool] = lambda _: True,
-) -> Watched[T]:
-    """Measure between two `load()` readings; when the evidence says interfered and `again`
-    allows it for that result (a run out of budget cannot redo a stage), measure once more
-    and keep the second (still flagged if it is interfered too). `samples` gives a result's
-    wall and CPU times per sample."""
-    online = cpus_online or os.cpu_count() or 1
-    first_reason = None
-    for attempt in range(2):
-        before = load()
-        result = measure_once()
-        after = load()
-        evidence = Evidence(*samples(result), host, before, after, online)
-        reason = interfered(evidence)
-        if reason is None or attempt == 1 or not again(result):
-            break
-        first_reason = reason
-    return Watched(result, evidence, first_reason)
+def keep_quieter(attempts: Sequence[Evidence]) -> tuple[int, dict[str, Any]]:
+    """Which attempt at a stage to keep (the quieter; the earlier on a tie) and the record the
+    profile keeps: the kept attempt's evidence, every attempt's, why the first was judged
+    interfered (null when it was measured once) and the slowdown of the noisiest other attempt
+    against the kept one (its P50 and P99 over the kept one's; null with one attempt)."""
+    if not attempts:
+        raise ValueError("no attempt to choose from")
+    kept = min(range(len(attempts)), key=lambda i: (_quietness(attempts[i]), i))
+    record: dict[str, Any] = {
+        **attempts[kept].summary(),
+        "attempts": [e.summary() for e in attempts],
+        "kept": kept,
+        "remeasured": interfered(attempts[0]) if len(attempts) > 1 else None,
+        "slowdown_p50": None,
+        "slowdown_p99": None,
+    }
+    others = [e for i, e in enumerate(attempts) if i != kept]
+    if others:
+        noisiest = max(others, key=_quietness)
+        for q, key in ((0.5, "slowdown_p50"), (0.99, "slowdown_p99")):
+            base = _quantile_ms(attempts[kept].wall_ns, q)
+            other = _quantile_ms(noisiest.wall_ns, q)
+            record[key] = other / base if base and other is not None else None
+    return kept, record

@@ -1,4 +1,5 @@
-"""Interference evidence from a faked /proc, CPU pinning, and the rule that flags a stage."""
+"""Interference as a measurement from a faked /proc (others' CPU on the watched CPUs while each
+stage ran), CPU pinning, the rule that flags a stage and which attempt is kept."""
 
 from __future__ import annotations
 
@@ -11,12 +12,13 @@ import pytest
 
 from profiler import interference as itf
 from profiler.interference import (
-    CpuClock,
     CpuSpecError,
     Evidence,
     HostLoad,
+    OthersMeter,
     host_load,
     interfered,
+    keep_quieter,
     parse_cpus,
     pin_cpus,
     thread_settings,
@@ -31,7 +33,10 @@ def _stat_line(name: str, busy: int, idle: int) -> str:
     return f"{name} {busy} 0 0 {idle} 7 0 0 0 {busy} 0"
 
 
-def _write_proc(root: Path, cpus: dict[int, tuple[int, int]], procs: dict[int, tuple[str, int]]):
+def _write_proc(
+    root: Path, cpus: dict[int, tuple[int, int]], procs: dict[int, tuple[str, int]], on=None
+):
+    """`on`: pid -> the CPU it last ran on (field 39; default 0)."""
     proc = root / "proc"
     proc.mkdir(parents=True, exist_ok=True)
     lines = [_stat_line("cpu", sum(b for b, _ in cpus.values()), 0)]
@@ -41,7 +46,8 @@ def _write_proc(root: Path, cpus: dict[int, tuple[int, int]], procs: dict[int, t
     for pid, (comm, ticks) in procs.items():
         (proc / str(pid)).mkdir(exist_ok=True)
         rest = " ".join(["S", "1", "1", "1", "0", "-1", "0", "0", "0", "0", "0"])
-        (proc / str(pid) / "stat").write_text(f"{pid} ({comm}) {rest} {ticks} 0 0 0 20 0\n")
+        tail = " ".join(["0"] * 20) + f" {(on or {}).get(pid, 0)} 0"  # fields 19-38, processor
+        (proc / str(pid) / "stat").write_text(f"{pid} ({comm}) {rest} {ticks} 0 0 0 20 {tail}\n")
     (proc / "self").mkdir(exist_ok=True)
 
 
@@ -85,18 +91,34 @@ def test_host_load_ignores_processes_that_come_and_go(tmp_path) -> None:
     assert load.others_share == 0.0 and load.top == ()
 
 
+def test_busiest_processes_are_those_on_the_watched_cpus(tmp_path) -> None:
+    before = ({0: (0, 20), 1: (0, 20)}, {OWN: ("python", 0), 7: ("here", 0), 8: ("there", 0)})
+    after = ({0: (10, 30), 1: (20, 20)}, {OWN: ("python", 0), 7: ("here", 10), 8: ("there", 20)})
+    window = _Window(tmp_path, before, after)
+    window.after = (*after, {8: 1})  # pid 8 last ran on CPU 1, which is not watched
+    load = window.load([0])
+    assert [comm for _, comm, _ in load.top] == ["here"]
+
+
 def test_host_load_reads_the_real_machine() -> None:
     load = host_load(window_s=0.01)
     assert 0.0 <= load.others_share <= 1.0 and set(load.cpus) == os.sched_getaffinity(0)
 
 
-def test_cpu_clock_records_each_runs_cpu_time() -> None:
+def test_harness_records_each_runs_cpu_time() -> None:
+    from profiler.harness import Track, run_rounds
+
+    class Stage:
+        def prepare(self, frame: int) -> int:
+            return frame
+
+        def run(self, x: int) -> None:
+            return None
+
     ticks = iter([100, 150, 1000, 1400])
-    clock = CpuClock(3, clock=lambda: next(ticks))
-    for i in range(2):
-        clock.start()
-        clock.stop(i)
-    assert clock.times_ns.tolist() == [50, 400, 0]
+    track = Track(Stage(), 1, 2)
+    run_rounds({"s": track}, cpu_clock=lambda: next(ticks))
+    assert track.cpu == [50, 400]
 
 
 def test_thread_settings_name_every_thread_pool() -> None:
@@ -147,15 +169,11 @@ def test_pin_cpus_on_this_machine_keeps_the_affinity_it_had() -> None:
     assert pin_cpus(spec) == allowed and os.sched_getaffinity(0) == allowed
 
 
-def _load(share: float = 0.0, loadavg: float = 0.5, top=()) -> HostLoad:
-    return HostLoad(loadavg, 0.2, (0, 1), 1.0 + 2 * share, 1.0, share, top)
-
-
-def _evidence(cpu_per_wall=1.0, host=True, before=None, after=None, n=500, starved=0) -> Evidence:
-    wall = np.full(n, 1_000_000, dtype=np.int64)
+def _evidence(cpu_per_wall=1.0, host=True, others=0.0, n=500, starved=0, wall_ms=1.0) -> Evidence:
+    wall = np.full(n, int(wall_ms * 1_000_000), dtype=np.int64)
     cpu = (wall * cpu_per_wall).astype(np.int64)
     cpu[:starved] = wall[:starved] // 10
-    return Evidence(wall, cpu, host, before or _load(), after or _load(), cpus_online=2)
+    return Evidence(wall, cpu, host, others, (0, 1))
 
 
 def test_a_quiet_stage_is_not_flagged() -> None:
@@ -163,19 +181,15 @@ def test_a_quiet_stage_is_not_flagged() -> None:
     assert interfered(e) is None
     summary = e.summary()
     assert summary["interfered"] is None and summary["cpu_per_wall"] == 1.0
-    assert summary["starved_share"] == 0.0 and summary["before"]["others_share"] == 0.0
+    assert summary["starved_share"] == 0.0 and summary["others_share"] == 0.0
+    assert summary["n"] == 500 and summary["p50_ms"] == 1.0
 
 
-def test_busy_neighbours_flag_the_stage() -> None:
-    top = ((7, "stress", 0.6),)
-    reason = interfered(_evidence(after=_load(share=0.3, top=top)))
-    assert reason is not None and "30%" in reason and "after" in reason and "stress" in reason
-    assert interfered(_evidence(before=_load(share=itf.OTHERS_SHARE_MAX))) is None
-
-
-def test_a_load_above_the_cpus_flags_the_stage() -> None:
-    reason = interfered(_evidence(before=_load(loadavg=2.5)))
-    assert reason == "load average 2.50 above the 2 online CPUs"
+def test_busy_neighbours_during_the_samples_flag_the_stage() -> None:
+    reason = interfered(_evidence(others=0.3))
+    assert reason == "other processes used 30% of CPUs 0-1 while its samples ran (limit 10%)"
+    assert interfered(_evidence(others=itf.OTHERS_SHARE_MAX)) is None
+    assert interfered(_evidence(others=0.3, host=False)) is not None  # a device stage too
 
 
 def test_a_starved_tail_flags_a_host_stage_whose_median_is_fine() -> None:
@@ -192,47 +206,99 @@ def test_cpu_time_well_below_wall_time_flags_a_host_stage() -> None:
     assert interfered(_evidence(cpu_per_wall=2.5)) is None  # multi-threaded stage
 
 
-def test_no_cpu_times_leaves_only_the_host_rules() -> None:
-    e = Evidence(np.ones(4, dtype=np.int64), None, True, _load(), _load(), 2)
+def test_no_cpu_times_or_meter_leave_the_rules_without_evidence() -> None:
+    e = Evidence(np.ones(4, dtype=np.int64), None, True, None, (0,))
     assert interfered(e) is None and e.summary()["cpu_per_wall"] is None
 
 
-def _watch(loads: list[HostLoad]):
-    runs: list[int] = []
-    readings = iter(loads)
+def test_one_attempt_is_kept_as_it_is() -> None:
+    kept, record = keep_quieter([_evidence()])
+    assert kept == 0 and record["remeasured"] is None and record["attempts"][0]["n"] == 500
+    assert record["slowdown_p50"] is None and record["slowdown_p99"] is None
 
-    def measure_once() -> int:
-        runs.append(len(runs))
-        return len(runs)
 
-    def samples(_result: int):
-        wall = np.full(10, 1000, dtype=np.int64)
-        return wall, wall.copy()
-
-    result = itf.watched(
-        measure_once, samples, host=True, load=lambda: next(readings), cpus_online=2
+def test_the_quieter_attempt_is_kept_with_the_others_slowdown() -> None:
+    noisy, quiet = _evidence(others=0.5, wall_ms=2.8), _evidence(others=0.02)
+    kept, record = keep_quieter([noisy, quiet])
+    assert kept == 1 and record["others_share"] == 0.02 and record["interfered"] is None
+    assert record["remeasured"] is not None and "50%" in record["remeasured"]
+    assert record["slowdown_p50"] == pytest.approx(2.8) and record["slowdown_p99"] == pytest.approx(
+        2.8
     )
-    return result, runs
+    # Measured again and worse: the first, quieter attempt stays.
+    kept, record = keep_quieter([_evidence(others=0.2), _evidence(others=0.6, wall_ms=3.0)])
+    assert kept == 0 and record["interfered"] is not None and record["slowdown_p99"] == 3.0
 
 
-def test_a_quiet_stage_is_measured_once() -> None:
-    w, runs = _watch([_load(), _load()])
-    assert runs == [0] and w.result == 1 and w.remeasured is None and w.interfered is None
-    assert w.summary()["remeasured"] is None and w.summary()["host"] is True
+class _Machine:
+    """A fake /proc/stat and clocks for OthersMeter: time moves, CPUs and this process burn
+    ticks as told."""
+
+    def __init__(self, root: Path) -> None:
+        self.root, self.now, self.own, self.busy = root, 0, 0, {0: 0, 1: 0}
+        self.write()
+
+    def write(self) -> None:
+        _write_proc(self.root, {c: (b, 0) for c, b in self.busy.items()}, {})
+
+    def advance(self, ms: int, *, own_ms: int, others_ms: dict[int, int]) -> None:
+        """`ms` pass; this process uses `own_ms` of CPU (on CPU 0), others what they use."""
+        self.now += ms * 1_000_000
+        self.own += own_ms * 1_000_000
+        self.busy[0] += own_ms // 10
+        for cpu, used in others_ms.items():
+            self.busy[cpu] += used // 10
+        self.write()
+
+    def meter(self, cpus: list[int]) -> OthersMeter:
+        return OthersMeter(
+            cpus, root=self.root, clock=lambda: self.now, own_cpu=lambda: self.own, ticks_per_s=HZ
+        )
 
 
-def test_an_interfered_stage_is_measured_again_and_the_second_kept() -> None:
-    w, runs = _watch([_load(share=0.5), _load(), _load(), _load()])
-    assert runs == [0, 1] and w.result == 2 and w.interfered is None
-    assert w.remeasured is not None and "50%" in w.remeasured
+def test_others_cpu_is_attributed_to_the_stages_that_ran(tmp_path) -> None:
+    machine = _Machine(tmp_path)
+    meter = machine.meter([0, 1])
+    # Round 1 (100 ms): a and b ran 50 ms each, a hog used one CPU throughout.
+    meter.add("a", 50_000_000)
+    meter.add("b", 50_000_000)
+    machine.advance(100, own_ms=100, others_ms={1: 100})
+    meter.tick()
+    # Round 2 (100 ms, quiet): only a ran.
+    meter.add("a", 100_000_000)
+    machine.advance(100, own_ms=100, others_ms={})
+    meter.tick()
+    assert meter.share("b") == pytest.approx(0.5)  # one of two CPUs, all the time it ran
+    assert meter.share("a") == pytest.approx(0.5 * 50 / 150)  # a third of its time was busy
+    assert meter.share("never") is None
+    assert meter.totals("b") == (pytest.approx(50e6), 50_000_000)
 
 
-def test_a_stage_interfered_twice_is_flagged() -> None:
-    w, runs = _watch([_load(loadavg=9), _load(), _load(), _load(share=0.9)])
-    assert runs == [0, 1] and w.result == 2
-    assert w.remeasured is not None and "load average" in w.remeasured
-    assert w.interfered is not None and "90%" in w.interfered
-    assert w.summary()["interfered"] == w.interfered
+def test_a_hog_on_an_unwatched_cpu_does_not_count(tmp_path) -> None:
+    machine = _Machine(tmp_path)
+    meter = machine.meter([0])
+    meter.add("a", 100_000_000)
+    machine.advance(100, own_ms=100, others_ms={1: 100})
+    meter.tick()
+    assert meter.share("a") == 0.0
+
+
+def test_short_intervals_wait_for_the_next_reading(tmp_path) -> None:
+    machine = _Machine(tmp_path)
+    meter = machine.meter([0, 1])
+    meter.add("a", 5_000_000)
+    machine.advance(5, own_ms=5, others_ms={1: 0})
+    meter.tick()  # under METER_EVERY_NS: nothing read yet
+    assert meter.share("a") is None
+    meter.tick(force=True)
+    assert meter.share("a") == 0.0
+
+
+def test_the_meter_reads_the_real_machine() -> None:
+    meter = OthersMeter()
+    meter.add("a", 1_000)
+    meter.tick(force=True)
+    assert 0.0 <= meter.share("a") <= 1.0
 
 
 def test_pinned_restores_the_affinity_it_found(monkeypatch, tmp_path) -> None:
