@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -29,13 +29,14 @@ for payload frames alike) and the distribution-free upper bound's. At the same c
 bound exists exactly when the rule is met: with fewer than 459 samples even the maximum does
 not bound P99 at 99% (`p99_upper` is then NaN)."""
 
-EXCEEDANCE_SHARE: Final = 0.02
-"""`dependence` looks at how the largest 2% of the samples cluster: twice the P99's share, so
-that 500 samples give 10 exceedances (1% would give 5, too few to see pairs)."""
+EXCEEDANCE_SHARES: Final = (0.02, 0.10)
+"""`dependence` looks at how the largest 2% and the largest 10% of the samples cluster: twice
+the P99's share (500 samples give 10 exceedances; 1% would give 5, too few to see pairs), and a
+share that still clusters when bursts slow more than 2% of the samples."""
 DEPENDENCE_ALPHA: Final = 0.001
-"""Significance of the runs test that declares samples dependent. The test is exact for
-independent samples of any distribution, so at most 0.1% of independent stages are taken for
-dependent."""
+"""Significance of the runs tests that declare samples dependent, split between the two
+levels. Each test is exact for independent samples of any distribution, so at most 0.1% of
+independent stages are taken for dependent."""
 
 NOISY_IQR_RATIO = 0.1
 """IQR/median above this flags a noisy stage (torch.utils.benchmark warns at the same ratio)."""
@@ -139,16 +140,28 @@ def _as_samples(samples: npt.ArrayLike) -> npt.NDArray[np.float64]:
 def _upper_bound(
     x: npt.NDArray[np.float64], q: float, confidence: float, n_effective: int | None = None
 ) -> float:
-    """The order statistic that leaves above it as many samples as the bound of `n_effective`
-    independent samples would (all of x when None): clustered exceedances count once per
-    cluster, so at most that many samples above the true quantile is still no more likely
-    than for independent ones. NaN when `n_effective` samples cannot bound it."""
+    """The bound of one sample set (`_upper_bounds` of one row)."""
     m = x.size if n_effective is None else n_effective
-    rank = quantile_upper_bound_rank(m, q, confidence) if m >= 1 else None
-    if rank is None:
-        return math.nan
-    k = x.size - (m - rank)
-    return float(np.partition(x, k - 1)[k - 1])
+    return float(_upper_bounds(x[None, :], q, confidence, np.array([m]))[0])
+
+
+def _upper_bounds(
+    x: npt.NDArray[np.float64], q: float, confidence: float, n_effective: npt.NDArray[np.int64]
+) -> npt.NDArray[np.float64]:
+    """Per row of `x` (sample sets of equal size n), the order statistic that leaves above it
+    as many samples as the bound of `n_effective` independent samples would (n_effective = n:
+    the distribution-free bound). Clustered exceedances count once per cluster, so at most
+    that many samples above the true quantile is still no more likely than for independent
+    ones. NaN where `n_effective` samples cannot bound the quantile."""
+    rows, n = x.shape
+    out = np.full(rows, math.nan)
+    ordered = np.sort(x, axis=1)
+    for m in np.unique(n_effective):
+        rank = quantile_upper_bound_rank(int(m), q, confidence) if m >= 1 else None
+        if rank is not None:
+            sel = n_effective == m
+            out[sel] = ordered[sel, n - (int(m) - rank) - 1]
+    return out
 
 
 def quantile_upper_bound(
@@ -162,29 +175,38 @@ def quantile_upper_bound(
 def lag1_autocorrelation(samples: npt.ArrayLike) -> float:
     """Sample autocorrelation at lag 1 (the usual estimator, mean-centred, divided by the
     variance); NaN for fewer than 3 samples or constant ones."""
-    x = _as_samples(samples)
-    if x.size < 3:
-        return math.nan
-    d = x - x.mean()
-    denominator = float(d @ d)
-    return float(d[:-1] @ d[1:]) / denominator if denominator > 0 else math.nan
+    return float(_lag1(_as_samples(samples)[None, :])[0])
+
+
+def _lag1(x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """`lag1_autocorrelation` of each row."""
+    d = x - x.mean(axis=1, keepdims=True)
+    denominator = np.einsum("ij,ij->i", d, d)
+    if x.shape[1] < 3:
+        return np.full(x.shape[0], math.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.einsum("ij,ij->i", d[:, :-1], d[:, 1:]) / denominator
+    return np.where(denominator > 0, ratio, math.nan)
 
 
 @dataclass(frozen=True)
 class Dependence:
     """How the largest samples cluster in measuring order, and what that leaves of n.
 
-    `exceedances` samples lie strictly above the sample quantile at 1 - EXCEEDANCE_SHARE; they
-    form `runs` maximal runs of consecutive samples. For independent samples (exchangeable is
-    enough) the exceedances sit at uniformly random positions, so `runs` follows the
-    hypergeometric law P(R = r) = C(n-m+1, r) C(m-1, m-r) / C(n, m) and `p_value` = P(R <= runs)
-    is exact. Below DEPENDENCE_ALPHA the samples are dependent, and `n_effective` is n times
-    runs / E[R] (E[R] = m (n-m+1) / n): the extremal index (1 / mean cluster size) estimated by
-    runs, as a count of independent samples. Otherwise `n_effective` is n.
+    At each level of EXCEEDANCE_SHARES, the m samples strictly above the sample quantile at
+    1 - share form R maximal runs of consecutive samples. For independent samples
+    (exchangeable is enough) the exceedances sit at uniformly random positions, so R follows
+    the hypergeometric law P(R = r) = C(n-m+1, r) C(m-1, m-r) / C(n, m), and P(R <= runs) is an
+    exact p-value. Where it is below DEPENDENCE_ALPHA / levels the samples are dependent, and
+    that level gives n times runs / E[R] (E[R] = m (n-m+1) / n): the extremal index (1 / mean
+    cluster size) estimated by runs, as a count of independent samples. `n_effective` is the
+    smallest over the levels (n when none is dependent); `share`, `exceedances`, `runs` and
+    `p_value` are the level's that set it (the smallest p-value's when none did).
     """
 
     n: int
     lag1: float
+    share: float
     exceedances: int
     runs: int
     p_value: float
@@ -198,22 +220,86 @@ class Dependence:
 def dependence(samples: npt.ArrayLike, alpha: float = DEPENDENCE_ALPHA) -> Dependence:
     """The clustering of `samples` (in the order they were taken) as `Dependence` says."""
     x = _as_samples(samples)
-    n = int(x.size)
-    lag1 = lag1_autocorrelation(x) if n >= 3 else math.nan
-    m_target = math.ceil(EXCEEDANCE_SHARE * n)
-    if n < 3 or m_target >= n:
-        return Dependence(n, lag1, 0, 0, 1.0, n)
-    threshold = np.partition(x, n - m_target - 1)[n - m_target - 1]
-    above = x > threshold
-    m = int(above.sum())
-    if m < 2:  # ties at the top: nothing to cluster
-        return Dependence(n, lag1, m, m, 1.0, n)
-    runs = int(above[0]) + int(np.count_nonzero(above[1:] & ~above[:-1]))
-    p_value = float(hypergeom.cdf(runs, n, n - m + 1, m))
-    if p_value >= alpha:
-        return Dependence(n, lag1, m, runs, p_value, n)
-    expected = m * (n - m + 1) / n
-    return Dependence(n, lag1, m, runs, p_value, max(1, min(n, math.floor(n * runs / expected))))
+    lag1, share, m, runs, p_value, n_eff = _dependence(x[None, :], alpha)
+    return Dependence(
+        x.size,
+        float(lag1[0]),
+        float(share[0]),
+        int(m[0]),
+        int(runs[0]),
+        float(p_value[0]),
+        int(n_eff[0]),
+    )
+
+
+def _dependence(x: npt.NDArray[np.float64], alpha: float) -> tuple[npt.NDArray[Any], ...]:
+    """`Dependence` of each row of `x` (sample sets of equal size, in measuring order) as
+    arrays: lag-1 autocorrelation, share, exceedances, runs, p-value, n_effective."""
+    rows, n = x.shape
+    lag1 = _lag1(x)
+    share = np.full(rows, EXCEEDANCE_SHARES[0])
+    m = np.zeros(rows, dtype=np.int64)
+    runs = np.zeros(rows, dtype=np.int64)
+    p_value = np.ones(rows)
+    n_eff = np.full(rows, n, dtype=np.int64)
+    for level in EXCEEDANCE_SHARES:
+        m_target = math.ceil(level * n)
+        if n < 3 or m_target >= n:
+            continue
+        threshold = np.partition(x, n - m_target - 1, axis=1)[:, n - m_target - 1]
+        above = x > threshold[:, None]
+        m_l = above.sum(axis=1)
+        runs_l = above[:, 0] + np.count_nonzero(above[:, 1:] & ~above[:, :-1], axis=1)
+        testable = m_l >= 2  # ties at the top leave nothing to cluster
+        p_l = np.ones(rows)
+        p_l[testable] = hypergeom.cdf(runs_l[testable], n, n - m_l[testable] + 1, m_l[testable])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            estimate = np.floor(n * runs_l / (m_l * (n - m_l + 1) / n))
+        dependent = testable & (p_l < alpha / len(EXCEEDANCE_SHARES))
+        candidate = np.where(dependent, np.clip(estimate, 1, n), n).astype(np.int64)
+        # The first level, then any level that lowers n_effective or, while none has, has
+        # the smaller p-value, is the one recorded.
+        takes = (
+            (level == EXCEEDANCE_SHARES[0])
+            | (candidate < n_eff)
+            | ((n_eff == n) & (candidate == n) & (p_l < p_value))
+        )
+        share[takes], m[takes], runs[takes], p_value[takes] = (
+            level,
+            m_l[takes],
+            runs_l[takes],
+            p_l[takes],
+        )
+        n_eff = np.minimum(n_eff, candidate)
+    return lag1, share, m, runs, p_value, n_eff
+
+
+@dataclass(frozen=True)
+class Claims:
+    """What `summarize` decides about the P99, for many sample sets at once (arrays, one
+    entry per row): simulations check the rule over thousands of runs with these."""
+
+    p99_upper: npt.NDArray[np.float64]
+    n_effective: npt.NDArray[np.int64]
+    enough_for_p99: npt.NDArray[np.bool_]
+    noisy: npt.NDArray[np.bool_]
+
+
+def p99_claims(samples: npt.ArrayLike, confidence: float = P99_CONFIDENCE) -> Claims:
+    """`summarize`'s P99 bound, n_effective, claim and noise flag for each row of a 2-D array
+    of sample sets (each row in measuring order)."""
+    x = np.asarray(samples, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] == 0 or not np.isfinite(x).all():
+        raise ValueError(f"samples must be a finite 2-D array of sample sets, got {x.shape}")
+    n_eff = _dependence(x, DEPENDENCE_ALPHA)[5]
+    upper = _upper_bounds(x, 0.99, confidence, n_eff)
+    p25, p50, p75 = np.quantile(x, [0.25, 0.5, 0.75], axis=1, method=PERCENTILE_METHOD)
+    return Claims(upper, n_eff, ~np.isnan(upper), _noisy(p25, p50, p75))
+
+
+def _noisy(p25: Any, p50: Any, p75: Any) -> Any:
+    """IQR over the median above NOISY_IQR_RATIO (elementwise)."""
+    return p75 - p25 > NOISY_IQR_RATIO * np.abs(p50)
 
 
 @dataclass(frozen=True)
@@ -307,7 +393,7 @@ def summarize(
         p99_upper_confidence=confidence,
         method=PERCENTILE_METHOD,
         cv=std / abs(mean) if mean else math.nan,
-        noisy=p75 - p25 > NOISY_IQR_RATIO * abs(p50),
+        noisy=bool(_noisy(p25, p50, p75)),
         enough_for_p99=not math.isnan(upper),
         unit=unit,
         n_effective=dep.n_effective,

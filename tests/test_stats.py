@@ -299,7 +299,7 @@ def test_independent_samples_keep_every_sample() -> None:
     trials = 1000
     for _ in range(trials):
         d = dependence(rng.lognormal(0.0, 0.3, 500))
-        assert d.exceedances == 10 and 1 <= d.runs <= 10
+        assert d.exceedances in (10, 50) and 1 <= d.runs <= d.exceedances
         weak += d.n_effective < 500
     # The runs test is exact: at most DEPENDENCE_ALPHA of independent stages are flagged
     # (3.5 Monte-Carlo standard errors of slack).
@@ -322,6 +322,8 @@ def test_ties_at_the_top_are_not_clusters() -> None:
     d = dependence(np.ones(500))
     assert (d.exceedances, d.n_effective, d.p_value) == (0, 500, 1.0)
     assert math.isnan(d.lag1) and math.isnan(lag1_autocorrelation(np.ones(10)))
+    d = dependence(np.r_[np.ones(499), 2.0])  # one sample above the rest: no pair to cluster
+    assert d.n_effective == 500
 
 
 def test_lag1_matches_the_textbook_estimator() -> None:
