@@ -22,12 +22,15 @@ from formats.errors import FormatError
 from formats.header import header
 from formats.metadata import read_metadata, with_metadata
 
-SCHEMA_VERSION = "1.3.0"
+SCHEMA_VERSION = "1.4.0"
 """1.1.0 added the samples file's `source` column; 1.2.0 the header's `machine` field; 1.3.0
 `result` rows (bits that travel back per frame, like payload rows), each configuration's
 `result` and each source's `kind` (frames or scenes), the stage table's `interfered` column,
-the samples' `cpu_ns` and metadata `interference` and `device.state`. Readers of 1.x accept
-every 1.y (a column added since reads as null)."""
+the samples' `cpu_ns` and metadata `interference` and `device.state`; 1.4.0 interleaved
+rounds (the samples' `round`), the stage table's `n_effective`, `lag1_autocorr`,
+`distinct_frames`, `content_dependent`, `others_cpu_share`, `slowdown`, `peak_memory_bytes`,
+`energy_j` and `bits_p99_upper`, metadata `resources` and `harness.adaptive`. Readers of 1.x
+accept every 1.y (a column added since reads as null)."""
 SIZE_OPS = ("payload", "result")
 """Rows of these ops hold sizes (bits columns), not times."""
 PROFILE_KIND = "profile"
@@ -52,6 +55,15 @@ STAGE_SCHEMA = pa.schema(
         ("noisy", pa.bool_()),
         ("interfered", pa.bool_()),
         *[(f"bits_{s}", pa.float64()) for s in ("mean", "p50", "p99", "max")],
+        ("n_effective", pa.int64()),
+        ("lag1_autocorr", pa.float64()),
+        ("distinct_frames", pa.int64()),
+        ("content_dependent", pa.bool_()),
+        ("others_cpu_share", pa.float64()),
+        ("slowdown", pa.float64()),
+        ("peak_memory_bytes", pa.int64()),
+        ("energy_j", pa.float64()),
+        ("bits_p99_upper", pa.float64()),
     ]
 )
 SAMPLE_SCHEMA = pa.schema(
@@ -63,12 +75,50 @@ SAMPLE_SCHEMA = pa.schema(
         ("time_ns", pa.int64()),
         ("bits", pa.int64()),
         ("cpu_ns", pa.int64()),
+        ("round", pa.int64()),
     ]
 )
-ADDED_COLUMNS = frozenset({"interfered", "cpu_ns"})
+ADDED_COLUMNS = frozenset(
+    {
+        "interfered",
+        "cpu_ns",
+        "round",
+        "n_effective",
+        "lag1_autocorr",
+        "distinct_frames",
+        "content_dependent",
+        "others_cpu_share",
+        "slowdown",
+        "peak_memory_bytes",
+        "energy_j",
+        "bits_p99_upper",
+    }
+)
 """Columns added in a 1.y: a file from before them reads them as null."""
 TIME_COLUMNS = ("mean_ms", "min_ms", "p50_ms", "p90_ms", "p99_ms", "max_ms")
 BITS_COLUMNS = ("bits_mean", "bits_p50", "bits_p99", "bits_max")
+
+STATISTICS: Mapping[str, tuple[str, str]] = {
+    "p99_upper": ("p99_upper_ms", "bits_p99_upper"),
+    "p99": ("p99_ms", "bits_p99"),
+    "p50": ("p50_ms", "bits_p50"),
+}
+"""A statistic's name -> (its column of timed rows, of size rows)."""
+DEFAULT_STATISTIC = "p99_upper"
+"""What `turbo-curves build` uses from profiles and the profile summary shows: the
+distribution-free upper confidence bound of each stage's P99 and of each size's P99, at 99%
+confidence (docs/bundle-format.md); `p99` names the point estimates, which lie below the true
+P99 about half the time."""
+P99_STATISTICS = ("p99", "p99_upper")
+"""Statistics that claim a P99, and so need the sample rules met."""
+STANDS_IN = {"p99_upper_ms": "max_ms", "bits_p99_upper": "bits_max"}
+"""Where a bound is null (too few effective samples or frames), the largest sample stands in,
+and the row is weak."""
+CONTENT_DEPENDENT_OPS = ("encode", "decode", "rasterize", "serialize", "deserialize", "mtr_inputs")
+"""Ops whose time depends on the frame or scene, for profiles before `content_dependent`."""
+DEFAULT_MIN_SAMPLES = 459
+"""MLPerf's samples for a P99 claim at 99% confidence, for profiles that do not record
+`harness.min_samples_p99`."""
 
 
 def _sibling(profile_path: str | Path, kind: str) -> Path:
@@ -153,6 +203,16 @@ class Profile:
     def configurations(self) -> list[dict[str, Any]]:
         return list(self.meta.get("configurations", []))
 
+    @property
+    def min_samples(self) -> int:
+        """Samples (and frames) a P99 claim needs, as the profiler recorded it."""
+        return min_samples_of(self.meta)
+
+    @property
+    def stand_ins(self) -> set[str]:
+        """Frame sources that are built-in stand-ins, not driving frames."""
+        return stand_in_sources(self.meta)
+
     def samples(self) -> pa.Table:
         """The raw samples, after checking the sidecar's digest."""
         name, digest = _samples_record(self.path, self.meta)
@@ -165,6 +225,123 @@ class Profile:
         table = read_table(sidecar)
         check_types(sidecar, table, SAMPLE_SCHEMA)
         return table
+
+
+def min_samples_of(meta: Mapping[str, Any]) -> int:
+    harness = meta.get("harness")
+    value = harness.get("min_samples_p99") if isinstance(harness, dict) else None
+    return value if isinstance(value, int) and value > 0 else DEFAULT_MIN_SAMPLES
+
+
+def stand_in_sources(meta: Mapping[str, Any]) -> set[str]:
+    frames = meta.get("frames")
+    sources = frames.get("sources", []) if isinstance(frames, dict) else []
+    return {
+        s["name"]
+        for s in sources
+        if isinstance(s, dict) and (s.get("stand_in") or s.get("origin") == "builtin")
+    }
+
+
+def statistic_column(row: Mapping[str, Any], statistic: str) -> str:
+    """The column that holds `statistic` for this row (times or bits)."""
+    times, bits = STATISTICS[statistic]
+    return bits if row.get("op") in SIZE_OPS else times
+
+
+def row_value(row: Mapping[str, Any], statistic: str) -> tuple[float | None, str | None]:
+    """The row's value at `statistic`, and why another value stands in for it (None when it
+    is the statistic's own): a null upper bound takes the row's largest sample (STANDS_IN)."""
+    column = statistic_column(row, statistic)
+    value = row.get(column)
+    if value is not None or column not in STANDS_IN:
+        return value, None
+    fallback = STANDS_IN[column]
+    return row.get(fallback), f"{column} is null (too few effective samples): {fallback} used"
+
+
+def _is_content_dependent(row: Mapping[str, Any]) -> bool:
+    recorded = row.get("content_dependent")
+    return bool(recorded) if recorded is not None else row.get("op") in CONTENT_DEPENDENT_OPS
+
+
+def weakness(
+    row: Mapping[str, Any], statistic: str, *, min_samples: int, stand_in: bool = False
+) -> list[str]:
+    """Why a row cannot support `statistic` (empty when it can): for P99 statistics too few
+    effective samples or frames, times of a content-dependent stage over too few distinct
+    frames, sizes from stand-in frames; for any statistic, `noisy` or `interfered` times."""
+    why: list[str] = []
+    sizes = row.get("op") in SIZE_OPS
+    if statistic in P99_STATISTICS:
+        n, n_eff = row.get("n"), row.get("n_effective")
+        if not row.get("enough_for_p99"):  # null: not recorded
+            what = "frames" if sizes else "samples"
+            dependent = (
+                f" (n_effective {n_eff}: the largest ones cluster)"
+                if n_eff is not None and n is not None and n_eff < n
+                else ""
+            )
+            why.append(
+                f"n={n} {what}{dependent}, too few for a P99 at 99% confidence ({min_samples})"
+            )
+        frames = row.get("distinct_frames")
+        if not sizes and _is_content_dependent(row) and (frames is None or frames < min_samples):
+            what = "not recorded" if frames is None else str(frames)
+            why.append(
+                f"content-dependent times over {what} distinct frames, fewer than the "
+                f"{min_samples} a P99 over frames needs"
+            )
+        if sizes and stand_in:
+            why.append("sizes of built-in stand-in frames, not driving frames")
+    if not sizes and row.get("noisy"):
+        why.append("noisy (IQR above the profile's noise threshold of the median)")
+    if not sizes and row.get("interfered"):
+        why.append("interfered (profile metadata interference.stages)")
+    stood_in = row_value(row, statistic)[1]
+    if stood_in is not None:
+        why.append(stood_in)
+    return why
+
+
+@dataclass(frozen=True)
+class SideTotal:
+    """One side of a configuration from one profile: the sum of its stages at a statistic."""
+
+    total_ms: float
+    #: Stage ids summed.
+    used: tuple[str, ...]
+    #: What the profile lacks: "STAGE (SIDE COLUMN)".
+    absent: tuple[str, ...]
+    #: (stage id, why) of each stage that cannot support the statistic.
+    weak: tuple[tuple[str, str], ...]
+
+
+def side_total(
+    rows: Mapping[str, Mapping[str, Any]],
+    entry: Mapping[str, Any],
+    side: str,
+    statistic: str,
+    *,
+    min_samples: int,
+) -> SideTotal:
+    """t of `side` of a configuration `entry` (a `configurations` record) from a profile's
+    `rows`: the sum over its stages on that side of `row_value` at `statistic`, the one rule
+    that `turbo-curves build` and the profile summary both apply."""
+    total, used, absent, weak = 0.0, [], [], []
+    for stage in entry["stages"]:
+        if stage["side"] != side:
+            continue
+        sid = stage["stage_id"]
+        row = rows.get(sid)
+        value = row_value(row, statistic)[0] if row is not None else None
+        if row is None or value is None:
+            absent.append(f"{sid} ({side} {STATISTICS[statistic][0]})")
+            continue
+        total += value
+        used.append(sid)
+        weak += [(sid, w) for w in weakness(row, statistic, min_samples=min_samples)]
+    return SideTotal(total, tuple(used), tuple(absent), tuple(weak))
 
 
 def _read_meta(path: str | Path) -> dict[str, Any]:
