@@ -240,6 +240,18 @@ class _Nvml:
             raise _Unavailable(f"NVML {function}: {exc}") from None
 
 
+Unavailable = _Unavailable
+"""What `nvml_session` (and a state field) raises when it cannot read; the message says why."""
+
+
+def nvml_session(device: DeviceInfo, *, nvml: Any = None, cuda: CudaProbe | None = None) -> _Nvml:
+    """An NVML session on the device's GPU, to enter (`with`); `call(function, *args)` reads
+    through it. Raises `Unavailable` with the reason on entry or per call."""
+    index = int(device.torch_device.partition(":")[2] or 0)
+    probe = cuda if cuda is not None else TorchCuda()
+    return _Nvml(nvml if nvml is not None else load_nvml(), index, lambda: probe.uuid(index))
+
+
 def _nvml_identity(nvml: _Nvml) -> dict[str, Any]:
     def optional(function: str) -> str | None:
         try:
