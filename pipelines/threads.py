@@ -1,11 +1,13 @@
-"""Torch's CPU thread count for a run of pipeline steps (the profiler's `--threads`, the
-evaluator's): set for the run, restored after it, so an API caller's process is unchanged."""
+"""CPU thread counts for a run of pipeline steps (the profiler's `--threads`, the evaluator's):
+torch's, and for the profiler OpenCV's too, set for the run and restored after it, so an API
+caller's process is unchanged."""
 
 from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
 
+import cv2
 import torch
 
 
@@ -21,3 +23,17 @@ def torch_threads(threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def thread_pools(threads: int | None) -> Iterator[None]:
+    """Torch's intra-op and OpenCV's threads both set to `threads` inside the block (None:
+    left as they are), restored after: the profiler's `--threads` (or its `--cpus` count)."""
+    before = cv2.getNumThreads()
+    with torch_threads(threads):
+        if threads is not None:
+            cv2.setNumThreads(threads)
+        try:
+            yield
+        finally:
+            cv2.setNumThreads(before)

@@ -16,12 +16,24 @@ from typing import Any
 
 from formats.errors import FormatError
 from formats.outputs import output_lock, refuse_overwriting_inputs
-from formats.profile import checkpoint_path, profile_outputs, sidecar_files, write_profile
+from formats.profile import (
+    DEFAULT_STATISTIC,
+    SIDES,
+    checkpoint_path,
+    min_samples_of,
+    profile_outputs,
+    row_value,
+    side_total,
+    sidecar_files,
+    stand_in_sources,
+    weakness,
+    write_profile,
+)
 from models.catalog import Catalog, CatalogError, Configuration, Service, load_catalog
 from models.checkpoints import CheckpointError
 from models.registry import count_parameters, get_model_config, list_models, model_family
 from models.tasks import frame_size, scene_limits
-from pipelines.threads import torch_threads
+from pipelines.threads import thread_pools
 from profiler.device import DeviceError, DeviceInfo, resolve_device
 from profiler.frames import FrameError, resolve_frames
 from profiler.interference import CpuSpecError, parse_cpus, pinned
@@ -79,6 +91,8 @@ class ProfileRequest:
         scene_seed: int = 0,
         task_samples: Sequence[str] = (),
         cpus: str | None = None,
+        precision: str | None = None,
+        max_samples: int | None = None,
     ) -> ProfileRequest:
         for name, value, low in (
             ("--samples", samples, 1),
@@ -88,14 +102,19 @@ class ProfileRequest:
             ("--builtin-frames", builtin_frames, 1),
             ("--builtin-scenes", builtin_scenes, 1),
             ("--scene-seed", scene_seed, 0),
+            ("--max-samples", max_samples, 1),
         ):
             if value is not None and value < low:
                 raise UsageError(f"{name} must be at least {low}, got {value}")
+        pinned_cpus = None
         if cpus is not None:
             try:
-                parse_cpus(cpus, os.sched_getaffinity(0))
+                pinned_cpus = parse_cpus(cpus, os.sched_getaffinity(0))
             except CpuSpecError as exc:
                 raise UsageError(str(exc)) from None
+        fraction = parse_precision(precision)
+        if max_samples is not None and fraction is None:
+            raise UsageError("--max-samples bounds adaptive sampling: give --precision too")
         if budget_s is not None and not (math.isfinite(budget_s) and budget_s > 0):
             raise UsageError(f"--budget must be a finite number of seconds > 0, got {budget_s}")
         overrides = []
@@ -137,9 +156,17 @@ class ProfileRequest:
             frames=tuple(frames) if frames else None,
             max_frames=max_frames,
             settings=RunSettings(
-                samples, warmup, budget_s, preprocess, task_samples=tuple(overrides), cpus=cpus
+                samples,
+                warmup,
+                budget_s,
+                preprocess,
+                task_samples=tuple(overrides),
+                cpus=cpus,
+                precision=fraction,
+                max_samples=max_samples,
             ),
-            threads=threads,
+            # Torch's and OpenCV's pools sized to the pinned CPUs unless --threads says
+            threads=threads if threads is not None or pinned_cpus is None else len(pinned_cpus),
             checkpoints=weights,
             builtin_frames=builtin_frames,
             force=force,
@@ -215,6 +242,20 @@ class ProfileRequest:
         return infos
 
 
+def parse_precision(text: str | None) -> float | None:
+    """`--precision`: `5%` or `0.05`, a fraction in (0, 1); None when not given."""
+    if text is None:
+        return None
+    body = text.strip()
+    try:
+        value = float(body.removesuffix("%")) / (100.0 if body.endswith("%") else 1.0)
+    except ValueError:
+        raise UsageError(f"--precision {text!r}: expected a fraction like 5% or 0.05") from None
+    if not (math.isfinite(value) and 0.0 < value < 1.0):
+        raise UsageError(f"--precision {text!r}: must lie between 0 and 100%")
+    return value
+
+
 def _check_out(target: Path) -> None:
     """The profile, its sidecars and their folder must be writable; UsageError if not."""
     if not target.name.endswith(".parquet"):
@@ -238,16 +279,19 @@ def _source_sets(plan: Plan, frame_sets: Mapping[str, Source]) -> list[Source]:
 
 
 def payload_warnings(fs: Source) -> list[str]:
-    """Why payload P99s from this frame set are weak: too few frames, stand-in frames."""
+    """Why P99s over this frame set are weak: too few frames (payloads, and the times of
+    content-dependent stages), stand-in frames."""
     out = []
+    what = "scenes" if fs.kind == "scenes" else "frames"
     if fs.n_frames < P99_MIN_SAMPLES:
         out.append(
-            f"payloads of {fs.name} come from {fs.n_frames} frames, fewer than the "
-            f"{P99_MIN_SAMPLES} a payload P99 claim needs (99% confidence): bits_p99 is an "
-            "interpolation, and turbo-curves build refuses it without --allow-weak"
+            f"payloads and content-dependent stage times of {fs.name} come from {fs.n_frames} "
+            f"{what}, fewer than the {P99_MIN_SAMPLES} a P99 over {what} needs (99% confidence): "
+            "turbo-curves build refuses them without --allow-weak"
         )
     if fs.stand_in:
-        out.append(f"{fs.name}: {fs.provenance.get('note', 'built-in stand-in frames')}")
+        note = fs.provenance.get("note", "built-in stand-in frames")
+        out.append(f"{fs.name}: {note}; turbo-curves build refuses them without --allow-weak")
     return out
 
 
@@ -313,7 +357,7 @@ def _profile_locked(
     if device.class_warning is not None:
         log(f"warning: {device.class_warning}")
     fewest = min(request.settings.stage_samples(plan).values(), default=P99_MIN_SAMPLES)
-    if fewest < P99_MIN_SAMPLES:
+    if fewest < P99_MIN_SAMPLES and request.settings.precision is None:
         log(
             f"warning: {fewest} samples per stage are fewer than "
             f"the {P99_MIN_SAMPLES} a P99 claim needs (MLPerf early stopping, 99% confidence)"
@@ -322,7 +366,7 @@ def _profile_locked(
         for warning in payload_warnings(fs):
             log(f"warning: {warning}")
     try:
-        with torch_threads(request.threads), pinned(request.settings.cpus):
+        with pinned(request.settings.cpus), thread_pools(request.threads):
             run = run_plan(
                 plan,
                 request.catalog,
@@ -342,38 +386,63 @@ def _profile_locked(
     return ProfileResult(request.out, run)
 
 
-def summary(result: ProfileResult) -> dict[str, Any]:
-    """The run's summary as JSON-able data: stages, configurations' measured sides, sharing."""
+def summary(result: ProfileResult, statistic: str = DEFAULT_STATISTIC) -> dict[str, Any]:
+    """The run's summary as JSON-able data: stages, each configuration's measured sides and
+    payload at `statistic` (formats.profile.side_total and row_value: the totals a build at
+    that statistic uses), why rows are weak, sharing."""
     rows = {r["stage_id"]: r for r in result.run.stages.to_pylist()}
     meta = result.run.meta
-    stand_in = {fs["name"]: fs["stand_in"] for fs in meta["frames"]["sources"]}
+    least, stand_ins = min_samples_of(meta), stand_in_sources(meta)
+
+    def weak(row: dict[str, Any]) -> list[str]:
+        stand_in = row.get("source") in stand_ins
+        return weakness(row, statistic, min_samples=least, stand_in=stand_in)
+
     configs = []
     for ch in meta["configurations"]:
-        sides: dict[str, float | None] = {"vehicle": 0.0, "cloud": 0.0}
-        for ref in ch["stages"]:
-            row = rows.get(ref["stage_id"])
-            current = sides[ref["side"]]
-            sides[ref["side"]] = None if row is None or current is None else current + row["p99_ms"]
+        sides = {side: side_total(rows, ch, side, statistic, min_samples=least) for side in SIDES}
         payload = rows.get(ch["payload"]) if ch["payload"] else None
+        bits = row_value(payload, statistic)[0] if payload else 0.0
+        reasons = [f"{sid}: {why}" for t in sides.values() for sid, why in t.weak]
+        if payload is not None:
+            reasons += [f"{payload['stage_id']}: {why}" for why in weak(payload)]
         configs.append(
             {
                 "service": ch["service"],
                 "config": ch["config"],
-                "vehicle_p99_ms": sides["vehicle"],
-                "cloud_p99_ms": sides["cloud"],
-                "payload_p99_mbit": payload["bits_p99"] / 1e6 if payload else 0.0,
+                **{
+                    f"{side}_ms": None if t.absent else t.total_ms  # not measured here
+                    for side, t in sides.items()
+                },
+                "payload_mbit": None if bits is None else bits / 1e6,
                 "payload_n": payload["n"] if payload else None,
-                "payload_stand_in": stand_in.get(payload["source"]) if payload else None,
+                "payload_stand_in": payload["source"] in stand_ins if payload else None,
+                "weak": reasons,
             }
         )
-    keys = ("stage_id", "n", "p50_ms", "p99_ms", "p99_upper_ms", "bits_p99", "noisy", "interfered")
+    keys = (
+        "stage_id",
+        "op",
+        "n",
+        "n_effective",
+        "distinct_frames",
+        "p50_ms",
+        "p99_ms",
+        "p99_upper_ms",
+        "bits_p99",
+        "bits_p99_upper",
+        "noisy",
+        "interfered",
+        "others_cpu_share",
+    )
     return {
         "profile": str(result.path),
+        "statistic": statistic,
         "device": meta["device"],
         "role": meta["role"],
         "status": meta["status"],
         "executions": meta["executions"],
-        "stages": [{k: r[k] for k in keys} for r in rows.values()],
+        "stages": [{**{k: r.get(k) for k in keys}, "weak": weak(r)} for r in rows.values()],
         "configurations": configs,
     }
 
@@ -383,26 +452,37 @@ def _fmt(value: float | None, scale: float = 1.0) -> str:
 
 
 def format_summary(report: dict[str, Any]) -> str:
-    """The summary as the two tables a person reads at the end of a run."""
-    lines = [f"{'stage':<40} {'n':>5} {'p50 ms':>9} {'p99 ms':>9} {'p99 ub':>9}  flags"]
+    """The summary as the two tables a person reads at the end of a run; the configuration
+    totals are at the report's statistic, as `turbo-curves build` sums them."""
+    stat = report["statistic"]
+    lines = [
+        f"{'stage':<40} {'n':>5} {'n_eff':>5} {'frames':>6} {'p50 ms':>9} {'p99 ms':>9} "
+        f"{'p99 ub':>9}  flags"
+    ]
     for s in report["stages"]:
         if s["bits_p99"] is None:
-            flags = [f for f in ("noisy", "interfered") if s[f]]
+            flags = [f for f in ("noisy", "interfered") if s[f]] + (["weak"] if s["weak"] else [])
+            frames = "-" if s["distinct_frames"] is None else str(s["distinct_frames"])
             lines.append(
-                f"{s['stage_id']:<40} {s['n']:>5} {_fmt(s['p50_ms']):>9} "
-                f"{_fmt(s['p99_ms']):>9} {_fmt(s['p99_upper_ms']):>9}  {','.join(flags)}"
+                f"{s['stage_id']:<40} {s['n']:>5} {s['n_effective']:>5} {frames:>6} "
+                f"{_fmt(s['p50_ms']):>9} {_fmt(s['p99_ms']):>9} {_fmt(s['p99_upper_ms']):>9}  "
+                f"{','.join(flags)}"
             )
     lines += [
         "",
-        f"{'service':<12} {'config':<20} {'vehicle p99 ms':>15} {'cloud p99 ms':>13} "
-        f"{'payload p99 Mb':>15} {'n':>5}",
+        f"per configuration at statistic {stat} (stage sums and payload, as turbo-curves build "
+        "uses them):",
+        f"{'service':<12} {'config':<20} {'vehicle ms':>11} {'cloud ms':>9} "
+        f"{'payload Mb':>11} {'n':>5}",
     ]
     for c in report["configurations"]:
         n = "-" if c["payload_n"] is None else str(c["payload_n"])
+        notes = (" (stand-in frames)" if c["payload_stand_in"] else "") + (
+            f" weak: {len(c['weak'])} reasons" if c["weak"] else ""
+        )
         lines.append(
-            f"{c['service']:<12} {c['config']:<20} {_fmt(c['vehicle_p99_ms']):>15} "
-            f"{_fmt(c['cloud_p99_ms']):>13} {c['payload_p99_mbit']:>15.2f} {n:>5}"
-            + (" (stand-in frames)" if c["payload_stand_in"] else "")
+            f"{c['service']:<12} {c['config']:<20} {_fmt(c['vehicle_ms']):>11} "
+            f"{_fmt(c['cloud_ms']):>9} {_fmt(c['payload_mbit']):>11} {n:>5}{notes}"
         )
     ex, st = report["executions"], report["status"]
     lines += [

@@ -74,6 +74,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--samples", type=int, default=500, help="timed runs per stage (default 500)")
     p.add_argument(
+        "--precision",
+        metavar="PCT%|FRACTION",
+        help="adaptive sampling: stop a stage at the first check (918, 1836, ... samples) where "
+        "its P99 claim holds and its upper bound lies within this of its P99, e.g. 5%%",
+    )
+    p.add_argument(
+        "--max-samples",
+        type=int,
+        metavar="N",
+        help="with --precision: the most samples per stage (default 3672)",
+    )
+    p.add_argument(
         "--task-samples",
         action="append",
         default=[],
@@ -92,7 +104,11 @@ def _parser() -> argparse.ArgumentParser:
         help="weights for a catalog model (effdet .pth or TURBO Lightning .ckpt); else random",
     )
     p.add_argument("--preprocess", default="cv2", choices=["cv2", "pil"], help="implementation")
-    p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="torch intra-op and OpenCV threads (default: the --cpus count, else theirs)",
+    )
     p.add_argument(
         "--cpus",
         metavar="SPEC",
@@ -190,6 +206,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             scene_seed=args.scene_seed,
             task_samples=args.task_samples,
             cpus=args.cpus,
+            precision=args.precision,
+            max_samples=args.max_samples,
         )
         if args.list_configs:
             _print_list(

@@ -88,6 +88,18 @@ class Plan:
     role: str
     weights: Mapping[str, Any]  # model key -> checkpoint read for it
 
+    def content_dependent(self, sid: str, kinds: Mapping[str, str]) -> bool:
+        """Whether a stage's time depends on what its frame shows, so that its P99 is over
+        frames and needs enough distinct ones (`kinds`: source name -> `frames` or `scenes`).
+        Resizing a frame and a detector's fixed S x S input cost the same for any content;
+        coding an image and every scene-size-dependent motion step do not."""
+        op = self.specs[sid].op
+        if op == "preprocess":
+            return False
+        if op == "infer":
+            return any(kinds.get(source) == "scenes" for source, _ in self.inputs[sid])
+        return True
+
     def executions(self, samples: int, warmup: int) -> tuple[int, int]:
         """(executed, naive) as planned: every measured stage running samples + warm-up."""
         return self.executions_of(dict.fromkeys(self.measured, samples + warmup))
