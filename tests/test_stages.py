@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from models import create_model
@@ -66,3 +67,55 @@ def test_encode_stage_returns_cv2s_buffer_and_decode_is_handed_it() -> None:
         assert np.array_equal(payload, buf)
         decoded = ops[decode_step.spec.id].run(payload)
         assert decoded.shape == frames.frames[0].shape
+
+
+def _colour_frame() -> np.ndarray:
+    """Saturated colour regions and edges: where chroma subsampling on the wrong channels
+    shows (red and blue swap places in YCbCr's weights)."""
+    h, w = 96, 128
+    y, x = np.mgrid[0:h, 0:w]
+    frame = np.zeros((h, w, 3), np.uint8)
+    frame[..., 0] = np.where(x < w // 2, 230, 20)  # red left
+    frame[..., 1] = (y * 255 // h).astype(np.uint8)  # green ramp
+    frame[..., 2] = np.where((x // 16 + y // 16) % 2 == 0, 240, 10)  # blue checkers
+    return frame
+
+
+@pytest.mark.parametrize("quality", [95, 75])
+def test_jpeg_is_the_rgb_image_a_correct_encoder_makes(quality: int) -> None:
+    """Pillow encodes RGB as RGB (libjpeg-turbo, 4:2:0, the same quantisation tables as cv2 at
+    a quality): our encode-decode gives its decoded pixels, where encoding the RGB array as
+    if it were BGR does not."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    from models.catalog import Codec
+    from pipelines.codecs import decode, encode
+
+    frame = _colour_frame()
+    ours = decode(encode(frame, Codec(f"jpeg{quality}", "jpeg", quality=quality)))
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="JPEG", quality=quality, subsampling="4:2:0")
+    pillow = np.asarray(Image.open(io.BytesIO(buf.getvalue())).convert("RGB"))
+    assert ours.shape == frame.shape
+    assert np.abs(ours.astype(int) - pillow.astype(int)).max() <= 1
+    ok, swapped = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    as_bgr = cv2.imdecode(swapped, cv2.IMREAD_UNCHANGED)  # channels as they went in
+    assert np.abs(as_bgr.astype(int) - pillow.astype(int)).max() > 8
+
+
+def test_png_round_trips_rgb_exactly() -> None:
+    from models.catalog import Codec
+    from pipelines.codecs import decode, encode
+
+    frame = _colour_frame()
+    data = encode(frame, Codec("png", "png"))
+    assert np.array_equal(decode(data), frame)
+    import io
+
+    from PIL import Image
+
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(data.tobytes())).convert("RGB")), frame)
