@@ -5,9 +5,10 @@ pixels are) and ground-truth boxes in COCO form (x, y, w, h in original image pi
 scorer sees one shape whatever the source. Structure is checked over the whole input (unknown
 image ids and categories are errors); boxes and image sizes are checked on the frames
 selected (`--max-frames`, `--shard`), since a shard of a million-frame set must not read every
-image. Bad boxes (size not positive, or outside the image by more than `BOX_TOLERANCE_PX`) are
-skipped with a warning when they are at most `MAX_SKIPPED_SHARE` of the selected boxes ("a
-few"); more is an error.
+image. Boxes are scored as annotated, as the reference scorers (pycocotools) do: one that
+reaches outside its image is kept. Boxes that are not boxes (a coordinate not finite, a size
+not positive) are skipped with a warning when they are at most `MAX_SKIPPED_SHARE` of the
+selected boxes ("a few"); more is an error.
 """
 
 from __future__ import annotations
@@ -41,8 +42,6 @@ Frame = npt.NDArray[np.uint8]
 
 MAX_SKIPPED_SHARE = 0.01
 """Bad boxes skipped with a warning: at most 1% of the selected frames' boxes; more: error."""
-BOX_TOLERANCE_PX = 1.0
-"""How far (pixels) a box may reach past the image border before it counts as outside."""
 DEFAULT_SERVICE = "front"
 """The service of a COCO image without a `service` field (a TURBO extension of COCO)."""
 
@@ -213,32 +212,24 @@ def select(
 
 
 def check_boxes(frames: Sequence[FrameRef], boxes: Boxes, origin: str) -> tuple[Boxes, Skipped]:
-    """The selected frames' boxes, less the bad ones (error when more than a few)."""
+    """The selected frames' boxes, less the bad ones (error when more than a few). A box
+    outside its image is not bad: the annotations say it is there."""
     index = {f.image_id: f for f in frames}
     boxes = boxes.take(np.isin(boxes.image_id, np.fromiter(index, np.int64, len(index))))
-    w = np.array([index[int(i)].width for i in boxes.image_id], np.float64)
-    h = np.array([index[int(i)].height for i in boxes.image_id], np.float64)
-    x, y, bw, bh = boxes.xywh.T if len(boxes) else np.zeros((4, 0))
+    _, _, bw, bh = boxes.xywh.T if len(boxes) else np.zeros((4, 0))
     finite = np.isfinite(boxes.xywh).all(axis=1)
-    bad_size = ~finite | (bw <= 0) | (bh <= 0)
-    tol = BOX_TOLERANCE_PX
-    outside = ~bad_size & ((x < -tol) | (y < -tol) | (x + bw > w + tol) | (y + bh > h + tol))
-    reasons = {
-        k: int(v)
-        for k, v in (("size not positive", bad_size.sum()), ("outside the image", outside.sum()))
-        if v
-    }
+    bad = ~finite | (bw <= 0) | (bh <= 0)
+    reasons = {"size not positive": int(bad.sum())} if bad.any() else {}
     skipped = Skipped(reasons, len(boxes))
     if skipped.count > MAX_SKIPPED_SHARE * len(boxes):
-        first = int(np.flatnonzero(bad_size | outside)[0])
+        first = int(np.flatnonzero(bad)[0])
         frame = index[int(boxes.image_id[first])]
-        why = "size not positive" if bad_size[first] else "outside the image"
         raise EvalInputError(
             f"{origin}: {skipped.count} of {len(boxes)} boxes are bad (more than "
             f"{MAX_SKIPPED_SHARE:.0%}), e.g. {boxes.xywh[first].tolist()} on {frame.label} "
-            f"({frame.width}x{frame.height}): {why}"
+            f"({frame.width}x{frame.height}): size not positive"
         )
-    return boxes.take(~(bad_size | outside)), skipped
+    return boxes.take(~bad), skipped
 
 
 def _check_known(

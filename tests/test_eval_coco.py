@@ -161,3 +161,19 @@ def test_per_frame_ap_with_a_category_absent_from_the_frame(tmp_path: Path) -> N
     _, frames = _run(tmp_path, ann, dets)
     for f in frames:
         assert f["accuracy"] == pytest.approx(_oracle(ann, dets, [f["image_id"]]), abs=1e-12)
+
+
+def test_boxes_outside_the_image_are_scored_as_pycocotools_scores_them(tmp_path: Path) -> None:
+    """Annotations are scored as they are: boxes reaching past the border (and one wholly
+    outside) stay ground truth, so turbo-eval's mAP is pycocotools' on the same file."""
+    boxes = simple_boxes()
+    boxes[1] = [*boxes[1], (1, [-6.0, 2.0, 14.0, 10.0]), (2, [70.0, 30.0, 20.0, 30.0])]
+    boxes[2] = [*boxes[2], (1, [100.0, 100.0, 8.0, 8.0])]  # wholly outside a 80x48 image
+    ann = write_coco(tmp_path / "coco", boxes)
+    dets = truth_results(ann, 2.0)
+    dets = [d for d in dets if d["bbox"][0] >= 0 and d["bbox"][0] < 70]  # some missed
+    rows, frames = _run(tmp_path, ann, dets)
+    assert rows[0].accuracy == _oracle(ann, dets, [1, 2, 3, 4])
+    for f in frames:
+        assert f["accuracy"] == pytest.approx(_oracle(ann, dets, [f["image_id"]]), abs=1e-12)
+    assert {f["image_id"]: f["n_truth"] for f in frames}[1] == len(boxes[1])

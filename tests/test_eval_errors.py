@@ -52,7 +52,7 @@ def test_unknown_category(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
 
 
 @pytest.mark.parametrize(
-    ("bbox", "why"), [([5, 5, -3, 4], "size not positive"), ([50, 40, 30, 20], "outside the image")]
+    ("bbox", "why"), [([5, 5, -3, 4], "size not positive"), ([5, 5, 0, 4], "size not positive")]
 )
 def test_bad_boxes_beyond_a_few(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], bbox: list[float], why: str
@@ -85,16 +85,16 @@ def test_a_few_bad_boxes_are_skipped_with_a_warning(
         for i in range(1, 11)
     }
     ann = write_coco(tmp_path / "coco", boxes, size=(64, 48))
-    _edit(ann, lambda d: d["annotations"][0].update(bbox=[60, 40, 30, 30]))
+    _edit(ann, lambda d: d["annotations"][0].update(bbox=[60, 40, -3, 30]))
     dets = results_json(tmp_path / "dets.json", truth_results(ann))
     out = tmp_path / "acc.parquet"
     assert main(["--dataset", str(ann), "--detections", f"c={dets}", "-o", str(out)]) == 0
     err = capsys.readouterr().err
-    assert "warning: skipped 1 of 100 boxes (1 outside the image)" in err
+    assert "warning: skipped 1 of 100 boxes (1 size not positive)" in err
     meta = json.loads(pq.read_schema(out).metadata[b"turbo"])
     assert meta["dataset"]["skipped_boxes"] == {
         "count": 1,
         "of_boxes": 100,
-        "reasons": {"outside the image": 1},
+        "reasons": {"size not positive": 1},
     }
     assert meta["dataset"]["boxes"] == 99

@@ -102,7 +102,6 @@ def test_shards_partition_the_frames(tmp_path: Path) -> None:
         (("segC", 1_000, 1, 20.0, 10.0, 8.0, 6.0, 1), "names no camera image"),
         (("segA", 1_000, 1, 20.0, 10.0, 8.0, 6.0, 9), "unknown box type"),
         (("segA", 1_000, 1, 20.0, 10.0, -8.0, 6.0, 1), "boxes are bad"),
-        (("segA", 1_000, 4, 20.0, 40.0, 8.0, 6.0, 1), "outside the image"),
     ],
 )
 def test_bad_waymo_labels(tmp_path: Path, box: tuple, message: str) -> None:
