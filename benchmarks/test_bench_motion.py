@@ -72,8 +72,10 @@ def test_rasterize_128_agents(benchmark, summary) -> None:
 @pytest.mark.parametrize("agents", [41, 128])
 def test_serialize_tracks(benchmark, summary, encoding: str, agents: int) -> None:
     """The vehicle's step: tracks to bytes."""
-    tracks = generate_scene(0, agents=agents).tracks
-    payload = benchmark(serialize_tracks, tracks, encoding)
+    scene = generate_scene(0, agents=agents)
+    payload = benchmark(
+        serialize_tracks, scene.tracks, scene.agent_types, scene.centre_agents, encoding
+    )
     kbit = len(payload) * 8 / 1e3
     _report(benchmark, summary, f"serialize {encoding}, {agents} agents -> {kbit:.1f} kbit")
 
@@ -81,7 +83,7 @@ def test_serialize_tracks(benchmark, summary, encoding: str, agents: int) -> Non
 @pytest.mark.parametrize("encoding", ENCODINGS)
 def test_deserialize_tracks(benchmark, summary, encoding: str) -> None:
     """The cloud's step: bytes back to tracks."""
-    tracks = generate_scene(0, agents=128).tracks
-    payload = serialize_tracks(tracks, encoding)
-    assert benchmark(deserialize_tracks, payload, encoding).shape == tracks.shape
+    scene = generate_scene(0, agents=128)
+    payload = serialize_tracks(scene.tracks, scene.agent_types, scene.centre_agents, encoding)
+    assert benchmark(deserialize_tracks, payload, encoding).tracks.shape == scene.tracks.shape
     _report(benchmark, summary, f"deserialize {encoding}, 128 agents")

@@ -1,5 +1,5 @@
 """What motion prediction moves around: raw agent tracks, the stored road map, and the bytes a
-vehicle sends (the tracks only; the map is stored in the cloud beforehand, paper section 4.2.2).
+vehicle sends (its agents; the map is stored in the cloud beforehand, paper section 4.2.2).
 
 Both motion models and the scene sources use these records, so they live below all of them.
 
@@ -8,8 +8,14 @@ radians, metres per second:
 
     0 x, 1 y, 2 z, 3 length, 4 width, 5 height, 6 heading, 7 vx, 8 vy, 9 valid (1.0 or 0.0)
 
-Step 10 is the current time; steps are 0.1 s apart. Agent types are not among the 10 attributes
-(the authors' payload is the tracks alone); they are `AGENT_TYPES` codes carried beside them.
+Step 10 is the current time; steps are 0.1 s apart. Agent types are not among the 10 attributes;
+they are `AGENT_TYPES` codes carried beside them.
+
+The payload carries everything the cloud reads that the vehicle knows: a 4-byte header (uint16
+little-endian agents N and centre agents C), N uint8 agent types, C uint8 indices of the agents
+to predict, then the tracks (float32 as they are, or float16); zstd compresses that whole
+float32 layout. The header, types and centres add 4 + N + C bytes (0.3% of a raw 29-agent
+payload); the authors' payload counted the tracks alone.
 """
 
 from __future__ import annotations
@@ -39,7 +45,16 @@ _TRACK_BYTES = {"float32": 4, "float16": 2}
 
 
 class PayloadError(ValueError):
-    """Track bytes that do not decode to (N, 11, 10) tracks."""
+    """Bytes that do not decode to a vehicle's agents."""
+
+
+@dataclass(frozen=True, eq=False)
+class Agents:
+    """What a vehicle sends about its agents."""
+
+    tracks: np.ndarray  # (N, 11, 10) float32
+    agent_types: np.ndarray  # (N,) AGENT_TYPES codes
+    centre_agents: np.ndarray  # (C,) indices of the agents to predict
 
 
 @dataclass(frozen=True)
@@ -67,35 +82,81 @@ def road_map_from_polylines(polylines: list[np.ndarray], types: list[int]) -> Ro
     return RoadMap(points=points, starts=starts, types=np.asarray(types, np.int8))
 
 
-def serialize_tracks(tracks: np.ndarray, encoding: str = "float32") -> bytes:
-    """The bytes a vehicle sends for (N, 11, 10) float32 tracks."""
+_HEADER = np.dtype("<u2")
+
+
+def serialize_tracks(
+    tracks: np.ndarray,
+    agent_types: np.ndarray,
+    centre_agents: np.ndarray,
+    encoding: str = "float32",
+) -> bytes:
+    """The bytes a vehicle sends for its (N, 11, 10) float32 tracks, their types and the
+    agents to predict (layout in the module docstring)."""
+    if encoding not in ENCODINGS:
+        raise PayloadError(f"unknown track encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
     data = np.ascontiguousarray(tracks, np.float32)
-    if encoding == "float16":
-        return data.astype(np.float16).tobytes()
+    n, c = len(data), len(centre_agents)
+    if len(agent_types) != n or n > MAX_AGENTS or not 0 < c <= min(n, MAX_CENTRE_AGENTS):
+        raise PayloadError(f"{n} agents, {len(agent_types)} types, {c} centre agents")
+    head = (
+        np.array([n, c], _HEADER).tobytes()
+        + np.asarray(agent_types, np.uint8).tobytes()
+        + np.asarray(centre_agents, np.uint8).tobytes()
+    )
+    body = data.astype(np.float16) if encoding == "float16" else data
+    payload = head + body.tobytes()
     if encoding == "zstd":
         import zstandard
 
-        return zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(data.tobytes())
-    if encoding != "float32":
-        raise PayloadError(f"unknown track encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
-    return data.tobytes()
+        return zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(payload)
+    return payload
 
 
-def deserialize_tracks(payload: bytes, encoding: str = "float32") -> np.ndarray:
-    """Tracks back from `serialize_tracks` bytes, as float32 (N, 11, 10)."""
+def deserialize_tracks(payload: bytes, encoding: str = "float32") -> Agents:
+    """The agents back from `serialize_tracks` bytes, tracks as float32 (N, 11, 10);
+    PayloadError for bytes that are not such a payload."""
     if encoding == "zstd":
         import zstandard
 
         try:
-            payload = zstandard.ZstdDecompressor().decompress(payload)
+            payload = zstandard.ZstdDecompressor().decompress(
+                payload, max_output_size=_most_bytes("float32")
+            )
         except zstandard.ZstdError as exc:
             raise PayloadError(f"zstd track payload does not decompress: {exc}") from None
         encoding = "float32"
     if encoding not in _TRACK_BYTES:
         raise PayloadError(f"unknown track encoding {encoding!r} (known: {', '.join(ENCODINGS)})")
+    if len(payload) < 4:
+        raise PayloadError(f"{len(payload)} bytes: shorter than the 4-byte header")
+    n, c = (int(v) for v in np.frombuffer(payload[:4], _HEADER))
     row = HISTORY_STEPS * len(TRACK_ATTRIBUTES) * _TRACK_BYTES[encoding]
-    if len(payload) % row:
-        raise PayloadError(f"{len(payload)} bytes are not a whole number of {row}-byte agents")
+    if (
+        n > MAX_AGENTS
+        or not 0 < c <= min(n, MAX_CENTRE_AGENTS)
+        or len(payload) != 4 + n + c + n * row
+    ):
+        raise PayloadError(
+            f"{len(payload)} bytes do not hold the {n} agents and {c} centre agents the header "
+            f"names ({4 + n + c + n * row} bytes)"
+        )
+    types = np.frombuffer(payload, np.uint8, n, 4).astype(np.int8)
+    centres = np.frombuffer(payload, np.uint8, c, 4 + n).astype(np.int64)
+    if (types >= len(AGENT_TYPES)).any() or (centres >= n).any() or len(set(centres)) != c:
+        raise PayloadError("agent types or centre agents out of range")
     dtype = np.float16 if encoding == "float16" else np.float32
-    flat = np.frombuffer(payload, dtype)
-    return flat.reshape(-1, HISTORY_STEPS, len(TRACK_ATTRIBUTES)).astype(np.float32)
+    flat = np.frombuffer(payload, dtype, offset=4 + n + c)
+    tracks = flat.reshape(n, HISTORY_STEPS, len(TRACK_ATTRIBUTES)).astype(np.float32)
+    return Agents(tracks, types, centres)
+
+
+def _most_bytes(encoding: str) -> int:
+    """The largest payload of MAX_AGENTS agents: a bound on what zstd may decompress to."""
+    n = MAX_AGENTS
+    return (
+        4
+        + n
+        + MAX_CENTRE_AGENTS
+        + n * HISTORY_STEPS * len(TRACK_ATTRIBUTES) * _TRACK_BYTES[encoding]
+    )

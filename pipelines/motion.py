@@ -2,9 +2,10 @@
 
 On the vehicle (`motioncnn-vehicle`): rasterize the scene around each centre agent, then
 MotionCNN on the batch of rasters. In the cloud (`mtr-tracks-{codec}`): the vehicle serializes
-its agent tracks (N x 11 x 10 float32; raw, float16 or zstd), which is the payload; the cloud
-deserializes them, builds MTR's agent-centred inputs for the centre agents from the tracks and
-the road map it stored beforehand, and runs MTR (NMS included). What travels back is the
+its agents (the N x 11 x 10 float32 tracks, raw, float16 or zstd, with their types and which
+agents to predict: models.motion_payload), which is the payload; the cloud deserializes them,
+builds MTR's agent-centred inputs for the centre agents from them and the road map it stored
+beforehand, and runs MTR (NMS included). What travels back is the
 result: the centre agents' 6 trajectories of 80 x 2 float32 world positions (8 agents: 245.76
 kbit), recorded per scene as the pipeline's `result`; on the vehicle nothing travels.
 
@@ -24,7 +25,7 @@ import torch
 
 from models.catalog import Catalog, Configuration, ModelRef, Service
 from models.checkpoints import CheckpointError, WeightsFile
-from models.motion_payload import RoadMap, deserialize_tracks, serialize_tracks
+from models.motion_payload import Agents, RoadMap, deserialize_tracks, serialize_tracks
 from models.registry import create_model, get_model_config
 from pipelines.core import Op, Options, Payload, Pipeline, StageSpec, Step, register_task
 
@@ -65,7 +66,7 @@ def motion_frame(
 @dataclass(frozen=True, eq=False)
 class Sent:
     """The bytes the vehicle sends for one scene; `frame` names the scene, so the cloud finds
-    the map and the agents to predict it stored (not sent)."""
+    the map it stored beforehand (not sent)."""
 
     data: bytes
     frame: MotionFrame
@@ -90,9 +91,9 @@ class Prediction:
 
 @dataclass(frozen=True, eq=False)
 class Received:
-    """Tracks decoded in the cloud, with the scene they belong to."""
+    """The agents decoded in the cloud, with the scene whose stored map they go with."""
 
-    tracks: np.ndarray
+    agents: Agents
     frame: MotionFrame
 
 
@@ -189,9 +190,9 @@ def _mtr_inputs(config: Any) -> Callable[[str], Op]:
         from models.mtr import build_mtr_inputs
 
         def run(x: Received) -> Any:
-            f = x.frame
+            a = x.agents  # what was sent; only the map is the cloud's own
             return build_mtr_inputs(
-                x.tracks, f.segments, f.centre_agents, f.agent_types, None, config
+                a.tracks, x.frame.segments, a.centre_agents, a.agent_types, None, config
             )
 
         return Op(run)
@@ -234,7 +235,11 @@ def motion_pipeline(
         Step(
             _spec("serialize", codec.key, source, **tracks),
             "vehicle",
-            _pure(lambda f: Sent(serialize_tracks(f.tracks, encoding), f)),
+            _pure(
+                lambda f: Sent(
+                    serialize_tracks(f.tracks, f.agent_types, f.centre_agents, encoding), f
+                )
+            ),
         ),
         Step(
             _spec("deserialize", codec.key, source, **tracks),

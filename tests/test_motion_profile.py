@@ -20,7 +20,7 @@ from models.catalog import load_catalog
 from models.motion_payload import HISTORY_STEPS, TRACK_ATTRIBUTES
 from models.registry import count_parameters
 from pipelines import pipeline
-from pipelines.motion import MotionFrame, Prediction, Sent, motion_frame
+from pipelines.motion import MotionFrame, Prediction, Received, Sent, motion_frame
 from profiler.cli import main
 from profiler.plan import build_plan
 from profiler.scenes import generate_scene, resolve_scenes, scene_table, write_scene
@@ -79,6 +79,9 @@ def test_motion_steps_run_on_a_scene(catalog, tiny_motion_models: None) -> None:
         x = step.make("cpu").run(x)
         if isinstance(x, Sent):
             assert x.nbytes < frame.tracks.nbytes
+        if isinstance(x, Received):  # the cloud reads the agents from what was sent
+            assert np.array_equal(x.agents.centre_agents, frame.centre_agents)
+            assert np.array_equal(x.agents.agent_types, frame.agent_types)
     assert isinstance(x, Prediction)
     assert x.trajectories.shape == (CENTRES, 6, 80, 2) and x.scores.shape == (CENTRES, 6)
     assert x.nbytes * 8 == CENTRES * 6 * 80 * 2 * 32
@@ -139,7 +142,9 @@ def test_profile_of_motion(motion_profile: Path) -> None:
     for codec, bytes_per_value in (("raw", 4), ("float16", 2)):
         row = prof.stages[f"payload/{codec}/tracks@scenes"]
         assert row["n"] == 2
-        sizes = [f.tracks.shape[0] * HISTORY_STEPS * len(TRACK_ATTRIBUTES) * bytes_per_value * 8
+        # the tracks, with the header, the agents' types and the centre agents' indices
+        sizes = [(f.tracks.shape[0] * HISTORY_STEPS * len(TRACK_ATTRIBUTES) * bytes_per_value
+                  + 4 + f.tracks.shape[0] + len(f.centre_agents)) * 8
                  for f in scenes]  # fmt: skip
         assert row["bits_max"] == max(sizes)
     assert prof.stages["payload/zstd/tracks@scenes"]["bits_max"] < max(sizes) * 2

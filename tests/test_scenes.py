@@ -127,25 +127,41 @@ def test_parquet_refusals(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("encoding", ["float32", "float16", "zstd"])
 def test_track_payload_round_trip(encoding: str) -> None:
-    tracks = generate_scene(9, agents=41).tracks
-    payload = serialize_tracks(tracks, encoding)
+    scene = generate_scene(9, agents=41)
+    payload = serialize_tracks(scene.tracks, scene.agent_types, scene.centre_agents, encoding)
     back = deserialize_tracks(payload, encoding)
-    assert back.dtype == np.float32 and back.shape == tracks.shape
+    tracks = scene.tracks
+    assert back.tracks.dtype == np.float32 and back.tracks.shape == tracks.shape
+    # everything the cloud reads that the vehicle knows travels: types and centre agents
+    assert np.array_equal(back.agent_types, scene.agent_types)
+    assert np.array_equal(back.centre_agents, scene.centre_agents)
+    extra = 4 + 41 + len(scene.centre_agents)  # header, types, centre indices
     if encoding == "float16":
-        assert len(payload) == 41 * 11 * 10 * 2
-        assert np.allclose(back, tracks, rtol=1e-3, atol=0.1)
+        assert len(payload) == 41 * 11 * 10 * 2 + extra
+        assert np.allclose(back.tracks, tracks, rtol=1e-3, atol=0.1)
     else:
-        assert np.array_equal(back, tracks)
+        assert np.array_equal(back.tracks, tracks)
     if encoding == "float32":
-        assert len(payload) * 8 == 41 * 3520  # 144.32 kbit: the authors' P99 is 146.2
+        assert len(payload) == 41 * 440 + extra  # 144.7 kbit: the authors' P99 is 146.2
+        assert extra / len(payload) < 0.004
     if encoding == "zstd":
         assert len(payload) < tracks.nbytes
 
 
 def test_track_payload_refusals() -> None:
-    with pytest.raises(PayloadError, match="whole number"):
-        deserialize_tracks(b"\0" * 441)
+    scene = generate_scene(1, agents=5)
+    good = serialize_tracks(scene.tracks, scene.agent_types, scene.centre_agents)
+    with pytest.raises(PayloadError, match="do not hold"):
+        deserialize_tracks(good[:-1])
+    with pytest.raises(PayloadError, match="shorter than the 4-byte header"):
+        deserialize_tracks(b"\0")
     with pytest.raises(PayloadError, match="does not decompress"):
         deserialize_tracks(b"garbage", "zstd")
     with pytest.raises(PayloadError, match="unknown track encoding"):
-        serialize_tracks(np.zeros((1, 11, 10), np.float32), "lz4")
+        serialize_tracks(scene.tracks, scene.agent_types, scene.centre_agents, "lz4")
+    bad_centre = bytearray(good)
+    bad_centre[4 + 5] = 200  # a centre agent beyond the 5 agents
+    with pytest.raises(PayloadError, match="out of range"):
+        deserialize_tracks(bytes(bad_centre))
+    with pytest.raises(PayloadError, match="centre agents"):
+        serialize_tracks(scene.tracks, scene.agent_types, np.arange(0))
