@@ -3,17 +3,24 @@ resolve accuracies, compile, and write the bundle (the archive format is formats
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
-from curves.compile import Compilation, ServiceConfig, Settings, compile_rows
+from curves.compile import (
+    Compilation,
+    Excluded,
+    Resolution,
+    ServiceConfig,
+    Settings,
+    compile_rows,
+)
 from curves.errors import CurvesInputError
-from curves.profiles import DEFAULT_STATISTIC, WeakRow, config_rows_from_profiles
+from curves.profiles import DEFAULT_STATISTIC, ProfileRows, WeakRow, config_rows_from_profiles
 from formats.bundle import (
     CONFIGURATIONS_SCHEMA,
     DROPPED_SCHEMA,
@@ -26,7 +33,7 @@ from formats.bundle import (
 from formats.digest import file_sha256
 from formats.metadata import read_metadata
 from formats.outputs import output_lock, refuse_overwriting_inputs
-from formats.profile import read_profile, sidecar_files
+from formats.profile import Profile, read_profile, sidecar_files
 from formats.tables import CONFIG_SCHEMA, ConfigRow, read_accuracy_table, read_config_table
 from formats.windows import read_window_table
 
@@ -37,6 +44,27 @@ class BuildResult:
     warnings: tuple[str, ...]
     #: Rows built with --allow-weak that cannot support the P99 they use (in the manifest).
     weak: tuple[WeakRow, ...] = ()
+    #: Measured profile rows no configuration of the bundle uses, and why (in the manifest).
+    unused: tuple[UnusedRow, ...] = ()
+
+
+@dataclass(frozen=True)
+class UnusedRow:
+    """A row of a given profile that no configuration of the bundle uses, and why."""
+
+    profile: str
+    stage: str
+    why: str
+
+    def to_dict(self) -> dict[str, str]:
+        """The manifest's `unused_rows` entry."""
+        return asdict(self)
+
+
+TABLE_STATISTICS_BESIDE = {"p99_upper": ("p99",)}
+"""Statistics a configuration table's rows may have in a build at another one: a build at the
+measured upper bounds takes a published table of point P99s (it has no samples to bound), and
+records each such table in the manifest's `table_statistics` and says so."""
 
 
 def _input(role: str, path: str | Path) -> InputFile:
@@ -53,68 +81,166 @@ def default_statistic(config_tables: Sequence[str | Path], profiles: bool) -> st
     return found.pop() if len(found) == 1 else DEFAULT_STATISTIC
 
 
+@dataclass
+class Gathered:
+    """Configuration rows from every input, with what the build records about them."""
+
+    rows: list[ConfigRow] = field(default_factory=list)
+    inputs: list[InputFile] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    weak: list[WeakRow] = field(default_factory=list)
+    #: Configurations the profiles cannot complete and no table row covers.
+    left_out: list[Excluded] = field(default_factory=list)
+    #: Tables whose rows are at another statistic than the build's (TABLE_STATISTICS_BESIDE):
+    #: `{"input", "statistic", "configurations"}`.
+    table_statistics: list[dict[str, Any]] = field(default_factory=list)
+    profiles: dict[str, Profile] = field(default_factory=dict)
+    measured: ProfileRows | None = None
+    #: Why each configuration the profiles list did not become a profile row.
+    not_built: dict[tuple[str, str], str] = field(default_factory=dict)
+
+
 def gather_rows(
     config_tables: Sequence[str | Path],
     vehicle_profile: str | Path | None,
     cloud_profile: str | Path | None,
     settings: Settings,
     allow_weak: bool = False,
-) -> tuple[list[ConfigRow], list[InputFile], list[str], list[WeakRow]]:
+) -> Gathered:
     """Rows from every source with the input files they came from, warnings and weak rows.
 
     Profile rows are per service and so replace a table's service-less row of the same
-    configuration; a configuration the profiles cannot complete is reported unless a table
-    row covers it. Profile rows whose stages or payload cannot support the P99 they use are
-    refused (CurvesInputError) unless `allow_weak`, and then returned as weak rows.
+    configuration; a configuration the profiles cannot complete is left out (and reported)
+    unless a table row covers it. Profile rows whose stages or payload cannot support the P99
+    they use are refused (CurvesInputError) unless `allow_weak`, and then returned as weak rows.
+    A table at another statistic is refused unless TABLE_STATISTICS_BESIDE lets it stand
+    beside the profiles' rows; then it is recorded.
     """
-    rows: list[ConfigRow] = []
+    out = Gathered()
     origins: list[str] = []
-    inputs: list[InputFile] = []
     tables = []
     for path in config_tables:
         table_rows = read_config_table(path).rows
         tables.append(table_rows)
-        rows += table_rows
+        out.rows += table_rows
         origins += [str(path)] * len(table_rows)
-        inputs.append(_input("config-table", path))
-    warnings: list[str] = []
-    weak: list[WeakRow] = []
+        out.inputs.append(_input("config-table", path))
+    covered = {r.config: str(p) for p, t in zip(config_tables, tables, strict=True) for r in t}
     if vehicle_profile or cloud_profile:
         vehicle = read_profile(vehicle_profile) if vehicle_profile else None
         cloud = read_profile(cloud_profile) if cloud_profile else None
+        out.profiles = {p.path: p for p in (vehicle, cloud) if p is not None}
         measured = config_rows_from_profiles(vehicle, cloud, settings.statistic)
-        covered = {r.config for r in rows}
-        missing = [str(m) for m in measured.missing if m.config not in covered]
-        if missing and settings.strict:
-            raise CurvesInputError(f"stages missing: {'; '.join(missing)}")
-        warnings += [f"left out {m}" for m in missing]
-        weak = list(measured.weak)
-        if weak and not allow_weak:
-            w = weak[0]
+        out.measured = measured
+        for m in measured.missing:
+            lacks = f"the profiles lack {', '.join(m.absent)}"
+            if m.config in covered:
+                out.not_built[m.service, m.config] = (
+                    f"{lacks}; the row of {m.config} in {covered[m.config]} stands in (a "
+                    "table's total t_exec cannot be split into the sides the profiles measure)"
+                )
+            else:
+                out.not_built[m.service, m.config] = f"left out: {lacks}"
+                out.left_out.append(Excluded(m.service, m.config, lacks))
+        if out.left_out and settings.strict:
+            named = [f"{e.service}/{e.config}: {e.reason}" for e in out.left_out]
+            raise CurvesInputError(f"stages missing: {'; '.join(named)}")
+        out.warnings += [f"left out {e.service}/{e.config}: {e.reason}" for e in out.left_out]
+        out.weak = list(measured.weak)
+        if out.weak and not allow_weak:
+            w = out.weak[0]
             raise CurvesInputError(
-                f"{len(weak)} profile rows cannot support the P99 of {settings.statistic}, e.g. "
-                f"{w.service}/{w.config} {w.stage}: {w.why}; pass --allow-weak to build anyway "
-                "(each is then recorded in the manifest's weak_rows)"
+                f"{len(out.weak)} profile rows cannot support the P99 of {settings.statistic}, "
+                f"e.g. {w.service}/{w.config} {w.stage}: {w.why}; pass --allow-weak to build "
+                "anyway (each is then recorded in the manifest's weak_rows)"
             )
-        rows += measured.table.rows
+        out.rows += measured.table.rows
         given = [str(p) for p in (vehicle_profile, cloud_profile) if p is not None]
         origins += [f"profiles {' + '.join(given)}"] * len(measured.table.rows)
-        inputs += [
+        out.inputs += [
             _input(f"{side}-profile", p)
             for side, p in (("vehicle", vehicle_profile), ("cloud", cloud_profile))
             if p is not None
         ]
-    if not rows and not inputs:
+    if not out.rows and not out.inputs:
         raise CurvesInputError("give --config-table or --vehicle-profile/--cloud-profile")
-    _refuse_duplicates(rows, origins)
+    _refuse_duplicates(out.rows, origins)
+    beside = TABLE_STATISTICS_BESIDE.get(settings.statistic, ()) if out.profiles else ()
     for path, table in zip(config_tables, tables, strict=True):
-        other = sorted({r.statistic for r in table} - {settings.statistic})
-        if other:
-            raise CurvesInputError(
-                f"{path}: rows at statistic {', '.join(other)}, the build's is "
-                f"{settings.statistic}: pass --statistic {other[0]} to build from this table"
+        for other in sorted({r.statistic for r in table} - {settings.statistic}):
+            if other not in beside:
+                raise CurvesInputError(
+                    f"{path}: rows at statistic {other}, the build's is {settings.statistic}: "
+                    f"pass --statistic {other} to build from this table"
+                )
+            count = sum(1 for r in table if r.statistic == other)
+            out.table_statistics.append(
+                {"input": str(path), "statistic": other, "configurations": count}
             )
-    return rows, inputs, warnings, weak
+            out.warnings.append(
+                f"{path}: {count} configuration rows at statistic {other} (the table's "
+                f"published values: no samples to bound) beside the profiles' rows at "
+                f"{settings.statistic}; each row's statistic is kept in the bundle"
+            )
+    return out
+
+
+def unused_rows(gathered: Gathered, resolution: Resolution) -> list[UnusedRow]:
+    """Every row of each given profile that no configuration of the bundle uses, and why
+    (what became of the configurations that name it)."""
+    if gathered.measured is None:
+        return []
+    held = {(c.service, c.row.config) for c in resolution.configurations}
+    used = {pair for key in held for pair in gathered.measured.used.get(key, ())}
+    rated = {s.name for s in resolution.services}
+    why = dict(gathered.not_built)
+    for x in resolution.excluded:
+        why.setdefault((x.service, x.config), f"left out by the build: {x.reason}")
+    out = []
+    for path, profile in gathered.profiles.items():
+        naming: dict[str, set[tuple[str, str]]] = {}
+        for e in profile.configurations:
+            names = [st["stage_id"] for st in e["stages"]] + [e.get("payload"), e.get("result")]
+            for sid in filter(None, names):
+                naming.setdefault(str(sid), set()).add((e["service"], e["config"]))
+        for sid in profile.stages:
+            if (path, sid) in used:
+                continue
+            reasons = sorted({_unused_why(key, why, held, rated) for key in naming.get(sid, ())})
+            out.append(UnusedRow(path, sid, "; ".join(reasons) or "no configuration names it"))
+    return out
+
+
+def _unused_why(
+    key: tuple[str, str],
+    why: Mapping[tuple[str, str], str],
+    held: set[tuple[str, str]],
+    rated: set[str],
+) -> str:
+    """Why a configuration that names a row did not use it: it did not become a row (why),
+    it is in the bundle but takes that side from the other profile, or it is not there."""
+    if key in why:
+        return why[key]
+    if key in held:
+        return "its configuration takes this side from the other profile"
+    if key[0] not in rated:
+        return f"service {key[0]} is not in the accuracy table"
+    return "its configuration is not in the bundle"
+
+
+def unused_summary(unused: Sequence[UnusedRow]) -> list[str]:
+    """The unused rows as warnings: one line per (profile, why), with how many and which."""
+    groups: dict[tuple[str, str], list[str]] = {}
+    for u in unused:
+        groups.setdefault((u.profile, u.why), []).append(u.stage)
+    lines = []
+    for (profile, why), stages in groups.items():
+        shown = ", ".join(stages[:3]) + (", ..." if len(stages) > 3 else "")
+        lines.append(
+            f"{profile}: {len(stages)} measured rows no configuration of the bundle uses "
+            f"({shown}): {why}"
+        )
+    return lines
 
 
 def _refuse_duplicates(rows: Sequence[ConfigRow], origins: Sequence[str]) -> None:
@@ -190,13 +316,19 @@ def curve_tables(compilation: Compilation) -> tuple[pa.Table, pa.Table, pa.Table
 
 
 def _manifest_fields(
-    compilation: Compilation, inputs: Sequence[InputFile], weak: Sequence[WeakRow]
+    compilation: Compilation,
+    inputs: Sequence[InputFile],
+    weak: Sequence[WeakRow],
+    table_statistics: Sequence[Mapping[str, Any]] = (),
+    unused: Sequence[UnusedRow] = (),
 ) -> dict[str, Any]:
     """What the manifest says besides the header and the members: settings, services, what
-    was left out and why, rows built with --allow-weak, and the input files."""
+    was left out and why, rows built with --allow-weak, tables at another statistic, measured
+    rows no configuration uses, and the input files."""
     settings, resolution = compilation.settings, compilation.resolution
     return {
         "statistic": settings.statistic,
+        "table_statistics": [dict(t) for t in table_statistics],
         "late_fallback": settings.late_fallback,
         "late_on_vehicle": [
             {"service": f.service, "config": f.config, "t_exec_ms": f.t_exec_ms, "slo_ms": f.slo_ms}
@@ -231,6 +363,7 @@ def _manifest_fields(
         ],
         "warnings": list(resolution.warnings),
         "weak_rows": [w.to_dict() for w in weak],
+        "unused_rows": [u.to_dict() for u in unused],
         "inputs": [{"role": i.role, "path": i.path, "sha256": i.sha256} for i in inputs],
     }
 
@@ -284,10 +417,12 @@ def write_bundle(
     accuracy_provenance: dict[str, Any] | None = None,
     windows: tuple[pa.Table, dict[str, Any]] | None = None,
     weak: Sequence[WeakRow] = (),
+    table_statistics: Sequence[Mapping[str, Any]] = (),
+    unused: Sequence[UnusedRow] = (),
 ) -> None:
     """Write the compiled curves as a bundle archive, atomically (formats.bundle), with the
-    accuracy table's provenance, the per-window accuracies and the rows built with
-    --allow-weak when given."""
+    accuracy table's provenance, the per-window accuracies, the rows built with --allow-weak,
+    the tables at another statistic and the unused measured rows when given."""
     tables = dict(
         zip(
             MEMBERS,
@@ -298,7 +433,7 @@ def write_bundle(
             strict=True,
         )
     )
-    fields = _manifest_fields(compilation, inputs, weak)
+    fields = _manifest_fields(compilation, inputs, weak, table_statistics, unused)
     if accuracy_provenance is not None:
         fields["accuracy_provenance"] = accuracy_provenance
     if windows is not None:
@@ -334,15 +469,24 @@ def build(
         ],
     )
     with output_lock(output):
-        rows, inputs, warnings, weak = gather_rows(
-            config_tables, vehicle_profile, cloud_profile, settings, allow_weak
-        )
+        gathered = gather_rows(config_tables, vehicle_profile, cloud_profile, settings, allow_weak)
+        inputs = gathered.inputs
         accuracies = read_accuracy_table(accuracy)
         inputs.append(_input("accuracy-table", accuracy))
-        compilation = compile_rows(rows, accuracies, settings)
-        # The manifest records everything the build warned about, the profiles' too.
+        statistics = tuple(sorted({t["statistic"] for t in gathered.table_statistics}))
+        settings = replace(settings, table_statistics=statistics)
+        compilation = compile_rows(gathered.rows, accuracies, settings)
+        unused = unused_rows(gathered, compilation.resolution)
+        # The manifest records everything the build warned about and left out, the
+        # profiles' configurations too.
         resolution = replace(
-            compilation.resolution, warnings=(*warnings, *compilation.resolution.warnings)
+            compilation.resolution,
+            excluded=(*gathered.left_out, *compilation.resolution.excluded),
+            warnings=(
+                *gathered.warnings,
+                *compilation.resolution.warnings,
+                *unused_summary(unused),
+            ),
         )
         compilation = replace(compilation, resolution=resolution)
         windows = None
@@ -353,6 +497,15 @@ def build(
             resolution = replace(resolution, warnings=(*resolution.warnings, *left_out))
             compilation = replace(compilation, resolution=resolution)
         held = {(c.service, c.row.config) for c in resolution.configurations}
-        weak = [w for w in weak if (w.service, w.config) in held]  # of configurations kept
-        write_bundle(output, compilation, inputs, measured_on(accuracy), windows, weak)
-        return BuildResult(compilation, resolution.warnings, tuple(weak))
+        weak = [w for w in gathered.weak if (w.service, w.config) in held]  # of those kept
+        write_bundle(
+            output,
+            compilation,
+            inputs,
+            measured_on(accuracy),
+            windows,
+            weak,
+            gathered.table_statistics,
+            unused,
+        )
+        return BuildResult(compilation, resolution.warnings, tuple(weak), tuple(unused))

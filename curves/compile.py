@@ -57,6 +57,9 @@ class Settings:
     rtt_ms: tuple[float, ...] = None  # type: ignore[assignment]  # None: the default grid
     weights: Mapping[str, AffineWeight] = field(default_factory=dict)
     statistic: str = "p99"
+    #: Statistics that configuration-table rows may have beside `statistic` (a table of
+    #: published point P99s in a build at the measured upper bounds); each is recorded.
+    table_statistics: tuple[str, ...] = ()
     strict: bool = False
     late_fallback: str = "zero"
     frontier_epsilon: float = 0.0
@@ -217,7 +220,8 @@ def resolve(
     the floor (the car always runs its on-vehicle model), with a warning naming it, or is
     refused when strict.
     """
-    mixed = sorted({r.key_name for r in rows if r.statistic != settings.statistic})
+    allowed = {settings.statistic, *settings.table_statistics}
+    mixed = sorted({r.key_name for r in rows if r.statistic not in allowed})
     if mixed:
         raise CurvesInputError(
             f"configurations not at statistic {settings.statistic}: {', '.join(mixed)}"

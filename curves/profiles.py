@@ -1,37 +1,43 @@
 """Configuration rows from stage profiles (docs/profile-format.md).
 
 t_exec of a configuration is the sum, over its stages, of each stage's statistic (`turbo-curves
-build` defaults to DEFAULT_STATISTIC): vehicle-side stages from the vehicle profile, cloud-side
-from the cloud profile. Rows that cannot support the P99 are reported as weak (WeakRow).
+build` defaults to DEFAULT_STATISTIC, the upper confidence bounds): vehicle-side stages from the
+vehicle profile, cloud-side from the cloud profile. S is the payload's bits at the same
+statistic, and `output_bits` that of what travels back where the profile records a result
+(cloud configurations: detections, trajectories). The per-row rules (which column a statistic
+reads, what stands in for a null bound, why a row is weak) are formats.profile's, shared with
+the profile summary. Rows that cannot support the P99 are reported as weak (WeakRow).
 A sum of per-stage P99s equals the P99 of the end-to-end time when stage latencies move
 together and is above it when they are independent with ordinary tails: conservative, though
-not a bound for every distribution (docs/bundle-format.md). S is the payload's P99 in bits;
-`output_bits` the P99 of what travels back, where the profile records a result (cloud
-configurations: detections, trajectories).
+not a bound for every distribution (docs/bundle-format.md).
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from curves.errors import CurvesInputError
-from formats.profile import Profile
+from formats.profile import (
+    DEFAULT_STATISTIC,
+    P99_STATISTICS,
+    SIDES,
+    STATISTICS,
+    Profile,
+    row_value,
+    side_total,
+    weakness,
+)
 from formats.tables import ConfigRow, ConfigTable, codec_is_lossless
 
-STATISTICS = {"p99": "p99_ms", "p99_upper": "p99_upper_ms", "p50": "p50_ms"}
-"""--statistic name -> profile column."""
-DEFAULT_STATISTIC = "p99_upper"
-"""`turbo-curves build`'s default: the distribution-free upper confidence bound of each stage's
-P99 at 99% confidence, the confidence of the 459-sample rule (docs/bundle-format.md); `p99`
-names the point estimate, which lies below the true P99 about half the time."""
-P99_STATISTICS = ("p99", "p99_upper")
-"""Statistics that claim a P99, and so need the sample rule met."""
+__all__ = ["DEFAULT_STATISTIC", "P99_STATISTICS", "STATISTICS"]
 
 ROLES = {"vehicle": ("vehicle", "all"), "cloud": ("cloud", "all")}
 """A side's stages may come from a profile of that role or of role `all`."""
+PROFILE_SOURCE = "profiles:"
+"""How the `source` of a configuration row measured from profiles begins."""
 
 
 @dataclass(frozen=True)
@@ -62,36 +68,14 @@ class WeakRow:
 
 @dataclass(frozen=True)
 class ProfileRows:
-    """What the profiles give: usable rows, configurations left out with the reason, and the
-    rows' weak stages (which `build` refuses unless --allow-weak)."""
+    """What the profiles give: usable rows, configurations left out with the reason, the rows'
+    weak stages (which `build` refuses unless --allow-weak), and per (service, configuration)
+    of the rows given the (profile path, stage id) of every profile row it used."""
 
     table: ConfigTable
     missing: tuple[Incomplete, ...]
     weak: tuple[WeakRow, ...] = ()
-
-
-def _timing_weakness(row: Mapping[str, Any], statistic: str) -> list[str]:
-    """Why a timed stage row cannot support `statistic`; empty when it can."""
-    why = []
-    if statistic in P99_STATISTICS and not row.get("enough_for_p99"):  # null: not recorded
-        why.append(f"n={row['n']} samples, too few for a P99 at 99% confidence (459)")
-    if row.get("noisy"):
-        why.append("noisy (IQR above the profile's noise threshold of the median)")
-    if row.get("interfered"):
-        why.append("interfered (profile metadata interference.stages)")
-    return why
-
-
-def _payload_weakness(payload: Mapping[str, Any]) -> list[str]:
-    if payload.get("enough_for_p99"):
-        return []
-    return [f"bits_p99 from n={payload['n']} frames, too few for a P99 at 99% confidence (459)"]
-
-
-def _stand_ins(profile: Profile) -> set[str]:
-    """Frame sources of the profile that are built-in stand-ins, not driving frames."""
-    sources = profile.meta.get("frames", {}).get("sources", [])
-    return {s["name"] for s in sources if s.get("stand_in") or s.get("origin") == "builtin"}
+    used: Mapping[tuple[str, str], tuple[tuple[str, str], ...]] = field(default_factory=dict)
 
 
 def _check_role(profile: Profile, side: str) -> None:
@@ -134,7 +118,7 @@ def _payload(
 
 
 def config_rows_from_profiles(
-    vehicle: Profile | None, cloud: Profile | None, statistic: str = "p99"
+    vehicle: Profile | None, cloud: Profile | None, statistic: str = DEFAULT_STATISTIC
 ) -> ProfileRows:
     """One row per (service, configuration) whose stages the profiles all have.
 
@@ -143,12 +127,13 @@ def config_rows_from_profiles(
     from the side that produces it (the vehicle) when its profile has it. A profile of role
     `all` serves both sides when the other is not given; configurations with a stage,
     statistic or payload the profiles lack are returned in `missing` by name. Rows whose
-    stages or payload cannot support the P99 (too few samples or frames, noisy, interfered;
-    a null `p99_upper_ms`, for which `max_ms` stands in) are returned with them in `weak`.
+    stages or payload cannot support the P99 (formats.profile.weakness: too few effective
+    samples or frames, stand-in frames, noisy, interfered; a null bound, for which the
+    largest sample stands in) are returned with them in `weak`.
     """
     if statistic not in STATISTICS:
         raise CurvesInputError(f"unknown statistic {statistic!r} (known: {', '.join(STATISTICS)})")
-    column = STATISTICS[statistic]
+    times_column, bits_column = STATISTICS[statistic]
     profiles = [p for p in (vehicle, cloud) if p is not None]
     if not profiles:
         raise CurvesInputError("no profile given")
@@ -164,67 +149,82 @@ def config_rows_from_profiles(
                 raise CurvesInputError(f"{p.path}: {e['service']}/{e['config']} names no task")
 
     rows, missing, weak = [], [], []
+    used: dict[tuple[str, str], tuple[tuple[str, str], ...]] = {}
     for service, config in keys:
         weak_here: list[WeakRow] = []
+        used_here: list[tuple[str, str]] = []
         entries = {
             side: listed[id(p)].get((service, config)) if p is not None else None
             for side, p in sides.items()
         }
         entry = next(e for e in (entries["vehicle"], entries["cloud"]) if e is not None)
         times = {"vehicle": 0.0, "cloud": 0.0}
-        absent = []
-        for side, side_entry in entries.items():
-            side_profile = sides[side]
-            for stage in (side_entry or entry)["stages"]:
-                if stage["side"] != side:
-                    continue
-                row = (
-                    side_profile.stages.get(stage["stage_id"])
-                    if side_profile is not None and side_entry is not None
-                    else None
-                )
-                if row is None or (row[column] is None and column != "p99_upper_ms"):
-                    absent.append(f"{stage['stage_id']} ({side} {column})")
-                    continue
-                why = _timing_weakness(row, statistic)
-                value = row[column]
-                if value is None:  # too few samples for the bound: the largest one stands in
-                    value = row["max_ms"]
-                    why.append("p99_upper_ms is null (too few samples): max_ms used")
-                weak_here += [WeakRow(service, config, stage["stage_id"], w) for w in why]
-                times[side] += value
-        payload = None
-        if entry.get("payload") is not None:
-            payload = next(
-                (
-                    _payload(p, e)
-                    for p, e in (
-                        (sides["vehicle"], entries["vehicle"]),
-                        (sides["cloud"], entries["cloud"]),
-                    )
-                    if p is not None and e is not None and _payload(p, e) is not None
-                ),
-                None,
+        absent: list[str] = []
+        for side in SIDES:
+            side_profile, side_entry = sides[side], entries[side]
+            if side_profile is None or side_entry is None:
+                absent += [
+                    f"{st['stage_id']} ({side} {times_column})"
+                    for st in entry["stages"]
+                    if st["side"] == side
+                ]
+                continue
+            t = side_total(
+                side_profile.stages,
+                side_entry,
+                side,
+                statistic,
+                min_samples=side_profile.min_samples,
             )
-            if payload is None:
-                absent.append(f"{entry['payload']} (payload)")
+            times[side] = t.total_ms
+            absent += t.absent
+            used_here += [(side_profile.path, sid) for sid in t.used]
+            weak_here += [WeakRow(service, config, sid, why) for sid, why in t.weak]
+        payload: Mapping[str, Any] | None = None
+        payload_from: Profile | None = None
+        if entry.get("payload") is not None:
+            for side in SIDES:  # the vehicle, which produces it, first
+                side_profile, side_entry = sides[side], entries[side]
+                if side_profile is not None and side_entry is not None:
+                    payload = _payload(side_profile, side_entry)
+                    if payload is not None:
+                        payload_from = side_profile
+                        break
+            bits = row_value(payload, statistic)[0] if payload is not None else None
+            if payload is None or payload_from is None or bits is None:
+                absent.append(f"{entry['payload']} (payload {bits_column})")
             else:
+                used_here.append((payload_from.path, str(entry["payload"])))
                 weak_here += [
                     WeakRow(service, config, str(entry["payload"]), w)
-                    for w in _payload_weakness(payload)
+                    for w in weakness(
+                        payload,
+                        statistic,
+                        min_samples=payload_from.min_samples,
+                        stand_in=payload["source"] in payload_from.stand_ins,
+                    )
                 ]
         if absent:
             missing.append(Incomplete(service, config, tuple(absent)))
             continue
         # what travels back is sized where the cloud side is measured
-        cloud_entry = entries["cloud"]
+        cloud, cloud_entry = sides["cloud"], entries["cloud"]
         result = (
-            _payload(sides["cloud"], cloud_entry, "result")
-            if sides["cloud"] is not None and cloud_entry is not None
+            _payload(cloud, cloud_entry, "result")
+            if cloud is not None and cloud_entry is not None
             else None
         )
+        output_bits = row_value(result, statistic)[0] if result is not None else None
+        if result is not None and cloud is not None and cloud_entry is not None:
+            used_here.append((cloud.path, str(cloud_entry["result"])))
         weak += weak_here
-        stand_in = payload is not None and any(payload["source"] in _stand_ins(p) for p in profiles)
+        used[service, config] = tuple(used_here)
+        stand_in = (
+            payload is not None
+            and payload_from is not None
+            and (payload["source"] in payload_from.stand_ins)
+        )
+        size = row_value(payload, statistic)[0] if payload is not None else 0.0
         rows.append(
             ConfigRow(
                 service=service,
@@ -235,14 +235,14 @@ def config_rows_from_profiles(
                 placement=entry.get("placement"),
                 codec=entry.get("codec"),
                 lossless=codec_is_lossless(_codec_format(payload, entry.get("codec"))),
-                size_bits=float(payload["bits_p99"]) if payload else 0.0,
+                size_bits=float(size or 0.0),
                 t_exec_ms=times["vehicle"] + times["cloud"],
                 t_vehicle_ms=times["vehicle"],
                 t_cloud_ms=times["cloud"],
-                output_bits=float(result["bits_p99"]) if result else None,
+                output_bits=None if output_bits is None else float(output_bits),
                 statistic=statistic,
-                source=f"profiles: sum of per-stage {column}; payload bits_p99"
+                source=f"{PROFILE_SOURCE} sum of per-stage {times_column}; payload {bits_column}"
                 + (" of built-in stand-in frames (not driving frames)" if stand_in else ""),
             )
         )
-    return ProfileRows(ConfigTable(tuple(rows)), tuple(missing), tuple(weak))
+    return ProfileRows(ConfigTable(tuple(rows)), tuple(missing), tuple(weak), used)

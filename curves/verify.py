@@ -19,7 +19,7 @@ from curves.bundle import MALFORMED, Bundle
 from curves.compile import Resolution, ServiceConfig, ServiceSpec, Settings, compile_curves
 from curves.errors import BundleError, CurvesInputError
 from curves.frontier import sums_mismatch
-from curves.profiles import STATISTICS
+from curves.profiles import PROFILE_SOURCE, STATISTICS
 from curves.utility import AffineWeight, ServiceCurve
 from formats.tables import ACCURACY_SOURCES, CONFIG_SCHEMA, INHERITED, ConfigRow
 
@@ -43,6 +43,10 @@ def _settings(manifest: Mapping[str, Any]) -> tuple[Settings, tuple[ServiceSpec,
         rtt_ms=tuple(float(r) for r in manifest["rtt_ms"]),
         weights={s.name: s.weight for s in specs},
         statistic=str(manifest["statistic"]),
+        # Since 1.3.0: table rows at another statistic beside the measured ones.
+        table_statistics=tuple(
+            sorted({str(e["statistic"]) for e in manifest.get("table_statistics", [])})
+        ),
         # Bundles before schema 1.2.0 have no late_fallback: they kept late floors' accuracy.
         late_fallback=str(manifest.get("late_fallback", "keep")),
         # Before 1.2.0 frontiers were exact and uncapped.
@@ -182,9 +186,17 @@ def _check_provenance(bundle: Bundle, settings: Settings, resolution: Resolution
         where = f"{bundle.path}: configuration {c.service}/{c.row.config}"
         if c.service not in names:
             raise BundleError(f"{where}: service {c.service} is not in the manifest")
-        if c.row.statistic != settings.statistic:
+        beside = c.row.statistic in settings.table_statistics and not c.row.source.startswith(
+            PROFILE_SOURCE
+        )
+        if c.row.statistic != settings.statistic and not beside:
             raise BundleError(
                 f"{where}: statistic {c.row.statistic}, the manifest's is {settings.statistic}"
+                + (
+                    f" (tables may add {', '.join(settings.table_statistics)})"
+                    if settings.table_statistics
+                    else ""
+                )
             )
         if c.accuracy_source not in sources:
             raise BundleError(

@@ -32,11 +32,13 @@ from formats.metadata import check_schema_version, minor_version
 from formats.tables import CONFIG_SCHEMA
 from formats.windows import WINDOWS_SCHEMA
 
-SCHEMA_VERSION = "1.2.0"
+SCHEMA_VERSION = "1.3.0"
 """1.1.0 added the header's `machine` field to the manifest; 1.2.0 writes `frontier.parquet`
 with one row group per grid RTT (read one RTT at a time), the manifest's late-fallback and
 frontier records, the optional `windows.parquet` member and the `windows`,
-`accuracy_provenance` and `weak_rows` manifest keys. Readers of 1.x read every 1.y."""
+`accuracy_provenance` and `weak_rows` manifest keys; 1.3.0 the `table_statistics` and
+`unused_rows` keys (configuration-table rows at another statistic beside measured ones, and
+measured profile rows no configuration uses). Readers of 1.x read every 1.y."""
 KIND = "bundle"
 FORMAT = "turbo-curves-bundle"
 MANIFEST = "manifest.json"
@@ -121,6 +123,8 @@ MANIFEST_TYPES: Mapping[str, type] = {
     "statistic": str,
     "charge_download": bool,
     "weak_rows": list,
+    "table_statistics": list,
+    "unused_rows": list,
     "slo_ms": dict,
     "late_fallback": str,
     "late_on_vehicle": list,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -47,11 +48,20 @@ def timed(stage_id: str, op: str, p50: float, p99: float, upper: float | None) -
         "enough_for_p99": True,
         "noisy": False,
         "interfered": False,
+        "n_effective": 500,
+        "distinct_frames": 500,
+        "content_dependent": op in ("encode", "decode"),
     }
 
 
 def payload(stage_id: str, codec: str, bits_p99: float) -> dict[str, Any]:
-    bits = {"mean": bits_p99 * 0.9, "p50": bits_p99 * 0.9, "p99": bits_p99, "max": bits_p99}
+    bits = {
+        "mean": bits_p99 * 0.9,
+        "p50": bits_p99 * 0.9,
+        "p99": bits_p99,
+        "max": bits_p99 * 1.1,
+        "p99_upper": bits_p99 * 1.05,
+    }
     return {
         "stage_id": stage_id,
         "op": "payload",
@@ -61,6 +71,8 @@ def payload(stage_id: str, codec: str, bits_p99: float) -> dict[str, Any]:
         "warmup": 0,
         **{f"bits_{k}": v for k, v in bits.items()},
         "enough_for_p99": True,
+        "n_effective": 500,
+        "distinct_frames": 500,
     }
 
 
@@ -154,7 +166,7 @@ def test_missing_stages_are_named(tmp_path: Path, profiles: tuple[Path, Path]) -
     cloud = read_profile(
         write_synthetic(tmp_path / "c2.parquet", "cloud", CLOUD_ROWS[:1], CONFIGURATIONS)
     )
-    result = config_rows_from_profiles(vehicle, cloud)
+    result = config_rows_from_profiles(vehicle, cloud, "p99")
     assert [str(m) for m in result.missing] == [
         "front/ed4-input-jpeg90: missing infer/ed4 (cloud p99_ms)"
     ]
@@ -398,7 +410,8 @@ def test_build_from_profiles(
         str(out),
     ]
     assert main([*argv, "--strict"]) == 2 and not out.exists()
-    assert "stages missing: front/ed4-input-jpeg90: missing" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "stages missing: front/ed4-input-jpeg90: the profiles lack decode/jpeg90" in err
     assert main([*argv, "--cloud-profile", str(profiles[1])]) == 0
     bundle = Bundle.load(out)
     bundle.verify()
@@ -442,7 +455,18 @@ def test_the_manifest_records_every_build_warning(
     ]
     warnings = Bundle.load(out).manifest["warnings"]
     assert warnings == printed
-    assert warnings[0].startswith("left out front/ed4-input-jpeg90: missing decode/jpeg90")
+    assert warnings[0].startswith(
+        "left out front/ed4-input-jpeg90: the profiles lack decode/jpeg90/input1024@front"
+    )
+    # the vehicle stages and payload of the configuration left out are measured, not used
+    unused = Bundle.load(out).manifest["unused_rows"]
+    assert {u["stage"] for u in unused} == {
+        "preprocess/s1024@front",
+        "encode/jpeg90/input1024@front",
+        JPEG,
+    }
+    assert all(u["why"].startswith("left out: the profiles lack") for u in unused)
+    assert any("3 measured rows no configuration of the bundle uses" in w for w in warnings)
 
 
 def test_a_slow_on_vehicle_configuration_stays_the_floor_with_a_warning(
@@ -669,3 +693,120 @@ def test_a_weak_row_naming_no_configuration_fails_verify(tmp_path: Path) -> None
     )
     with pytest.raises(BundleError, match="names no configuration"):
         verify(bundle)
+
+
+# --- one statistic, tables beside profiles, unused rows ------------------------------------
+
+
+def test_the_default_statistic_takes_upper_bounds_of_times_and_sizes(
+    profiles: tuple[Path, Path],
+) -> None:
+    vehicle, cloud = (read_profile(p) for p in profiles)
+    rows = config_rows_from_profiles(vehicle, cloud)
+    cloud_row = next(r for r in rows.table.rows if r.config == "ed4-input-jpeg90")
+    assert cloud_row.statistic == "p99_upper"
+    assert cloud_row.size_bits == pytest.approx(1.63e6 * 1.05)  # bits_p99_upper
+    # encode has no bound in the synthetic rows: its max stands in, and says so
+    assert cloud_row.t_vehicle_ms == pytest.approx(26.0 + 12.0)
+    assert cloud_row.t_cloud_ms == pytest.approx(4.5 + 31.0)
+    assert "payload bits_p99_upper" in cloud_row.source
+    assert any("max_ms used" in w.why for w in rows.weak)
+    assert {k for k in rows.used} == {("front", "ed1-vehicle"), ("front", "ed4-input-jpeg90")}
+    assert (str(profiles[0]), JPEG) in rows.used["front", "ed4-input-jpeg90"]
+
+
+def _table(path: Path, statistic: str = "p99") -> Path:
+    from formats.tables import ConfigTable, write_config_table
+
+    rows = (
+        ConfigRow("detection", "ed4-input-jpeg90", "ed4", "cloud", 1.5e6, 60.0, statistic,
+                  placement="input", codec="jpeg90", source="published: table"),
+        ConfigRow("detection", "ed4-input-raw", "ed4", "cloud", 25e6, 58.0, statistic,
+                  placement="input", codec="raw", source="published: table"),
+    )  # fmt: skip
+    write_config_table(path, ConfigTable(rows))
+    return path
+
+
+def test_a_profile_and_a_published_table_build_on_the_first_try(
+    tmp_path: Path, profiles: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A vehicle profile (its cloud configuration has no cloud side) with a published table of
+    point P99s, at the default statistic: the table's rows keep their statistic, recorded and
+    said; the profile's rows no configuration uses are named with why; the summary counts
+    what was left out as the warnings do."""
+    from curves.bundle import Bundle
+    from curves.cli import main
+
+    accuracy = tmp_path / "acc.csv"
+    accuracy.write_text(
+        "service,config,accuracy,source\nfront,ed1,0.40,published\n"
+        "front,ed4-input-jpeg90,0.48,assumed\nfront,ed4-input-raw,0.5,assumed\n"
+    )
+    table = _table(tmp_path / "t.parquet")
+    out = tmp_path / "b.zip"
+    argv = ["build", "--vehicle-profile", str(profiles[0]), "--config-table", str(table)]
+    argv += ["--accuracy", str(accuracy), "--rtt", "0:50:10", "--allow-weak", "-o", str(out)]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    bundle = Bundle.load(out)
+    bundle.verify()
+    manifest = bundle.manifest
+    assert manifest["statistic"] == "p99_upper"
+    assert manifest["table_statistics"] == [
+        {"input": str(table), "statistic": "p99", "configurations": 2}
+    ]
+    stats = {r["config"]: r["statistic"] for r in bundle.configurations.to_pylist()}
+    assert stats == {"ed1-vehicle": "p99_upper", "ed4-input-jpeg90": "p99", "ed4-input-raw": "p99"}
+    assert "2 configuration rows at statistic p99" in captured.err
+    unused = {u["stage"]: u["why"] for u in manifest["unused_rows"]}
+    assert set(unused) == {"preprocess/s1024@front", "encode/jpeg90/input1024@front", JPEG}
+    assert all("cannot be split into the sides" in why for why in unused.values())
+    assert "3 measured rows no configuration of the bundle uses" in captured.err
+    assert "3 configurations (0 left out)" in captured.out
+    # verify holds the table rows to the recorded statistics
+    from bundle_files import rewrite
+
+    from curves.errors import BundleError
+
+    def drop(members: dict[str, bytes]) -> None:
+        members["manifest.json"] = json.dumps({**manifest, "table_statistics": []}).encode()
+
+    tampered = rewrite(out, tmp_path / "t.zip", drop)
+    with pytest.raises(BundleError, match="statistic p99, the manifest's is p99_upper"):
+        Bundle.load(tampered).verify()
+
+
+def test_a_table_at_another_statistic_alone_or_the_wrong_way_is_refused(
+    tmp_path: Path, profiles: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from curves.cli import main
+
+    argv = _build_argv(tmp_path, "--config-table", str(_table(tmp_path / "t.parquet", "p50")))
+    argv += ["--vehicle-profile", str(profiles[0]), "-o", str(tmp_path / "b.zip")]
+    argv[argv.index("--statistic") + 1] = "p99_upper"
+    assert main([*argv, "--allow-weak"]) == 2  # p50 beside P99 upper bounds: refused
+    assert "rows at statistic p50, the build's is p99_upper" in capsys.readouterr().err
+
+
+def test_left_out_configurations_are_counted_as_the_warnings_say(
+    tmp_path: Path, profiles: tuple[Path, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    from curves.bundle import Bundle
+    from curves.cli import main
+
+    out = tmp_path / "b.zip"
+    assert (
+        main([*_build_argv(tmp_path, "--vehicle-profile", str(profiles[0])), "-o", str(out)]) == 0
+    )
+    captured = capsys.readouterr()
+    assert captured.err.count("left out front/") == 1
+    assert "1 configurations (1 left out)" in captured.out
+    excluded = Bundle.load(out).manifest["excluded"]
+    assert [(e["config"], e["reason"]) for e in excluded] == [
+        (
+            "ed4-input-jpeg90",
+            "the profiles lack decode/jpeg90/input1024@front (cloud p99_ms), infer/ed4 "
+            "(cloud p99_ms)",
+        )
+    ]
