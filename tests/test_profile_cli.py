@@ -6,6 +6,7 @@ import argparse
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -24,9 +25,10 @@ from formats.profile import (
     sidecar_files,
 )
 from profiler.cli import main
+from profiler.stats import summarize
 
 TINY = str(Path(__file__).parent / "data" / "tiny_catalog.toml")
-FAST = ["--catalog", TINY, "--samples", "4", "--warmup", "1", "--quiet"]
+FAST = ["--catalog", TINY, "--samples", "4", "--warmup", "1", "--quiet", "--threads", "1"]
 
 
 def _write_frames(d: Path, width: int, height: int) -> Path:
@@ -101,7 +103,9 @@ def test_profile_file_is_complete_and_versioned(profile_all):
         "cudnn_deterministic",
     ):
         assert isinstance(numerics[key], bool), key
-    assert meta["schema_version"] == SCHEMA_VERSION == "1.3.0"
+    assert meta["schema_version"] == SCHEMA_VERSION == "1.4.0"
+    assert meta["harness"]["rounds"]["interleaved"] is True
+    assert meta["harness"]["rounds"]["count"] >= 4 and meta["harness"]["adaptive"] is None
     assert meta["preprocess"]["implementation"] == "cv2"
     assert set(meta["preprocess"]["filters"]) == {
         r["stage_id"] for r in timed if r["op"] == "preprocess"
@@ -118,6 +122,34 @@ def test_profile_file_is_complete_and_versioned(profile_all):
         for ref in c["stages"]:
             assert ref["stage_id"] in prof.stages
         assert c["payload"] is None or c["payload"] in prof.stages
+
+
+def test_rows_record_dependence_frames_interference_and_resources(profile_all):
+    prof = read_profile(profile_all)
+    samples = prof.samples().to_pandas()
+    for sid, row in prof.stages.items():
+        assert 1 <= row["n_effective"] <= row["n"]
+        g = samples[samples["stage_id"] == sid]
+        assert row["distinct_frames"] == len(set(zip(g["source"], g["frame"], strict=True)))
+        if row["op"] in SIZE_OPS:
+            assert row["bits_p99_upper"] is None  # 2 frames: no bound
+            continue
+        assert row["content_dependent"] is (row["op"] in ("encode", "decode"))
+        assert 0.0 <= row["others_cpu_share"] <= 1.0
+        # every stage ran once per round, in rounds 0, 1, ...
+        assert sorted(g["round"]) == sorted(set(g["round"]))
+    rounds = samples.dropna(subset=["round"]).groupby("round")["stage_id"].nunique()
+    timed = [r for r in prof.stages.values() if r["op"] not in SIZE_OPS]
+    assert rounds.max() == len(timed)  # a round holds every stage
+    resources = prof.meta["resources"]["stages"]
+    assert set(resources) == {r["stage_id"] for r in timed if r["op"] == "infer"}
+    for sid, res in resources.items():
+        memory, energy = res["peak_memory"], res["energy"]
+        assert memory["value"] > 0 and "VmHWM" in memory["source"]
+        assert prof.stages[sid]["peak_memory_bytes"] == int(memory["value"])
+        # this machine has no readable energy counter: unavailable, with the reason
+        assert (energy["joules_per_run"] is None) == (energy["unavailable"] is not None)
+        assert prof.stages[sid]["energy_j"] == energy["joules_per_run"]
 
 
 def test_payload_sizes(profile_all):
@@ -183,6 +215,9 @@ def test_raw_samples_recompute_the_statistics(profile_all):
         else:
             assert len(g) == row["n"]
             assert np.percentile(g["time_ns"] / 1e6, 99) == pytest.approx(row["p99_ms"])
+            g = g.sort_values("index")
+            again = summarize(g["time_ns"].to_numpy(), unit="ns").to("ms")
+            assert again.n_effective == row["n_effective"]
 
 
 def test_tampered_samples_are_detected(profile_all, tmp_path):
@@ -226,36 +261,45 @@ def test_summary_json(tmp_path, side_dir, capsys):
     assert main(args) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["profile"] == str(out)
+    assert report["statistic"] == "p99_upper"
     assert {c["config"] for c in report["configurations"]} >= {"v0-vehicle", "c0-image-png"}
     assert all(s["p99_ms"] is not None for s in report["stages"] if s["bits_p99"] is None)
+    # 4 samples on 2 frames: every row is weak and says why
+    assert all(s["weak"] for s in report["stages"])
+    assert all(c["weak"] for c in report["configurations"])
 
 
-def test_budget_stops_cleanly_and_resume_completes(tmp_path, both):
+def test_budget_stops_cleanly_and_resume_completes(tmp_path, both, monkeypatch):
+    import profiler.runner as runner
+
+    # No re-measurement (whatever this machine's load): the kept samples are the first ones.
+    monkeypatch.setattr(runner, "interfered", lambda _evidence: None)
     out = tmp_path / "b.parquet"
     args = [*FAST, *both, "--out", str(out), "--samples", "60"]
-    assert main([*args, "--budget", "1.0"]) == 0
+    assert main([*args, "--budget", "2.0"]) == 0
     partial = read_profile(out)
     assert partial.meta["status"]["complete"] is False
     assert partial.meta["status"]["stopped"] == "budget"
-    cut = [r for r in partial.stages.values() if r["op"] not in SIZE_OPS and r["n"] < 60]
-    assert len(cut) <= 1  # the stage the budget interrupted is reported with what it measured
-    # executions count what the rows stand for, not what the plan would have run
     timed = [r for r in partial.stages.values() if r["op"] not in SIZE_OPS]
+    assert all(1 <= r["n"] < 60 for r in timed)  # rows are what each stage measured
+    counts = [r["n"] for r in timed]
+    assert not counts or max(counts) - min(counts) <= 1  # rounds: every stage once in each
+    # executions count what the rows stand for, not what the plan would have run
     assert partial.meta["executions"]["executed"] == sum(r["n"] + r["warmup"] for r in timed)
     ckpt = checkpoint_path(out)
     assert ckpt.is_file()
-    finished = pq.read_table(ckpt).to_pandas()
+    kept = pq.read_table(ckpt).to_pandas()
     assert main([*args, "--resume"]) == 0
     full = read_profile(out)
     assert full.meta["status"]["complete"] is True
     assert not ckpt.exists()
+    assert all(r["n"] == 60 for r in full.stages.values() if r["op"] not in SIZE_OPS)
     samples = full.samples().to_pandas()
-    for sid, g in finished.groupby("stage_id"):  # resumed stages keep their original samples
-        kept = samples[samples.stage_id == sid]["time_ns"].to_numpy()
-        np.testing.assert_array_equal(kept, g["time_ns"].to_numpy())
-    assert len(finished.stage_id.unique()) < sum(
-        1 for r in full.stages.values() if r["op"] not in SIZE_OPS
-    )
+    for sid, g in kept.groupby("stage_id"):  # resumed where they stopped, frames continued
+        final = samples[samples.stage_id == sid].sort_values("index")
+        np.testing.assert_array_equal(final["time_ns"].to_numpy()[: len(g)], g["time_ns"])
+        np.testing.assert_array_equal(final["frame"].to_numpy()[: len(g)], g["frame"])
+        assert (np.diff(final["round"].to_numpy()) > 0).all()
 
 
 def test_checkpoint_weights_are_loaded_and_recorded(tmp_path, both):
@@ -520,9 +564,10 @@ def test_a_budget_spent_in_the_warmup_reports_and_keeps_nothing(tmp_path, frames
     assert [r["op"] for r in prof.stages.values()] == []  # v0-vehicle has no payload
     assert prof.meta["executions"]["executed"] == 0
     assert pq.read_table(checkpoint_path(out)).num_rows == 0  # measured again on resume
+    assert prof.meta["resources"]["stages"] == {}  # no peak memory of a warm-up cut short
 
 
-def test_resume_fingerprint_follows_weight_content_and_opencv_threads(tmp_path, frames_dir, capsys):
+def test_resume_fingerprint_follows_weight_content_and_thread_pools(tmp_path, frames_dir, capsys):
     weights = _d0_weights(tmp_path / "c0.pth")
     out = tmp_path / "f.parquet"
     args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--out", str(out)]
@@ -538,12 +583,9 @@ def test_resume_fingerprint_follows_weight_content_and_opencv_threads(tmp_path, 
     checkpoint_path(out).unlink()
     assert main([*args, "--budget", "0.2"]) == 0
     threads = cv2.getNumThreads()
-    cv2.setNumThreads(threads + 1)
-    try:
-        with pytest.raises(SystemExit) as exc:
-            main([*args, "--resume"])
-    finally:
-        cv2.setNumThreads(threads)
+    with pytest.raises(SystemExit) as exc:  # --threads sizes OpenCV's pool too
+        main([*args, "--resume", "--threads", "2"])
+    assert cv2.getNumThreads() == threads  # restored after the run
     assert exc.value.code == 2
     assert "other settings" in capsys.readouterr().err
 
@@ -637,16 +679,22 @@ def test_profile_records_cpu_time_device_state_and_interference(profile_all):
     for when in state.values():
         assert all(v is not None or k in when["unavailable"] for k, v in when["values"].items())
     assert "state" not in json.dumps(meta["device"]["requested"])
-    threads = meta["interference"]["threads"]
+    interference = meta["interference"]
+    threads = interference["threads"]
     assert {"torch_intra_op", "torch_inter_op", "opencv", "affinity", "pinned"} == set(threads)
-    stages = meta["interference"]["stages"]
+    assert threads["torch_intra_op"] == threads["opencv"] == 1  # --threads 1: both pools
+    assert {"before", "after", "thresholds"} <= set(interference)
+    stages = interference["stages"]
     rows = {sid: r for sid, r in prof.stages.items() if r["op"] not in SIZE_OPS}
     assert set(stages) == set(rows)
-    for sid, evidence in stages.items():
-        # The host reads quiet here; CPU-time rules may still see this machine's load.
-        assert not (evidence["interfered"] or "").startswith("other processes")
-        assert rows[sid]["interfered"] is (evidence["interfered"] is not None)
-        assert {"before", "after", "cpu_per_wall", "starved_share", "remeasured"} <= set(evidence)
+    for sid, record in stages.items():
+        assert rows[sid]["interfered"] is (record["interfered"] is not None)
+        assert rows[sid]["others_cpu_share"] == record["others_share"]
+        kept = record["attempts"][record["kept"]]
+        assert kept["n"] == rows[sid]["n"] and kept["others_share"] == record["others_share"]
+        # measured again exactly when the first attempt was judged interfered
+        assert (record["remeasured"] is None) == (len(record["attempts"]) == 1)
+        assert (record["slowdown_p99"] is None) == (len(record["attempts"]) == 1)
     assert meta["harness"]["p99_upper_confidence"] == 0.99
     assert all(r["interfered"] is None for r in prof.stages.values() if r["op"] in SIZE_OPS)
 
@@ -665,7 +713,7 @@ def test_builtin_frames_are_stand_ins_and_payload_n_is_shown(tmp_path, capsys):
     args = [*FAST, "--services", "side", "--builtin-frames", "2", "--role", "vehicle"]
     assert main([*args, "--out", str(out)]) == 0
     captured = capsys.readouterr()
-    assert "fewer than the 459 a payload P99 claim needs" in captured.err
+    assert "fewer than the 459 a P99 over frames needs" in captured.err
     assert "not driving frames" in captured.err
     assert "(stand-in frames)" in captured.out
     (source,) = read_profile(out).meta["frames"]["sources"]
@@ -676,19 +724,54 @@ def test_builtin_frames_are_stand_ins_and_payload_n_is_shown(tmp_path, capsys):
     assert sent and all(c["payload_n"] == 2 and c["payload_stand_in"] for c in sent)
 
 
-def test_an_interfered_stage_is_measured_again_then_flagged(tmp_path, frames_dir, monkeypatch):
-    import profiler.runner as runner
-    from profiler.interference import HostLoad
+class _Meter:
+    """OthersMeter on a machine where others take `share` of the CPUs (first attempt, then the
+    second): the real one attributes, this one only answers."""
 
-    busy = HostLoad(9.0, 0.2, (0,), 1.0, 0.0, 1.0, ((1, "hog", 1.0),))
-    monkeypatch.setattr(runner, "host_load", lambda: busy)
+    shares: ClassVar[list[float]] = []
+
+    def __init__(self, cpus=None) -> None:
+        self.cpus = (0,)
+        self.share_now = self.shares.pop(0)
+
+    def add(self, stage: str, wall_ns: int) -> None:
+        return None
+
+    def tick(self, *, force: bool = False) -> None:
+        return None
+
+    def carry(self, stage: str, others_ns: float, wall_ns: int) -> None:
+        return None
+
+    def totals(self, stage: str) -> tuple[float, int]:
+        return 0.0, 0
+
+    def share(self, stage: str) -> float:
+        return self.share_now
+
+
+@pytest.mark.parametrize(("second", "kept"), [(0.02, 1), (0.9, 0)])
+def test_an_interfered_stage_is_measured_again_and_the_quieter_kept(
+    tmp_path, frames_dir, monkeypatch, second, kept
+):
+    import profiler.runner as runner
+
+    monkeypatch.setattr(_Meter, "shares", [0.6, second])
+    monkeypatch.setattr(runner, "OthersMeter", _Meter)
     out = tmp_path / "i.parquet"
     args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
-    assert main([*args, "--out", str(out)]) == 0
+    assert main([*args, "--configs", "v0-vehicle", "--out", str(out)]) == 0
     prof = read_profile(out)
     stages = prof.meta["interference"]["stages"]
-    assert stages and all(e["remeasured"] and e["interfered"] for e in stages.values())
-    assert all(prof.stages[sid]["interfered"] is True for sid in stages)
+    assert stages
+    for sid, record in stages.items():
+        assert "60%" in record["remeasured"] and len(record["attempts"]) == 2
+        assert record["kept"] == kept and record["others_share"] == [0.6, second][kept]
+        # the kept attempt's judgement (this machine's load may still starve a host stage)
+        by_others = (record["interfered"] or "").startswith("other processes")
+        assert by_others is (kept == 0)
+        assert prof.stages[sid]["interfered"] is (record["interfered"] is not None)
+        assert prof.stages[sid]["slowdown"] == record["slowdown_p99"] > 0
 
 
 def test_cpus_pins_the_run_and_bad_lists_are_refused(tmp_path, frames_dir, capsys):
@@ -710,3 +793,33 @@ def test_cpus_pins_the_run_and_bad_lists_are_refused(tmp_path, frames_dir, capsy
         err = capsys.readouterr().err
         assert err.startswith("turbo-profile: error: --cpus") and err.count("\n") == 1
     assert not (tmp_path / "bad.parquet").exists()
+
+
+def test_summary_totals_are_what_the_build_uses(profile_all, tmp_path):
+    """Per configuration, the summary's vehicle and cloud times and payload are the sums a
+    build at the default statistic takes from the same profile."""
+    from curves import Bundle
+    from curves.cli import main as curves_main
+    from profiler.api import ProfileResult, summary
+    from profiler.runner import ProfileRun
+
+    accuracy = tmp_path / "acc.csv"
+    lines = ["service,config,accuracy,source"]
+    for service in ("front", "side"):
+        lines += [f"{service},v0,0.3,assumed", f"{service},c0,0.4,assumed"]
+        lines += [f"{service},c0-{p}-jpeg90,0.35,assumed" for p in ("image", "input")]
+    accuracy.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "b.zip"
+    argv = ["build", "--vehicle-profile", str(profile_all), "--accuracy", str(accuracy)]
+    assert curves_main([*argv, "--allow-weak", "--rtt", "0:100:50", "-o", str(out)]) == 0
+    built = {(r["service"], r["config"]): r for r in Bundle.load(out).configurations.to_pylist()}
+    prof = read_profile(profile_all)
+    run = ProfileRun(pq.read_table(profile_all), prof.samples(), prof.meta)
+    report = summary(ProfileResult(profile_all, run))
+    assert report["statistic"] == "p99_upper" == Bundle.load(out).manifest["statistic"]
+    assert len(built) == len(report["configurations"]) == 14
+    for c in report["configurations"]:
+        row = built[c["service"], c["config"]]
+        assert c["vehicle_ms"] == pytest.approx(row["t_vehicle_ms"], rel=1e-12)
+        assert c["cloud_ms"] == pytest.approx(row["t_cloud_ms"], rel=1e-12)
+        assert c["payload_mbit"] * 1e6 == pytest.approx(row["size_bits"], rel=1e-12)
