@@ -584,6 +584,16 @@ class _Run:
         self._last_save = time.monotonic()
         #: Per stage, each attempt's evidence and samples.
         self._attempts: dict[str, list[tuple[Evidence, Track]]] = {}
+        #: Wall seconds of each phase of the run (metadata status.phases_s).
+        self.phases: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def phase(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.phases[name] = round(self.phases.get(name, 0.0) + time.perf_counter() - t0, 3)
 
     def save(self) -> None:
         self._save(self.state, self.labels)
@@ -717,7 +727,9 @@ class _Run:
         """Rounds of every stage not yet judged, then one more attempt at those the evidence
         says were interfered with; the quieter attempt of each is kept."""
         todo = [sid for sid in self.plan.measured if not self.state.stages[sid].final]
-        if todo and not self.rounds(todo, 0):
+        with self.phase("rounds"):
+            finished = not todo or self.rounds(todo, 0)
+        if not finished:
             self.state.stopped = "budget"
             self.save()
             return
@@ -731,7 +743,9 @@ class _Run:
                 **self.schedule,
                 **{sid: (first[sid][1].n, False) for sid in again},
             }
-            if not self.rounds(again, 1):
+            with self.phase("measured_again"):
+                finished = self.rounds(again, 1)
+            if not finished:
                 self.state.stopped = "budget"
                 self._attempts = {sid: self._attempts[sid][:1] for sid in self._attempts}
         for sid in todo:
@@ -858,16 +872,20 @@ def run_plan(
         clocks=clocks,
     )
     run.save()  # a run stopped before its first round can still be resumed
-    if run.build():
+    with run.phase("build_and_warm_up"):
+        built = run.build()
+    if built:
         run.measure()
     else:
         run.save()
     if state.stopped is None:
-        run.energy()
+        with run.phase("energy"):
+            run.energy()
     after = host_load()
     state_end = device_state(device)
     measured = run.done()
-    payload_rows, payload_samples = run.payloads()
+    with run.phase("payloads"):
+        payload_rows, payload_samples = run.payloads()
     # Only model steps run on the accelerator; image work runs on the host's CPU.
     rows = [
         _stage_row(
@@ -911,6 +929,7 @@ def run_plan(
             "complete": state.stopped is None,
             "stopped": state.stopped,
             "elapsed_s": round((time.perf_counter_ns() - started) / 1e9, 3),
+            "phases_s": run.phases,
         },
     }
     return ProfileRun(pa.Table.from_pylist(rows + payload_rows, schema=STAGE_SCHEMA), samples, meta)

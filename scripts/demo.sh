@@ -26,11 +26,12 @@ fi
 # A quick look, not a fleet profile: 30 samples per stage and payloads from 4 built-in stand-in
 # frames cannot support a P99 (459 of each are needed at 99% confidence), so the build passes
 # --allow-weak and records every such row in the manifest (show, plot and verify report them).
-# The reference tables hold published P99 point estimates, so the statistic is p99 here.
+# The measured rows are at their upper bounds (the default statistic); the reference tables'
+# published point P99s keep their statistic, which the build records and says.
 echo "demo: --allow-weak: ${SAMPLES:-30} samples and 4 built-in stand-in frames are a quick look, too few for a P99 claim (459)"
 .venv/bin/turbo-curves build --vehicle-profile "$OUT/cpu-vehicle.parquet" "${cloud[@]}" \
     --config-table "$REF/motion-configs.parquet" --accuracy "$REF/reference-accuracy.csv" \
-    --statistic p99 --allow-weak -o "$OUT/demo.curves.zip"
+    --allow-weak -o "$OUT/demo.curves.zip"
 .venv/bin/turbo-curves verify "$OUT/demo.curves.zip"
 .venv/bin/turbo-curves show "$OUT/demo.curves.zip" --rtt 20
 .venv/bin/turbo-curves plot "$OUT/demo.curves.zip" --rtt 20 -o "$OUT/curves-rtt20.png"

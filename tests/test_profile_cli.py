@@ -69,11 +69,10 @@ def test_profile_file_is_complete_and_versioned(profile_all):
     meta = prof.meta
     assert meta["kind"] == "profile" and meta["schema_version"].startswith("1.")
     assert meta["device"]["class"] == "cpu" and meta["role"] == "all"
-    assert meta["status"] == {
-        "complete": True,
-        "stopped": None,
-        "elapsed_s": pytest.approx(meta["status"]["elapsed_s"]),
-    }
+    status = meta["status"]
+    assert (status["complete"], status["stopped"]) == (True, None)
+    assert {"build_and_warm_up", "rounds", "payloads"} <= set(status["phases_s"])
+    assert sum(status["phases_s"].values()) <= status["elapsed_s"]
     assert {"torch", "effdet", "timm", "opencv-python-headless"} <= set(
         meta["environment"]["packages"]
     )
