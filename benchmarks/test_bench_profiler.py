@@ -5,7 +5,12 @@ Run with `.venv/bin/pytest benchmarks --benchmark-only`.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 from profiler.harness import measure
+
+TINY = str(Path(__file__).resolve().parents[1] / "tests" / "data" / "tiny_catalog.toml")
 
 SAMPLES = 100_000
 # Per sample, on an empty stage: what lands inside the wall-clock reads (floor: ~0.1 us for the
@@ -114,3 +119,79 @@ def test_preprocess_copy_make_border_against_canvas_then_paste(benchmark):
         f" ms, np.full + paste {old_s * 1e3:.2f} ms ({ratio:.2f}x)"
     )
     assert ratio > COPY_MAKE_BORDER_TARGET
+
+
+FLOOR_TARGET = 1.5
+"""Aim (not asserted): the full vehicle profile's wall time within 1.5x of its floor."""
+CAMERAS = "front,front_left,front_right,side_left,side_right"
+
+
+def _write_frames(folder: Path, width: int, height: int, count: int) -> Path:
+    """`count` distinct frames as PNG files: mosaics of the built-in photos (frame i is the
+    i-th mosaic), written to a folder so the profile reads them as given frames."""
+    import cv2
+
+    from profiler.frames import _mosaic
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(count):
+        frame = cv2.cvtColor(_mosaic(width, height, i), cv2.COLOR_RGB2BGR)
+        cv2.imwrite(str(folder / f"{i:04d}.png"), frame)
+    return folder
+
+
+def test_vehicle_profile_against_its_floor(benchmark, summary, tmp_path_factory):
+    """The default catalog's vehicle profile at the default settings on 459 distinct frames per
+    camera size: its wall time against the floor, the sum over its distinct stages of the
+    samples they took times their median time (what measuring them alone back to back, with
+    nothing else, would take). Every stage must reach a P99 claim (n_effective and distinct
+    frames enough). Timed: TURBO_BENCH_SERVICES (default the five cameras; motion's MotionCNN
+    takes seconds a run on a CPU), TURBO_BENCH_FRAMES (default 459), TURBO_BENCH_PRECISION
+    (adaptive sampling, e.g. 5%). Untimed (scripts/test.sh): the tiny catalog, 6 frames."""
+    import time
+
+    from models.catalog import load_catalog
+    from models.tasks import frame_size
+    from profiler.api import ProfileRequest, profile
+
+    root = tmp_path_factory.mktemp("vehicle")
+    if benchmark.disabled:
+        catalog, names, count, samples = TINY, ["front"], 6, 20
+    else:
+        catalog, count, samples = None, int(os.environ.get("TURBO_BENCH_FRAMES", "459")), 500
+        names = os.environ.get("TURBO_BENCH_SERVICES", CAMERAS).split(",")
+    declared = load_catalog(catalog).services
+    sizes = {s: frame_size(declared[s].declared) for s in names if declared[s].family != "motion"}
+    folders: dict[tuple[int, int], Path] = {}
+    for w, h in sizes.values():
+        if (w, h) not in folders:
+            folders[w, h] = _write_frames(root / f"{w}x{h}", w, h, count)
+    request = ProfileRequest.from_args(
+        catalog=catalog,
+        role="vehicle",
+        services=names,
+        frames=[f"{s}={folders[size]}" for s, size in sizes.items()],
+        builtin_scenes=count,
+        samples=samples,
+        precision=os.environ.get("TURBO_BENCH_PRECISION"),
+        out=str(root / "vehicle.parquet"),
+    )
+    t0 = time.perf_counter()
+    result = benchmark.pedantic(profile, args=(request,), kwargs={"progress": False}, rounds=1)
+    wall = time.perf_counter() - t0
+    rows = [r for r in result.run.stages.to_pylist() if r["op"] not in ("payload", "result")]
+    floor = sum(r["n"] * r["p50_ms"] for r in rows) / 1e3
+    status = result.run.meta["status"]
+    again = sum(1 for e in result.run.meta["interference"]["stages"].values() if e["remeasured"])
+    claims = sum(1 for r in rows if r["enough_for_p99"])
+    line = (
+        f"vehicle profile ({','.join(names)}, {count} frames per size, {samples} samples): "
+        f"{wall:.0f} s against a floor of {floor:.0f} s ({wall / floor:.2f}x; aim "
+        f"{FLOOR_TARGET}x); {len(rows)} stages, {claims} with a P99 claim, {again} measured "
+        f"again; phases {status['phases_s']}"
+    )
+    summary.append(line)
+    print("\n" + line)
+    benchmark.extra_info.update(wall_s=wall, floor_s=floor, ratio=wall / floor, again=again)
+    if not benchmark.disabled:
+        assert claims == len(rows)  # 459 distinct frames: every stage claims its P99

@@ -169,17 +169,23 @@ FrameLabels = list[tuple[str, int]]
 """Per frame number a stage cycles over: (frame source, index of the frame in that source)."""
 
 
-def _build(
-    sid: str, plan: Plan, ws: Workspace, device: DeviceInfo
-) -> tuple[StepStage, FrameLabels, Op]:
-    """The runnable stage of a step, the frames it cycles over (its frame numbers index them;
-    a step on several sources, as inference, runs on their frames laid end to end) and its op."""
-    op = plan.steps[sid].make(device.torch_device)
-    inputs = [
+def _inputs(sid: str, plan: Plan, ws: Workspace) -> list[tuple[str, int, tuple[Step, ...]]]:
+    """(source, frame, prefix) of each frame number a stage cycles over (a step on several
+    sources, as inference, runs on their frames laid end to end)."""
+    return [
         (source, i, prefix)
         for source, prefix in plan.inputs[sid]
         for i in range(ws.sources[source].n_frames)
     ]
+
+
+def _build(
+    sid: str, plan: Plan, ws: Workspace, device: DeviceInfo
+) -> tuple[StepStage, FrameLabels, Op]:
+    """The runnable stage of a step, the frames it cycles over (its frame numbers index them)
+    and its op."""
+    op = plan.steps[sid].make(device.torch_device)
+    inputs = _inputs(sid, plan, ws)
     return StepStage(ws, op.run, inputs), [(s, i) for s, i, _ in inputs], op
 
 
@@ -354,6 +360,7 @@ def _write_checkpoint(
     done = [
         _labelled(_measurement(sid, st, s.warmup, 0, len(labels[sid])), labels[sid])
         for sid, st in state.stages.items()
+        if st.times
     ]
     with atomic_output(path) as tmp:
         pq.write_table(with_metadata(_measurements_table(done), meta), tmp)
@@ -568,10 +575,14 @@ class _Run:
         self.cpu_clock: Clock | None = clocks[1] if clocks else None
         self.sync = device.sync()
         self.schedule = settings.schedule(plan)
+        for sid in plan.measured:  # every stage has a record and frames, built yet or not
+            state.stages.setdefault(sid, _StageState())
+        self.labels: dict[str, FrameLabels] = {
+            sid: [(s, i) for s, i, _ in _inputs(sid, plan, ws)] for sid in plan.measured
+        }
         kinds = {name: src.kind for name, src in ws.sources.items()}
         self.content = {sid: plan.content_dependent(sid, kinds) for sid in plan.measured}
         self.stages: dict[str, StepStage] = {}
-        self.labels: dict[str, FrameLabels] = {}
         self.resources: dict[str, dict[str, Any]] = {}
         #: Bits of every output a timed run produced, by (stage id, source, frame).
         self.sizes: dict[tuple[str, str, int], int] = {}
@@ -606,18 +617,18 @@ class _Run:
         """Build and warm up every stage (a model stage inside PeakMemory); False when the
         budget ran out first."""
         for sid in self.plan.measured:
-            st = self.state.stages.setdefault(sid, _StageState())
+            st = self.state.stages[sid]
             step = self.plan.steps[sid]
             memory = PeakMemory(self.device) if step.accelerated else contextlib.nullcontext()
             with memory:
-                stage, labels, op = _build(sid, self.plan, self.ws, self.device)
-                self.stages[sid], self.labels[sid] = stage, labels
+                stage, _, op = _build(sid, self.plan, self.ws, self.device)
+                self.stages[sid] = stage
                 if op.weights is not None:
                     key, record = op.weights
                     self.state.weights[key] = dict(record)
                 if not st.final and not warm_up(
                     stage,
-                    len(labels),
+                    len(self.labels[sid]),
                     self.settings.warmup,
                     sync=self.sync,
                     deadline_ns=self.deadline,
@@ -811,7 +822,7 @@ class _Run:
         out = []
         for sid in self.plan.measured:
             st = self.state.stages.get(sid)
-            if st is None or not st.times or sid not in self.labels:
+            if st is None or not st.times:
                 continue
             k = len(self.labels[sid])
             m = _measurement(sid, st, self.settings.warmup, self.schedule[sid][0], k)
@@ -853,8 +864,7 @@ def run_plan(
 
     def save(s: _RunState, labels: Mapping[str, FrameLabels]) -> None:
         if checkpoint is not None:
-            known = {sid: st for sid, st in s.stages.items() if sid in labels}
-            _write_checkpoint(checkpoint, replace(s, stages=known), labels, fingerprint, settings)
+            _write_checkpoint(checkpoint, s, labels, fingerprint, settings)
 
     ws = Workspace(sources)
     state_start = device_state(device)

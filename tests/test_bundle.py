@@ -75,7 +75,7 @@ def test_round_trip(compilation: Compilation, bundle: Bundle) -> None:
         assert np.array_equal(got.utility, want_f.utility)
         assert np.array_equal(got.choice, want_f.choice)
     manifest = bundle.manifest
-    assert manifest["schema_version"] == "1.2.0"
+    assert manifest["schema_version"] == "1.3.0"
     assert {"platform", "python", "libraries"} <= set(manifest["machine"])
     assert manifest["slo_ms"] == {"detection": 150.0, "motion": 250.0}
     assert manifest["inputs"] == [{"role": "accuracy-table", "path": "a.csv", "sha256": "0" * 64}]
@@ -666,14 +666,14 @@ def _extra_member(schema_version: str) -> Callable[[dict[str, bytes]], None]:
 
 
 def test_a_newer_minor_may_add_members(bundle_path: Path, tmp_path: Path) -> None:
-    """A 1.2 reader reads a 1.3 bundle with a member it does not know (digest checked)."""
-    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.3.0")))
+    """A 1.3 reader reads a 1.4 bundle with a member it does not know (digest checked)."""
+    newer = Bundle.load(rewrite(bundle_path, tmp_path / "new.zip", _extra_member("1.4.0")))
     newer.verify()
-    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.2"):
-        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.2.3")))
+    with pytest.raises(BundleError, match=r"unknown members extra.json in a bundle of schema 1.3"):
+        Bundle.load(rewrite(bundle_path, tmp_path / "same.zip", _extra_member("1.3.3")))
 
     def bad_digest(members: dict[str, bytes]) -> None:
-        _extra_member("1.3.0")(members)
+        _extra_member("1.4.0")(members)
         members["extra.json"] = b"[]"
 
     with pytest.raises(BundleError, match=r"extra\.json does not match its SHA-256"):

@@ -98,9 +98,9 @@ CHECKPOINT_CASES: dict[str, tuple[Callable[[Path, Path, Path], None], str]] = {
         "not a readable Parquet file",
     ),
     "truncated": (lambda p, s, f: p.write_bytes(s.read_bytes()[:-40]), "not a readable Parquet"),
-    "fewer samples than planned": (
-        lambda p, s, f: _checkpoint(p, s, f, lambda t: t.slice(1)),
-        "samples of",
+    "more samples than planned": (
+        lambda p, s, f: _checkpoint(p, s, f, lambda t: pa.concat_tables([t, t])),
+        "more than the 4 planned",
     ),
     "negative times": (
         lambda p, s, f: _checkpoint(

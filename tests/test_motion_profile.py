@@ -239,7 +239,8 @@ def test_scene_files_are_profiled(tmp_path: Path, tiny_motion_models: None) -> N
     (source,) = prof.meta["frames"]["sources"]
     assert (source["origin"], source["n_frames"]) == (str(folder), 3)
     row = prof.stages["payload/raw/tracks@scenes"]
-    assert row["bits_max"] == 23 * HISTORY_STEPS * len(TRACK_ATTRIBUTES) * 32
+    tracks = 23 * HISTORY_STEPS * len(TRACK_ATTRIBUTES) * 32  # the largest scene, s3
+    assert row["bits_max"] == tracks + (4 + 23 + CENTRES) * 8  # header, types, centres
 
 
 def test_list_models_json(
