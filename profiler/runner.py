@@ -326,7 +326,7 @@ def _checkpoint_problem(sid: str, g: Any, planned: Mapping[str, int], info: Any)
         return f"names stage {sid!r}, which this run does not measure"
     if len(g) > planned[sid]:
         return f"holds {len(g)} samples of {sid}, more than the {planned[sid]} planned"
-    if not isinstance(info, dict) or not isinstance(info.get("final"), bool):
+    if not _progress_record(info):
         return f"has no record of {sid}'s progress"
     for column in ("time_ns", "cpu_ns", "round"):
         if g[column].isna().any() or (g[column] < 0).any():
@@ -334,6 +334,37 @@ def _checkpoint_problem(sid: str, g: Any, planned: Mapping[str, int], info: Any)
     if g["frame"].isna().any() or (g["frame"] < 0).any() or g["source"].isna().any():
         return f"has samples of {sid} without their frame"
     return None
+
+
+def _number(value: Any, *, integer: bool = False) -> bool:
+    """A non-negative number (an int when `integer`; never a bool)."""
+    if isinstance(value, bool) or not isinstance(value, int if integer else (int, float)):
+        return False
+    return bool(value >= 0)
+
+
+def _progress_record(info: Any) -> bool:
+    """A stage's progress as `_write_checkpoint` writes it: a judged stage has its interference
+    record, with the fields its profile row reads of the types they have."""
+    if not isinstance(info, dict) or not isinstance(info.get("final"), bool):
+        return False
+    if not (
+        isinstance(info.get("stopped_early"), bool)
+        and _number(info.get("others_ns"))
+        and _number(info.get("wall_ns"), integer=True)
+    ):
+        return False
+    record = info.get("record")
+    if record is None:
+        return not info["final"]
+    return (
+        isinstance(record, dict)
+        and isinstance(record.get("interfered"), (str, type(None)))
+        and all(
+            record.get(k) is None or _number(record.get(k))
+            for k in ("others_share", "slowdown_p99")
+        )
+    )
 
 
 def _write_checkpoint(

@@ -303,3 +303,36 @@ def test_a_writer_killed_at_each_rename_leaves_old_or_new_and_resumes(
         old = new.samples()
         assert sidecar_files(out) == [samples_path(out)]  # the orphaned sidecar went
         assert not list(tmp_path.glob(".*.tmp")) and not checkpoint_path(out).exists()
+
+
+@pytest.mark.parametrize(
+    "progress",
+    [
+        {"final": True, "record": None},
+        {"final": True, "record": "x", "stopped_early": False, "others_ns": 0, "wall_ns": 0},
+        {
+            "final": True,
+            "record": {"interfered": None, "others_share": "lots"},
+            "stopped_early": False,
+            "others_ns": 0.0,
+            "wall_ns": 1,
+        },
+        {"final": False, "record": None, "stopped_early": 1, "others_ns": 0, "wall_ns": 0},
+        {"final": False, "record": None, "stopped_early": False, "others_ns": -1, "wall_ns": 0},
+    ],
+)
+def test_a_crafted_progress_record_is_refused(
+    progress: dict, tmp_path: Path, frames: Path, stopped: Path, finished: Path, capsys
+) -> None:
+    out = tmp_path / "p.parquet"
+
+    _checkpoint(checkpoint_path(out), stopped, finished, lambda t: t)
+    meta = read_metadata(checkpoint_path(out), required=False)
+    meta["stages"] = {sid: dict(progress) for sid in meta["stages"]}
+    table = pq.read_table(checkpoint_path(out))
+    pq.write_table(with_metadata(table, meta), checkpoint_path(out))
+    before = digests(tmp_path)
+    code, err = run_main(main, [*_args(frames, out), "--resume"], capsys)
+    assert_refused(
+        code, err, prog=f"{PROG}: error", needle="progress", folder=tmp_path, before=before
+    )

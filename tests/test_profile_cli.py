@@ -822,3 +822,15 @@ def test_summary_totals_are_what_the_build_uses(profile_all, tmp_path):
         assert c["vehicle_ms"] == pytest.approx(row["t_vehicle_ms"], rel=1e-12)
         assert c["cloud_ms"] == pytest.approx(row["t_cloud_ms"], rel=1e-12)
         assert c["payload_mbit"] * 1e6 == pytest.approx(row["size_bits"], rel=1e-12)
+
+
+def test_cpus_size_the_thread_pools_unless_threads_say_otherwise(tmp_path):
+    import os
+
+    from profiler.api import ProfileRequest
+
+    first = min(os.sched_getaffinity(0))
+    out = str(tmp_path / "p.parquet")
+    assert ProfileRequest.from_args(cpus=str(first), out=out).threads == 1
+    assert ProfileRequest.from_args(cpus=str(first), threads=3, out=out).threads == 3
+    assert ProfileRequest.from_args(out=out).threads is None  # torch's and OpenCV's own

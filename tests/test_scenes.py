@@ -11,6 +11,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from models.motion_payload import (
     MAX_AGENTS,
@@ -165,3 +167,30 @@ def test_track_payload_refusals() -> None:
         deserialize_tracks(bytes(bad_centre))
     with pytest.raises(PayloadError, match="centre agents"):
         serialize_tracks(scene.tracks, scene.agent_types, np.arange(0))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    encoding=st.sampled_from(["float32", "float16", "zstd"]),
+    cut=st.integers(0, 2000),
+    flips=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 7)), max_size=4),
+)
+def test_a_crafted_payload_decodes_or_is_a_payload_error(
+    encoding: str, cut: int, flips: list[tuple[int, int]]
+) -> None:
+    """Truncations and bit flips of a valid payload: its agents, or PayloadError."""
+    scene = generate_scene(4, agents=6)
+    data = bytearray(
+        serialize_tracks(scene.tracks, scene.agent_types, scene.centre_agents, encoding)
+    )
+    data = data[: max(len(data) - cut, 0)]
+    for pos, bit in flips:
+        if data:
+            data[pos % len(data)] ^= 1 << bit
+    try:
+        agents = deserialize_tracks(bytes(data), encoding)
+    except PayloadError:
+        return
+    n = len(agents.tracks)
+    assert agents.tracks.shape == (n, 11, 10) and len(agents.agent_types) == n
+    assert 0 < len(agents.centre_agents) <= n and (agents.centre_agents < n).all()
