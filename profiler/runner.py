@@ -722,9 +722,9 @@ class _Run:
 
         def after_round() -> None:
             meter.tick()
+            self.state.next_round += 1  # round numbers go on across attempts
             if attempt == 0:
                 self._record_meter(meter, sids)
-                self.state.next_round += 1
                 if time.monotonic() - self._last_save >= CHECKPOINT_EVERY_S:
                     self.save()
 
@@ -739,7 +739,7 @@ class _Run:
                 stop=self._stop(bar) if attempt == 0 else None,
                 observe=self._observe(meter),
                 after_round=after_round,
-                first_round=self.state.next_round if attempt == 0 else 0,
+                first_round=self.state.next_round,
                 clock=self.clock,
                 cpu_clock=self.cpu_clock,
             )
@@ -771,8 +771,10 @@ class _Run:
         todo = [sid for sid in self.plan.measured if not self.state.stages[sid].final]
         with self.phase("rounds"):
             finished = not todo or self.rounds(todo, 0)
-        if not finished:
+        if not finished:  # the rows say what the samples so far show; a resume goes on
             self.state.stopped = "budget"
+            for sid in todo:
+                self.state.stages[sid].record = keep_quieter([self._attempts[sid][0][0]])[1]
             self.save()
             return
         self.save()

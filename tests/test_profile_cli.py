@@ -281,6 +281,7 @@ def test_budget_stops_cleanly_and_resume_completes(tmp_path, both, monkeypatch):
     assert partial.meta["status"]["stopped"] == "budget"
     timed = [r for r in partial.stages.values() if r["op"] not in SIZE_OPS]
     assert all(1 <= r["n"] < 60 for r in timed)  # rows are what each stage measured
+    assert all(r["others_cpu_share"] is not None for r in timed)  # and what ran beside them
     counts = [r["n"] for r in timed]
     assert not counts or max(counts) - min(counts) <= 1  # rounds: every stage once in each
     # executions count what the rows stand for, not what the plan would have run
