@@ -146,8 +146,10 @@ def test_vehicle_profile_against_its_floor(benchmark, summary, tmp_path_factory)
     samples they took times their median time (what measuring them alone back to back, with
     nothing else, would take). Every stage must reach a P99 claim (n_effective and distinct
     frames enough). Timed: TURBO_BENCH_SERVICES (default the five cameras; motion's MotionCNN
-    takes seconds a run on a CPU), TURBO_BENCH_FRAMES (default 459), TURBO_BENCH_PRECISION
-    (adaptive sampling, e.g. 5%). Untimed (scripts/test.sh): the tiny catalog, 6 frames."""
+    takes seconds a run on a CPU), TURBO_BENCH_CONFIGS (a configuration glob, default all),
+    TURBO_BENCH_CATALOG (default the TURBO space), TURBO_BENCH_FRAMES (default 459),
+    TURBO_BENCH_PRECISION (adaptive sampling, e.g. 5%). Untimed (scripts/test.sh): the tiny
+    catalog, 6 frames."""
     import time
 
     from models.catalog import load_catalog
@@ -155,11 +157,14 @@ def test_vehicle_profile_against_its_floor(benchmark, summary, tmp_path_factory)
     from profiler.api import ProfileRequest, profile
 
     root = tmp_path_factory.mktemp("vehicle")
+    configs = "*"
     if benchmark.disabled:
         catalog, names, count, samples = TINY, ["front"], 6, 20
     else:
-        catalog, count, samples = None, int(os.environ.get("TURBO_BENCH_FRAMES", "459")), 500
+        catalog = os.environ.get("TURBO_BENCH_CATALOG")
+        count, samples = int(os.environ.get("TURBO_BENCH_FRAMES", "459")), 500
         names = os.environ.get("TURBO_BENCH_SERVICES", CAMERAS).split(",")
+        configs = os.environ.get("TURBO_BENCH_CONFIGS", "*")
     declared = load_catalog(catalog).services
     sizes = {s: frame_size(declared[s].declared) for s in names if declared[s].family != "motion"}
     folders: dict[tuple[int, int], Path] = {}
@@ -170,6 +175,7 @@ def test_vehicle_profile_against_its_floor(benchmark, summary, tmp_path_factory)
         catalog=catalog,
         role="vehicle",
         services=names,
+        configs=configs,
         frames=[f"{s}={folders[size]}" for s, size in sizes.items()],
         builtin_scenes=count,
         samples=samples,

@@ -175,6 +175,7 @@ def config_rows_from_profiles(
                 side,
                 statistic,
                 min_samples=side_profile.min_samples,
+                stand_ins=side_profile.stand_ins,
             )
             times[side] = t.total_ms
             absent += t.absent
@@ -201,7 +202,7 @@ def config_rows_from_profiles(
                         payload,
                         statistic,
                         min_samples=payload_from.min_samples,
-                        stand_in=payload["source"] in payload_from.stand_ins,
+                        stand_ins=payload_from.stand_ins,
                     )
                 ]
         if absent:

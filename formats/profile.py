@@ -7,7 +7,7 @@ import glob
 import json
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -266,13 +266,19 @@ def _is_content_dependent(row: Mapping[str, Any]) -> bool:
 
 
 def weakness(
-    row: Mapping[str, Any], statistic: str, *, min_samples: int, stand_in: bool = False
+    row: Mapping[str, Any],
+    statistic: str,
+    *,
+    min_samples: int,
+    stand_ins: Collection[str] = (),
 ) -> list[str]:
     """Why a row cannot support `statistic` (empty when it can): for P99 statistics too few
     effective samples or frames, times of a content-dependent stage over too few distinct
-    frames, sizes from stand-in frames; for any statistic, `noisy` or `interfered` times."""
+    frames, sizes (and content-dependent times) from stand-in frames (`stand_ins`: the
+    profile's stand-in sources); for any statistic, `noisy` or `interfered` times."""
     why: list[str] = []
     sizes = row.get("op") in SIZE_OPS
+    stand_in = row.get("source") in stand_ins
     if statistic in P99_STATISTICS:
         n, n_eff = row.get("n"), row.get("n_effective")
         if not row.get("enough_for_p99"):  # null: not recorded
@@ -294,6 +300,8 @@ def weakness(
             )
         if sizes and stand_in:
             why.append("sizes of built-in stand-in frames, not driving frames")
+        elif stand_in and _is_content_dependent(row):
+            why.append("content-dependent times over built-in stand-in frames, not driving frames")
     if not sizes and row.get("noisy"):
         why.append("noisy (IQR above the profile's noise threshold of the median)")
     if not sizes and row.get("interfered"):
@@ -324,6 +332,7 @@ def side_total(
     statistic: str,
     *,
     min_samples: int,
+    stand_ins: Collection[str] = (),
 ) -> SideTotal:
     """t of `side` of a configuration `entry` (a `configurations` record) from a profile's
     `rows`: the sum over its stages on that side of `row_value` at `statistic`, the one rule
@@ -340,7 +349,9 @@ def side_total(
             continue
         total += value
         used.append(sid)
-        weak += [(sid, w) for w in weakness(row, statistic, min_samples=min_samples)]
+        weak += [
+            (sid, w) for w in weakness(row, statistic, min_samples=min_samples, stand_ins=stand_ins)
+        ]
     return SideTotal(total, tuple(used), tuple(absent), tuple(weak))
 
 

@@ -395,12 +395,14 @@ def summary(result: ProfileResult, statistic: str = DEFAULT_STATISTIC) -> dict[s
     least, stand_ins = min_samples_of(meta), stand_in_sources(meta)
 
     def weak(row: dict[str, Any]) -> list[str]:
-        stand_in = row.get("source") in stand_ins
-        return weakness(row, statistic, min_samples=least, stand_in=stand_in)
+        return weakness(row, statistic, min_samples=least, stand_ins=stand_ins)
 
     configs = []
     for ch in meta["configurations"]:
-        sides = {side: side_total(rows, ch, side, statistic, min_samples=least) for side in SIDES}
+        sides = {
+            side: side_total(rows, ch, side, statistic, min_samples=least, stand_ins=stand_ins)
+            for side in SIDES
+        }
         payload = rows.get(ch["payload"]) if ch["payload"] else None
         bits = row_value(payload, statistic)[0] if payload else 0.0
         reasons = [f"{sid}: {why}" for t in sides.values() for sid, why in t.weak]

@@ -810,3 +810,29 @@ def test_left_out_configurations_are_counted_as_the_warnings_say(
             "(cloud p99_ms)",
         )
     ]
+
+
+def test_the_weakness_rules_of_a_row() -> None:
+    from formats.profile import weakness
+
+    row = {**timed("encode/png/image@s", "encode", 5.0, 6.0, 7.0), "source": "s"}
+    assert weakness(row, "p99_upper", min_samples=459) == []
+    (why,) = weakness(row, "p99_upper", min_samples=459, stand_ins={"s"})
+    assert why == "content-dependent times over built-in stand-in frames, not driving frames"
+    few = {**row, "distinct_frames": 4}
+    assert weakness(few, "p99", min_samples=459) == [
+        "content-dependent times over 4 distinct frames, fewer than the 459 a P99 over frames "
+        "needs"
+    ]
+    assert weakness({**few, "content_dependent": False}, "p99", min_samples=459) == []
+    older = {**row, "content_dependent": None, "distinct_frames": None}  # a 1.3.0 encode row
+    assert "over not recorded distinct frames" in weakness(older, "p99", min_samples=459)[0]
+    clustered = {**row, "enough_for_p99": False, "n_effective": 300, "p99_upper_ms": None}
+    whys = weakness(clustered, "p99_upper", min_samples=459)
+    assert whys[0] == (
+        "n=500 samples (n_effective 300: the largest ones cluster), too few for a P99 at 99% "
+        "confidence (459)"
+    )
+    assert whys[-1] == "p99_upper_ms is null (too few effective samples): max_ms used"
+    assert weakness(few, "p50", min_samples=459) == []  # a median needs no 459 frames
+    assert weakness({**few, "noisy": True}, "p50", min_samples=459)[0].startswith("noisy")
