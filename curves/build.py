@@ -50,15 +50,24 @@ class BuildResult:
 
 @dataclass(frozen=True)
 class UnusedRow:
-    """A row of a given profile that no configuration of the bundle uses, and why."""
+    """A row of a given profile that no configuration of the bundle uses, why, and the
+    configurations (SERVICE/CONFIG) of the profile that name it."""
 
     profile: str
     stage: str
     why: str
+    configurations: tuple[str, ...] = ()
 
-    def to_dict(self) -> dict[str, str]:
+    def to_dict(self) -> dict[str, Any]:
         """The manifest's `unused_rows` entry."""
-        return asdict(self)
+        return {**asdict(self), "configurations": list(self.configurations)}
+
+
+TABLE_STANDS_IN = (
+    "the profiles lack the rest of its configuration, for which a configuration table's row "
+    "stands in (a table's total t_exec cannot be split into the sides the profiles measure)"
+)
+LEFT_OUT = "its configuration is left out: the profiles lack the rest of it (manifest excluded)"
 
 
 TABLE_STATISTICS_BESIDE = {"p99_upper": ("p99",)}
@@ -133,14 +142,11 @@ def gather_rows(
         measured = config_rows_from_profiles(vehicle, cloud, settings.statistic)
         out.measured = measured
         for m in measured.missing:
-            lacks = f"the profiles lack {', '.join(m.absent)}"
             if m.config in covered:
-                out.not_built[m.service, m.config] = (
-                    f"{lacks}; the row of {m.config} in {covered[m.config]} stands in (a "
-                    "table's total t_exec cannot be split into the sides the profiles measure)"
-                )
+                out.not_built[m.service, m.config] = TABLE_STANDS_IN
             else:
-                out.not_built[m.service, m.config] = f"left out: {lacks}"
+                out.not_built[m.service, m.config] = LEFT_OUT
+                lacks = f"the profiles lack {', '.join(m.absent)}"
                 out.left_out.append(Excluded(m.service, m.config, lacks))
         if out.left_out and settings.strict:
             named = [f"{e.service}/{e.config}: {e.reason}" for e in out.left_out]
@@ -195,7 +201,7 @@ def unused_rows(gathered: Gathered, resolution: Resolution) -> list[UnusedRow]:
     rated = {s.name for s in resolution.services}
     why = dict(gathered.not_built)
     for x in resolution.excluded:
-        why.setdefault((x.service, x.config), f"left out by the build: {x.reason}")
+        why.setdefault((x.service, x.config), f"its configuration is left out: {x.reason}")
     out = []
     for path, profile in gathered.profiles.items():
         naming: dict[str, set[tuple[str, str]]] = {}
@@ -206,8 +212,16 @@ def unused_rows(gathered: Gathered, resolution: Resolution) -> list[UnusedRow]:
         for sid in profile.stages:
             if (path, sid) in used:
                 continue
-            reasons = sorted({_unused_why(key, why, held, rated) for key in naming.get(sid, ())})
-            out.append(UnusedRow(path, sid, "; ".join(reasons) or "no configuration names it"))
+            keys = sorted(naming.get(sid, ()))
+            reasons = sorted({_unused_why(key, why, held, rated) for key in keys})
+            out.append(
+                UnusedRow(
+                    path,
+                    sid,
+                    "; ".join(reasons) or "no configuration of the profile names it",
+                    tuple(f"{s}/{c}" for s, c in keys),
+                )
+            )
     return out
 
 
@@ -224,7 +238,7 @@ def _unused_why(
     if key in held:
         return "its configuration takes this side from the other profile"
     if key[0] not in rated:
-        return f"service {key[0]} is not in the accuracy table"
+        return "its service is not in the accuracy table"
     return "its configuration is not in the bundle"
 
 

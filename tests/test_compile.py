@@ -465,7 +465,8 @@ def test_the_manifest_records_every_build_warning(
         "encode/jpeg90/input1024@front",
         JPEG,
     }
-    assert all(u["why"].startswith("left out: the profiles lack") for u in unused)
+    assert all(u["why"].startswith("its configuration is left out") for u in unused)
+    assert all(u["configurations"] == ["front/ed4-input-jpeg90"] for u in unused)
     assert any("3 measured rows no configuration of the bundle uses" in w for w in warnings)
 
 
@@ -821,8 +822,7 @@ def test_the_weakness_rules_of_a_row() -> None:
     assert why == "content-dependent times over built-in stand-in frames, not driving frames"
     few = {**row, "distinct_frames": 4}
     assert weakness(few, "p99", min_samples=459) == [
-        "content-dependent times over 4 distinct frames, fewer than the 459 a P99 over frames "
-        "needs"
+        "content-dependent times over 4 distinct frames, fewer than the 459 a P99 over frames needs"
     ]
     assert weakness({**few, "content_dependent": False}, "p99", min_samples=459) == []
     older = {**row, "content_dependent": None, "distinct_frames": None}  # a 1.3.0 encode row
