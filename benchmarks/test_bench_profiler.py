@@ -187,17 +187,22 @@ def test_vehicle_profile_against_its_floor(benchmark, summary, tmp_path_factory)
     wall = time.perf_counter() - t0
     rows = [r for r in result.run.stages.to_pylist() if r["op"] not in ("payload", "result")]
     floor = sum(r["n"] * r["p50_ms"] for r in rows) / 1e3
+    # What the kept samples themselves took (their mean, not median, times n): wall time
+    # above it is the harness's own (preparing inputs, building, warm-ups, measuring again).
+    sampled = sum(r["n"] * r["mean_ms"] for r in rows) / 1e3
     status = result.run.meta["status"]
     again = sum(1 for e in result.run.meta["interference"]["stages"].values() if e["remeasured"])
     claims = sum(1 for r in rows if r["enough_for_p99"])
     line = (
         f"vehicle profile ({','.join(names)}, {count} frames per size, {samples} samples): "
         f"{wall:.0f} s against a floor of {floor:.0f} s ({wall / floor:.2f}x; aim "
-        f"{FLOOR_TARGET}x); {len(rows)} stages, {claims} with a P99 claim, {again} measured "
-        f"again; phases {status['phases_s']}"
+        f"{FLOOR_TARGET}x), the kept samples themselves {sampled:.0f} s; {len(rows)} stages, "
+        f"{claims} with a P99 claim, {again} measured again; phases {status['phases_s']}"
     )
     summary.append(line)
     print("\n" + line)
-    benchmark.extra_info.update(wall_s=wall, floor_s=floor, ratio=wall / floor, again=again)
+    benchmark.extra_info.update(
+        wall_s=wall, floor_s=floor, sampled_s=sampled, ratio=wall / floor, again=again
+    )
     if not benchmark.disabled:
         assert claims == len(rows)  # 459 distinct frames: every stage claims its P99
