@@ -204,5 +204,6 @@ def test_vehicle_profile_against_its_floor(benchmark, summary, tmp_path_factory)
     benchmark.extra_info.update(
         wall_s=wall, floor_s=floor, sampled_s=sampled, ratio=wall / floor, again=again
     )
-    if not benchmark.disabled:
-        assert claims == len(rows)  # 459 distinct frames: every stage claims its P99
+    if not benchmark.disabled:  # 459 distinct frames: on a quiet machine every stage claims
+        weak = {r["stage_id"]: r["n_effective"] for r in rows if not r["enough_for_p99"]}
+        assert not weak, f"n_effective below the claim (a busy machine's load drifts): {weak}"
