@@ -744,6 +744,9 @@ class _Run:
                 cpu_clock=self.cpu_clock,
             )
         meter.tick(force=True)
+        # A round the budget cut short is used up: a resume starts the next one.
+        last = max((t.rounds[-1] for t in tracks.values() if t.rounds), default=-1)
+        self.state.next_round = max(self.state.next_round, last + 1)
         for sid, track in tracks.items():
             evidence = Evidence(
                 np.asarray(track.times, dtype=np.int64),

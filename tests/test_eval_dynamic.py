@@ -238,7 +238,7 @@ def test_windowed_accuracies_reach_the_bundle_and_the_allocator(
     }
     bundle = Bundle.load(path)
     bundle.verify()
-    assert bundle.manifest["schema_version"] == "1.2.0"
+    assert bundle.manifest["schema_version"] == "1.3.0"
     assert bundle.manifest["windows"] == {"size": 4, "count": 2, "policy": "window4"}
     assert "window-accuracy" in {i["role"] for i in bundle.manifest["inputs"]}
     assert bundle.window_count == 2

@@ -139,12 +139,17 @@ def test_rows_record_dependence_frames_interference_and_resources(profile_all):
         assert sorted(g["round"]) == sorted(set(g["round"]))
     rounds = samples.dropna(subset=["round"]).groupby("round")["stage_id"].nunique()
     timed = [r for r in prof.stages.values() if r["op"] not in SIZE_OPS]
-    assert rounds.max() == len(timed)  # a round holds every stage
+    # A round holds every stage of its attempt: the stages kept from the first attempt share
+    # rounds 0..3, those kept from a second one (on a busy machine) later rounds.
+    records = prof.meta["interference"]["stages"].values()
+    first = sum(1 for record in records if record["kept"] == 0)
+    assert rounds.max() <= len(timed) and (first == 0 or rounds.loc[0] == first)
     resources = prof.meta["resources"]["stages"]
     assert set(resources) == {r["stage_id"] for r in timed if r["op"] == "infer"}
     for sid, res in resources.items():
         memory, energy = res["peak_memory"], res["energy"]
-        assert memory["value"] > 0 and "VmHWM" in memory["source"]
+        # growth of the peak resident set: 0 where the allocator reused freed memory
+        assert memory["value"] >= 0 and "VmHWM" in memory["source"]
         assert prof.stages[sid]["peak_memory_bytes"] == int(memory["value"])
         # this machine has no readable energy counter: unavailable, with the reason
         assert (energy["joules_per_run"] is None) == (energy["unavailable"] is not None)
