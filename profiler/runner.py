@@ -628,6 +628,8 @@ class _Run:
         self._attempts: dict[str, list[tuple[Evidence, Track]]] = {}
         #: Wall seconds of each phase of the run (metadata status.phases_s).
         self.phases: dict[str, float] = {}
+        #: Samples of a second attempt at a stage: as many as its first took.
+        self._again: dict[str, int] = {}
 
     @contextlib.contextmanager
     def phase(self, name: str) -> Iterator[None]:
@@ -710,7 +712,7 @@ class _Run:
         tracks: dict[str, Track] = {}
         for sid in sids:
             st = self.state.stages[sid] if attempt == 0 else _StageState()
-            target = self.schedule[sid][0]
+            target = self.schedule[sid][0] if attempt == 0 else self._again[sid]
             track = Track(self.stages[sid], len(self.labels[sid]), target, st.times, st.cpu)
             track.rounds = st.rounds
             track.finished = st.stopped_early
@@ -786,10 +788,7 @@ class _Run:
         for sid in again:
             self.log(f"{sid}: measuring again ({interfered(first[sid][0])})")
         if again:  # as many samples as the first attempt took
-            self.schedule = {
-                **self.schedule,
-                **{sid: (first[sid][1].n, False) for sid in again},
-            }
+            self._again = {sid: first[sid][1].n for sid in again}
             with self.phase("measured_again"):
                 finished = self.rounds(again, 1)
             if not finished:

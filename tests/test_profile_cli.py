@@ -384,6 +384,11 @@ def _expect_usage_error(argv: list[str], capsys, needle: str, out: Path) -> None
         (["--checkpoint", "c0=/nonexistent.pth"], "does not exist"),
         (["--checkpoint", "zz=/nonexistent.pth"], "no model 'zz'"),
         (["--catalog", "/nonexistent.toml"], "cannot read"),
+        (["--precision", "some"], "expected a fraction like 5% or 0.05"),
+        (["--precision", "150%"], "must lie between 0 and 100%"),
+        (["--precision", "0"], "must lie between 0 and 100%"),
+        (["--max-samples", "918"], "give --precision too"),
+        (["--precision", "5%", "--max-samples", "0"], "--max-samples must be at least 1"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(argv, needle, tmp_path, capsys):
@@ -840,3 +845,24 @@ def test_cpus_size_the_thread_pools_unless_threads_say_otherwise(tmp_path):
     assert ProfileRequest.from_args(cpus=str(first), out=out).threads == 1
     assert ProfileRequest.from_args(cpus=str(first), threads=3, out=out).threads == 3
     assert ProfileRequest.from_args(out=out).threads is None  # torch's and OpenCV's own
+
+
+def test_adaptive_sampling_stops_a_stage_at_a_check(tmp_path, frames_dir):
+    """With --precision, stages stop at the first check where the claim and the precision
+    hold, or (content-dependent over 2 frames: hopeless) at the first check; the bound is at the
+    check's share of the error and the metadata says so."""
+    from profiler.stats import adaptive_checks, check_confidence
+
+    out = tmp_path / "a.parquet"
+    args = [*FAST, "--frames", str(frames_dir), "--services", "front", "--role", "vehicle"]
+    args += ["--configs", "c0-input-jpeg90", "--warmup", "0", "--precision", "50%"]
+    assert main([*args, "--max-samples", "1836", "--out", str(out)]) == 0
+    prof = read_profile(out)
+    adaptive = prof.meta["harness"]["adaptive"]
+    assert adaptive["checks"] == list(adaptive_checks(1836)) == [918, 1836]
+    assert adaptive["check_confidence"] == pytest.approx(check_confidence(2))
+    timed = {sid: r for sid, r in prof.stages.items() if r["op"] not in SIZE_OPS}
+    (encode,) = (r for r in timed.values() if r["op"] == "encode")
+    assert encode["n"] == 918 and encode["requested"] == 1836  # 2 frames: stopped, weak
+    assert encode["distinct_frames"] == 2 and encode["content_dependent"]
+    assert all(r["n"] in (918, 1836) for r in timed.values())
