@@ -37,7 +37,9 @@ SCHEMA_VERSION = "2.0.0"
 """2.0.0 stores a frontier only at the grid RTTs where it is small (one row group each, the
 manifest's `frontier.epsilon_per_rtt` null elsewhere: the vehicle solves exactly there), and
 critical bandwidths as whole bits/s; a 1.x reader cannot allocate at an RTT without a frontier,
-so the major changed. Readers of 2.x read every 2.y and refuse 1.x bundles (rebuild them)."""
+so the major changed. It also records `table_statistics` and `unused_rows` (configuration-table
+rows at another statistic beside measured ones, and measured profile rows no configuration
+uses). Readers of 2.x read every 2.y and refuse 1.x bundles (rebuild them)."""
 KIND = "bundle"
 FORMAT = "turbo-curves-bundle"
 MANIFEST = "manifest.json"
@@ -142,6 +144,8 @@ MANIFEST_TYPES: Mapping[str, Shape] = {
     "statistic": str,
     "charge_download": bool,
     "weak_rows": [{"service": str, "config": str, "stage": str, "why": str}],
+    "table_statistics": [{"input": str, "statistic": str, "configurations": int}],
+    "unused_rows": [{"profile": str, "stage": str, "why": str, "configurations": [str]}],
     "slo_ms": Each(NUMBER),
     "late_fallback": str,
     "late_on_vehicle": [{"service": str, "config": str, "t_exec_ms": NUMBER, "slo_ms": NUMBER}],

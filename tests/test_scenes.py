@@ -11,6 +11,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from models.motion_payload import (
     MAX_AGENTS,
@@ -139,25 +141,68 @@ def test_parquet_refusals(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("encoding", ["float32", "float16", "zstd"])
 def test_track_payload_round_trip(encoding: str) -> None:
-    tracks = generate_scene(9, agents=41).tracks
-    payload = serialize_tracks(tracks, encoding)
+    scene = generate_scene(9, agents=41)
+    payload = serialize_tracks(scene.tracks, scene.agent_types, scene.centre_agents, encoding)
     back = deserialize_tracks(payload, encoding)
-    assert back.dtype == np.float32 and back.shape == tracks.shape
+    tracks = scene.tracks
+    assert back.tracks.dtype == np.float32 and back.tracks.shape == tracks.shape
+    # everything the cloud reads that the vehicle knows travels: types and centre agents
+    assert np.array_equal(back.agent_types, scene.agent_types)
+    assert np.array_equal(back.centre_agents, scene.centre_agents)
+    extra = 4 + 41 + len(scene.centre_agents)  # header, types, centre indices
     if encoding == "float16":
-        assert len(payload) == 41 * 11 * 10 * 2
-        assert np.allclose(back, tracks, rtol=1e-3, atol=0.1)
+        assert len(payload) == 41 * 11 * 10 * 2 + extra
+        assert np.allclose(back.tracks, tracks, rtol=1e-3, atol=0.1)
     else:
-        assert np.array_equal(back, tracks)
+        assert np.array_equal(back.tracks, tracks)
     if encoding == "float32":
-        assert len(payload) * 8 == 41 * 3520  # 144.32 kbit: the authors' P99 is 146.2
+        assert len(payload) == 41 * 440 + extra  # 144.7 kbit: the authors' P99 is 146.2
+        assert extra / len(payload) < 0.004
     if encoding == "zstd":
         assert len(payload) < tracks.nbytes
 
 
 def test_track_payload_refusals() -> None:
-    with pytest.raises(PayloadError, match="whole number"):
-        deserialize_tracks(b"\0" * 441)
+    scene = generate_scene(1, agents=5)
+    good = serialize_tracks(scene.tracks, scene.agent_types, scene.centre_agents)
+    with pytest.raises(PayloadError, match="do not hold"):
+        deserialize_tracks(good[:-1])
+    with pytest.raises(PayloadError, match="shorter than the 4-byte header"):
+        deserialize_tracks(b"\0")
     with pytest.raises(PayloadError, match="does not decompress"):
         deserialize_tracks(b"garbage", "zstd")
     with pytest.raises(PayloadError, match="unknown track encoding"):
-        serialize_tracks(np.zeros((1, 11, 10), np.float32), "lz4")
+        serialize_tracks(scene.tracks, scene.agent_types, scene.centre_agents, "lz4")
+    bad_centre = bytearray(good)
+    bad_centre[4 + 5] = 200  # a centre agent beyond the 5 agents
+    with pytest.raises(PayloadError, match="out of range"):
+        deserialize_tracks(bytes(bad_centre))
+    with pytest.raises(PayloadError, match="centre agents"):
+        serialize_tracks(scene.tracks, scene.agent_types, np.arange(0))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    encoding=st.sampled_from(["float32", "float16", "zstd"]),
+    cut=st.integers(0, 2000),
+    flips=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 7)), max_size=4),
+)
+def test_a_crafted_payload_decodes_or_is_a_payload_error(
+    encoding: str, cut: int, flips: list[tuple[int, int]]
+) -> None:
+    """Truncations and bit flips of a valid payload: its agents, or PayloadError."""
+    scene = generate_scene(4, agents=6)
+    data = bytearray(
+        serialize_tracks(scene.tracks, scene.agent_types, scene.centre_agents, encoding)
+    )
+    data = data[: max(len(data) - cut, 0)]
+    for pos, bit in flips:
+        if data:
+            data[pos % len(data)] ^= 1 << bit
+    try:
+        agents = deserialize_tracks(bytes(data), encoding)
+    except PayloadError:
+        return
+    n = len(agents.tracks)
+    assert agents.tracks.shape == (n, 11, 10) and len(agents.agent_types) == n
+    assert 0 < len(agents.centre_agents) <= n and (agents.centre_agents < n).all()
