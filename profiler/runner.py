@@ -21,6 +21,7 @@ import contextlib
 import functools
 import hashlib
 import json
+import math
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
@@ -294,9 +295,14 @@ def _progress_record(info: Any) -> bool:
     record, with the fields its profile row reads of the types they have."""
     if not isinstance(info, dict) or not isinstance(info.get("final"), bool):
         return False
+    others = info.get("others_ns")
     if not (
         isinstance(info.get("stopped_early"), bool)
-        and _number(info.get("others_ns"))
+        # Others' CPU so far may be a little below 0: /proc/stat counts in ticks and lags our
+        # own CPU time; the meter clamps only the share it reports (profiler.interference).
+        and isinstance(others, (int, float))
+        and not isinstance(others, bool)
+        and math.isfinite(others)
         and _number(info.get("wall_ns"), integer=True)
     ):
         return False

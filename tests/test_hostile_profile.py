@@ -331,6 +331,23 @@ def test_a_writer_killed_at_each_rename_leaves_old_or_new_and_resumes(
         assert not list(tmp_path.glob(".*.tmp")) and not checkpoint_path(out).exists()
 
 
+def test_others_cpu_a_little_below_zero_resumes(
+    tmp_path: Path, frames: Path, stopped: Path, finished: Path, capsys
+) -> None:
+    """Found in the suite: /proc/stat's ticks lag this process's own CPU time, so others' CPU
+    so far can be a little below 0 when a budget stops the run; the resume took that for a
+    crafted record and refused. It is a measurement, kept as measured."""
+    out = tmp_path / "p.parquet"
+    _checkpoint(checkpoint_path(out), stopped, finished, lambda t: t)
+    meta = read_metadata(checkpoint_path(out), required=False)
+    for progress in meta["stages"].values():
+        progress["others_ns"] = -4e6
+    table = pq.read_table(checkpoint_path(out))
+    pq.write_table(with_metadata(table, meta), checkpoint_path(out))
+    assert main([*_args(frames, out), "--resume"]) == 0
+    assert read_profile(out).meta["status"]["complete"]
+
+
 @pytest.mark.parametrize(
     "progress",
     [
@@ -344,7 +361,8 @@ def test_a_writer_killed_at_each_rename_leaves_old_or_new_and_resumes(
             "wall_ns": 1,
         },
         {"final": False, "record": None, "stopped_early": 1, "others_ns": 0, "wall_ns": 0},
-        {"final": False, "record": None, "stopped_early": False, "others_ns": -1, "wall_ns": 0},
+        {"final": False, "record": None, "stopped_early": False, "others_ns": None, "wall_ns": 0},
+        {"final": False, "record": None, "stopped_early": False, "others_ns": 0, "wall_ns": -1},
     ],
 )
 def test_a_crafted_progress_record_is_refused(

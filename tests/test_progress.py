@@ -71,22 +71,27 @@ def test_turbo_eval_shows_progress_when_stderr_is_not_a_terminal(tmp_path: Path,
 
 
 def test_a_stage_measured_again_keeps_the_bar_true(tmp_path: Path, capsys, monkeypatch) -> None:
-    """Every stage judged interfered is measured twice: the total doubles, the last line says
-    all of it was done (before, the count ran past the total and the ETA was lost)."""
+    """Every stage judged interfered is measured a second time, in rounds of its own with a bar
+    of its own: each bar's last line says all of its runs were done (before, one bar's count ran
+    past its total and the ETA was lost)."""
     import profiler.runner as runner
     from profiler.cli import main
-    from profiler.interference import HostLoad
 
-    busy = HostLoad(9.0, 0.2, (0,), 1.0, 0.0, 1.0, ((1, "hog", 1.0),))
-    monkeypatch.setattr(runner, "host_load", lambda: busy)
+    monkeypatch.setattr(runner, "interfered", lambda evidence: "other processes took 50%")
     tiny = str(Path(__file__).parent / "data" / "tiny_catalog.toml")
     argv = ["--catalog", tiny, "--services", "side", "--role", "vehicle", "--builtin-frames", "1"]
     argv += ["--configs", "c0-input-raw", "--samples", "5", "--warmup", "0"]
     assert main([*argv, "--out", str(tmp_path / "p.parquet")]) == 0
     err = capsys.readouterr().err.splitlines()
-    assert any("measured again" in line for line in err)
+    assert any("measuring again (other processes took 50%)" in line for line in err)
     bars = [line for line in err if "run/s]" in line]
-    assert bars[-1].startswith("preprocess/s192@builtin-320x160: 100% 10/10 [")
+    first = [line for line in bars if line.startswith("measuring: ")]
+    again = [line for line in bars if line.startswith("measuring again: ")]
+    assert first and again
+    assert first[-1].startswith("measuring: 100% ")
+    assert again[-1].startswith("measuring again: 100% ")
+    total = first[-1].split()[2]  # "done/total": every stage's samples, once per attempt
+    assert total == again[-1].split()[3] and total.split("/")[0] == total.split("/")[1]
 
 
 def test_quiet_profiles_show_no_progress(tmp_path: Path, capsys) -> None:
