@@ -5,12 +5,12 @@ reason.
 Peak memory is read around a model stage's build and warm-up, one stage at a time: on a GPU
 the CUDA caching allocator's peak (`torch.cuda.max_memory_allocated`) less what was allocated
 before, on a CPU the growth of the process's peak resident set (`VmHWM`, reset through
-`/proc/self/clear_refs`) over its resident set before. Energy per run is a counter read around
-a back-to-back block of runs (`profiler.harness.run_for`): NVML's board energy on a GPU, the
-Jetson's INA3221 power rails through sysfs (sampled and integrated), RAPL package energy on a
-CPU host where it is readable. Energy counts the whole device (its idle power included) over
-the block, divided by the runs. Every read goes through a root directory so tests can fake a
-machine.
+`/proc/self/clear_refs` to the resident set and read at once as the base). Energy per run is a
+counter read around a back-to-back block of runs (`profiler.harness.run_for`): NVML's board
+energy on a GPU, the Jetson's INA3221 power rails through sysfs (sampled and integrated), RAPL
+package energy on a CPU host where it is readable. Energy counts the whole device (its idle
+power included) over the block, divided by the runs. Every read goes through a root directory
+so tests can fake a machine.
 """
 
 from __future__ import annotations
@@ -79,8 +79,10 @@ class PeakMemory:
             torch.cuda.reset_peak_memory_stats(dev)
             return self
         try:
-            self._base = _status_kb(self.root, "VmRSS") * 1024
             (Path(self.root) / "proc/self/clear_refs").write_text("5")  # VmHWM := VmRSS
+            # The base is the reset peak itself: a VmRSS read before the reset misses what is
+            # freed in between (a garbage collection), and the growth then reads as 0.
+            self._base = _status_kb(self.root, "VmHWM") * 1024
         except (OSError, ValueError) as exc:
             self._why = f"cannot reset the peak resident set (/proc/self/clear_refs): {exc}"
         return self

@@ -3,6 +3,7 @@ reason, from faked machines (RAPL, a Jetson's INA3221 rails, NVML) and this one.
 
 from __future__ import annotations
 
+import gc
 import time
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ GPU = DeviceInfo("cuda", "cuda", "cuda", False, "cuda:0", "NVIDIA X", None, "12.
 
 
 def test_peak_resident_set_growth_is_read_on_this_machine() -> None:
+    gc.collect()  # earlier tests' garbage freed inside the block would offset the 64 MiB
     with PeakMemory(CPU) as peak:
         block = np.ones(64 << 20, dtype=np.uint8)  # 64 MiB, touched
         del block
