@@ -3,12 +3,12 @@ reason, from faked machines (RAPL, a Jetson's INA3221 rails, NVML) and this one.
 
 from __future__ import annotations
 
-import gc
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from profiler.device import DeviceInfo
@@ -18,14 +18,25 @@ CPU = DeviceInfo("cpu", "cpu", "cpu", False, "cpu", "a CPU", None, None, None)
 GPU = DeviceInfo("cuda", "cuda", "cuda", False, "cuda:0", "NVIDIA X", None, "12.4", "550")
 
 
+_GROWTH = """
+import numpy as np
+from profiler.device import DeviceInfo
+from profiler.resources import PeakMemory
+with PeakMemory(DeviceInfo("cpu", "cpu", "cpu", False, "cpu", "a CPU", None, None, None)) as peak:
+    block = np.ones(64 << 20, dtype=np.uint8)  # 64 MiB, touched
+    del block
+print(peak.reading.value, peak.reading.source, peak.reading.unavailable, sep="|")
+"""
+
+
 def test_peak_resident_set_growth_is_read_on_this_machine() -> None:
-    gc.collect()  # earlier tests' garbage freed inside the block would offset the 64 MiB
-    with PeakMemory(CPU) as peak:
-        block = np.ones(64 << 20, dtype=np.uint8)  # 64 MiB, touched
-        del block
-    reading = peak.reading
-    assert reading.unavailable is None and "VmHWM" in str(reading.source)
-    assert reading.value is not None and reading.value >= 60 << 20
+    """In a fresh process: after the suite's earlier tests the allocator reuses resident
+    memory they freed (the block then lands in the heap and the peak does not move)."""
+    done = subprocess.run([sys.executable, "-c", _GROWTH], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    value, source, unavailable = done.stdout.strip().split("|")
+    assert unavailable == "None" and "VmHWM" in source
+    assert float(value) >= 60 << 20
 
 
 def test_peak_memory_without_clear_refs_is_unavailable_with_the_reason(tmp_path: Path) -> None:
